@@ -1,0 +1,1 @@
+//! The one configuration type, loaded once (TOML, SI units), and the presets.

@@ -1,0 +1,28 @@
+//! Piezo hysteresis: the Prandtl-Ishlinskii (PI) operator and Kuhnen's
+//! modified PI, their analytic inverses, and identification (DESIGN §3).
+
+/// Inverse-hysteresis feedforward as the slave controller sees it: given the
+/// displacement wanted now, the amplifier voltage that produces it.
+pub trait Compensator: Send {
+    /// Voltage [V] that produces quasi-static displacement `target_m` [m],
+    /// given the history so far; advances the compensator's state.
+    fn invert(&mut self, target_m: f64) -> f64;
+    /// The voltage actually applied after saturation [V]: the compensator
+    /// brings its state to what the stage saw, so a saturated sample does not
+    /// leave the inverse out of step with the stage.
+    fn applied(&mut self, voltage_v: f64);
+}
+
+/// A hysteresis-free stage, x = gain * v: for controller tests and for a
+/// stage driven without compensation.
+#[derive(Debug, Clone, Copy)]
+pub struct LinearCompensator {
+    pub gain_m_per_v: f64,
+}
+
+impl Compensator for LinearCompensator {
+    fn invert(&mut self, target_m: f64) -> f64 {
+        target_m / self.gain_m_per_v
+    }
+    fn applied(&mut self, _voltage_v: f64) {}
+}

@@ -1,0 +1,1 @@
+//! Wire protocol: versioned messages, key expressions, the one codec.

@@ -1,0 +1,1 @@
+//! teleop-net: the wire side shared by the server and the client.

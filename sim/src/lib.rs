@@ -1,0 +1,4 @@
+//! teleop-sim: the simulated world (piezo stage truth, cell, master motor,
+//! operator's hand) behind the same device interfaces as real hardware, the
+//! offline experiments on virtual time, and the tools (identification,
+//! stability check, plots, the loopback demo).

@@ -1,0 +1,3 @@
+fn main() {
+    println!("teleop-sim: not yet wired");
+}
