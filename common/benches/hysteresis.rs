@@ -2,5 +2,5 @@ use criterion::{criterion_group, criterion_main, Criterion};
 
 fn benches(_c: &mut Criterion) {}
 
-criterion_group!(core, benches);
-criterion_main!(core);
+criterion_group!(hysteresis, benches);
+criterion_main!(hysteresis);
