@@ -1,0 +1,367 @@
+//! Slave control: sliding-mode impedance control with perturbation
+//! estimation (SMCPE), DESIGN §4 clean form of eqs. 11-30. The inverse
+//! hysteresis is whatever [`Compensator`] is plugged in.
+
+use super::filter::{FilterSpec, LowPass, StateVariableFilter};
+use super::{check_finite, non_negative, positive, ControlError};
+use crate::hysteresis::Compensator;
+
+/// Parameters of the slave controller.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlaveParams {
+    /// Identified stage mass ms [kg].
+    pub plant_mass_kg: f64,
+    /// Identified stage damping bs [N s/m].
+    pub plant_damping_n_s_per_m: f64,
+    /// Identified stage stiffness ks [N/m]; H_F = ks Hx.
+    pub plant_stiffness_n_per_m: f64,
+    /// Desired mass m̄s [kg].
+    pub desired_mass_kg: f64,
+    /// Desired damping b̄s [N s/m].
+    pub desired_damping_n_s_per_m: f64,
+    /// Desired stiffness k̄s [N/m].
+    pub desired_stiffness_n_per_m: f64,
+    /// Switching gain gamma [N]; must exceed |P - Pest|.
+    pub gamma_n: f64,
+    /// Boundary-layer width phi, in units of S [m/s].
+    pub phi_m_per_s: f64,
+    /// Linear gain lambda on S [N s/m].
+    pub lambda_n_s_per_m: f64,
+    /// Position scale kp: stage metres per handle radian [m/rad].
+    pub position_scale_m_per_rad: f64,
+    /// Fp, the low-pass on the received reference (the stability model's Fp),
+    /// applied alike to xr, xr' and xr''.
+    pub reference_filter: FilterSpec,
+    /// Cutoff of the order-2 Butterworth estimator F run on xs, Fe, the past
+    /// uF and the reference [Hz]. It must sit well above the sliding loop's
+    /// bandwidth (gamma/phi + lambda) / (2 pi ms), ~370 Hz with the paper's
+    /// gains: F's lag sits inside that loop. Linearised at 10 kHz, the
+    /// smallest |1 + L(jw)| of the loop is 0.13 at 300 Hz (0.04 with a
+    /// one-sample-late sensor: a 270 Hz ringing) against 0.59 (0.26) at
+    /// 1 kHz; 1 nm of sensor noise then costs ~30 mV RMS of command and
+    /// ~0.6 nm of stage motion. 1 kHz is the recommended value.
+    pub estimator_cutoff_hz: f64,
+    /// Lowest amplifier input [V].
+    pub v_min_v: f64,
+    /// Highest amplifier input [V].
+    pub v_max_v: f64,
+    /// Largest change of the command per second [V/s]; `f64::INFINITY` for none.
+    pub slew_v_per_s: f64,
+    /// Loop rate the filters are discretised at [Hz].
+    pub sample_rate_hz: f64,
+}
+
+impl SlaveParams {
+    /// Table 1 and the paper's gains (gamma 250, phi 0.05, lambda 0.3),
+    /// kp = 1e-4/pi, no reference filter, 1 kHz estimator (the paper gives
+    /// none), E-500 input range -2..12 V, no slew limit, 10 kHz.
+    ///
+    /// Beware b̄s = 5 N s/m: the desired impedance is then a 56 Hz mode with
+    /// damping ratio 0.009, and the estimator's lag, through the finite
+    /// sliding gain, shifts the realised damping by about -7 N s/m at 1 kHz
+    /// (-18 at 300 Hz): with an exact linear plant that mode grows (pole
+    /// +1.1 +- 353j rad/s at 1 kHz). b̄s = 100 N s/m is realised to within
+    /// 4 % of the desired force-step response, 283 (damping ratio 0.5) to
+    /// within 2 % (tests/control.rs).
+    pub fn paper() -> SlaveParams {
+        SlaveParams {
+            plant_mass_kg: 2.17,
+            plant_damping_n_s_per_m: 1078.0,
+            plant_stiffness_n_per_m: 3e5,
+            desired_mass_kg: 0.8,
+            desired_damping_n_s_per_m: 5.0,
+            desired_stiffness_n_per_m: 1e5,
+            gamma_n: 250.0,
+            phi_m_per_s: 0.05,
+            lambda_n_s_per_m: 0.3,
+            position_scale_m_per_rad: 1e-4 / std::f64::consts::PI,
+            reference_filter: FilterSpec::NONE,
+            estimator_cutoff_hz: 1000.0,
+            v_min_v: -2.0,
+            v_max_v: 12.0,
+            slew_v_per_s: f64::INFINITY,
+            sample_rate_hz: 10_000.0,
+        }
+    }
+
+    /// Range checks; the error names the field.
+    pub fn validate(&self) -> Result<(), ControlError> {
+        positive("plant_mass_kg", self.plant_mass_kg)?;
+        non_negative("plant_damping_n_s_per_m", self.plant_damping_n_s_per_m)?;
+        positive("plant_stiffness_n_per_m", self.plant_stiffness_n_per_m)?;
+        positive("desired_mass_kg", self.desired_mass_kg)?;
+        non_negative("desired_damping_n_s_per_m", self.desired_damping_n_s_per_m)?;
+        non_negative("desired_stiffness_n_per_m", self.desired_stiffness_n_per_m)?;
+        non_negative("gamma_n", self.gamma_n)?;
+        positive("phi_m_per_s", self.phi_m_per_s)?;
+        non_negative("lambda_n_s_per_m", self.lambda_n_s_per_m)?;
+        positive("position_scale_m_per_rad", self.position_scale_m_per_rad)?;
+        positive("sample_rate_hz", self.sample_rate_hz)?;
+        positive("estimator_cutoff_hz", self.estimator_cutoff_hz)?;
+        check_finite("v_min_v", self.v_min_v)
+            .map_err(|_| ControlError::bad("v_min_v", self.v_min_v, "must be a finite number"))?;
+        check_finite("v_max_v", self.v_max_v)
+            .map_err(|_| ControlError::bad("v_max_v", self.v_max_v, "must be a finite number"))?;
+        if self.v_max_v <= self.v_min_v {
+            return Err(ControlError::bad(
+                "v_max_v",
+                self.v_max_v,
+                "must exceed v_min_v",
+            ));
+        }
+        if self.slew_v_per_s.is_nan() || self.slew_v_per_s <= 0.0 {
+            return Err(ControlError::bad(
+                "slew_v_per_s",
+                self.slew_v_per_s,
+                "must be > 0 (infinity for no limit)",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What the slave loop measures or receives each sample.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SlaveInputs {
+    /// Measured stage position xs [m].
+    pub xs_m: f64,
+    /// Measured needle/cell force Fe [N].
+    pub fe_n: f64,
+    /// Master angle theta as received [rad].
+    pub theta_rad: f64,
+    /// Master rate theta' as received [rad/s].
+    pub theta_dot_rad_s: f64,
+    /// Master's desired acceleration theta''_d as received [rad/s^2].
+    pub theta_ddot_desired_rad_s2: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SlaveOutputs {
+    /// Amplifier input, saturated to v_min..v_max and slew-limited [V].
+    pub voltage_v: f64,
+    /// Force command uF before the inverse hysteresis [N].
+    pub uf_n: f64,
+    /// Sliding variable S [m/s].
+    pub s_m_per_s: f64,
+    /// Perturbation estimate Pest [N].
+    pub pest_n: f64,
+    /// Tracking error e = xs - xr (measured xs, filtered reference) [m].
+    pub error_m: f64,
+    /// Position reference xr = Fp(kp theta) [m].
+    pub reference_m: f64,
+    /// The voltage was clipped (range or slew) this sample.
+    pub saturated: bool,
+}
+
+/// SMCPE slave controller with inverse-hysteresis compensator `C`.
+///
+/// Signal flow per sample, all with the one estimator filter F (order-2
+/// Butterworth at `estimator_cutoff_hz`) wherever a measured signal meets a
+/// model term:
+/// - Pest = ms F[xs]'' + bs F[xs]' + ks F[xs] + F[Fe] - F[uF(t - d)]
+///   (eqs. 17-18 corrected): a disturbance observer with Q-filter F;
+/// - e = F[xs] - F[xr], e' = F[xs]' - F[xr']: the error compares filtered
+///   position with the equally filtered reference, so the filter's lag does
+///   not become a tracking error (comparing F[xs] with raw xr makes the stage
+///   lead the reference by the filter's group delay, 0.23 ms at 1 kHz: 55 nm
+///   of error on a 2 Hz, 20 um sine instead of 0.5 nm);
+/// - S = e' + (b̄s e + integral(k̄s e + F[Fe]) dt) / m̄s (eq. 19): S = F[S_true],
+///   so S -> 0 realises the desired impedance on the true error;
+/// - uF = ms xr'' + bs F[xs]' + ks F[xs] + Fe - (ms/m̄s)(b̄s e' + k̄s e + Fe)
+///   minus Pest, gamma sat(S/phi) and lambda S (eq. 21/30 corrected), with
+///   the measured Fe where it cancels the plant's -Fe directly.
+#[derive(Debug, Clone)]
+pub struct Smcpe<C: Compensator> {
+    p: SlaveParams,
+    compensator: C,
+    /// Fp on xr, xr', xr'': one spec, three signals.
+    ref_x: LowPass,
+    ref_v: LowPass,
+    ref_a: LowPass,
+    /// The estimator F on xs (with its derivatives), Fe, the past uF, and on
+    /// xr and xr' for the error.
+    est_x: StateVariableFilter,
+    est_fe: StateVariableFilter,
+    est_u: StateVariableFilter,
+    est_xr: StateVariableFilter,
+    est_vr: StateVariableFilter,
+    /// integral of (k̄s e + F[Fe]) dt [N s]; S = e' + (b̄s e + this) / m̄s.
+    integral_n_s: f64,
+    /// The force believed applied over the last sample, for Pest [N].
+    uf_applied_n: f64,
+    /// Last voltage commanded [V].
+    voltage_v: f64,
+}
+
+impl<C: Compensator> Smcpe<C> {
+    /// Build at rest at xs = 0, Fe = 0, theta = 0, 0 V; call
+    /// [`Smcpe::reset`] before engaging on a real stage.
+    pub fn new(p: SlaveParams, compensator: C) -> Result<Smcpe<C>, ControlError> {
+        p.validate()?;
+        let fp = LowPass::new(p.reference_filter, p.sample_rate_hz)
+            .map_err(|e| e.prefixed("reference_filter.order", "reference_filter.cutoff_hz"))?;
+        let est = StateVariableFilter::new(p.estimator_cutoff_hz, p.sample_rate_hz)
+            .map_err(|e| e.prefixed("estimator_cutoff_hz", "estimator_cutoff_hz"))?;
+        let mut c = Smcpe {
+            p,
+            compensator,
+            ref_x: fp,
+            ref_v: fp,
+            ref_a: fp,
+            est_x: est,
+            est_fe: est,
+            est_u: est,
+            est_xr: est,
+            est_vr: est,
+            integral_n_s: 0.0,
+            uf_applied_n: 0.0,
+            voltage_v: 0.0,
+        };
+        c.reset(&SlaveInputs::default(), 0.0);
+        Ok(c)
+    }
+
+    pub fn params(&self) -> &SlaveParams {
+        &self.p
+    }
+    pub fn compensator(&self) -> &C {
+        &self.compensator
+    }
+    pub fn compensator_mut(&mut self) -> &mut C {
+        &mut self.compensator
+    }
+    /// The last voltage commanded: what to hold if a step is refused [V].
+    pub fn last_voltage_v(&self) -> f64 {
+        self.voltage_v
+    }
+
+    /// Engage from where the stage is, without a jump: every filter at rest
+    /// at its present input, S = 0, and Pest = 0 (the force believed applied
+    /// is the model's holding force ks xs + Fe). `applied_voltage_v` is the
+    /// voltage on the amplifier now (the slew limit starts from it). If the
+    /// reference equals xs and Fe = 0 the first command asks the compensator
+    /// for xs, i.e. holds the stage; otherwise the error then follows the
+    /// desired impedance from rest. Non-finite values are taken as 0. The
+    /// compensator's own state is the caller's business.
+    pub fn reset(&mut self, i: &SlaveInputs, applied_voltage_v: f64) {
+        let f = |v: f64| if v.is_finite() { v } else { 0.0 };
+        let kp = self.p.position_scale_m_per_rad;
+        let (xs, fe) = (f(i.xs_m), f(i.fe_n));
+        let xr = kp * f(i.theta_rad);
+        let vr = kp * f(i.theta_dot_rad_s);
+        self.ref_x.reset(xr);
+        self.ref_v.reset(vr);
+        self.ref_a.reset(kp * f(i.theta_ddot_desired_rad_s2));
+        self.est_x.reset(xs);
+        self.est_fe.reset(fe);
+        self.est_xr.reset(xr);
+        self.est_vr.reset(vr);
+        self.uf_applied_n = self.p.plant_stiffness_n_per_m * xs + fe;
+        self.est_u.reset(self.uf_applied_n);
+        // S = e' + (b̄s e + I)/m̄s = 0 with e' = 0 - xr'.
+        self.integral_n_s =
+            self.p.desired_mass_kg * vr - self.p.desired_damping_n_s_per_m * (xs - xr);
+        self.voltage_v = f(applied_voltage_v).clamp(self.p.v_min_v, self.p.v_max_v);
+    }
+
+    /// One sample (DESIGN §4). `dt_s` is the time since the last sample: it
+    /// integrates S and scales the slew limit; the filters run at
+    /// `sample_rate_hz`.
+    ///
+    /// A non-finite input or `dt_s` is refused with
+    /// [`ControlError::NonFinite`] and the state is left as it was: the
+    /// caller holds [`Smcpe::last_voltage_v`] (or goes safe). If the
+    /// compensator returns a non-finite voltage the step is refused the same
+    /// way (the filters have then advanced; the compensator is told the held
+    /// voltage). No NaN ever reaches `voltage_v`.
+    pub fn step(&mut self, i: &SlaveInputs, dt_s: f64) -> Result<SlaveOutputs, ControlError> {
+        check_finite("xs_m", i.xs_m)?;
+        check_finite("fe_n", i.fe_n)?;
+        check_finite("theta_rad", i.theta_rad)?;
+        check_finite("theta_dot_rad_s", i.theta_dot_rad_s)?;
+        check_finite("theta_ddot_desired_rad_s2", i.theta_ddot_desired_rad_s2)?;
+        if !(dt_s.is_finite() && dt_s > 0.0) {
+            return Err(ControlError::NonFinite {
+                name: "dt_s",
+                value: dt_s,
+            });
+        }
+        let p = &self.p;
+        let (ms, bs, ks) = (
+            p.plant_mass_kg,
+            p.plant_damping_n_s_per_m,
+            p.plant_stiffness_n_per_m,
+        );
+        let (md, bd, kd) = (
+            p.desired_mass_kg,
+            p.desired_damping_n_s_per_m,
+            p.desired_stiffness_n_per_m,
+        );
+        let kp = p.position_scale_m_per_rad;
+
+        // Reference (DESIGN §4, eq. 30): xr = kp theta, xr' = kp theta',
+        // xr'' = kp theta''_d, each through Fp.
+        let xr = self.ref_x.step(kp * i.theta_rad);
+        let vr = self.ref_v.step(kp * i.theta_dot_rad_s);
+        let ar = self.ref_a.step(kp * i.theta_ddot_desired_rad_s2);
+
+        // The one estimator filter F on everything measured.
+        let x = self.est_x.step(i.xs_m);
+        let fe_f = self.est_fe.step(i.fe_n).x;
+        let u_f = self.est_u.step(self.uf_applied_n).x;
+        // eqs. 17-18 corrected (DESIGN §4): Pest = ms xs'' + bs xs' + ks xs
+        // + Fe - uF(t - d), every term through F.
+        let pest = ms * x.ddx + bs * x.dx + ks * x.x + fe_f - u_f;
+
+        // Error e = xs - xr, both through F.
+        let e = x.x - self.est_xr.step(xr).x;
+        let de = x.dx - self.est_vr.step(vr).x;
+        // eq. 19 integrated by parts: S = (1/m̄s) integral(Ie) dt with
+        // Ie = m̄s e'' + b̄s e' + k̄s e + Fe (eq. 20).
+        let s = de + (bd * e + self.integral_n_s) / md;
+        let sat = (s / p.phi_m_per_s).clamp(-1.0, 1.0);
+        // eq. 21/30 corrected (DESIGN §4).
+        let uf = ms * ar + bs * x.dx + ks * x.x + i.fe_n
+            - (ms / md) * (bd * de + kd * e + i.fe_n)
+            - pest
+            - p.gamma_n * sat
+            - p.lambda_n_s_per_m * s;
+
+        // v = Hx^-1(uF / ks) (H_F = ks Hx, eq. 4), then the amplifier range
+        // and the slew limit.
+        let v_raw = self.compensator.invert(uf / ks);
+        if !v_raw.is_finite() {
+            self.compensator.applied(self.voltage_v);
+            return Err(ControlError::NonFinite {
+                name: "voltage_v",
+                value: v_raw,
+            });
+        }
+        let max_step = p.slew_v_per_s * dt_s;
+        let v = v_raw
+            .clamp(self.voltage_v - max_step, self.voltage_v + max_step)
+            .clamp(p.v_min_v, p.v_max_v);
+        let saturated = v != v_raw;
+        if saturated {
+            // Anti-windup: the stage did not get uF. Tell the compensator what
+            // it got, freeze the integral in S, and keep feeding Pest the last
+            // force known to be applied (there is no forward model of Hx
+            // here): Pest's filter loop integrates like the integral of S and
+            // would otherwise wind up by ~1e5 N within 0.3 s.
+            self.compensator.applied(v);
+        } else {
+            self.integral_n_s += (kd * e + fe_f) * dt_s;
+            self.uf_applied_n = uf;
+        }
+        self.voltage_v = v;
+        Ok(SlaveOutputs {
+            voltage_v: v,
+            uf_n: uf,
+            s_m_per_s: s,
+            pest_n: pest,
+            error_m: i.xs_m - xr,
+            reference_m: xr,
+            saturated,
+        })
+    }
+}
