@@ -1047,3 +1047,86 @@ fn master_refuses_non_finite_inputs_and_bad_parameters() {
         assert!(err.contains(&format!("`{name}`")), "{name}: {err}");
     }
 }
+
+// ------------------------------------------------------------ allocation
+
+mod counting {
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    thread_local! {
+        pub static ALLOCS: Cell<usize> = const { Cell::new(0) };
+    }
+
+    /// Counts allocations made by the current thread.
+    pub struct Counting;
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+            unsafe { System.alloc(layout) }
+        }
+        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+            unsafe { System.dealloc(ptr, layout) }
+        }
+    }
+
+    pub fn count<R>(f: impl FnOnce() -> R) -> (R, usize) {
+        let before = ALLOCS.with(|c| c.get());
+        let r = f();
+        (r, ALLOCS.with(|c| c.get()) - before)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: counting::Counting = counting::Counting;
+
+/// The 10 kHz loops must not touch the allocator.
+#[test]
+fn steps_do_not_allocate() {
+    let p = slave_params(283.0);
+    let mut slave = engaged(&p, linear(), 10e-6, 1.0);
+    let mut master = MasterController::new(MasterParams {
+        force_filter: FilterSpec {
+            order: 2,
+            cutoff_hz: 50.0,
+        },
+        ..MasterParams::paper()
+    })
+    .unwrap();
+    let mut lp = teleop_common::control::filter::LowPass::new(
+        FilterSpec {
+            order: 2,
+            cutoff_hz: 50.0,
+        },
+        FS,
+    )
+    .unwrap();
+    let mut svf = StateVariableFilter::new(1_000.0, FS).unwrap();
+    let (_, n) = counting::count(|| {
+        for k in 0..1_000 {
+            let x = 10e-6 + 1e-9 * k as f64;
+            let si = inputs(x, 1e-3, handle(&p, x, 0.0, 0.0));
+            let _ = slave.step(&si, DT);
+            let _ = slave.step(
+                &SlaveInputs {
+                    xs_m: f64::NAN,
+                    ..si
+                },
+                DT,
+            );
+            let mi = MasterInputs {
+                theta_rad: 0.1,
+                theta_dot_rad_s: 0.0,
+                operator_force_n: 1e-3,
+                fe_received_n: 1e-6,
+            };
+            let _ = master.step(&mi, DT);
+            let _ = lp.step(x);
+            let _ = svf.step(x);
+        }
+    });
+    assert_eq!(n, 0, "{n} allocations in 1000 loop samples");
+    // The counter works.
+    let (_, n) = counting::count(|| std::hint::black_box(vec![1u8; 16]));
+    assert!(n >= 1);
+}
