@@ -17,8 +17,10 @@ pub enum ControlError {
         value: f64,
         why: &'static str,
     },
-    /// A NaN or infinite input; the step did nothing (state unchanged).
-    #[error("input `{name}` is not finite ({value})")]
+    /// A NaN or infinite input (or dt_s <= 0): no command was produced and
+    /// the controller's state is as before; `voltage_v` names a compensator
+    /// that returned a non-finite voltage.
+    #[error("input `{name}` = {value} refused: must be finite (and dt_s > 0)")]
     NonFinite { name: &'static str, value: f64 },
 }
 
