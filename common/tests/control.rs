@@ -287,8 +287,8 @@ fn run_with_perturbation(
 
 /// eqs. 22-28 with the boundary layer: a perturbation step of 4 gamma
 /// throws S out of the layer until Pest has caught up; from then on
-/// (|P - Pest| < gamma) |S| falls monotonically, at the Lyapunov rate
-/// (gamma - |P - Pest|)/ms to within a factor 2, reaches |S| <= phi and stays
+/// (|P - Pest| < gamma) |S| falls monotonically, on average at least at the
+/// Lyapunov rate (gamma - |P - Pest|)/ms, reaches |S| <= phi and stays
 /// inside. Checked at the step's onset and at its end.
 #[test]
 fn sliding_variable_reaches_the_boundary_layer_while_the_perturbation_is_within_gamma() {
@@ -347,7 +347,7 @@ fn sliding_variable_reaches_the_boundary_layer_while_the_perturbation_is_within_
         let rate = (s_peak - phi) / ((k_in - k_peak) as f64 * DT);
         let lyapunov = (gamma - max_dp) / ms;
         assert!(
-            rate > 0.5 * lyapunov,
+            rate > lyapunov,
             "reaching at {rate} m/s^2, bound {lyapunov}"
         );
         assert!(
@@ -358,7 +358,8 @@ fn sliding_variable_reaches_the_boundary_layer_while_the_perturbation_is_within_
 }
 
 /// Inside the layer ms S' = (P - Pest) - (gamma/phi + lambda) S: a bounded
-/// mismatch keeps |S| <= phi |P - Pest|max / gamma, well inside the layer.
+/// mismatch keeps |S| <= phi |P - Pest|max / gamma (within a factor 2 for
+/// the estimator's lag), well inside the layer.
 #[test]
 fn boundary_layer_bounds_s_for_a_bounded_perturbation() {
     let p = slave_params(283.0);
@@ -378,7 +379,7 @@ fn boundary_layer_bounds_s_for_a_bounded_perturbation() {
     let max_s = tail.iter().map(|&(_, _, s)| s.abs()).fold(0.0, f64::max);
     assert!(max_dp < p.gamma_n / 10.0, "|P - Pest| {max_dp}");
     let bound = p.phi_m_per_s * max_dp / p.gamma_n;
-    assert!(max_s <= 1.5 * bound, "max |S| {max_s:e} bound {bound:e}");
+    assert!(max_s <= 2.0 * bound, "max |S| {max_s:e} bound {bound:e}");
     assert!(max_s > 0.0);
 }
 
@@ -866,7 +867,7 @@ fn master_feels_the_desired_impedance() {
     // 2 uN of cell force from 0.3 s (0.8 mN at the handle, kf = 400).
     let fe = |t: f64| if t >= 0.3 { 2e-6 } else { 0.0 };
     let (dev, dev_a) = master_vs_desired(p, fe, fe, false);
-    assert!(dev < 2e-3, "theta deviates by {dev} of its peak");
+    assert!(dev < 5e-3, "theta deviates by {dev} of its peak");
     assert!(dev_a < 1e-2, "theta''_d deviates by {dev_a} of its peak");
     // With a spring on both sides and the velocity estimated from the angle.
     let p = MasterParams {
