@@ -1,0 +1,58 @@
+//! The `teleop-sim` subcommands, one file each.
+
+mod preset;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use teleop_common::config::Config;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "teleop-sim",
+    version,
+    about = "Simulated micro-teleoperation: experiments, identification, stability checks, the loopback demo"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Print a built-in preset as a TOML config file that --config accepts.
+    Preset(preset::Args),
+}
+
+/// Where the control configuration comes from: a file or a preset.
+#[derive(clap::Args, Debug, Clone)]
+#[group(required = false, multiple = false)]
+pub struct ConfigSource {
+    /// A TOML config file (see `teleop-sim preset paper` for every key).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// A built-in preset: paper, loopback or wan.
+    #[arg(long, value_name = "NAME")]
+    pub preset: Option<String>,
+}
+
+impl ConfigSource {
+    /// Load once; `default_preset` applies when neither flag is given.
+    pub fn load(&self, default_preset: Option<&str>) -> anyhow::Result<Config> {
+        match (&self.config, &self.preset, default_preset) {
+            (Some(path), _, _) => {
+                let text = std::fs::read_to_string(path)
+                    .map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
+                Config::from_toml_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+            }
+            (None, Some(name), _) => Ok(Config::preset(name)?),
+            (None, None, Some(name)) => Ok(Config::preset(name)?),
+            (None, None, None) => anyhow::bail!("give --config FILE or --preset NAME"),
+        }
+    }
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<i32> {
+    match cli.command {
+        Command::Preset(a) => preset::run(a),
+    }
+}
