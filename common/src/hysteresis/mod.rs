@@ -1,5 +1,26 @@
 //! Piezo hysteresis: the Prandtl-Ishlinskii (PI) operator and Kuhnen's
 //! modified PI, their analytic inverses, and identification (DESIGN §3).
+//!
+//! - [`pi`]: play operator, PI operator Gamma and its inverse, the
+//!   voltage -> displacement model [`PiModel`] and its inverse [`PiInverse`].
+//! - [`modified`]: Kuhnen's dead-zone superposition [`DeadZones`] (modified PI).
+//! - [`model`]: the serialisable model file [`HysteresisModel`] (TOML text).
+//! - [`compensator`]: [`PiCompensator`], the slave's inverse feedforward.
+//! - [`identify`]: constrained least-squares identification and [`evaluate`].
+
+pub mod compensator;
+pub mod error;
+pub mod identify;
+pub mod model;
+pub mod modified;
+pub mod pi;
+
+pub use compensator::PiCompensator;
+pub use error::HysteresisError;
+pub use identify::{evaluate, identify, warmup_samples, Identified, IdentifyOptions};
+pub use model::{DeadZoneParams, FitReport, HysteresisModel, ModelKind, MODEL_FORMAT_VERSION};
+pub use modified::{DeadZones, MAX_DEAD_ZONES_PER_SIDE};
+pub use pi::{play, PiInverse, PiModel, PiOperator, MAX_OPERATORS};
 
 /// Inverse-hysteresis feedforward as the slave controller sees it: given the
 /// displacement wanted now, the amplifier voltage that produces it.
