@@ -383,6 +383,16 @@ fn modified_pi_fits_asymmetric_loops_that_plain_pi_cannot() {
         )
         .unwrap()
     };
+    let one_sided = identify(
+        &v,
+        &y,
+        &IdentifyOptions {
+            modified: true,
+            two_sided: false,
+            ..IdentifyOptions::default()
+        },
+    )
+    .unwrap();
     let modified = fit_modified(3);
     let finer = fit_modified(8);
     let mut rng = ChaCha8Rng::seed_from_u64(8);
@@ -391,6 +401,30 @@ fn modified_pi_fits_asymmetric_loops_that_plain_pi_cannot() {
     let hp = evaluate(&plain.model, &held_v, &held_y).unwrap();
     let hm = evaluate(&modified.model, &held_v, &held_y).unwrap();
     let hf = evaluate(&finer.model, &held_v, &held_y).unwrap();
+    let ho = evaluate(&one_sided.model, &held_v, &held_y).unwrap();
+    // Dead zones above the centre only: better than none, worse than both.
+    assert_eq!(
+        one_sided
+            .model
+            .dead_zones
+            .as_ref()
+            .unwrap()
+            .thresholds_m
+            .len(),
+        3
+    );
+    assert!(one_sided
+        .model
+        .dead_zones
+        .as_ref()
+        .unwrap()
+        .thresholds_m
+        .iter()
+        .all(|&d| d > 0.0));
+    assert!(
+        ho.rms_pct < 0.5 * hp.rms_pct && ho.rms_pct > hm.rms_pct,
+        "{ho:?}"
+    );
     eprintln!("asymmetric truth, held-out: plain {hp:?}, modified 3+3 {hm:?}, modified 8+8 {hf:?}");
     assert!(hp.rms_pct > 2.0, "plain PI cannot bend its loops: {hp:?}");
     assert!(

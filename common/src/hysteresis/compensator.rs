@@ -41,6 +41,17 @@ impl PiCompensator {
         Ok(PiCompensator { forward, inverse })
     }
 
+    /// Forget the history: reset, apply `voltage_v` (stage at rest there),
+    /// rebuild the inverse. Allocation-free; a non-finite voltage is ignored.
+    pub fn reset_to(&mut self, voltage_v: f64) {
+        if !voltage_v.is_finite() {
+            return;
+        }
+        self.forward.reset();
+        self.forward.step(voltage_v);
+        self.forward.sync_inverse(&mut self.inverse);
+    }
+
     /// Quasi-static displacement [m] the model predicts for the voltages
     /// applied so far.
     pub fn predicted_displacement_m(&self) -> f64 {
@@ -163,5 +174,10 @@ mod tests {
         c.applied(f64::NAN);
         assert_eq!(c.applied_voltage_v(), v);
         assert!(PiCompensator::new(model(), f64::NAN).is_err());
+        // reset_to gives the same state as a fresh compensator.
+        let fresh = PiCompensator::new(model(), 7.0).unwrap();
+        c.reset_to(7.0);
+        assert_eq!(c.inverse().state(), fresh.inverse().state());
+        assert_eq!(c.applied_voltage_v(), 7.0);
     }
 }

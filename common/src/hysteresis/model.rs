@@ -1,6 +1,26 @@
 //! The model file: an identified hysteresis model as TOML text, written by
 //! `teleop-sim identify --out MODEL` and loaded by the slave server. Strings
 //! only here; whoever reads or writes the file does the I/O.
+//!
+//! ```toml
+//! format_version = 1
+//! kind = "modified_pi"          # or "pi" (then no [dead_zones])
+//! input_offset_v = 5.0          # Gamma sees v - input_offset_v
+//! output_offset_m = 4.5e-5
+//! thresholds_v = [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5]
+//! weights_m_per_v = [3e-6, 2.2e-6, 1.6e-6, 1.2e-6, -3e-7, 9e-7, 6e-7, 4e-7, 3e-7, 2e-7]
+//!
+//! [dead_zones]
+//! centre_m = 2e-6
+//! linear_weight = 1.0
+//! thresholds_m = [-3e-5, -1.5e-5, 1e-5, 2.5e-5]
+//! weights = [-0.15, -0.2, 0.3, 0.35]
+//!
+//! [fit]                         # optional, written by identification
+//! rms_pct = 0.25
+//! max_pct = 1.2
+//! samples = 73175
+//! ```
 
 use serde::{Deserialize, Serialize};
 

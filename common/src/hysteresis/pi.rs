@@ -10,16 +10,17 @@ pub const MAX_OPERATORS: usize = 64;
 
 /// One play (backlash) operator step, eq. 4:
 /// z(k) = max(u(k) - r, min(u(k) + r, z(k-1))).
+/// Written as two selects so it compiles to branchless min/max: the branches
+/// would be unpredictable on noisy inputs.
 #[inline(always)]
 pub fn play(z_prev: f64, u: f64, r: f64) -> f64 {
-    let lo = u - r;
     let hi = u + r;
-    if z_prev < lo {
+    let lo = u - r;
+    let t = if z_prev > hi { hi } else { z_prev };
+    if t < lo {
         lo
-    } else if z_prev > hi {
-        hi
     } else {
-        z_prev
+        t
     }
 }
 
@@ -177,17 +178,28 @@ impl PiOperator {
         if !u.is_finite() {
             return self.output;
         }
-        let mut y = 0.0;
-        for ((z, &r), &w) in self
-            .state
-            .iter_mut()
-            .zip(&self.thresholds)
-            .zip(&self.weights)
-        {
-            let zn = play(*z, u, r);
-            *z = zn;
-            y += w * zn;
+        // Four accumulators break the add-latency chain of the sum.
+        let n = self.state.len();
+        let (z, r, w) = (
+            &mut self.state[..n],
+            &self.thresholds[..n],
+            &self.weights[..n],
+        );
+        let mut acc = [0.0f64; 4];
+        let full = n - n % 4;
+        for c in (0..full).step_by(4) {
+            for l in 0..4 {
+                let zn = play(z[c + l], u, r[c + l]);
+                z[c + l] = zn;
+                acc[l] += w[c + l] * zn;
+            }
         }
+        for i in full..n {
+            let zn = play(z[i], u, r[i]);
+            z[i] = zn;
+            acc[0] += w[i] * zn;
+        }
+        let y = (acc[0] + acc[1]) + (acc[2] + acc[3]);
         self.output = y;
         y
     }
@@ -242,20 +254,25 @@ impl PiOperator {
     }
 
     /// z'_i = S_i z_i + sum_{j>i} w_j z_j into `inv`, which must be this
-    /// operator's inverse (same length). O(n), allocation-free.
+    /// operator's inverse (same length). The inverse's output sum_i w'_i z'_i
+    /// then equals z_0, this operator's last input, and is set to it.
+    /// O(n), allocation-free.
     #[inline]
     pub(crate) fn write_inverse_state(&self, inv: &mut PiOperator) {
         debug_assert_eq!(inv.len(), self.len());
+        let n = self.len();
+        let (z, s, w) = (
+            &self.state[..n],
+            &self.partial_sums[..n],
+            &self.weights[..n],
+        );
+        let zi = &mut inv.state[..n];
         let mut tail = 0.0;
-        let mut y = 0.0;
-        for i in (0..self.len()).rev() {
-            let z = self.state[i];
-            let zi = self.partial_sums[i] * z + tail;
-            tail += self.weights[i] * z;
-            inv.state[i] = zi;
-            y += inv.weights[i] * zi;
+        for i in (0..n).rev() {
+            zi[i] = s[i] * z[i] + tail;
+            tail += w[i] * z[i];
         }
-        inv.output = y;
+        inv.output = z[0];
     }
 }
 
