@@ -1,5 +1,6 @@
 //! The play operator, the Prandtl-Ishlinskii operator Gamma and its analytic
-//! inverse (paper eqs. 4-6, DESIGN §3), and the voltage -> displacement model
+//! inverse (DESIGN §3; the paper states no formula for them and cites
+//! Kuhnen, its ref. 15), and the voltage -> displacement model
 //! built on them (input offset, Gamma, optional dead zones, output offset).
 
 use super::error::{check_finite, check_increasing, check_scalar, HysteresisError};
@@ -8,7 +9,7 @@ use super::modified::DeadZones;
 /// Most play operators a model may have.
 pub const MAX_OPERATORS: usize = 64;
 
-/// One play (backlash) operator step, eq. 4:
+/// One play (backlash) operator step, DESIGN §3:
 /// z(k) = max(u(k) - r, min(u(k) + r, z(k-1))).
 /// Written as two selects so it compiles to branchless min/max: the branches
 /// would be unpredictable on noisy inputs.
@@ -25,7 +26,7 @@ pub fn play(z_prev: f64, u: f64, r: f64) -> f64 {
 }
 
 /// Gamma[u] = sum_i w_i z_i with thresholds 0 = r_0 < r_1 < ... < r_n
-/// (eq. 5). The same type holds a forward operator (u in V, output in m,
+/// (DESIGN §3). The same type holds a forward operator (u in V, output in m,
 /// weights in m/V) and its inverse (input in m, output in V, weights V/m,
 /// thresholds in m).
 #[derive(Debug, Clone, PartialEq)]
@@ -171,7 +172,7 @@ impl PiOperator {
             .sum();
     }
 
-    /// One sample: eqs. 4-5. A non-finite input leaves the state untouched
+    /// One sample (DESIGN §3 play and sum). A non-finite input leaves the state untouched
     /// and returns the last output. Allocation-free.
     #[inline]
     pub fn step(&mut self, u: f64) -> f64 {
@@ -225,7 +226,7 @@ impl PiOperator {
         }
     }
 
-    /// The analytic inverse (eq. 6, DESIGN §3), a PI operator again, with its
+    /// The analytic inverse (DESIGN §3), a PI operator again, with its
     /// state taken from this operator's current state, so it can start
     /// mid-history:
     ///   w'_0 = 1/w_0,  w'_i = -w_i / (S_i S_{i-1}),
@@ -276,7 +277,7 @@ impl PiOperator {
     }
 }
 
-/// The quasi-static hysteresis Hx of eq. 3: amplifier input voltage [V] to
+/// The quasi-static hysteresis Hx of eq. 4 (ks Hx(v) = H_F(v)): amplifier input voltage [V] to
 /// displacement [m]. displacement = output_offset + S[Gamma[v - input_offset]],
 /// S the dead zones of the modified PI (identity for a plain PI).
 ///
