@@ -2,3 +2,5 @@
 //! operator's hand) behind the same device interfaces as real hardware, the
 //! offline experiments on virtual time, and the tools (identification,
 //! stability check, plots, the loopback demo).
+
+pub mod world;

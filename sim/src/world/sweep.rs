@@ -1,0 +1,169 @@
+//! Open-loop amplifier-input voltage sequences for hysteresis identification
+//! (DESIGN §3: fit on decaying minor loops, judge on a different, held-out
+//! sweep) and for the hysteresis-width checks (triangles). All start at 0 V,
+//! where a fresh [`SimStage`](super::SimStage) rests, and stay inside
+//! 0..2c (c the centre), i.e. 0..10 V by default.
+
+use std::f64::consts::PI;
+
+/// A voltage sequence v(t) [V at the amplifier input].
+#[derive(Debug, Clone, PartialEq)]
+pub enum Sweep {
+    /// v = c - A(t) cos(2 pi f t), A going linearly from `start_amplitude_v`
+    /// to `end_amplitude_v` over `cycles` periods: nested, decaying minor
+    /// loops around c.
+    DecayingSine {
+        center_v: f64,
+        start_amplitude_v: f64,
+        end_amplitude_v: f64,
+        frequency_hz: f64,
+        cycles: u32,
+    },
+    /// Held-out shape: v = c(t) - A(t) (0.6 cos(2 pi f1 t) + 0.4 cos(2 pi f2
+    /// t)), A = A0 exp(-t / (T / 2.5)), and a centre drifting by up to 0.2
+    /// (A0 - A) at `drift_hz`; stays inside c0 +- A0.
+    TwoToneDrift {
+        center_v: f64,
+        amplitude_v: f64,
+        f1_hz: f64,
+        f2_hz: f64,
+        drift_hz: f64,
+        duration_s: f64,
+    },
+    /// A ramp from 0 V to `low_v` over `lead_in_s`, then `cycles` triangles
+    /// low -> high -> low of `period_s` each.
+    Triangle {
+        low_v: f64,
+        high_v: f64,
+        period_s: f64,
+        cycles: u32,
+        lead_in_s: f64,
+    },
+}
+
+impl Sweep {
+    /// Identification (training) sweep: 0..10 V, 1 Hz, amplitude 5 V
+    /// decaying to 0.25 V over 12 cycles (12 s).
+    pub fn training() -> Self {
+        Sweep::DecayingSine {
+            center_v: 5.0,
+            start_amplitude_v: 5.0,
+            end_amplitude_v: 0.25,
+            frequency_hz: 1.0,
+            cycles: 12,
+        }
+    }
+
+    /// Held-out validation sweep, a different history from
+    /// [`training`](Self::training): two tones (0.7 and 1.9 Hz), drifting
+    /// centre, exponential decay, 12 s.
+    pub fn held_out() -> Self {
+        Sweep::TwoToneDrift {
+            center_v: 5.0,
+            amplitude_v: 5.0,
+            f1_hz: 0.7,
+            f2_hz: 1.9,
+            drift_hz: 0.13,
+            duration_s: 12.0,
+        }
+    }
+
+    /// Full stroke: 0..10 V input (0..100 V piezo), 2 s period, 3 cycles.
+    pub fn full_stroke_triangle() -> Self {
+        Sweep::Triangle {
+            low_v: 0.0,
+            high_v: 10.0,
+            period_s: 2.0,
+            cycles: 3,
+            lead_in_s: 0.0,
+        }
+    }
+
+    /// Small amplitude: 4.5..5.5 V input (10% of the stroke) around mid
+    /// travel, 0.5 s period, 3 cycles after a 1 s lead-in.
+    pub fn small_triangle() -> Self {
+        Sweep::Triangle {
+            low_v: 4.5,
+            high_v: 5.5,
+            period_s: 0.5,
+            cycles: 3,
+            lead_in_s: 1.0,
+        }
+    }
+
+    /// Length of the sequence [s].
+    pub fn duration_s(&self) -> f64 {
+        match *self {
+            Sweep::DecayingSine {
+                frequency_hz,
+                cycles,
+                ..
+            } => cycles as f64 / frequency_hz,
+            Sweep::TwoToneDrift { duration_s, .. } => duration_s,
+            Sweep::Triangle {
+                period_s,
+                cycles,
+                lead_in_s,
+                ..
+            } => lead_in_s + period_s * cycles as f64,
+        }
+    }
+
+    /// Voltage at `t_s`; holds the last value after the end.
+    pub fn voltage_at(&self, t_s: f64) -> f64 {
+        let t = t_s.clamp(0.0, self.duration_s());
+        match *self {
+            Sweep::DecayingSine {
+                center_v,
+                start_amplitude_v,
+                end_amplitude_v,
+                frequency_hz,
+                cycles,
+            } => {
+                let frac = t * frequency_hz / cycles as f64;
+                let a = start_amplitude_v + (end_amplitude_v - start_amplitude_v) * frac;
+                center_v - a * (2.0 * PI * frequency_hz * t).cos()
+            }
+            Sweep::TwoToneDrift {
+                center_v,
+                amplitude_v,
+                f1_hz,
+                f2_hz,
+                drift_hz,
+                duration_s,
+            } => {
+                let a = amplitude_v * (-t / (duration_s / 2.5)).exp();
+                let c = center_v + 0.2 * (amplitude_v - a) * (2.0 * PI * drift_hz * t).sin();
+                c - a * (0.6 * (2.0 * PI * f1_hz * t).cos() + 0.4 * (2.0 * PI * f2_hz * t).cos())
+            }
+            Sweep::Triangle {
+                low_v,
+                high_v,
+                period_s,
+                lead_in_s,
+                ..
+            } => {
+                if t < lead_in_s {
+                    return low_v * t / lead_in_s;
+                }
+                let phase = ((t - lead_in_s) / period_s).fract();
+                let tri = if phase < 0.5 {
+                    2.0 * phase
+                } else {
+                    2.0 - 2.0 * phase
+                };
+                // The last sample (phase wraps to 0 at the end) is back at low.
+                low_v + (high_v - low_v) * tri
+            }
+        }
+    }
+
+    /// The sequence sampled every `dt_s` from 0 to the end, inclusive.
+    pub fn samples(&self, dt_s: f64) -> Vec<f64> {
+        if !(dt_s > 0.0 && dt_s.is_finite()) {
+            return Vec::new();
+        }
+        let n = (self.duration_s() / dt_s).round() as usize;
+        (0..=n).map(|k| self.voltage_at(k as f64 * dt_s)).collect()
+    }
+}
