@@ -7,11 +7,18 @@
 //! the puncture threshold the membrane breaks: the elastic force decays with
 //! `release_time_s` and, while the tip is inside, only a viscous drag and a
 //! small residual membrane friction remain:
-//!     Fe = F_p exp(-(t - t_p)/tau) + c_in x' + F_fr tanh(x' / v_fr).
+//!     Fe = F_p exp(-(t - t_p)/tau) + c_in x' + F_fr s(x' / v_fr),
+//! s(u) = u / (1 + |u|) a smooth sign.
 //! Fe is positive when the cell pushes back against the needle.
 
 use super::{check_finite, check_non_negative, check_positive, WorldError};
 use serde::{Deserialize, Serialize};
+
+/// x / (1 + |x|): a smooth sign, like tanh but without a libm call per step.
+#[inline]
+fn smooth_sign(x: f64) -> f64 {
+    x / (1.0 + x.abs())
+}
 
 /// Parameters of the cell. SI units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -42,7 +49,8 @@ pub struct CellParams {
     /// Residual membrane friction on the needle after puncture [N].
     /// Default 1e-4.
     pub friction_n: f64,
-    /// Velocity that smooths the friction's sign (tanh) [m/s]. Default 1e-6.
+    /// Velocity that smooths the friction's sign [m/s]: half the friction
+    /// at this speed. Default 1e-6.
     pub friction_velocity_m_s: f64,
 }
 
@@ -167,7 +175,7 @@ impl Cell {
     #[inline]
     fn inside_force_n(&self, velocity_m_s: f64) -> f64 {
         self.p.drag_n_s_per_m * velocity_m_s
-            + self.p.friction_n * (velocity_m_s / self.p.friction_velocity_m_s).tanh()
+            + self.p.friction_n * smooth_sign(velocity_m_s / self.p.friction_velocity_m_s)
     }
 
     /// Fe for the tip at `inputs` over the next `dt_s`; updates puncture.

@@ -7,7 +7,7 @@
 //! rotor is a fast mode. Encoder and handle load cell are at the end.
 
 use super::integrate::Trapezoid2;
-use super::sensor::FirstOrderLag;
+use super::sensor::{fast_floor, FirstOrderLag};
 use super::{check_non_negative, check_positive, invalid, WorldError};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -184,6 +184,7 @@ pub struct MasterSample {
 #[derive(Debug, Clone)]
 pub struct MasterSensorModel {
     resolution_rad: f64,
+    counts_per_rad: f64,
     force_noise_n: f64,
     force_lag: FirstOrderLag,
     last: MasterSample,
@@ -193,6 +194,11 @@ impl MasterSensorModel {
     pub fn new(p: &MasterParams) -> Self {
         let mut s = Self {
             resolution_rad: p.encoder_resolution_rad(),
+            counts_per_rad: if p.encoder_lines == 0 {
+                0.0
+            } else {
+                1.0 / p.encoder_resolution_rad()
+            },
             force_noise_n: p.force_noise_n,
             force_lag: FirstOrderLag::new(p.force_bandwidth_hz, 0.0),
             last: MasterSample::default(),
@@ -211,7 +217,7 @@ impl MasterSensorModel {
             angle_rad
         } else {
             // A counter holds the count of the last edge passed.
-            (angle_rad / self.resolution_rad).floor() * self.resolution_rad
+            fast_floor(angle_rad * self.counts_per_rad) * self.resolution_rad
         }
     }
 

@@ -2,6 +2,17 @@
 //! lag (sensor bandwidth), an ADC (quantisation and range), a fixed delay
 //! line (samples of latency). No allocation; coefficients are cached per dt.
 
+/// floor(x) without a libm call (see [`Adc::convert`]); |x| < 2^63.
+#[inline]
+pub fn fast_floor(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
 /// Longest sensor delay a [`DelayLine`] holds [samples].
 pub const MAX_DELAY_SAMPLES: usize = 7;
 
@@ -80,9 +91,16 @@ impl Adc {
         if self.lsb == 0.0 {
             return x;
         }
-        let code = ((x - self.min) / self.lsb)
-            .round()
-            .clamp(0.0, self.max_code);
+        // Round half up without `f64::round`: on the baseline x86-64 target
+        // it is a libm call, and this runs every sample.
+        let c = (x - self.min) / self.lsb + 0.5;
+        let code = if c.is_nan() || c <= 0.0 {
+            0.0
+        } else if c >= self.max_code {
+            self.max_code
+        } else {
+            c as u64 as f64
+        };
         self.min + code * self.lsb
     }
 }
@@ -128,6 +146,13 @@ mod tests {
         assert_eq!(adc.convert(0.4), 0.5);
         assert_eq!(adc.convert(2.0), 0.75);
         assert_eq!(adc.convert(-1.0), 0.0);
+    }
+
+    #[test]
+    fn fast_floor_matches_floor() {
+        for x in [-2.5, -2.0, -0.1, 0.0, 0.1, 1.0, 1.9, 1e12 + 0.5] {
+            assert_eq!(fast_floor(x), x.floor(), "{x}");
+        }
     }
 
     #[test]

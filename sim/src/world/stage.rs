@@ -363,13 +363,21 @@ impl StagePlant {
         let v_end = s.piezo_voltage_v + dv_total;
 
         // Bouc-Wen in the voltage domain, midpoint substeps.
-        let n_sub = (dv_total.abs() / p.max_hysteresis_substep_v)
-            .ceil()
-            .clamp(1.0, 100_000.0);
-        let dv = dv_total / n_sub;
         let mut h = s.hysteresis_m;
-        if dv != 0.0 {
-            for _ in 0..n_sub as usize {
+        if dv_total.abs() <= p.max_hysteresis_substep_v {
+            // The usual case at 10 kHz: one substep, no division.
+            if dv_total != 0.0 {
+                let h_mid = h + self.bouc_wen_dh(h, 0.5 * dv_total);
+                h += self.bouc_wen_dh(h_mid, dv_total);
+            }
+        } else {
+            // Truncation + 1 (at most one more than ceil) avoids a libm
+            // `ceil` call on the baseline x86-64 target.
+            let n_sub = ((dv_total.abs() / p.max_hysteresis_substep_v) as u32)
+                .saturating_add(1)
+                .min(100_000);
+            let dv = dv_total / n_sub as f64;
+            for _ in 0..n_sub {
                 let h_mid = h + self.bouc_wen_dh(h, 0.5 * dv);
                 h += self.bouc_wen_dh(h_mid, dv);
             }
