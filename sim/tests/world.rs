@@ -734,3 +734,45 @@ fn sweeps_start_at_zero_stay_in_range_and_differ() {
         - last.iter().cloned().fold(f64::MAX, f64::min);
     assert!(span < 1.5, "last cycle span {span} V");
 }
+
+// ---------------------------------------------------------------- whole world
+
+#[test]
+fn crude_teleoperation_punctures_the_cell_and_the_hand_feels_it() {
+    // No real controllers: the stage gets a feedforward voltage for the
+    // scaled handle angle, the motor renders -kf Fe as measured. Enough to
+    // check that the world's pieces fit: the needle reaches the cell, the
+    // membrane breaks at its threshold, the hand feels the drop through the
+    // handle, holds and retracts.
+    let w = WorldParams::default();
+    let (mut stage, mut master) = w.build().unwrap();
+    let kp = 1e-4 / std::f64::consts::PI;
+    let kf = 400.0;
+    let volts_per_m = 1.0 / (w.stage.piezo_gain_m_per_v * w.stage.amplifier_gain);
+    for k in 0..200_000 {
+        let t = k as f64 * DT;
+        let m = master.read(t);
+        let s = stage.read(t);
+        stage.write_voltage(kp * m.angle_rad * volts_per_m, DT);
+        master.reflected_force_hint(kf * s.force_n);
+        master.write_torque(-w.master.lever_arm_m * kf * s.force_n, DT);
+    }
+    let st = stage.truth();
+    let mt = master.truth();
+    assert!(st.punctured);
+    let tp = st.cell.puncture_time_s.unwrap();
+    let tf = mt.puncture_felt_s.expect("hand felt the puncture");
+    assert!(tf > tp && tf < tp + 0.3, "puncture {tp} s, felt {tf} s");
+    assert!(
+        (st.cell.peak_force_n - w.cell.puncture_force_n).abs() < 0.05 * w.cell.puncture_force_n
+    );
+    assert_eq!(mt.phase, InjectionPhase::Done);
+    // Open loop, hysteresis leaves the needle short of zero (remanence),
+    // but it is out of the cell.
+    assert!(
+        st.position_m < 0.5 * w.cell.surface_position_m,
+        "retracted: {} m",
+        st.position_m
+    );
+    assert!(!st.cell.in_contact);
+}
