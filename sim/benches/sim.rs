@@ -13,7 +13,7 @@ fn benches(c: &mut Criterion) {
 
     // Stage driven by the training sweep (smooth, 1 Hz, full stroke), the
     // cell in the way: the usual path through hysteresis, creep and contact.
-    let voltages = Sweep::training().samples(DT);
+    let voltages = Sweep::training().samples(DT).unwrap();
     let (mut stage, _) = world.build().unwrap();
     let mut k = 0usize;
     c.bench_function("sim_stage_step", |b| {

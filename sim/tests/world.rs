@@ -28,7 +28,7 @@ fn loop_width(params: &StageParams, sweep: &Sweep) -> (f64, f64) {
         panic!("needs a triangle");
     };
     let mut stage = stage_without_cell(params);
-    let v = sweep.samples(DT);
+    let v = sweep.samples(DT).unwrap();
     let last_start = v.len() - 1 - (period_s / DT).round() as usize;
     const BINS: usize = 100;
     let mut up = [(0.0, 0usize); BINS];
@@ -245,6 +245,28 @@ fn stiff_steps_stay_stable_and_settle_quasi_statically() {
     );
 }
 
+#[test]
+fn bouc_wen_with_n_2_gives_a_bounded_loop() {
+    // H_sat = (alpha / (beta + gamma))^(1/n): keep it near the n = 1 value.
+    let p = StageParams {
+        bouc_wen_n: 2.0,
+        bouc_wen_beta_per_v: 3.4e-4,
+        bouc_wen_gamma_per_v: 1.4e-4,
+        ..StageParams::default()
+    };
+    let (width, stroke) = loop_width(&p, &Sweep::full_stroke_triangle());
+    assert!(
+        (0.03..=0.3).contains(&width),
+        "n = 2 width {:.2}%",
+        width * 100.0
+    );
+    assert!(
+        (0.7..=1.3).contains(&stroke),
+        "n = 2 stroke {:.1}%",
+        stroke * 100.0
+    );
+}
+
 // ---------------------------------------------------------------- cell
 
 /// Ramp the stage open loop into the cell; returns (stage, force trace).
@@ -340,7 +362,7 @@ fn run_stage(seed: u64) -> Vec<(f64, f64)> {
         ..WorldParams::default()
     };
     let (mut stage, _) = w.build().unwrap();
-    let v = Sweep::training().samples(DT);
+    let v = Sweep::training().samples(DT).unwrap();
     v.iter()
         .take(30_000)
         .enumerate()
@@ -716,8 +738,8 @@ fn defaults_are_off_nominal_by_15_to_25_percent() {
 
 #[test]
 fn sweeps_start_at_zero_stay_in_range_and_differ() {
-    let train = Sweep::training().samples(DT);
-    let held = Sweep::held_out().samples(DT);
+    let train = Sweep::training().samples(DT).unwrap();
+    let held = Sweep::held_out().samples(DT).unwrap();
     for v in [&train, &held] {
         assert!(v[0].abs() < 1e-12);
         assert!(v.iter().all(|&x| (-1e-9..=10.0 + 1e-9).contains(&x)));
@@ -728,6 +750,17 @@ fn sweeps_start_at_zero_stay_in_range_and_differ() {
         diff > 0.5,
         "held-out sweep should be a different history ({diff} V)"
     );
+    // Bad shapes are refused, naming the field.
+    let bad = Sweep::DecayingSine {
+        center_v: 5.0,
+        start_amplitude_v: 5.0,
+        end_amplitude_v: 0.5,
+        frequency_hz: 0.0,
+        cycles: 3,
+    };
+    let err = bad.samples(DT).unwrap_err();
+    assert!(err.to_string().contains("sweep.frequency_hz"), "{err}");
+    assert!(Sweep::training().samples(0.0).is_err());
     // Training amplitude decays: the last cycle is small.
     let last: Vec<f64> = train[train.len() - 10_000..].to_vec();
     let span = last.iter().cloned().fold(f64::MIN, f64::max)

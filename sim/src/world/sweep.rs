@@ -4,6 +4,7 @@
 //! where a fresh [`SimStage`](super::SimStage) rests, and stay inside
 //! 0..2c (c the centre), i.e. 0..10 V by default.
 
+use super::{check_finite, check_non_negative, check_positive, invalid, WorldError};
 use std::f64::consts::PI;
 
 /// A voltage sequence v(t) [V at the amplifier input].
@@ -30,7 +31,8 @@ pub enum Sweep {
         drift_hz: f64,
         duration_s: f64,
     },
-    /// A ramp from 0 V to `low_v` over `lead_in_s`, then `cycles` triangles
+    /// A ramp from 0 V to `low_v` over `lead_in_s` (0: a jump, which the
+    /// slew limit turns into a ramp), then `cycles` triangles
     /// low -> high -> low of `period_s` each.
     Triangle {
         low_v: f64,
@@ -158,12 +160,71 @@ impl Sweep {
         }
     }
 
-    /// The sequence sampled every `dt_s` from 0 to the end, inclusive.
-    pub fn samples(&self, dt_s: f64) -> Vec<f64> {
-        if !(dt_s > 0.0 && dt_s.is_finite()) {
-            return Vec::new();
+    /// Check the shape's numbers; the error names the bad field.
+    pub fn validate(&self) -> Result<(), WorldError> {
+        match *self {
+            Sweep::DecayingSine {
+                center_v,
+                start_amplitude_v,
+                end_amplitude_v,
+                frequency_hz,
+                cycles,
+            } => {
+                check_finite("sweep.center_v", center_v)?;
+                check_non_negative("sweep.start_amplitude_v", start_amplitude_v)?;
+                check_non_negative("sweep.end_amplitude_v", end_amplitude_v)?;
+                check_positive("sweep.frequency_hz", frequency_hz)?;
+                if cycles == 0 {
+                    return Err(invalid("sweep.cycles", "must be >= 1"));
+                }
+            }
+            Sweep::TwoToneDrift {
+                center_v,
+                amplitude_v,
+                f1_hz,
+                f2_hz,
+                drift_hz,
+                duration_s,
+            } => {
+                check_finite("sweep.center_v", center_v)?;
+                check_non_negative("sweep.amplitude_v", amplitude_v)?;
+                check_non_negative("sweep.f1_hz", f1_hz)?;
+                check_non_negative("sweep.f2_hz", f2_hz)?;
+                check_non_negative("sweep.drift_hz", drift_hz)?;
+                check_positive("sweep.duration_s", duration_s)?;
+            }
+            Sweep::Triangle {
+                low_v,
+                high_v,
+                period_s,
+                cycles,
+                lead_in_s,
+            } => {
+                check_finite("sweep.low_v", low_v)?;
+                check_finite("sweep.high_v", high_v)?;
+                check_positive("sweep.period_s", period_s)?;
+                check_non_negative("sweep.lead_in_s", lead_in_s)?;
+                if cycles == 0 {
+                    return Err(invalid("sweep.cycles", "must be >= 1"));
+                }
+            }
         }
-        let n = (self.duration_s() / dt_s).round() as usize;
-        (0..=n).map(|k| self.voltage_at(k as f64 * dt_s)).collect()
+        Ok(())
+    }
+
+    /// The sequence sampled every `dt_s` from 0 to the end, inclusive.
+    pub fn samples(&self, dt_s: f64) -> Result<Vec<f64>, WorldError> {
+        self.validate()?;
+        check_positive("sweep.dt_s", dt_s)?;
+        let n = (self.duration_s() / dt_s).round();
+        if n > 1e9 {
+            return Err(invalid(
+                "sweep.dt_s",
+                format!("{n} samples is too many (duration / dt)"),
+            ));
+        }
+        Ok((0..=n as usize)
+            .map(|k| self.voltage_at(k as f64 * dt_s))
+            .collect())
     }
 }
