@@ -121,7 +121,7 @@ enum Found {
 }
 
 impl Search<'_> {
-    fn run(&self, current: f64, fallback_other_way: bool) -> Result<Found, StabilityError> {
+    fn run(&self, current: f64) -> Result<Found, StabilityError> {
         let unsafe_dir = if self.safe == Dir::Up {
             Dir::Down
         } else {
@@ -142,16 +142,12 @@ impl Search<'_> {
                 },
             );
         }
-        let mut dirs = vec![self.safe];
-        if fallback_other_way {
-            dirs.push(unsafe_dir);
-        }
-        for dir in dirs {
-            if let Some((bad, good)) = walk(self.pass, current, false, dir, self.lo, self.hi)? {
-                return Ok(Found::Needed(bisect(self.pass, good, bad)?, dir));
-            }
-        }
-        Ok(Found::Nothing)
+        Ok(
+            match walk(self.pass, current, false, self.safe, self.lo, self.hi)? {
+                Some((bad, good)) => Found::Needed(bisect(self.pass, good, bad)?, self.safe),
+                None => Found::Nothing,
+            },
+        )
     }
 }
 
@@ -184,10 +180,14 @@ fn passes_with(
 /// a coarse geometric scan (10 % steps, so the pass set need not be an
 /// interval) from the current value, then bisection to 1e-6:
 /// - current fails: the nearest passing value in the safe direction (b̄m up,
-///   k̄s down, kf down, cutoff down, then cutoff up when lowering cannot pass);
+///   k̄s down, kf down);
 /// - current passes: the extreme passing value before the first failure in
-///   the unsafe direction (headroom).
+///   the unsafe direction (headroom: b̄m down, k̄s up, kf up).
 ///
+/// Cutoffs pass in a window (too high: the tail fails; too low: the lag
+/// fails). Passing now: `required` is the lowest passing cutoff, the note
+/// gives the window. Failing: the highest passing cutoff below the current
+/// one (least lag), else the lowest passing one above it.
 /// When the force filter is off (order 0) the cutoff suggestion tries orders
 /// 1 and 2, keeps the one with the smaller DC lag at its highest passing
 /// cutoff, and carries the order in `requires_also`.
@@ -211,7 +211,7 @@ pub fn suggest(p: &TwoPortParams, delay_s: f64) -> Result<Vec<Suggestion>, Stabi
             hi: start * span.1,
             pass: &pass,
         };
-        let found = s.run(start, false)?;
+        let found = s.run(start)?;
         Ok::<Suggestion, StabilityError>(describe(
             key, current, found, what, unit, delay_s, s.lo, s.hi,
         ))
@@ -252,25 +252,30 @@ fn describe(
     lo: f64,
     hi: f64,
 ) -> Suggestion {
+    let unit = if unit.is_empty() {
+        String::new()
+    } else {
+        format!(" {unit}")
+    };
     let (required, note) = match found {
         Found::Headroom(v, true) => (
             Some(v),
             format!(
                 "passes now at T = {delay_s} s; {what} that still passes (the rest fixed): \
-                 {v:.6e} {unit}"
+                 {v:.6e}{unit}"
             ),
         ),
         Found::Headroom(v, false) => (
             Some(v),
             format!(
                 "passes now at T = {delay_s} s and still passes at the search limit \
-                 {v:.6e} {unit}"
+                 {v:.6e}{unit}"
             ),
         ),
         Found::Needed(v, dir) => (
             Some(v),
             format!(
-                "fails at T = {delay_s} s; {what} that passes: {} to {v:.6e} {unit} \
+                "fails at T = {delay_s} s; {what} that passes: {} to {v:.6e}{unit} \
                  (the rest fixed)",
                 if dir == Dir::Up { "raise" } else { "lower" }
             ),
@@ -278,7 +283,7 @@ fn describe(
         Found::Nothing => (
             None,
             format!(
-                "fails at T = {delay_s} s and no value in [{lo:.3e}, {hi:.3e}] {unit} \
+                "fails at T = {delay_s} s and no value in [{lo:.3e}, {hi:.3e}]{unit} \
                  passes with the rest fixed: change another parameter"
             ),
         ),
@@ -292,32 +297,89 @@ fn describe(
     }
 }
 
+/// The passing window [low, high] of cutoffs around a passing cutoff `at`.
+fn cutoff_window(
+    pass: &dyn Fn(f64) -> Result<bool, StabilityError>,
+    at: f64,
+    lo: f64,
+    hi: f64,
+) -> Result<(f64, f64), StabilityError> {
+    let low = match walk(pass, at, true, Dir::Down, lo, hi)? {
+        Some((good, bad)) => bisect(pass, good, bad)?,
+        None => lo,
+    };
+    let high = match walk(pass, at, true, Dir::Up, lo, hi)? {
+        Some((good, bad)) => bisect(pass, good, bad)?,
+        None => hi,
+    };
+    Ok((low, high))
+}
+
+/// Force-filter cutoff with the order kept. Cutoffs pass in a window: too
+/// high and the high-frequency tail fails, too low and the lag fails at low
+/// frequency.
+fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, StabilityError> {
+    let key = "filters.force.cutoff_hz";
+    let order = p.force_filter.order;
+    let current = p.force_filter.cutoff_hz;
+    let (lo, hi) = (
+        CUTOFF_RANGE_HZ.0.min(current),
+        CUTOFF_RANGE_HZ.1.max(current),
+    );
+    let pass = |v: f64| passes_with(p, delay_s, key, v);
+    let (required, note) = if pass(current)? {
+        let (low, high) = cutoff_window(&pass, current, lo, hi)?;
+        (
+            Some(low),
+            format!(
+                "passes now at T = {delay_s} s; lowest force-filter cutoff that still passes \
+                 (order {order} kept, the rest fixed): {low:.6e} Hz; cutoffs from {low:.6e} \
+                 to {high:.6e} Hz pass"
+            ),
+        )
+    } else if let Some((bad, good)) = walk(&pass, current, false, Dir::Down, lo, hi)? {
+        let at = bisect(&pass, good, bad)?;
+        let (low, _) = cutoff_window(&pass, at, lo, hi)?;
+        (
+            Some(at),
+            format!(
+                "fails at T = {delay_s} s; lower the force-filter cutoff (order {order} kept, \
+                 the rest fixed) to at most {at:.6e} Hz, the highest that passes (least \
+                 lag); it passes down to {low:.6e} Hz"
+            ),
+        )
+    } else if let Some((bad, good)) = walk(&pass, current, false, Dir::Up, lo, hi)? {
+        let at = bisect(&pass, good, bad)?;
+        (
+            Some(at),
+            format!(
+                "fails at T = {delay_s} s; the filter lags too much: raise the force-filter \
+                 cutoff (order {order} kept, the rest fixed) to at least {at:.6e} Hz"
+            ),
+        )
+    } else {
+        (
+            None,
+            format!(
+                "fails at T = {delay_s} s and no force-filter cutoff in [{lo:.3e}, {hi:.3e}] \
+                 Hz passes (order {order} kept, the rest fixed): change another parameter"
+            ),
+        )
+    };
+    Ok(Suggestion {
+        parameter: key.to_string(),
+        current,
+        required,
+        note,
+        requires_also: Vec::new(),
+    })
+}
+
 fn force_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, StabilityError> {
     let key = "filters.force.cutoff_hz";
     let (lo, hi) = CUTOFF_RANGE_HZ;
     if p.force_filter.order > 0 {
-        let current = p.force_filter.cutoff_hz;
-        let pass = |v: f64| passes_with(p, delay_s, key, v);
-        let s = Search {
-            safe: Dir::Down,
-            lo: lo.min(current),
-            hi: hi.max(current),
-            pass: &pass,
-        };
-        let found = s.run(current, true)?;
-        let mut sug = describe(
-            key,
-            current,
-            found,
-            "lowest force-filter cutoff",
-            "Hz",
-            delay_s,
-            s.lo,
-            s.hi,
-        );
-        sug.note
-            .push_str(&format!(" (order {} kept)", p.force_filter.order));
-        return Ok(sug);
+        return kept_order_cutoff(p, delay_s);
     }
     // Filter off: try each order, highest passing cutoff (least lag).
     let mut options = Vec::new();
