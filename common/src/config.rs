@@ -1,1 +1,617 @@
-//! The one configuration type, loaded once (TOML, SI units), and the presets.
+//! The one configuration type, loaded once (TOML, SI units), and the built-in
+//! presets. Every key is documented with its unit in the preset files under
+//! `common/presets/`, which are also what `teleop-sim preset NAME` prints.
+//!
+//! Loading is strict: an unknown key is an error that names it (serde's
+//! `deny_unknown_fields`), and [`Config::validate`] names the dotted key of any
+//! value out of range. Nothing downstream re-checks ranges.
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::control::filter::FilterSpec;
+use crate::control::master::MasterParams;
+use crate::control::smcpe::SlaveParams;
+use crate::stability::TwoPortParams;
+
+/// Why a configuration was refused. The message always names the key.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum ConfigError {
+    #[error("config is not valid TOML or has an unknown or missing key: {0}")]
+    Parse(String),
+    #[error("config key `{key}` = {value}: {why}")]
+    OutOfRange {
+        key: String,
+        value: String,
+        why: String,
+    },
+    #[error("unknown preset `{0}` (known: {known})", known = PRESET_NAMES.join(", "))]
+    UnknownPreset(String),
+    #[error("`--set {0}`: {1}")]
+    BadOverride(String, String),
+}
+
+/// Mass-spring-damper parameters of a rotary master (about the motor axis).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RotaryImpedance {
+    /// Moment of inertia [kg m^2].
+    pub inertia: f64,
+    /// Viscous damping [N m s/rad].
+    pub damping: f64,
+    /// Stiffness [N m/rad].
+    pub stiffness: f64,
+}
+
+/// Mass-spring-damper parameters of the linear slave stage.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinearImpedance {
+    /// Mass [kg].
+    pub mass: f64,
+    /// Viscous damping [N s/m].
+    pub damping: f64,
+    /// Stiffness [N/m].
+    pub stiffness: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MasterConfig {
+    /// Lever arm Lm from the motor axis to the handle's load cell [m].
+    pub lever_arm: f64,
+    /// Master control loop rate [Hz].
+    pub rate_hz: f64,
+    /// Motor torque limit [N m]; the command is clamped to +-this.
+    pub torque_limit: f64,
+    /// The impedance the operator should feel (j̄m, b̄m, k̄m).
+    pub desired: RotaryImpedance,
+    /// The identified motor (jm, bm, km).
+    pub plant: RotaryImpedance,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AmplifierConfig {
+    /// Lowest amplifier input voltage [V] (E-500/E-501: -2 V = -20 V at the piezo).
+    pub min_v: f64,
+    /// Highest amplifier input voltage [V] (E-500/E-501: 12 V = 120 V at the piezo).
+    pub max_v: f64,
+    /// Largest change of the commanded input voltage [V/s]; bounds every step.
+    pub slew_v_per_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SafetyConfig {
+    /// Lowest stage position allowed while engaged [m]; reaching it holds.
+    pub travel_min_m: f64,
+    /// Highest stage position allowed while engaged [m]; reaching it holds.
+    pub travel_max_m: f64,
+    /// Cell-safety limit on |Fe| [N]; exceeding it holds.
+    pub force_limit_n: f64,
+    /// Safe position the stage returns to in Hold [m].
+    pub hold_position_m: f64,
+    /// Speed of the ramp to the safe position in Hold [m/s].
+    pub hold_ramp_m_per_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlaveConfig {
+    /// Slave control loop rate [Hz].
+    pub rate_hz: f64,
+    /// Stage travel [m] (100 um for a P-611.1S).
+    pub travel_m: f64,
+    /// The impedance the slave should realise against the cell (m̄s, b̄s, k̄s).
+    pub desired: LinearImpedance,
+    /// The identified stage (ms, bs, ks).
+    pub plant: LinearImpedance,
+    pub amplifier: AmplifierConfig,
+    pub safety: SafetyConfig,
+}
+
+/// Sliding-mode gains (DESIGN §4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SmcpeConfig {
+    /// Switching gain gamma [N]; must exceed |P - Pest|.
+    pub gamma: f64,
+    /// Boundary-layer width phi [m/s] (units of S).
+    pub phi: f64,
+    /// Linear gain lambda on S [N s/m].
+    pub lambda: f64,
+    /// Cutoff of the second-order filter on x, x', x'' and the past uF [Hz].
+    pub estimator_cutoff_hz: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScalingConfig {
+    /// Position scale kp: stage metres per handle radian [m/rad].
+    pub position: f64,
+    /// Force scale kf: handle newtons per cell newton [-].
+    pub force: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FiltersConfig {
+    /// Ff: low-pass on the received force, at the master.
+    pub force: FilterSpec,
+    /// Fp: low-pass on the received position reference, at the slave.
+    pub position: FilterSpec,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkConfig {
+    /// State exchange rate in each direction [Hz].
+    pub rate_hz: f64,
+    /// Declared round-trip delay bound T1 + T2 the gains are certified for [s].
+    pub delay_bound_s: f64,
+    /// Margin applied to the measured round-trip p99 at the handshake [-] (>= 1).
+    pub rtt_margin: f64,
+    /// Hold if no master message arrives for this long [s]; 0 = derive it
+    /// from the rates and the certified delay.
+    pub watchdog_s: f64,
+    /// Hold if the measured round trip stays above the certified delay this long [s].
+    pub delay_excess_hold_s: f64,
+}
+
+/// Everything the control system needs, loaded once.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub master: MasterConfig,
+    pub slave: SlaveConfig,
+    pub smcpe: SmcpeConfig,
+    pub scaling: ScalingConfig,
+    pub filters: FiltersConfig,
+    pub link: LinkConfig,
+    /// Parameters of the simulated world (stage truth, cell, operator);
+    /// validated by teleop-sim, which owns their meaning.
+    #[serde(default, skip_serializing_if = "toml::Table::is_empty")]
+    pub world: toml::Table,
+}
+
+/// The built-in presets, in the order they are listed.
+pub const PRESET_NAMES: [&str; 3] = ["paper", "loopback", "wan"];
+
+/// The preset files, kept as documented TOML so that what `teleop-sim preset`
+/// prints is exactly what the loader reads.
+pub fn preset_text(name: &str) -> Result<&'static str, ConfigError> {
+    match name {
+        "paper" => Ok(include_str!("../presets/paper.toml")),
+        "loopback" => Ok(include_str!("../presets/loopback.toml")),
+        "wan" => Ok(include_str!("../presets/wan.toml")),
+        other => Err(ConfigError::UnknownPreset(other.to_string())),
+    }
+}
+
+impl Config {
+    /// Parse and validate a TOML document.
+    pub fn from_toml_str(text: &str) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn preset(name: &str) -> Result<Config, ConfigError> {
+        Config::from_toml_str(preset_text(name)?)
+    }
+
+    pub fn to_toml_string(&self) -> String {
+        // Serialising plain structs of numbers cannot fail.
+        toml::to_string(self).unwrap_or_default()
+    }
+
+    /// Apply `key=value` overrides on dotted keys ("smcpe.gamma=300"), then
+    /// validate. Unknown keys are refused by name.
+    pub fn with_overrides(&self, sets: &[String]) -> Result<Config, ConfigError> {
+        let mut doc = toml::Table::try_from(self)
+            .map_err(|e| ConfigError::Parse(format!("cannot re-read config: {e}")))?;
+        for set in sets {
+            let (key, value) = set.split_once('=').ok_or_else(|| {
+                ConfigError::BadOverride(set.clone(), "expected key=value".into())
+            })?;
+            set_dotted(
+                &mut doc,
+                key.trim(),
+                value.trim(),
+                key.starts_with("world."),
+            )
+            .map_err(|why| ConfigError::BadOverride(set.clone(), why))?;
+        }
+        let text = toml::to_string(&doc).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        Config::from_toml_str(&text)
+    }
+
+    /// Range checks; each error names the dotted key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let m = &self.master;
+        positive("master.lever_arm", m.lever_arm)?;
+        rate("master.rate_hz", m.rate_hz)?;
+        positive("master.torque_limit", m.torque_limit)?;
+        rotary("master.desired", &m.desired)?;
+        rotary("master.plant", &m.plant)?;
+        let s = &self.slave;
+        rate("slave.rate_hz", s.rate_hz)?;
+        positive("slave.travel_m", s.travel_m)?;
+        linear("slave.desired", &s.desired)?;
+        linear("slave.plant", &s.plant)?;
+        let a = &s.amplifier;
+        finite("slave.amplifier.min_v", a.min_v)?;
+        finite("slave.amplifier.max_v", a.max_v)?;
+        if a.max_v <= a.min_v {
+            return Err(range(
+                "slave.amplifier.max_v",
+                a.max_v,
+                "must exceed slave.amplifier.min_v",
+            ));
+        }
+        positive("slave.amplifier.slew_v_per_s", a.slew_v_per_s)?;
+        let sf = &s.safety;
+        finite("slave.safety.travel_min_m", sf.travel_min_m)?;
+        finite("slave.safety.travel_max_m", sf.travel_max_m)?;
+        if sf.travel_max_m <= sf.travel_min_m {
+            return Err(range(
+                "slave.safety.travel_max_m",
+                sf.travel_max_m,
+                "must exceed slave.safety.travel_min_m",
+            ));
+        }
+        if sf.travel_min_m < 0.0 || sf.travel_max_m > s.travel_m {
+            return Err(range(
+                "slave.safety.travel_max_m",
+                sf.travel_max_m,
+                "the allowed range must lie within 0..slave.travel_m",
+            ));
+        }
+        if !(sf.travel_min_m..=sf.travel_max_m).contains(&sf.hold_position_m) {
+            return Err(range(
+                "slave.safety.hold_position_m",
+                sf.hold_position_m,
+                "must lie within travel_min_m..travel_max_m",
+            ));
+        }
+        positive("slave.safety.force_limit_n", sf.force_limit_n)?;
+        positive("slave.safety.hold_ramp_m_per_s", sf.hold_ramp_m_per_s)?;
+        let c = &self.smcpe;
+        non_negative("smcpe.gamma", c.gamma)?;
+        positive("smcpe.phi", c.phi)?;
+        non_negative("smcpe.lambda", c.lambda)?;
+        positive("smcpe.estimator_cutoff_hz", c.estimator_cutoff_hz)?;
+        if c.estimator_cutoff_hz >= s.rate_hz / 2.0 {
+            return Err(range(
+                "smcpe.estimator_cutoff_hz",
+                c.estimator_cutoff_hz,
+                "must be below half of slave.rate_hz",
+            ));
+        }
+        positive("scaling.position", self.scaling.position)?;
+        positive("scaling.force", self.scaling.force)?;
+        filter("filters.force", &self.filters.force, m.rate_hz)?;
+        filter("filters.position", &self.filters.position, s.rate_hz)?;
+        let l = &self.link;
+        rate("link.rate_hz", l.rate_hz)?;
+        if l.rate_hz > m.rate_hz.min(s.rate_hz) {
+            return Err(range(
+                "link.rate_hz",
+                l.rate_hz,
+                "cannot exceed the master or slave loop rate",
+            ));
+        }
+        non_negative("link.delay_bound_s", l.delay_bound_s)?;
+        if l.delay_bound_s > 10.0 {
+            return Err(range(
+                "link.delay_bound_s",
+                l.delay_bound_s,
+                "must be at most 10 s",
+            ));
+        }
+        if !(l.rtt_margin.is_finite() && l.rtt_margin >= 1.0) {
+            return Err(range(
+                "link.rtt_margin",
+                l.rtt_margin,
+                "must be a number >= 1",
+            ));
+        }
+        non_negative("link.watchdog_s", l.watchdog_s)?;
+        positive("link.delay_excess_hold_s", l.delay_excess_hold_s)?;
+        Ok(())
+    }
+
+    /// The slave controller's parameters (DESIGN §4), from this config.
+    pub fn slave_params(&self) -> SlaveParams {
+        let s = &self.slave;
+        SlaveParams {
+            plant_mass_kg: s.plant.mass,
+            plant_damping_n_s_per_m: s.plant.damping,
+            plant_stiffness_n_per_m: s.plant.stiffness,
+            desired_mass_kg: s.desired.mass,
+            desired_damping_n_s_per_m: s.desired.damping,
+            desired_stiffness_n_per_m: s.desired.stiffness,
+            gamma_n: self.smcpe.gamma,
+            phi_m_per_s: self.smcpe.phi,
+            lambda_n_s_per_m: self.smcpe.lambda,
+            position_scale_m_per_rad: self.scaling.position,
+            reference_filter: self.filters.position,
+            estimator_cutoff_hz: self.smcpe.estimator_cutoff_hz,
+            v_min_v: s.amplifier.min_v,
+            v_max_v: s.amplifier.max_v,
+            slew_v_per_s: s.amplifier.slew_v_per_s,
+            sample_rate_hz: s.rate_hz,
+        }
+    }
+
+    /// The master controller's parameters (DESIGN §2), from this config.
+    pub fn master_params(&self) -> MasterParams {
+        let m = &self.master;
+        MasterParams {
+            plant_inertia_kg_m2: m.plant.inertia,
+            plant_damping_n_m_s_per_rad: m.plant.damping,
+            plant_stiffness_n_m_per_rad: m.plant.stiffness,
+            desired_inertia_kg_m2: m.desired.inertia,
+            desired_damping_n_m_s_per_rad: m.desired.damping,
+            desired_stiffness_n_m_per_rad: m.desired.stiffness,
+            lever_arm_m: m.lever_arm,
+            force_scale: self.scaling.force,
+            force_filter: self.filters.force,
+            torque_limit_nm: m.torque_limit,
+            sample_rate_hz: m.rate_hz,
+        }
+    }
+
+    /// The two-port the stability check sees (DESIGN §5): the desired
+    /// impedances, the scaling and the filters the loops really run.
+    pub fn two_port(&self) -> TwoPortParams {
+        TwoPortParams {
+            lever_arm_m: self.master.lever_arm,
+            master_inertia_kg_m2: self.master.desired.inertia,
+            master_damping_nms_per_rad: self.master.desired.damping,
+            master_stiffness_nm_per_rad: self.master.desired.stiffness,
+            slave_mass_kg: self.slave.desired.mass,
+            slave_damping_ns_per_m: self.slave.desired.damping,
+            slave_stiffness_n_per_m: self.slave.desired.stiffness,
+            position_scale_m_per_rad: self.scaling.position,
+            force_scale: self.scaling.force,
+            force_filter: self.filters.force,
+            position_filter: self.filters.position,
+        }
+    }
+
+    /// The round trip a session is certified for [s]: the larger of the
+    /// declared bound and the measured p99 times the margin, plus the
+    /// exchange's sample-and-hold (issue 4's handshake rule).
+    pub fn certified_delay_s(&self, measured_rtt_p99_s: Option<f64>) -> f64 {
+        let measured = measured_rtt_p99_s.map_or(0.0, |r| r * self.link.rtt_margin);
+        self.link.delay_bound_s.max(measured) + self.exchange_hold_delay_s()
+    }
+
+    /// The sample-and-hold delay the exchange adds to the round trip [s]: a
+    /// value sent at `link.rate_hz` and read by a loop waits on average half a
+    /// link period in each direction, at worst a whole one. The worst case is
+    /// what the certificate must cover.
+    pub fn exchange_hold_delay_s(&self) -> f64 {
+        2.0 / self.link.rate_hz + 1.0 / self.master.rate_hz + 1.0 / self.slave.rate_hz
+    }
+
+    /// The master watchdog [s]: configured, or derived as ten link periods
+    /// plus the certified round trip.
+    pub fn watchdog_s(&self, certified_delay_s: f64) -> f64 {
+        if self.link.watchdog_s > 0.0 {
+            self.link.watchdog_s
+        } else {
+            10.0 / self.link.rate_hz + certified_delay_s
+        }
+    }
+}
+
+fn set_dotted(doc: &mut toml::Table, key: &str, value: &str, create: bool) -> Result<(), String> {
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let last = parts.pop().filter(|s| !s.is_empty()).ok_or("empty key")?;
+    let mut table = doc;
+    let mut path = String::new();
+    for p in parts {
+        path = if path.is_empty() {
+            p.to_string()
+        } else {
+            format!("{path}.{p}")
+        };
+        if create && !table.contains_key(p) {
+            table.insert(p.to_string(), toml::Value::Table(toml::Table::new()));
+        }
+        table = match table.get_mut(p) {
+            Some(toml::Value::Table(t)) => t,
+            Some(_) => return Err(format!("`{path}` is a value, not a section")),
+            None => return Err(format!("unknown section `{path}`")),
+        };
+    }
+    let parsed: toml::Value = match value.parse::<toml::Value>() {
+        Ok(v) => v,
+        // A bare word is taken as a string ("kind=bouc_wen").
+        Err(_) => toml::Value::String(value.to_string()),
+    };
+    match table.get(last) {
+        Some(old) if !create => {
+            // Keep the type: integers given to float keys are accepted.
+            let parsed = match (old, &parsed) {
+                (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(*i as f64),
+                _ => parsed,
+            };
+            if std::mem::discriminant(old) != std::mem::discriminant(&parsed) {
+                return Err(format!("`{key}` expects a {}", old.type_str()));
+            }
+            table.insert(last.to_string(), parsed);
+        }
+        Some(_) | None if create => {
+            table.insert(last.to_string(), parsed);
+        }
+        _ => return Err(format!("unknown key `{key}`")),
+    }
+    Ok(())
+}
+
+fn range(key: &str, value: f64, why: &str) -> ConfigError {
+    ConfigError::OutOfRange {
+        key: key.to_string(),
+        value: value.to_string(),
+        why: why.to_string(),
+    }
+}
+fn finite(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(range(key, v, "must be a finite number"))
+    }
+}
+fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(range(key, v, "must be a finite number > 0"))
+    }
+}
+fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(range(key, v, "must be a finite number >= 0"))
+    }
+}
+fn rate(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && (1.0..=100_000.0).contains(&v) {
+        Ok(())
+    } else {
+        Err(range(key, v, "must be between 1 and 100000 Hz"))
+    }
+}
+fn rotary(key: &str, r: &RotaryImpedance) -> Result<(), ConfigError> {
+    positive(&format!("{key}.inertia"), r.inertia)?;
+    non_negative(&format!("{key}.damping"), r.damping)?;
+    non_negative(&format!("{key}.stiffness"), r.stiffness)
+}
+fn linear(key: &str, l: &LinearImpedance) -> Result<(), ConfigError> {
+    positive(&format!("{key}.mass"), l.mass)?;
+    non_negative(&format!("{key}.damping"), l.damping)?;
+    non_negative(&format!("{key}.stiffness"), l.stiffness)
+}
+fn filter(key: &str, f: &FilterSpec, loop_rate_hz: f64) -> Result<(), ConfigError> {
+    if f.order > 2 {
+        return Err(range(
+            &format!("{key}.order"),
+            f.order as f64,
+            "must be 0, 1 or 2",
+        ));
+    }
+    if f.order > 0 {
+        positive(&format!("{key}.cutoff_hz"), f.cutoff_hz)?;
+        if f.cutoff_hz >= loop_rate_hz / 10.0 {
+            return Err(range(
+                &format!("{key}.cutoff_hz"),
+                f.cutoff_hz,
+                "must be below a tenth of the loop rate that runs it (where the discrete filter matches the model)",
+            ));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_preset_loads_and_validates() {
+        for name in PRESET_NAMES {
+            let cfg = Config::preset(name).unwrap_or_else(|e| panic!("{name}: {e}"));
+            // What we print is what we read back.
+            let again = Config::from_toml_str(&cfg.to_toml_string()).unwrap();
+            assert_eq!(cfg, again, "{name}");
+        }
+    }
+
+    #[test]
+    fn presets_pass_or_fail_the_check_as_documented() {
+        use crate::stability::check_stability;
+        for (name, stable) in [("paper", false), ("loopback", true), ("wan", true)] {
+            let cfg = Config::preset(name).unwrap();
+            let t = cfg.certified_delay_s(None);
+            let r = check_stability(&cfg.two_port(), t).unwrap();
+            assert_eq!(r.absolutely_stable, stable, "{name} at T = {t} s: {r:?}");
+        }
+        let paper = Config::preset("paper").unwrap();
+        let r = check_stability(&paper.two_port(), 0.0).unwrap();
+        assert!(r.absolutely_stable, "paper gains pass at T = 0");
+        // loopback covers at least 5 ms, wan at least 0.5 s.
+        let lb = Config::preset("loopback").unwrap();
+        assert!(lb.certified_delay_s(None) >= 0.005);
+        let wan = Config::preset("wan").unwrap();
+        assert!(wan.certified_delay_s(None) >= 0.5);
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let text = preset_text("paper")
+            .unwrap()
+            .replace("[smcpe]", "[smcpe]\ngama = 1.0");
+        let err = Config::from_toml_str(&text).unwrap_err().to_string();
+        assert!(err.contains("gama"), "{err}");
+    }
+
+    #[test]
+    fn out_of_range_is_named() {
+        let cfg = Config::preset("paper").unwrap();
+        let err = cfg
+            .with_overrides(&["smcpe.phi=-1".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("smcpe.phi"), "{err}");
+        let err = cfg
+            .with_overrides(&["filters.force.order=3".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("filters.force.order"), "{err}");
+        let err = cfg
+            .with_overrides(&["slave.amplifier.max_v=-5".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("slave.amplifier.max_v"), "{err}");
+    }
+
+    #[test]
+    fn overrides_apply_and_refuse_unknown_keys() {
+        let cfg = Config::preset("paper").unwrap();
+        let c2 = cfg.with_overrides(&["smcpe.gamma=300".into()]).unwrap();
+        assert_eq!(c2.smcpe.gamma, 300.0);
+        let err = cfg
+            .with_overrides(&["smcpe.gammma=3".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("smcpe.gammma"), "{err}");
+        let err = cfg
+            .with_overrides(&["nosuch.key=3".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("nosuch"), "{err}");
+        let err = cfg
+            .with_overrides(&["smcpe.gamma=fast".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("expects a float"), "{err}");
+        // World keys are passed through for teleop-sim to validate.
+        let c3 = cfg
+            .with_overrides(&["world.cell.puncture_force_n=0.003".into()])
+            .unwrap();
+        assert!(c3.world.contains_key("cell"));
+    }
+
+    #[test]
+    fn bad_toml_is_an_error_not_a_panic() {
+        for text in ["", "[master", "master = 3", "\u{0}"] {
+            assert!(Config::from_toml_str(text).is_err());
+        }
+    }
+}

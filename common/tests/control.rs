@@ -426,6 +426,7 @@ fn saturation_does_not_wind_up_and_recovers() {
     };
     let (mut n_sat, mut s_at_350, mut s_at_600) = (0, 0.0, 0.0);
     let (mut max_s, mut max_pest) = (0.0f64, 0.0f64);
+    let mut last_v = f64::NAN;
     for k in 0..12_000 {
         let t = k as f64 * DT;
         let out = c.step(&inputs(st.x, 0.0, prof(t)), DT).unwrap();
@@ -455,6 +456,7 @@ fn saturation_does_not_wind_up_and_recovers() {
                 "t {t}: not recovered"
             );
         }
+        last_v = out.voltage_v;
         st.advance(out.voltage_v, 0.0, 0.0);
     }
     assert!(n_sat > 3_500, "saturated only {n_sat} samples");
@@ -465,8 +467,9 @@ fn saturation_does_not_wind_up_and_recovers() {
     );
     assert!(max_s < 0.02, "|S| {max_s}");
     assert!(max_pest < 0.1, "|Pest| {max_pest}");
-    assert_eq!(c.compensator().applied_calls, n_sat);
-    assert_eq!(c.compensator().last_applied_v, p.v_max_v);
+    // The compensator hears every applied voltage, saturated or not.
+    assert_eq!(c.compensator().applied_calls, 12_000);
+    assert_eq!(c.compensator().last_applied_v, last_v);
 }
 
 #[test]

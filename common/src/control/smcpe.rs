@@ -348,11 +348,14 @@ impl<C: Compensator> Smcpe<C> {
             // force known to be applied (there is no forward model of Hx
             // here): Pest's filter loop integrates like the integral of S and
             // would otherwise wind up by ~1e5 N within 0.3 s.
-            self.compensator.applied(v);
         } else {
             self.integral_n_s += (kd * e + fe_f) * dt_s;
             self.uf_applied_n = uf;
         }
+        // Every sample, saturated or not: a compensator with a forward model
+        // (PiCompensator) steps it with what the stage really got, so its
+        // state never falls out of step with the stage.
+        self.compensator.applied(v);
         self.voltage_v = v;
         Ok(SlaveOutputs {
             voltage_v: v,

@@ -28,9 +28,10 @@ pub trait Compensator: Send {
     /// Voltage [V] that produces quasi-static displacement `target_m` [m],
     /// given the history so far; advances the compensator's state.
     fn invert(&mut self, target_m: f64) -> f64;
-    /// The voltage actually applied after saturation [V]: the compensator
-    /// brings its state to what the stage saw, so a saturated sample does not
-    /// leave the inverse out of step with the stage.
+    /// The voltage actually applied after saturation [V], called once every
+    /// sample after `invert`, saturated or not: the compensator brings its
+    /// state to what the stage saw, so a saturated sample does not leave the
+    /// inverse out of step with the stage.
     fn applied(&mut self, voltage_v: f64);
 }
 
