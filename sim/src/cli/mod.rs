@@ -1,6 +1,7 @@
 //! The `teleop-sim` subcommands, one file each.
 
 mod preset;
+mod stability;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -21,6 +22,8 @@ pub struct Cli {
 pub enum Command {
     /// Print a built-in preset as a TOML config file that --config accepts.
     Preset(preset::Args),
+    /// Check Llewellyn's absolute stability of a config at a round-trip delay.
+    Stability(stability::Args),
 }
 
 /// Where the control configuration comes from: a file or a preset.
@@ -54,5 +57,6 @@ impl ConfigSource {
 pub fn run(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {
         Command::Preset(a) => preset::run(a),
+        Command::Stability(a) => stability::run(a),
     }
 }

@@ -1,0 +1,105 @@
+//! `teleop-sim stability`: Llewellyn's absolute stability of a config's
+//! two-port at a round-trip delay (DESIGN §5), with what to change if it fails.
+
+use super::ConfigSource;
+use serde::Serialize;
+use teleop_common::stability::{check_stability, suggest, StabilityReport, Suggestion};
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(flatten)]
+    pub source: ConfigSource,
+    /// Round-trip delay T1 + T2 to check [s], as given. Default: the config's
+    /// link.delay_bound_s.
+    #[arg(long, value_name = "SECONDS")]
+    pub delay: Option<f64>,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+struct Output<'a> {
+    #[serde(flatten)]
+    report: &'a StabilityReport,
+    /// The round trip the handshake would certify with this config and no
+    /// measurement: delay_bound_s plus the exchange's sample-and-hold [s].
+    handshake_delay_s: f64,
+    suggestions: Vec<Suggestion>,
+}
+
+pub fn run(a: Args) -> anyhow::Result<i32> {
+    let cfg = a.source.load(None)?;
+    let delay_s = a.delay.unwrap_or(cfg.link.delay_bound_s);
+    if !(delay_s.is_finite() && delay_s >= 0.0) {
+        anyhow::bail!("--delay {delay_s}: must be a finite number of seconds >= 0");
+    }
+    let tp = cfg.two_port();
+    let report = check_stability(&tp, delay_s)?;
+    let suggestions = suggest(&tp, delay_s)?;
+    let out = Output {
+        report: &report,
+        handshake_delay_s: cfg.certified_delay_s(None),
+        suggestions,
+    };
+    if a.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        print_text(&out, &cfg);
+    }
+    Ok(0)
+}
+
+fn print_text(o: &Output, cfg: &teleop_common::config::Config) {
+    let r = o.report;
+    println!("round-trip delay T = {} s", r.delay_s);
+    println!(
+        "absolutely stable: {}",
+        if r.absolutely_stable { "yes" } else { "NO" }
+    );
+    let at = match r.omega_at_min_rad_s {
+        Some(w) if w == 0.0 => "in the limit omega -> 0".to_string(),
+        Some(w) => format!(
+            "at omega = {w:.6} rad/s ({:.4} Hz)",
+            w / std::f64::consts::TAU
+        ),
+        None => "approached as omega -> infinity".to_string(),
+    };
+    println!("eta_min = {:.6} {at}", r.eta_min);
+    if let Some(c) = &r.failed_condition {
+        println!("failed condition: {c}");
+    }
+    match r.max_delay_s {
+        Some(t) => println!("largest round trip these gains tolerate: {t:.6e} s"),
+        None => println!("largest round trip these gains tolerate: none (unstable even at T = 0)"),
+    }
+    if let Some(b) = r.low_frequency_delay_bound_s {
+        println!("low-frequency bound sqrt(4 bm bs / (Lm kp kf ks^2)) - filter lag: {b:.6} s");
+    }
+    println!(
+        "a handshake adds the exchange's sample-and-hold ({:.4} s): it would certify T = {:.6} s, {}",
+        cfg.exchange_hold_delay_s(),
+        o.handshake_delay_s,
+        match r.max_delay_s {
+            Some(t) if t >= o.handshake_delay_s => "which these gains cover",
+            _ => "which these gains do NOT cover",
+        }
+    );
+    if !o.suggestions.is_empty() {
+        println!("each alone, the rest fixed, at T = {} s:", r.delay_s);
+        for s in &o.suggestions {
+            let req = s
+                .required
+                .map_or("no value in the searched range passes".to_string(), |v| {
+                    format!("{v:.6e}")
+                });
+            println!(
+                "  {:<28} now {:.6e} -> {req}  ({})",
+                s.parameter, s.current, s.note
+            );
+            for also in &s.requires_also {
+                println!("  {:<28} with {} = {}", "", also.key, also.value);
+            }
+        }
+    }
+}
