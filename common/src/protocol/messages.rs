@@ -1,0 +1,616 @@
+//! Messages exchanged between teleop-client (master: handle) and
+//! teleop-server (slave: piezo stage).
+//!
+//! The state streams carry a [`Header`] whose echo fields let each side
+//! measure the round trip continuously without synchronised clocks
+//! (DESIGN §8): `rtt = now - echo_peer_sent_at_s - echo_hold_s`, all of it on
+//! the receiver's own clock. Only the sum T1 + T2 is observable that way, and
+//! only the sum enters the stability condition (DESIGN §5).
+//!
+//! Every message implements [`Validate`]; the codec runs it after decoding
+//! and before encoding. The limits there are wire sanity limits (a value
+//! outside them is corruption or a bug), not the safety limits of the rig.
+
+use super::keys::validate_name;
+use super::validate::{finite, in_range, optional, positive, text, Validate, ValidationError};
+use crate::control::filter::FilterSpec;
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// Version of this protocol; it is also the `@v<N>` chunk of every key.
+pub const PROTOCOL_VERSION: u16 = 1;
+
+/// Longest free-text field (failed condition, suggestion, status message) [bytes].
+pub const MAX_TEXT_LEN: usize = 512;
+/// Most suggestions a refusal may carry.
+pub const MAX_SUGGESTIONS: usize = 16;
+/// Longest delay any field may state [s]; more is not a teleoperation link.
+pub const MAX_DELAY_S: f64 = 60.0;
+/// Highest loop or link rate accepted [Hz].
+pub const MAX_RATE_HZ: f64 = 100_000.0;
+
+/// Sequence number, send time and echo of the peer's last message.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Header {
+    /// Per-stream counter, +1 per message, restarting at 0 with each session.
+    pub seq: u64,
+    /// Sender's own monotonic clock when this message was sent [s].
+    pub sent_at_s: f64,
+    /// `sent_at_s` of the last peer message the sender received, copied
+    /// verbatim: it is on the *receiver's* clock. `None` before any.
+    pub echo_peer_sent_at_s: Option<f64>,
+    /// Time the sender held that peer message: from its arrival to the
+    /// sending of this message [s]. 0 when there is no echo.
+    pub echo_hold_s: f64,
+}
+
+impl Header {
+    /// Round trip seen by the receiver of this header, on its own clock:
+    /// `received_at_s - echo_peer_sent_at_s - echo_hold_s` [s]. `None` if the
+    /// header carries no echo or the result is negative (clock misuse).
+    pub fn rtt_s(&self, received_at_s: f64) -> Option<f64> {
+        let echo = self.echo_peer_sent_at_s?;
+        let rtt = received_at_s - echo - self.echo_hold_s;
+        (rtt.is_finite() && rtt >= 0.0).then_some(rtt)
+    }
+}
+
+impl Validate for Header {
+    fn validate(&self) -> Result<(), ValidationError> {
+        finite("header.sent_at_s", self.sent_at_s)?;
+        optional(
+            "header.echo_peer_sent_at_s",
+            self.echo_peer_sent_at_s,
+            finite,
+        )?;
+        in_range("header.echo_hold_s", self.echo_hold_s, 0.0, MAX_DELAY_S)
+    }
+}
+
+/// Common access to the two state streams.
+pub trait StateMessage {
+    fn header(&self) -> &Header;
+    /// Token the server handed out in [`HandshakeAccept`]; a message with
+    /// another token belongs to another (older) session.
+    fn session_token(&self) -> u64;
+}
+
+/// Master -> slave, every link period: handle state and the desired
+/// acceleration of DESIGN §2, so the slave gets xr, xr', xr'' without
+/// differentiating a delayed, noisy signal (eq. 30).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MasterState {
+    pub header: Header,
+    pub session_token: u64,
+    /// Handle angle theta [rad].
+    pub theta_rad: f64,
+    /// theta' [rad/s].
+    pub theta_dot_rad_s: f64,
+    /// theta''_d = (Lm (Fh - kf Fe_d) - b̄m theta' - k̄m theta) / j̄m [rad/s^2] (DESIGN §2).
+    pub theta_ddot_desired_rad_s2: f64,
+    /// Operator force Fh on the handle [N].
+    pub operator_force_n: f64,
+}
+
+impl StateMessage for MasterState {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn session_token(&self) -> u64 {
+        self.session_token
+    }
+}
+
+impl Validate for MasterState {
+    fn validate(&self) -> Result<(), ValidationError> {
+        self.header.validate()?;
+        in_range("theta_rad", self.theta_rad, -1e4, 1e4)?;
+        in_range("theta_dot_rad_s", self.theta_dot_rad_s, -1e5, 1e5)?;
+        in_range(
+            "theta_ddot_desired_rad_s2",
+            self.theta_ddot_desired_rad_s2,
+            -1e8,
+            1e8,
+        )?;
+        in_range("operator_force_n", self.operator_force_n, -1e4, 1e4)
+    }
+}
+
+/// What the server is doing with the stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum ServerState {
+    /// No session: stage parked, no master reference followed.
+    Idle,
+    /// Following the master reference and reflecting force.
+    Engaged,
+    /// Session kept, stage held at its last safe position; see [`HoldCause`].
+    Hold,
+}
+
+impl fmt::Display for ServerState {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            ServerState::Idle => "idle",
+            ServerState::Engaged => "engaged",
+            ServerState::Hold => "hold",
+        })
+    }
+}
+
+/// Why a side stopped following its peer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum HoldCause {
+    /// No fresh peer message within the watchdog time.
+    Watchdog,
+    /// The peer's liveliness token disappeared.
+    PeerLost,
+    /// Measured round trip above the delay the handshake certified.
+    DelayAboveCertified,
+    /// Measured force above its limit.
+    ForceLimit,
+    /// Position or reference outside the travel.
+    PositionLimit,
+    /// The operator asked for it.
+    OperatorRequest,
+    /// The process is stopping.
+    Shutdown,
+    /// A received or measured value was unusable (NaN, out of range).
+    BadInput,
+    /// The device reported a fault.
+    DeviceFault,
+}
+
+impl fmt::Display for HoldCause {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            HoldCause::Watchdog => "no fresh message from the peer within the watchdog time",
+            HoldCause::PeerLost => "the peer disappeared",
+            HoldCause::DelayAboveCertified => "round-trip delay above the certified bound",
+            HoldCause::ForceLimit => "force limit reached",
+            HoldCause::PositionLimit => "position limit reached",
+            HoldCause::OperatorRequest => "held by the operator",
+            HoldCause::Shutdown => "shutting down",
+            HoldCause::BadInput => "unusable input value",
+            HoldCause::DeviceFault => "device fault",
+        })
+    }
+}
+
+/// Slave -> master, every link period.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SlaveState {
+    pub header: Header,
+    pub session_token: u64,
+    /// Measured stage position xs [m].
+    pub position_m: f64,
+    /// Reference xr = kp theta the controller is following [m].
+    pub reference_m: f64,
+    /// Measured needle force Fe [N]; the master reflects kf Fe (DESIGN §1).
+    pub force_n: f64,
+    /// Amplifier command v [V].
+    pub voltage_v: f64,
+    /// Sliding variable S of DESIGN §4 [m/s].
+    pub sliding_s: f64,
+    /// Perturbation estimate Pest of DESIGN §4 [N].
+    pub pest_n: f64,
+    pub server_state: ServerState,
+    /// Set when `server_state` is `Hold`.
+    pub hold_cause: Option<HoldCause>,
+}
+
+impl StateMessage for SlaveState {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn session_token(&self) -> u64 {
+        self.session_token
+    }
+}
+
+impl Validate for SlaveState {
+    fn validate(&self) -> Result<(), ValidationError> {
+        self.header.validate()?;
+        in_range("position_m", self.position_m, -1.0, 1.0)?;
+        in_range("reference_m", self.reference_m, -1.0, 1.0)?;
+        in_range("force_n", self.force_n, -1e4, 1e4)?;
+        in_range("voltage_v", self.voltage_v, -1e4, 1e4)?;
+        in_range("sliding_s", self.sliding_s, -1e6, 1e6)?;
+        in_range("pest_n", self.pest_n, -1e9, 1e9)
+    }
+}
+
+/// Desired impedance of the master, DESIGN §2 (the barred parameters).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MasterImpedance {
+    /// j̄m [kg m^2].
+    pub inertia_kg_m2: f64,
+    /// b̄m [N m s/rad].
+    pub damping_n_m_s_per_rad: f64,
+    /// k̄m [N m/rad].
+    pub stiffness_n_m_per_rad: f64,
+    /// Lm: lever arm of the operator force on the handle [m].
+    pub lever_arm_m: f64,
+}
+
+impl Validate for MasterImpedance {
+    fn validate(&self) -> Result<(), ValidationError> {
+        positive("master.inertia_kg_m2", self.inertia_kg_m2, 1e3)?;
+        in_range(
+            "master.damping_n_m_s_per_rad",
+            self.damping_n_m_s_per_rad,
+            0.0,
+            1e6,
+        )?;
+        in_range(
+            "master.stiffness_n_m_per_rad",
+            self.stiffness_n_m_per_rad,
+            0.0,
+            1e9,
+        )?;
+        positive("master.lever_arm_m", self.lever_arm_m, 10.0)
+    }
+}
+
+/// Desired impedance of the slave, DESIGN §4 (m̄s, b̄s, k̄s).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SlaveImpedance {
+    /// m̄s [kg].
+    pub mass_kg: f64,
+    /// b̄s [N s/m].
+    pub damping_n_s_per_m: f64,
+    /// k̄s [N/m].
+    pub stiffness_n_per_m: f64,
+}
+
+impl Validate for SlaveImpedance {
+    fn validate(&self) -> Result<(), ValidationError> {
+        positive("slave.mass_kg", self.mass_kg, 1e6)?;
+        in_range("slave.damping_n_s_per_m", self.damping_n_s_per_m, 0.0, 1e9)?;
+        in_range("slave.stiffness_n_per_m", self.stiffness_n_per_m, 0.0, 1e12)
+    }
+}
+
+/// A filter must be runnable at `rate_hz`: order 0..=2 and, if it filters,
+/// a cutoff strictly between 0 and the Nyquist frequency.
+fn validate_filter(field: &str, f: &FilterSpec, rate_hz: f64) -> Result<(), ValidationError> {
+    if f.order > 2 {
+        return Err(ValidationError::new(
+            format!("{field}.order"),
+            format!("= {} but only 0, 1 and 2 are implemented", f.order),
+        ));
+    }
+    if f.order > 0 {
+        let nyquist = 0.5 * rate_hz;
+        finite(&format!("{field}.cutoff_hz"), f.cutoff_hz)?;
+        if f.cutoff_hz <= 0.0 || f.cutoff_hz >= nyquist {
+            return Err(ValidationError::new(
+                format!("{field}.cutoff_hz"),
+                format!(
+                    "= {} must be > 0 and below the Nyquist frequency {nyquist} Hz",
+                    f.cutoff_hz
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Client -> server on the session queryable: what the master will run.
+/// The server checks the two-port stability (DESIGN §5) with these values and
+/// its own before accepting.
+///
+/// `protocol_version` is the first field so that a server can read it even
+/// from a request of another layout (see `codec::peek_protocol_version`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HandshakeRequest {
+    pub protocol_version: u16,
+    /// Who asks; a key-expression chunk (it names the liveliness token).
+    pub client_id: String,
+    pub master: MasterImpedance,
+    /// kp: slave reference per handle angle [m/rad] (DESIGN §1).
+    pub position_scale_m_per_rad: f64,
+    /// kf: reflected force per measured force [-] (DESIGN §1).
+    pub force_scale: f64,
+    /// Ff: filter the master applies to the received force (DESIGN §5).
+    pub force_filter: FilterSpec,
+    /// Rate the master sends MasterState at [Hz].
+    pub link_rate_hz: f64,
+    /// Rate of the master control loop [Hz].
+    pub master_rate_hz: f64,
+    /// Largest round-trip delay T1 + T2 the operator expects [s].
+    pub declared_delay_bound_s: f64,
+    /// p99 of the round trip the client measured with probes [s], if any.
+    pub measured_rtt_p99_s: Option<f64>,
+    /// Accept gains that fail the stability check (explicit operator override).
+    pub allow_unstable: bool,
+}
+
+impl Validate for HandshakeRequest {
+    fn validate(&self) -> Result<(), ValidationError> {
+        validate_name("client id", &self.client_id)
+            .map_err(|e| ValidationError::new("client_id", e.to_string()))?;
+        self.master.validate()?;
+        positive(
+            "position_scale_m_per_rad",
+            self.position_scale_m_per_rad,
+            1.0,
+        )?;
+        in_range("force_scale", self.force_scale, 0.0, 1e6)?;
+        positive("master_rate_hz", self.master_rate_hz, MAX_RATE_HZ)?;
+        positive("link_rate_hz", self.link_rate_hz, MAX_RATE_HZ)?;
+        validate_filter("force_filter", &self.force_filter, self.master_rate_hz)?;
+        in_range(
+            "declared_delay_bound_s",
+            self.declared_delay_bound_s,
+            0.0,
+            MAX_DELAY_S,
+        )?;
+        optional("measured_rtt_p99_s", self.measured_rtt_p99_s, |f, v| {
+            in_range(f, v, 0.0, MAX_DELAY_S)
+        })
+    }
+}
+
+/// What the server runs, once it has accepted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HandshakeAccept {
+    /// Token every state message of this session carries.
+    pub session_token: u64,
+    pub slave: SlaveImpedance,
+    /// Fp: filter the slave applies to the received reference (DESIGN §5).
+    pub position_filter: FilterSpec,
+    /// Rate of the slave control loop [Hz].
+    pub slave_rate_hz: f64,
+    /// Rate the slave sends SlaveState at [Hz].
+    pub link_rate_hz: f64,
+    /// Round-trip delay T the stability check was passed for [s]; the
+    /// server holds if the measured round trip exceeds it.
+    pub certified_delay_s: f64,
+    /// min over w > 0 of Llewellyn's eta(w) at `certified_delay_s` (>= 1 is stable).
+    pub eta_min: f64,
+    /// Round-trip p99 the certificate took into account [s], if measured.
+    pub measured_rtt_p99_s: Option<f64>,
+}
+
+impl Validate for HandshakeAccept {
+    fn validate(&self) -> Result<(), ValidationError> {
+        self.slave.validate()?;
+        positive("slave_rate_hz", self.slave_rate_hz, MAX_RATE_HZ)?;
+        positive("link_rate_hz", self.link_rate_hz, MAX_RATE_HZ)?;
+        validate_filter("position_filter", &self.position_filter, self.slave_rate_hz)?;
+        in_range(
+            "certified_delay_s",
+            self.certified_delay_s,
+            0.0,
+            MAX_DELAY_S,
+        )?;
+        finite("eta_min", self.eta_min)?;
+        optional("measured_rtt_p99_s", self.measured_rtt_p99_s, |f, v| {
+            in_range(f, v, 0.0, MAX_DELAY_S)
+        })
+    }
+}
+
+/// Why the server did not accept a handshake.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Refusal {
+    VersionMismatch {
+        server: u16,
+        client: u16,
+    },
+    /// Another client holds the rig.
+    Busy {
+        holder: String,
+    },
+    /// The requested gains fail the absolute-stability check (DESIGN §5).
+    Unstable {
+        /// min over w of eta(w) at `certified_delay_s`.
+        eta_min: f64,
+        /// Where the minimum is [rad/s], if it is at a finite frequency.
+        omega_at_min_rad_s: Option<f64>,
+        /// Largest round-trip delay these gains pass at [s], if any.
+        max_delay_s: Option<f64>,
+        /// Delay the check was run for [s].
+        certified_delay_s: f64,
+        /// The condition that failed, in words.
+        failed_condition: String,
+        /// What the operator can change.
+        suggestions: Vec<String>,
+    },
+    BadRequest(String),
+}
+
+impl Validate for Refusal {
+    fn validate(&self) -> Result<(), ValidationError> {
+        match self {
+            Refusal::VersionMismatch { .. } => Ok(()),
+            Refusal::Busy { holder } => text("holder", holder, MAX_TEXT_LEN),
+            Refusal::Unstable {
+                eta_min,
+                omega_at_min_rad_s,
+                max_delay_s,
+                certified_delay_s,
+                failed_condition,
+                suggestions,
+            } => {
+                finite("eta_min", *eta_min)?;
+                optional("omega_at_min_rad_s", *omega_at_min_rad_s, |f, v| {
+                    in_range(f, v, 0.0, f64::MAX)
+                })?;
+                optional("max_delay_s", *max_delay_s, |f, v| {
+                    in_range(f, v, 0.0, MAX_DELAY_S)
+                })?;
+                in_range("certified_delay_s", *certified_delay_s, 0.0, MAX_DELAY_S)?;
+                text("failed_condition", failed_condition, MAX_TEXT_LEN)?;
+                if suggestions.len() > MAX_SUGGESTIONS {
+                    return Err(ValidationError::new(
+                        "suggestions",
+                        format!(
+                            "has {} entries, at most {MAX_SUGGESTIONS} allowed",
+                            suggestions.len()
+                        ),
+                    ));
+                }
+                for (i, s) in suggestions.iter().enumerate() {
+                    text(&format!("suggestions[{i}]"), s, MAX_TEXT_LEN)?;
+                }
+                Ok(())
+            }
+            Refusal::BadRequest(why) => text("bad_request", why, MAX_TEXT_LEN),
+        }
+    }
+}
+
+impl fmt::Display for Refusal {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Refusal::VersionMismatch { server, client } => write!(
+                f,
+                "protocol version mismatch: the server speaks v{server}, this client v{client}; \
+                 run the same release on both sides"
+            ),
+            Refusal::Busy { holder } => write!(
+                f,
+                "the rig is in use by client {holder:?}; wait until it disconnects"
+            ),
+            Refusal::Unstable {
+                eta_min,
+                omega_at_min_rad_s,
+                max_delay_s,
+                certified_delay_s,
+                failed_condition,
+                suggestions,
+            } => {
+                write!(
+                    f,
+                    "refused: these gains are not absolutely stable at a round-trip delay of \
+                     {:.3} ms: {failed_condition} (eta_min = {eta_min:.4}",
+                    certified_delay_s * 1e3
+                )?;
+                if let Some(w) = omega_at_min_rad_s {
+                    write!(
+                        f,
+                        " at {w:.4} rad/s = {:.4} Hz",
+                        w / (2.0 * std::f64::consts::PI)
+                    )?;
+                }
+                f.write_str(", needs >= 1)")?;
+                match max_delay_s {
+                    Some(t) => write!(
+                        f,
+                        "; they tolerate at most {:.3} ms of round-trip delay",
+                        t * 1e3
+                    )?,
+                    None => f.write_str("; they are not stable even without delay")?,
+                }
+                for s in suggestions {
+                    write!(f, "\n  - {s}")?;
+                }
+                Ok(())
+            }
+            Refusal::BadRequest(why) => write!(f, "refused: bad request: {why}"),
+        }
+    }
+}
+
+/// Server -> client on the session queryable.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum HandshakeReply {
+    Accept(HandshakeAccept),
+    Refuse(Refusal),
+}
+
+impl Validate for HandshakeReply {
+    fn validate(&self) -> Result<(), ValidationError> {
+        match self {
+            HandshakeReply::Accept(a) => a.validate(),
+            HandshakeReply::Refuse(r) => r.validate(),
+        }
+    }
+}
+
+/// Client -> server on the probe queryable, before the handshake, to
+/// measure the round trip.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Probe {
+    pub id: u64,
+    /// Client clock at sending [s].
+    pub sent_at_s: f64,
+}
+
+impl Validate for Probe {
+    fn validate(&self) -> Result<(), ValidationError> {
+        finite("sent_at_s", self.sent_at_s)
+    }
+}
+
+/// Server -> client: the probe echoed; rtt = now - echo_sent_at_s on the client clock.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ProbeReply {
+    pub id: u64,
+    pub echo_sent_at_s: f64,
+}
+
+impl Validate for ProbeReply {
+    fn validate(&self) -> Result<(), ValidationError> {
+        finite("echo_sent_at_s", self.echo_sent_at_s)
+    }
+}
+
+/// Which program publishes a [`Status`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Side {
+    Server,
+    Client,
+}
+
+/// Coarse state of either side, for status displays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum PeerState {
+    Idle,
+    /// Probing and handshaking.
+    Connecting,
+    Engaged,
+    Hold,
+    Stopped,
+}
+
+/// Periodic status of either side, published as JSON on the status keys at
+/// a bulk priority. No NaN anywhere: absent values are `None` (JSON null).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Status {
+    pub side: Side,
+    /// Client id, or the server's name.
+    pub id: String,
+    /// Sender's monotonic clock [s].
+    pub time_s: f64,
+    pub state: PeerState,
+    pub hold_cause: Option<HoldCause>,
+    pub session_token: Option<u64>,
+    /// Client id of the session's peer (on the server) or the rig (on the client).
+    pub peer: Option<String>,
+    pub loop_timing: super::link::LoopTimingSummary,
+    pub link: super::link::LinkSummary,
+    /// Round-trip delay certified at the handshake [s].
+    pub certified_delay_s: Option<f64>,
+    pub message: Option<String>,
+}
+
+impl Validate for Status {
+    fn validate(&self) -> Result<(), ValidationError> {
+        text("id", &self.id, MAX_TEXT_LEN)?;
+        finite("time_s", self.time_s)?;
+        if let Some(p) = &self.peer {
+            text("peer", p, MAX_TEXT_LEN)?;
+        }
+        self.loop_timing
+            .validate()
+            .map_err(|e| e.within("loop_timing"))?;
+        self.link.validate().map_err(|e| e.within("link"))?;
+        optional("certified_delay_s", self.certified_delay_s, finite)?;
+        if let Some(m) = &self.message {
+            text("message", m, MAX_TEXT_LEN)?;
+        }
+        Ok(())
+    }
+}
