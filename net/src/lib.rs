@@ -1,1 +1,23 @@
 //! teleop-net: the wire side shared by the server and the client.
+//!
+//! - [`zenoh_opts`]: command-line Zenoh options and session opening;
+//! - [`handoff`]: lock-free latest-value handoff between a loop thread and
+//!   the async side;
+//! - [`rt_loop`]: the periodic loop runner for the 10 kHz loop threads;
+//! - [`pubsub`]: state/status publishers and subscribers, liveliness;
+//! - [`query`]: typed request/reply (handshake, round-trip probes);
+//! - [`record`]: CSV recorder that never blocks the loop;
+//! - [`clock`]: the monotonic clock the loop and the callbacks share.
+//!
+//! Messages, keys and the codec are in `teleop_common::protocol`.
+
+pub mod clock;
+pub mod handoff;
+pub mod pubsub;
+pub mod query;
+pub mod record;
+pub mod rt_loop;
+pub mod zenoh_opts;
+
+pub use clock::MonotonicClock;
+pub use zenoh_opts::{open_session, ZenohArgs, ZenohMode};

@@ -1,0 +1,425 @@
+//! Publishers, subscribers and liveliness for the control link, configured
+//! as DESIGN §8 requires:
+//! - state streams: `express(true)`, `Priority::RealTime`,
+//!   `CongestionControl::Drop`; received by a callback that decodes and keeps
+//!   only the latest value in a [`crate::handoff`] (never zenoh's default
+//!   256-sample FIFO, which blocks zenoh's receive thread when full);
+//! - status: JSON at `Priority::DataLow`, so bulk traffic never competes
+//!   with the state streams;
+//! - puts made before a remote subscriber is matched are dropped at the
+//!   writer, so [`wait_for_subscribers`] must succeed before engaging.
+
+use crate::handoff::{latest, LatestReader, LatestWriter};
+use anyhow::{anyhow, Context};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
+use teleop_common::clock::Clock;
+use teleop_common::protocol::codec::{decode, CodecError, Encoder};
+use teleop_common::protocol::link::{LinkStats, LinkSummary};
+use teleop_common::protocol::{StateMessage, Status, Validate};
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::sample::SampleKind;
+use zenoh::Session;
+
+/// A state message as the loop gets it from the handoff.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Received<T> {
+    pub msg: T,
+    /// When the callback got it [s, the shared loop clock].
+    pub received_at_s: f64,
+    /// Round trip from its header echo [s], if it carried one.
+    pub rtt_s: Option<f64>,
+}
+
+// ---------------------------------------------------------------------------
+// Publishing
+
+/// Publisher for a state stream: express, real-time priority, drop on
+/// congestion.
+pub async fn declare_state_publisher(
+    session: &Session,
+    key: &str,
+) -> anyhow::Result<Publisher<'static>> {
+    session
+        .declare_publisher(key.to_string())
+        .express(true)
+        .priority(Priority::RealTime)
+        .congestion_control(CongestionControl::Drop)
+        .await
+        .map_err(|e| anyhow!("cannot declare the state publisher on {key}: {e}"))
+}
+
+/// Publisher for status and other bulk traffic: low priority, drop on
+/// congestion (a status is superseded by the next one anyway).
+pub async fn declare_status_publisher(
+    session: &Session,
+    key: &str,
+) -> anyhow::Result<Publisher<'static>> {
+    session
+        .declare_publisher(key.to_string())
+        .priority(Priority::DataLow)
+        .congestion_control(CongestionControl::Drop)
+        .await
+        .map_err(|e| anyhow!("cannot declare the status publisher on {key}: {e}"))
+}
+
+/// Wait until `publisher` has at least one matching subscriber, up to
+/// `timeout`. `Ok(false)` on timeout.
+///
+/// `Publisher::matching_status` and `matching_listener` are stable API in
+/// zenoh 1.10 (no `unstable` feature needed).
+pub async fn wait_for_subscribers(
+    publisher: &Publisher<'_>,
+    timeout: Duration,
+) -> anyhow::Result<bool> {
+    let listener = publisher
+        .matching_listener()
+        .await
+        .map_err(|e| anyhow!("cannot declare a matching listener: {e}"))?;
+    // After the listener exists, so a match in between is not missed.
+    if publisher
+        .matching_status()
+        .await
+        .map_err(|e| anyhow!("cannot read the matching status: {e}"))?
+        .matching()
+    {
+        return Ok(true);
+    }
+    let wait = async {
+        while let Ok(status) = listener.recv_async().await {
+            if status.matching() {
+                return true;
+            }
+        }
+        false
+    };
+    Ok(tokio::time::timeout(timeout, wait).await.unwrap_or(false))
+}
+
+/// Whether `publisher` has a matching subscriber right now.
+pub async fn has_subscribers(publisher: &Publisher<'_>) -> anyhow::Result<bool> {
+    Ok(publisher
+        .matching_status()
+        .await
+        .map_err(|e| anyhow!("cannot read the matching status: {e}"))?
+        .matching())
+}
+
+/// Counters of a [`StatePublisher`].
+#[derive(Debug, Default)]
+pub struct PublishCounters {
+    pub sent: AtomicU64,
+    /// Messages the codec refused (invalid values): a bug upstream.
+    pub invalid: AtomicU64,
+    pub put_errors: AtomicU64,
+}
+
+/// Encodes with one reusable buffer and puts on a state publisher.
+pub struct StatePublisher {
+    publisher: Publisher<'static>,
+    encoder: Encoder,
+    counters: Arc<PublishCounters>,
+}
+
+impl StatePublisher {
+    pub async fn declare(session: &Session, key: &str) -> anyhow::Result<Self> {
+        Ok(Self {
+            publisher: declare_state_publisher(session, key).await?,
+            encoder: Encoder::new(),
+            counters: Arc::default(),
+        })
+    }
+
+    pub fn publisher(&self) -> &Publisher<'static> {
+        &self.publisher
+    }
+
+    pub fn counters(&self) -> Arc<PublishCounters> {
+        self.counters.clone()
+    }
+
+    /// Encode and put one message.
+    pub async fn send<T: Serialize + Validate>(&mut self, msg: &T) -> anyhow::Result<()> {
+        let bytes = match self.encoder.encode(msg) {
+            Ok(b) => b,
+            Err(e) => {
+                self.counters.invalid.fetch_add(1, Ordering::Relaxed);
+                return Err(anyhow!("refusing to send an invalid message: {e}"));
+            }
+        };
+        match self.publisher.put(bytes).await {
+            Ok(()) => {
+                self.counters.sent.fetch_add(1, Ordering::Relaxed);
+                Ok(())
+            }
+            Err(e) => {
+                self.counters.put_errors.fetch_add(1, Ordering::Relaxed);
+                Err(anyhow!("put on {} failed: {e}", self.publisher.key_expr()))
+            }
+        }
+    }
+
+    /// Send every new value the loop writes into `reader`, until the loop's
+    /// writer is dropped. Values the loop writes faster than this task
+    /// sends are superseded, never queued (`reader.overwritten()`).
+    /// Errors are counted and logged at most once a second.
+    pub async fn pump<T>(mut self, mut reader: LatestReader<T>)
+    where
+        T: Serialize + Validate + Clone + Send,
+    {
+        let mut last_log = std::time::Instant::now() - Duration::from_secs(2);
+        while reader.changed().await {
+            let Some(msg) = reader.latest().cloned() else {
+                continue;
+            };
+            if let Err(e) = self.send(&msg).await {
+                if last_log.elapsed() >= Duration::from_secs(1) {
+                    tracing::warn!("{e:#}");
+                    last_log = std::time::Instant::now();
+                }
+            }
+        }
+    }
+}
+
+/// Publish `status` as JSON (validated first).
+pub async fn publish_status(publisher: &Publisher<'_>, status: &Status) -> anyhow::Result<()> {
+    status
+        .validate()
+        .map_err(|e| anyhow!("refusing to publish an invalid status: {e}"))?;
+    let json = serde_json::to_vec(status).context("cannot encode the status as JSON")?;
+    publisher
+        .put(json)
+        .await
+        .map_err(|e| anyhow!("status put failed: {e}"))
+}
+
+/// Decode and validate a JSON status payload.
+pub fn decode_status(bytes: &[u8]) -> anyhow::Result<Status> {
+    let status: Status = serde_json::from_slice(bytes).context("status is not valid JSON")?;
+    status
+        .validate()
+        .map_err(|e| anyhow!("invalid status: {e}"))?;
+    Ok(status)
+}
+
+/// Subscribe to status messages on `key_expr` (may contain wildcards);
+/// undecodable ones are logged at debug level and skipped.
+pub async fn declare_status_subscriber<F>(
+    session: &Session,
+    key_expr: &str,
+    on_status: F,
+) -> anyhow::Result<Subscriber<()>>
+where
+    F: Fn(String, Status) + Send + Sync + 'static,
+{
+    session
+        .declare_subscriber(key_expr.to_string())
+        .callback(
+            move |sample| match decode_status(&sample.payload().to_bytes()) {
+                Ok(s) => on_status(sample.key_expr().to_string(), s),
+                Err(e) => tracing::debug!("status on {}: {e:#}", sample.key_expr()),
+            },
+        )
+        .await
+        .map_err(|e| anyhow!("cannot subscribe to {key_expr}: {e}"))
+}
+
+// ---------------------------------------------------------------------------
+// Subscribing to a state stream
+
+struct SubInner<T> {
+    writer: LatestWriter<Received<T>>,
+    stats: LinkStats,
+    session_token: Option<u64>,
+    last_error: Option<CodecError>,
+}
+
+/// Shared between the zenoh callback and the async side; the loop never
+/// takes this lock (it reads the handoff).
+struct SubShared<T> {
+    inner: Mutex<SubInner<T>>,
+}
+
+impl<T> SubShared<T> {
+    fn lock(&self) -> MutexGuard<'_, SubInner<T>> {
+        // A panic elsewhere while holding it leaves plain counters: keep going.
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// A state-stream subscription: decodes, validates, filters by session
+/// token and sequence number, stamps arrival time, and hands the newest
+/// message to the loop. Dropping it undeclares the subscriber.
+pub struct StateSubscriber<T> {
+    _subscriber: Subscriber<()>,
+    shared: Arc<SubShared<T>>,
+    key: String,
+}
+
+/// Declare a state subscriber on `key`. Arrival times come from `clock`,
+/// which must be the loop's time base. Returns the subscriber and the
+/// loop's end of the handoff.
+pub async fn declare_state_subscriber<T, C>(
+    session: &Session,
+    key: &str,
+    clock: C,
+) -> anyhow::Result<(StateSubscriber<T>, LatestReader<Received<T>>)>
+where
+    T: DeserializeOwned + Validate + StateMessage + Send + 'static,
+    C: Clock + Send + Sync + 'static,
+{
+    let (writer, reader) = latest::<Received<T>>();
+    let shared = Arc::new(SubShared {
+        inner: Mutex::new(SubInner {
+            writer,
+            stats: LinkStats::new(),
+            session_token: None,
+            last_error: None,
+        }),
+    });
+    let cb_shared = shared.clone();
+    let subscriber = session
+        .declare_subscriber(key.to_string())
+        .callback(move |sample| {
+            let now = clock.now_s();
+            if sample.kind() != SampleKind::Put {
+                return;
+            }
+            let decoded = decode::<T>(&sample.payload().to_bytes());
+            let mut g = cb_shared.lock();
+            match decoded {
+                Err(e) => {
+                    g.stats.on_rejected();
+                    g.last_error = Some(e);
+                }
+                Ok(msg) => {
+                    if g.session_token.is_some_and(|t| t != msg.session_token()) {
+                        g.stats.on_foreign();
+                        return;
+                    }
+                    if g.stats.on_message(msg.header(), now).accepted() {
+                        let rtt_s = msg.header().rtt_s(now);
+                        g.writer.write(Received {
+                            msg,
+                            received_at_s: now,
+                            rtt_s,
+                        });
+                    }
+                }
+            }
+        })
+        .await
+        .map_err(|e| anyhow!("cannot subscribe to {key}: {e}"))?;
+    Ok((
+        StateSubscriber {
+            _subscriber: subscriber,
+            shared,
+            key: key.to_string(),
+        },
+        reader,
+    ))
+}
+
+impl<T> StateSubscriber<T> {
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    /// Accept only messages with this session token (`None`: any). A change
+    /// restarts the sequence filter: the new session counts from 0.
+    pub fn set_session_token(&self, token: Option<u64>) {
+        let mut g = self.shared.lock();
+        if g.session_token != token {
+            g.session_token = token;
+            g.stats.new_session();
+        }
+    }
+
+    /// Link statistics at `now_s` (same clock as the subscriber's).
+    pub fn summary(&self, now_s: f64) -> LinkSummary {
+        self.shared.lock().stats.summary(now_s)
+    }
+
+    /// Run `f` on the statistics (e.g. to reset a reporting interval).
+    pub fn with_stats<R>(&self, f: impl FnOnce(&mut LinkStats) -> R) -> R {
+        f(&mut self.shared.lock().stats)
+    }
+
+    /// Why the last rejected payload was rejected.
+    pub fn last_error(&self) -> Option<CodecError> {
+        self.shared.lock().last_error.clone()
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Liveliness
+
+/// Declare a liveliness token on `key`; it lives until dropped (or the
+/// session ends: remote peers see it go within milliseconds after a crash,
+/// but only after the link lease, 10 s by default, if the process freezes).
+pub async fn declare_alive_token(session: &Session, key: &str) -> anyhow::Result<LivelinessToken> {
+    session
+        .liveliness()
+        .declare_token(key.to_string())
+        .await
+        .map_err(|e| anyhow!("cannot declare the liveliness token {key}: {e}"))
+}
+
+/// A liveliness change.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Liveness {
+    Alive(String),
+    Gone(String),
+}
+
+/// Call `on_change` for every token appearing or disappearing under
+/// `key_expr` (wildcards allowed), starting with those alive now.
+pub async fn watch_liveliness<F>(
+    session: &Session,
+    key_expr: &str,
+    on_change: F,
+) -> anyhow::Result<Subscriber<()>>
+where
+    F: Fn(Liveness) + Send + Sync + 'static,
+{
+    session
+        .liveliness()
+        .declare_subscriber(key_expr.to_string())
+        .history(true)
+        .callback(move |sample| {
+            let key = sample.key_expr().to_string();
+            on_change(match sample.kind() {
+                SampleKind::Put => Liveness::Alive(key),
+                SampleKind::Delete => Liveness::Gone(key),
+            })
+        })
+        .await
+        .map_err(|e| anyhow!("cannot watch liveliness on {key_expr}: {e}"))
+}
+
+/// Whether a token matching `key_expr` is alive now (asks the network,
+/// waits at most `timeout`).
+pub async fn is_alive(
+    session: &Session,
+    key_expr: &str,
+    timeout: Duration,
+) -> anyhow::Result<bool> {
+    let replies = session
+        .liveliness()
+        .get(key_expr.to_string())
+        .timeout(timeout)
+        .await
+        .map_err(|e| anyhow!("liveliness query on {key_expr} failed: {e}"))?;
+    while let Ok(reply) = replies.recv_async().await {
+        if reply.result().is_ok() {
+            return Ok(true);
+        }
+    }
+    Ok(false)
+}

@@ -1,0 +1,195 @@
+//! Typed request/reply over zenoh queries: the handshake on the session
+//! queryable and the round-trip probes, both encoded by the one codec.
+
+use crate::clock::MonotonicClock;
+use anyhow::{anyhow, bail};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use std::marker::PhantomData;
+use std::time::Duration;
+use teleop_common::protocol::codec::{decode, encode_to_vec, peek_protocol_version, CodecError};
+use teleop_common::protocol::link::SampleWindow;
+use teleop_common::protocol::{Probe, ProbeReply, Validate};
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::query::{Query, Queryable};
+use zenoh::Session;
+
+/// Send `req` to the queryable on `key` and decode the first reply.
+/// Errors say whether nobody answered, the server sent an error, or the
+/// reply did not decode.
+pub async fn request<Req, Rep>(
+    session: &Session,
+    key: &str,
+    req: &Req,
+    timeout: Duration,
+) -> anyhow::Result<Rep>
+where
+    Req: Serialize + Validate,
+    Rep: DeserializeOwned + Validate,
+{
+    let payload = encode_to_vec(req).map_err(|e| anyhow!("cannot encode the request: {e}"))?;
+    let replies = session
+        .get(key.to_string())
+        .payload(payload)
+        .timeout(timeout)
+        .await
+        .map_err(|e| anyhow!("query on {key} failed: {e}"))?;
+    match replies.recv_async().await {
+        Ok(reply) => match reply.result() {
+            Ok(sample) => decode::<Rep>(&sample.payload().to_bytes())
+                .map_err(|e| anyhow!("the reply from {key} is unusable: {e}")),
+            Err(err) => {
+                let text = err.payload().try_to_string().map(|s| s.into_owned());
+                bail!(
+                    "{key} answered with an error: {}",
+                    text.unwrap_or_else(|_| "<not text>".into())
+                )
+            }
+        },
+        Err(_) => bail!(
+            "no reply on {key} within {:.1} s: is the server running and reachable \
+             (same rig name, connected endpoints)?",
+            timeout.as_secs_f64()
+        ),
+    }
+}
+
+/// A queryable whose requests are decoded as `Req`.
+pub struct TypedQueryable<Req> {
+    queryable: Queryable<FifoChannelHandler<Query>>,
+    _req: PhantomData<fn() -> Req>,
+}
+
+/// One incoming request.
+pub struct Incoming<Req> {
+    /// The request, or why it did not decode (with the protocol version
+    /// read from its first bytes, if any, to answer a version mismatch).
+    pub request: Result<Req, (CodecError, Option<u16>)>,
+    query: Query,
+}
+
+/// Declare a typed queryable on `key`.
+pub async fn declare_typed_queryable<Req>(
+    session: &Session,
+    key: &str,
+) -> anyhow::Result<TypedQueryable<Req>> {
+    let queryable = session
+        .declare_queryable(key.to_string())
+        .await
+        .map_err(|e| anyhow!("cannot declare the queryable {key}: {e}"))?;
+    Ok(TypedQueryable {
+        queryable,
+        _req: PhantomData,
+    })
+}
+
+impl<Req: DeserializeOwned + Validate> TypedQueryable<Req> {
+    /// Next request; `None` when the queryable is closed.
+    pub async fn recv(&self) -> Option<Incoming<Req>> {
+        let query = self.queryable.recv_async().await.ok()?;
+        let request = match query.payload() {
+            None => Err((CodecError::Empty, None)),
+            Some(p) => {
+                let bytes = p.to_bytes();
+                decode::<Req>(&bytes).map_err(|e| (e, peek_protocol_version(&bytes)))
+            }
+        };
+        Some(Incoming { request, query })
+    }
+}
+
+impl<Req> Incoming<Req> {
+    /// Answer with `reply` (encoded by the codec).
+    pub async fn reply<Rep: Serialize + Validate>(&self, reply: &Rep) -> anyhow::Result<()> {
+        let payload = encode_to_vec(reply).map_err(|e| anyhow!("cannot encode the reply: {e}"))?;
+        self.query
+            .reply(self.query.key_expr().clone(), payload)
+            .await
+            .map_err(|e| anyhow!("reply failed: {e}"))
+    }
+
+    /// Answer with an error text (for requests that do not decode at all).
+    pub async fn reply_error(&self, text: &str) -> anyhow::Result<()> {
+        self.query
+            .reply_err(text.to_string())
+            .await
+            .map_err(|e| anyhow!("error reply failed: {e}"))
+    }
+}
+
+/// Answer probes on `key` until the session closes: each [`Probe`] is
+/// echoed as a [`ProbeReply`]. Runs as a tokio task.
+pub async fn serve_probes(
+    session: &Session,
+    key: &str,
+) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    let q = declare_typed_queryable::<Probe>(session, key).await?;
+    Ok(tokio::spawn(async move {
+        while let Some(incoming) = q.recv().await {
+            let result = match &incoming.request {
+                Ok(p) => {
+                    incoming
+                        .reply(&ProbeReply {
+                            id: p.id,
+                            echo_sent_at_s: p.sent_at_s,
+                        })
+                        .await
+                }
+                Err((e, _)) => incoming.reply_error(&format!("bad probe: {e}")).await,
+            };
+            if let Err(e) = result {
+                tracing::debug!("probe reply: {e:#}");
+            }
+        }
+    }))
+}
+
+/// Round trips measured by [`measure_rtt`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RttMeasurement {
+    pub sent: usize,
+    pub answered: usize,
+    pub p50_s: Option<f64>,
+    pub p99_s: Option<f64>,
+    pub max_s: Option<f64>,
+}
+
+/// Send `count` probes to `key`, one every `interval`, each waiting at most
+/// `timeout`, and report the round trips (on `clock`).
+pub async fn measure_rtt(
+    session: &Session,
+    key: &str,
+    clock: MonotonicClock,
+    count: usize,
+    interval: Duration,
+    timeout: Duration,
+) -> anyhow::Result<RttMeasurement> {
+    let mut window = SampleWindow::new(count.max(1));
+    let mut answered = 0;
+    let mut last_err = None;
+    for id in 0..count as u64 {
+        let probe = Probe {
+            id,
+            sent_at_s: clock.now_s(),
+        };
+        match request::<Probe, ProbeReply>(session, key, &probe, timeout).await {
+            Ok(r) if r.id == id => {
+                window.record(clock.now_s() - r.echo_sent_at_s);
+                answered += 1;
+            }
+            Ok(r) => last_err = Some(anyhow!("probe {id} answered with id {}", r.id)),
+            Err(e) => last_err = Some(e),
+        }
+        tokio::time::sleep(interval).await;
+    }
+    if answered == 0 {
+        return Err(last_err.unwrap_or_else(|| anyhow!("no probes sent")));
+    }
+    Ok(RttMeasurement {
+        sent: count,
+        answered,
+        p50_s: window.quantile(0.5),
+        p99_s: window.quantile(0.99),
+        max_s: window.max(),
+    })
+}
