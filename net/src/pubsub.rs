@@ -90,6 +90,17 @@ pub async fn wait_for_subscribers(
     {
         return Ok(true);
     }
+    Ok(wait_matching(&listener, timeout).await)
+}
+
+/// Wait on a matching listener (publisher's or querier's) until it reports
+/// a match; `false` on timeout.
+pub(crate) async fn wait_matching(
+    listener: &zenoh::matching::MatchingListener<
+        zenoh::handlers::FifoChannelHandler<zenoh::matching::MatchingStatus>,
+    >,
+    timeout: Duration,
+) -> bool {
     let wait = async {
         while let Ok(status) = listener.recv_async().await {
             if status.matching() {
@@ -98,7 +109,7 @@ pub async fn wait_for_subscribers(
         }
         false
     };
-    Ok(tokio::time::timeout(timeout, wait).await.unwrap_or(false))
+    tokio::time::timeout(timeout, wait).await.unwrap_or(false)
 }
 
 /// Whether `publisher` has a matching subscriber right now.

@@ -54,6 +54,34 @@ where
     }
 }
 
+/// Wait until a queryable matching `key` is reachable, up to `timeout`
+/// (`Ok(false)` on timeout). A query sent before that gets no reply at all,
+/// so call this before the first probe or handshake. Querier matching is
+/// stable API in zenoh 1.10.
+pub async fn wait_for_queryable(
+    session: &Session,
+    key: &str,
+    timeout: Duration,
+) -> anyhow::Result<bool> {
+    let querier = session
+        .declare_querier(key.to_string())
+        .await
+        .map_err(|e| anyhow!("cannot declare a querier on {key}: {e}"))?;
+    let listener = querier
+        .matching_listener()
+        .await
+        .map_err(|e| anyhow!("cannot declare a matching listener: {e}"))?;
+    if querier
+        .matching_status()
+        .await
+        .map_err(|e| anyhow!("cannot read the matching status: {e}"))?
+        .matching()
+    {
+        return Ok(true);
+    }
+    Ok(crate::pubsub::wait_matching(&listener, timeout).await)
+}
+
 /// A queryable whose requests are decoded as `Req`.
 pub struct TypedQueryable<Req> {
     queryable: Queryable<FifoChannelHandler<Query>>,
@@ -154,8 +182,9 @@ pub struct RttMeasurement {
     pub max_s: Option<f64>,
 }
 
-/// Send `count` probes to `key`, one every `interval`, each waiting at most
-/// `timeout`, and report the round trips (on `clock`).
+/// Wait for the probe queryable on `key` (up to `timeout`), then send
+/// `count` probes, one every `interval`, each waiting at most `timeout`,
+/// and report the round trips (on `clock`).
 pub async fn measure_rtt(
     session: &Session,
     key: &str,
@@ -164,6 +193,12 @@ pub async fn measure_rtt(
     interval: Duration,
     timeout: Duration,
 ) -> anyhow::Result<RttMeasurement> {
+    if !wait_for_queryable(session, key, timeout).await? {
+        bail!(
+            "no probe queryable on {key} within {:.1} s: is the server running and reachable?",
+            timeout.as_secs_f64()
+        );
+    }
     let mut window = SampleWindow::new(count.max(1));
     let mut answered = 0;
     let mut last_err = None;

@@ -7,7 +7,7 @@
 //! file (`--zenoh-config`, else the `ZENOH_CONFIG` environment variable)
 //! replaces those defaults; flags given on the command line override it.
 
-use anyhow::{anyhow, bail, Context};
+use anyhow::{anyhow, bail};
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
 use std::str::FromStr;
@@ -170,10 +170,12 @@ pub async fn open_session(args: &ZenohArgs) -> anyhow::Result<zenoh::Session> {
     let env = std::env::var(zenoh::Config::DEFAULT_CONFIG_PATH_ENV).ok();
     let config = build_config(args, env.as_deref())?;
     let what = describe(args);
-    zenoh::open(config)
-        .await
-        .map_err(|e| anyhow!("cannot open the Zenoh session ({what}): {e}"))
-        .context("check the endpoints: is the port free to listen on, is the peer or router up?")
+    zenoh::open(config).await.map_err(|e| {
+        anyhow!(
+            "cannot open the Zenoh session ({what}): {e} \
+                 (check the endpoints: is the listen port free, is the peer or router up?)"
+        )
+    })
 }
 
 /// Short description of the session for errors and logs.

@@ -1,0 +1,500 @@
+//! Two zenoh sessions in one process on loopback, wired the way the server
+//! and the client will be: state streams through the pub/sub helpers into
+//! the handoff, garbage rejected, liveliness loss seen, queries answered.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use teleop_common::protocol::link::{HeaderBuilder, SampleWindow};
+use teleop_common::protocol::*;
+use teleop_net::pubsub::*;
+use teleop_net::query::*;
+use teleop_net::{open_session, MonotonicClock, ZenohArgs};
+use zenoh::Session;
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A server-like session listening on a fresh port and a client-like one
+/// connected to it.
+async fn pair() -> (Session, Session) {
+    let port = free_port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let server = open_session(&ZenohArgs::loopback(&[&listen], &[]))
+        .await
+        .unwrap();
+    let client = open_session(&ZenohArgs::loopback(&[], &[&listen]))
+        .await
+        .unwrap();
+    (server, client)
+}
+
+fn master(header: Header, token: u64, theta: f64) -> MasterState {
+    MasterState {
+        header,
+        session_token: token,
+        theta_rad: theta,
+        theta_dot_rad_s: 0.0,
+        theta_ddot_desired_rad_s2: 0.0,
+        operator_force_n: 0.5,
+    }
+}
+
+fn slave(header: Header, token: u64, x: f64) -> SlaveState {
+    SlaveState {
+        header,
+        session_token: token,
+        position_m: x,
+        reference_m: x,
+        force_n: 1e-3,
+        voltage_v: 10.0,
+        sliding_s: 0.0,
+        pest_n: 0.0,
+        server_state: ServerState::Engaged,
+        hold_cause: None,
+    }
+}
+
+async fn eventually(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
+    let start = std::time::Instant::now();
+    while !cond() {
+        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn state_streams_round_trip_through_the_handoff() {
+    let (server, client) = pair().await;
+    let keys = Keys::new("loopback-rt").unwrap();
+    let clock = MonotonicClock::new();
+    let token = 0x5EED;
+
+    let (srv_sub, mut srv_in) =
+        declare_state_subscriber::<MasterState, _>(&server, &keys.master_state, clock)
+            .await
+            .unwrap();
+    srv_sub.set_session_token(Some(token));
+    let (cli_sub, mut cli_in) =
+        declare_state_subscriber::<SlaveState, _>(&client, &keys.slave_state, clock)
+            .await
+            .unwrap();
+    let mut cli_pub = StatePublisher::declare(&client, &keys.master_state)
+        .await
+        .unwrap();
+    let mut srv_pub = StatePublisher::declare(&server, &keys.slave_state)
+        .await
+        .unwrap();
+    assert!(
+        wait_for_subscribers(cli_pub.publisher(), Duration::from_secs(5))
+            .await
+            .unwrap()
+    );
+    assert!(
+        wait_for_subscribers(srv_pub.publisher(), Duration::from_secs(5))
+            .await
+            .unwrap()
+    );
+
+    // The server echoes every master message it gets, as its loop would.
+    let echo = tokio::spawn(async move {
+        let mut hb = HeaderBuilder::new();
+        let mut answered = 0u64;
+        while srv_in.changed().await {
+            let r = *srv_in.latest().unwrap();
+            hb.on_peer_message(&r.msg.header, r.received_at_s);
+            let reply = slave(hb.next(clock.now_s()), token, r.msg.theta_rad * 1e-5);
+            srv_pub.send(&reply).await.unwrap();
+            answered += 1;
+            if r.msg.theta_rad < 0.0 {
+                break; // end marker
+            }
+        }
+        (answered, srv_sub)
+    });
+
+    let n = 2000;
+    let mut hb = HeaderBuilder::new();
+    let mut rtts = SampleWindow::new(n);
+    for k in 0..n {
+        let theta = 0.001 * (k + 1) as f64;
+        cli_pub
+            .send(&master(hb.next(clock.now_s()), token, theta))
+            .await
+            .unwrap();
+        // Wait for the echo of this very message (one in flight at a time).
+        let got = tokio::time::timeout(Duration::from_secs(2), async {
+            loop {
+                assert!(cli_in.changed().await);
+                let r = *cli_in.latest().unwrap();
+                if (r.msg.position_m - theta * 1e-5).abs() < 1e-15 {
+                    break r;
+                }
+            }
+        })
+        .await
+        .expect("echo within 2 s");
+        hb.on_peer_message(&got.msg.header, got.received_at_s);
+        rtts.record(got.rtt_s.expect("echo header present"));
+    }
+    cli_pub
+        .send(&master(hb.next(clock.now_s()), token, -1.0))
+        .await
+        .unwrap();
+    let (answered, srv_sub) = echo.await.unwrap();
+    assert_eq!(answered, n as u64 + 1);
+
+    let p50 = rtts.quantile(0.5).unwrap();
+    let p99 = rtts.quantile(0.99).unwrap();
+    println!(
+        "in-process loopback round trip over {n} echoes: p50 {:.1} us, p99 {:.1} us, max {:.1} us",
+        p50 * 1e6,
+        p99 * 1e6,
+        rtts.max().unwrap() * 1e6
+    );
+    assert!(p50 > 0.0 && p50 < 0.1, "p50 {p50}");
+
+    let s = srv_sub.summary(clock.now_s());
+    assert_eq!(s.rejected, 0);
+    assert_eq!(s.foreign, 0);
+    assert_eq!(s.lost, 0, "{s:?}");
+    assert_eq!(s.accepted, n as u64 + 1);
+    eventually("the last echo", Duration::from_secs(5), || {
+        cli_sub.summary(clock.now_s()).accepted == answered
+    })
+    .await;
+    let c = cli_sub.summary(clock.now_s());
+    assert!(c.rtt_p50_s.is_some());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn garbage_and_foreign_sessions_are_counted_not_used() {
+    let (server, client) = pair().await;
+    let keys = Keys::new("loopback-garbage").unwrap();
+    let clock = MonotonicClock::new();
+    let (sub, mut inbox) =
+        declare_state_subscriber::<MasterState, _>(&server, &keys.master_state, clock)
+            .await
+            .unwrap();
+    sub.set_session_token(Some(7));
+    let raw = client
+        .declare_publisher(keys.master_state.clone())
+        .await
+        .unwrap();
+    assert!(wait_for_subscribers(&raw, Duration::from_secs(5))
+        .await
+        .unwrap());
+
+    // Noise, a truncated message, a NaN, a foreign token, then a good one.
+    let mut hb = HeaderBuilder::new();
+    let good = encode_to_vec(&master(hb.next(1.0), 7, 0.25)).unwrap();
+    raw.put(vec![0xFFu8; 300]).await.unwrap();
+    raw.put(&good[..good.len() - 3]).await.unwrap();
+    let mut nan = good.clone();
+    // theta_rad is the f64 right after the header and the token varint:
+    // overwrite the last 8+8+8+8 bytes' first f64 with a NaN pattern.
+    let at = nan.len() - 32;
+    nan[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+    raw.put(nan).await.unwrap();
+    raw.put(encode_to_vec(&master(hb.next(1.1), 8, 0.5)).unwrap())
+        .await
+        .unwrap();
+    eventually("the four bad payloads", Duration::from_secs(5), || {
+        sub.summary(clock.now_s()).received == 4
+    })
+    .await;
+    assert!(!inbox.has_new(), "a bad payload reached the handoff");
+    raw.put(good.clone()).await.unwrap();
+
+    eventually("the good message", Duration::from_secs(5), || {
+        inbox.has_new()
+    })
+    .await;
+    let r = *inbox.latest().unwrap();
+    assert_eq!(r.msg.theta_rad, 0.25);
+    eventually("all five counted", Duration::from_secs(5), || {
+        sub.summary(clock.now_s()).received == 5
+    })
+    .await;
+    let s = sub.summary(clock.now_s());
+    assert_eq!((s.rejected, s.foreign, s.accepted), (3, 1, 1), "{s:?}");
+    let why = sub.last_error().unwrap().to_string();
+    assert!(why.contains("theta_rad") && why.contains("NaN"), "{why}");
+    // A duplicate of the good one is dropped by the sequence filter.
+    raw.put(good).await.unwrap();
+    eventually("the duplicate", Duration::from_secs(5), || {
+        sub.summary(clock.now_s()).duplicate == 1
+    })
+    .await;
+    assert!(!inbox.has_new());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn liveliness_loss_is_seen_for_undeclare_and_for_a_closed_session() {
+    let (server, client) = pair().await;
+    let keys = Keys::new("loopback-alive").unwrap();
+    let events = Arc::new(Mutex::new(Vec::<Liveness>::new()));
+    let ev = events.clone();
+    let _watch = watch_liveliness(&server, &keys.alive_client_any, move |e| {
+        ev.lock().unwrap().push(e)
+    })
+    .await
+    .unwrap();
+    let key = keys.alive_client("op-1").unwrap();
+    let has = |e: &Liveness| events.lock().unwrap().contains(e);
+
+    let token = declare_alive_token(&client, &key).await.unwrap();
+    eventually("token alive", Duration::from_secs(5), || {
+        has(&Liveness::Alive(key.clone()))
+    })
+    .await;
+    assert!(
+        is_alive(&server, &keys.alive_client_any, Duration::from_secs(2))
+            .await
+            .unwrap()
+    );
+    token.undeclare().await.unwrap();
+    eventually("token gone", Duration::from_secs(5), || {
+        has(&Liveness::Gone(key.clone()))
+    })
+    .await;
+
+    // A session that closes takes its tokens with it.
+    events.lock().unwrap().clear();
+    let _token = declare_alive_token(&client, &key).await.unwrap();
+    eventually("token alive again", Duration::from_secs(5), || {
+        has(&Liveness::Alive(key.clone()))
+    })
+    .await;
+    let t0 = std::time::Instant::now();
+    client.close().await.unwrap();
+    eventually(
+        "token gone with the session",
+        Duration::from_secs(5),
+        || has(&Liveness::Gone(key.clone())),
+    )
+    .await;
+    println!(
+        "liveliness loss seen {:?} after session close",
+        t0.elapsed()
+    );
+    assert!(
+        !is_alive(&server, &keys.alive_client_any, Duration::from_millis(500))
+            .await
+            .unwrap()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn probes_and_handshake_queries_are_answered() {
+    let (server, client) = pair().await;
+    let keys = Keys::new("loopback-query").unwrap();
+    let clock = MonotonicClock::new();
+    let _probes = serve_probes(&server, &keys.probe).await.unwrap();
+    let m = measure_rtt(
+        &client,
+        &keys.probe,
+        clock,
+        100,
+        Duration::from_millis(1),
+        Duration::from_secs(2),
+    )
+    .await
+    .unwrap();
+    assert_eq!(m.answered, 100);
+    let (p50, p99) = (m.p50_s.unwrap(), m.p99_s.unwrap());
+    println!(
+        "probe query round trip: p50 {:.1} us, p99 {:.1} us",
+        p50 * 1e6,
+        p99 * 1e6
+    );
+    assert!(p50 <= p99 && p99 <= m.max_s.unwrap());
+
+    // A handshake server that accepts v1 and refuses anything else.
+    let q = declare_typed_queryable::<HandshakeRequest>(&server, &keys.session)
+        .await
+        .unwrap();
+    tokio::spawn(async move {
+        while let Some(incoming) = q.recv().await {
+            let reply = match &incoming.request {
+                Ok(r) if r.protocol_version != PROTOCOL_VERSION => {
+                    HandshakeReply::Refuse(Refusal::VersionMismatch {
+                        server: PROTOCOL_VERSION,
+                        client: r.protocol_version,
+                    })
+                }
+                Ok(r) => HandshakeReply::Accept(HandshakeAccept {
+                    session_token: 1234,
+                    slave: SlaveImpedance {
+                        mass_kg: 0.8,
+                        damping_n_s_per_m: 5.0,
+                        stiffness_n_per_m: 1e5,
+                    },
+                    position_filter: r.force_filter,
+                    slave_rate_hz: 10_000.0,
+                    link_rate_hz: r.link_rate_hz,
+                    certified_delay_s: r.declared_delay_bound_s,
+                    eta_min: 1.1,
+                    measured_rtt_p99_s: r.measured_rtt_p99_s,
+                }),
+                Err((_, Some(v))) if *v != PROTOCOL_VERSION => {
+                    HandshakeReply::Refuse(Refusal::VersionMismatch {
+                        server: PROTOCOL_VERSION,
+                        client: *v,
+                    })
+                }
+                Err((e, _)) => HandshakeReply::Refuse(Refusal::BadRequest(e.to_string())),
+            };
+            incoming.reply(&reply).await.unwrap();
+        }
+    });
+    assert!(
+        wait_for_queryable(&client, &keys.session, Duration::from_secs(5))
+            .await
+            .unwrap()
+    );
+    let mut req = HandshakeRequest {
+        protocol_version: PROTOCOL_VERSION,
+        client_id: "op-1".into(),
+        master: MasterImpedance {
+            inertia_kg_m2: 2e-5,
+            damping_n_m_s_per_rad: 9e-5,
+            stiffness_n_m_per_rad: 0.0,
+            lever_arm_m: 0.15,
+        },
+        position_scale_m_per_rad: 1e-4 / std::f64::consts::PI,
+        force_scale: 400.0,
+        force_filter: teleop_common::control::filter::FilterSpec {
+            order: 2,
+            cutoff_hz: 50.0,
+        },
+        link_rate_hz: 10_000.0,
+        master_rate_hz: 10_000.0,
+        declared_delay_bound_s: 0.01,
+        measured_rtt_p99_s: Some(p99),
+        allow_unstable: false,
+    };
+    let reply: HandshakeReply = request(&client, &keys.session, &req, Duration::from_secs(2))
+        .await
+        .unwrap();
+    match reply {
+        HandshakeReply::Accept(a) => {
+            assert_eq!(a.session_token, 1234);
+            assert_eq!(a.measured_rtt_p99_s, Some(p99));
+        }
+        other => panic!("{other:?}"),
+    }
+    req.protocol_version = 9;
+    let reply: HandshakeReply = request(&client, &keys.session, &req, Duration::from_secs(2))
+        .await
+        .unwrap();
+    assert_eq!(
+        reply,
+        HandshakeReply::Refuse(Refusal::VersionMismatch {
+            server: 1,
+            client: 9
+        })
+    );
+    // Nobody on another rig: a clear error, not a hang.
+    let other = Keys::new("nobody-here").unwrap();
+    assert!(
+        !wait_for_queryable(&client, &other.session, Duration::from_millis(200))
+            .await
+            .unwrap()
+    );
+    let err =
+        request::<_, HandshakeReply>(&client, &other.session, &req, Duration::from_millis(300))
+            .await
+            .unwrap_err()
+            .to_string();
+    assert!(err.contains("no reply"), "{err}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn matching_times_out_without_subscriber_and_status_travels_as_json() {
+    let (server, client) = pair().await;
+    let keys = Keys::new("loopback-status").unwrap();
+    let publisher = declare_status_publisher(&server, &keys.status_server)
+        .await
+        .unwrap();
+    assert!(
+        !wait_for_subscribers(&publisher, Duration::from_millis(200))
+            .await
+            .unwrap()
+    );
+    let got = Arc::new(Mutex::new(Vec::new()));
+    let g = got.clone();
+    let _sub = declare_status_subscriber(
+        &client,
+        &format!("{}/status/*", keys.prefix()),
+        move |k, s| g.lock().unwrap().push((k, s)),
+    )
+    .await
+    .unwrap();
+    assert!(wait_for_subscribers(&publisher, Duration::from_secs(5))
+        .await
+        .unwrap());
+    let status = Status {
+        side: Side::Server,
+        id: "stage".into(),
+        time_s: 1.0,
+        state: PeerState::Hold,
+        hold_cause: Some(HoldCause::Watchdog),
+        session_token: Some(3),
+        peer: None,
+        loop_timing: Default::default(),
+        link: Default::default(),
+        certified_delay_s: None,
+        message: None,
+    };
+    publish_status(&publisher, &status).await.unwrap();
+    eventually("status", Duration::from_secs(5), || {
+        !got.lock().unwrap().is_empty()
+    })
+    .await;
+    let (k, s) = got.lock().unwrap()[0].clone();
+    assert_eq!(k, keys.status_server);
+    assert_eq!(s, status);
+}
+
+#[tokio::test(flavor = "current_thread")]
+async fn current_thread_runtime_is_refused_with_a_reason() {
+    let err = open_session(&ZenohArgs::loopback(&[], &[]))
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("multi-thread"), "{err}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn open_errors_name_the_problem() {
+    // Listening on a port that is taken.
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let err = open_session(&ZenohArgs::loopback(&[&listen], &[]))
+        .await
+        .expect_err("port in use must fail");
+    let text = format!("{err:#}");
+    println!("port in use: {text}");
+    assert!(
+        text.contains("cannot open the Zenoh session") && text.contains(&listen),
+        "{text}"
+    );
+    // Client mode with no router to talk to fails at once.
+    let nobody = format!("tcp/127.0.0.1:{}", free_port());
+    let args = ZenohArgs {
+        mode: Some(teleop_net::ZenohMode::Client),
+        connect: vec![nobody.clone()],
+        ..ZenohArgs::loopback(&[], &[])
+    };
+    let t0 = std::time::Instant::now();
+    let err = open_session(&args).await.expect_err("no router must fail");
+    println!("no router: {err:#}");
+    assert!(format!("{err:#}").contains(&nobody), "{err:#}");
+    println!("client mode without router failed after {:?}", t0.elapsed());
+}
