@@ -179,7 +179,7 @@ impl StatePublisher {
     /// writer is dropped. Values the loop writes faster than this task
     /// sends are superseded, never queued (`reader.overwritten()`).
     /// Errors are counted and logged at most once a second.
-    pub async fn pump<T>(mut self, mut reader: LatestReader<T>)
+    pub async fn pump<T>(mut self, mut reader: LatestReader<T>) -> PumpReport
     where
         T: Serialize + Validate + Clone + Send,
     {
@@ -195,7 +195,22 @@ impl StatePublisher {
                 }
             }
         }
+        PumpReport {
+            written: reader.writes(),
+            superseded: reader.overwritten(),
+            sent: self.counters.sent.load(Ordering::Relaxed),
+        }
     }
+}
+
+/// What a [`StatePublisher::pump`] did: of the `written` values, `superseded`
+/// were replaced by a newer one before the pump got to them (a sequence gap
+/// the receiver counts as lost without any network loss), `sent` were put.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PumpReport {
+    pub written: u64,
+    pub superseded: u64,
+    pub sent: u64,
 }
 
 /// Publish `status` as JSON (validated first).

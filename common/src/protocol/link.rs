@@ -118,8 +118,8 @@ impl SeqFilter {
 /// Log-spaced histogram of positive values (times in seconds, say) with a
 /// fixed number of buckets, allocated once: `record` never allocates.
 /// Percentiles are exact to the bucket width: relative error at most
-/// 10^(1/(2 * buckets_per_decade)) - 1 (1.2 % at 100 per decade), and never
-/// outside the observed min..max.
+/// [`LogHistogram::relative_error`] = 10^(1/(2 * buckets_per_decade)) - 1
+/// (0.58 % at 200 per decade), and never outside the observed min..max.
 #[derive(Debug, Clone)]
 pub struct LogHistogram {
     lowest: f64,
@@ -152,9 +152,15 @@ impl LogHistogram {
         }
     }
 
-    /// 1 us .. 10 s at 100 buckets per decade: loop periods and link delays.
+    /// 1 us .. 10 s at 200 buckets per decade (11 KiB): loop periods and
+    /// link delays, to 0.6 %.
     pub fn for_times() -> Self {
-        Self::new(1e-6, 7, 100)
+        Self::new(1e-6, 7, 200)
+    }
+
+    /// Largest relative error of a reported quantile (half a bucket).
+    pub fn relative_error(&self) -> f64 {
+        10f64.powf(0.5 / self.buckets_per_decade) - 1.0
     }
 
     /// Record `x`; NaN is ignored, negative values count as underflow.
@@ -808,7 +814,8 @@ mod tests {
             xs.push(x);
         }
         xs.sort_by(f64::total_cmp);
-        let tol = 10f64.powf(1.0 / 200.0) - 1.0 + 1e-12;
+        let tol = h.relative_error() + 1e-12;
+        assert!(tol < 0.006);
         for q in [0.0, 0.1, 0.5, 0.9, 0.99, 0.999, 1.0] {
             let want = reference_quantile(&xs, q);
             let got = h.quantile(q).unwrap();

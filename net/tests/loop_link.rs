@@ -1,0 +1,201 @@
+//! The whole path as the server and the client will run it: a loop thread
+//! on each side writes its state into a handoff, a pump task publishes it,
+//! the peer's subscriber callback hands the newest message to the peer's
+//! loop thread, which echoes its header. Nothing here asserts timing (the
+//! machine is shared); it asserts that the path works and prints figures.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use teleop_common::protocol::link::{HeaderBuilder, SampleWindow};
+use teleop_common::protocol::*;
+use teleop_net::handoff::latest;
+use teleop_net::pubsub::*;
+use teleop_net::rt_loop::{spawn_loop, Flow, LoopConfig};
+use teleop_net::{open_session, MonotonicClock, ZenohArgs};
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_loop_threads_exchange_state_at_link_rate() {
+    let rate_hz = 10_000.0;
+    let run_s = 1.0;
+    let token = 77;
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let server = open_session(&ZenohArgs::loopback(&[&listen], &[]))
+        .await
+        .unwrap();
+    let client = open_session(&ZenohArgs::loopback(&[], &[&listen]))
+        .await
+        .unwrap();
+    let keys = Keys::new("loop-link").unwrap();
+    let clock = MonotonicClock::new();
+
+    let (srv_sub, mut srv_in) =
+        declare_state_subscriber::<MasterState, _>(&server, &keys.master_state, clock)
+            .await
+            .unwrap();
+    let (cli_sub, mut cli_in) =
+        declare_state_subscriber::<SlaveState, _>(&client, &keys.slave_state, clock)
+            .await
+            .unwrap();
+    srv_sub.set_session_token(Some(token));
+    cli_sub.set_session_token(Some(token));
+    let srv_pub = StatePublisher::declare(&server, &keys.slave_state)
+        .await
+        .unwrap();
+    let cli_pub = StatePublisher::declare(&client, &keys.master_state)
+        .await
+        .unwrap();
+    assert!(
+        wait_for_subscribers(srv_pub.publisher(), Duration::from_secs(5))
+            .await
+            .unwrap()
+    );
+    assert!(
+        wait_for_subscribers(cli_pub.publisher(), Duration::from_secs(5))
+            .await
+            .unwrap()
+    );
+    let (mut srv_out, srv_out_rx) = latest::<SlaveState>();
+    let (mut cli_out, cli_out_rx) = latest::<MasterState>();
+    let srv_sent = srv_pub.counters();
+    let cli_sent = cli_pub.counters();
+    let srv_pump = tokio::spawn(srv_pub.pump(srv_out_rx));
+    let cli_pump = tokio::spawn(cli_pub.pump(cli_out_rx));
+
+    // Server loop: follow the newest master state, echo it.
+    let ticks = (rate_hz * run_s) as u64;
+    let srv_fresh = Arc::new(AtomicU64::new(0));
+    let sf = srv_fresh.clone();
+    let mut srv_hb = HeaderBuilder::new();
+    let srv_loop = spawn_loop(
+        LoopConfig::new("server-loop", 1.0 / rate_hz),
+        clock,
+        move |tick| {
+            if let Some(r) = srv_in.take_new() {
+                srv_hb.on_peer_message(&r.msg.header, r.received_at_s);
+                sf.fetch_add(1, Ordering::Relaxed);
+            }
+            let header = srv_hb.next(tick.now_s);
+            let x = srv_in.latest().map_or(0.0, |r| r.msg.theta_rad * 1e-5);
+            srv_out.write(SlaveState {
+                header,
+                session_token: token,
+                position_m: x,
+                reference_m: x,
+                force_n: 0.0,
+                voltage_v: 0.0,
+                sliding_s: 0.0,
+                pest_n: 0.0,
+                server_state: ServerState::Engaged,
+                hold_cause: None,
+            });
+            if tick.index + 1 >= ticks {
+                Flow::Stop
+            } else {
+                Flow::Continue
+            }
+        },
+    )
+    .unwrap();
+
+    // Client loop: send the handle state, collect round trips.
+    let mut cli_hb = HeaderBuilder::new();
+    let mut rtts = SampleWindow::new(ticks as usize);
+    let cli_loop = spawn_loop(
+        LoopConfig::new("client-loop", 1.0 / rate_hz),
+        clock,
+        move |tick| {
+            if let Some(r) = cli_in.take_new() {
+                cli_hb.on_peer_message(&r.msg.header, r.received_at_s);
+                if let Some(rtt) = r.rtt_s {
+                    rtts.record(rtt);
+                }
+            }
+            let header = cli_hb.next(tick.now_s);
+            cli_out.write(MasterState {
+                header,
+                session_token: token,
+                theta_rad: (tick.now_s * 3.0).sin(),
+                theta_dot_rad_s: 0.0,
+                theta_ddot_desired_rad_s2: 0.0,
+                operator_force_n: 0.0,
+            });
+            if tick.index + 1 >= ticks {
+                let w = &mut rtts;
+                println!(
+                    "loop-to-loop round trip ({} samples): p50 {:.1} us, p99 {:.1} us",
+                    w.len(),
+                    w.quantile(0.5).unwrap_or(f64::NAN) * 1e6,
+                    w.quantile(0.99).unwrap_or(f64::NAN) * 1e6
+                );
+                Flow::Stop
+            } else {
+                Flow::Continue
+            }
+        },
+    )
+    .unwrap();
+
+    let srv_report = tokio::task::spawn_blocking(move || srv_loop.join())
+        .await
+        .unwrap()
+        .unwrap();
+    let cli_report = tokio::task::spawn_blocking(move || cli_loop.join())
+        .await
+        .unwrap()
+        .unwrap();
+    // Loops ended: their writers are gone, so the pumps end.
+    let srv_pumped = srv_pump.await.unwrap();
+    let cli_pumped = cli_pump.await.unwrap();
+    println!("pumps: client {cli_pumped:?}, server {srv_pumped:?}");
+    tokio::time::sleep(Duration::from_millis(50)).await;
+
+    let now = clock.now_s();
+    let s = srv_sub.summary(now);
+    let c = cli_sub.summary(now);
+    for (name, r) in [("server", &srv_report), ("client", &cli_report)] {
+        let t = &r.timing;
+        println!(
+            "{name} loop: {} ticks, period p50 {:.1} us p99 {:.1} us p99.9 {:.1} us max {:.1} us, overruns {}",
+            t.ticks,
+            t.period_p50_s.unwrap() * 1e6,
+            t.period_p99_s.unwrap() * 1e6,
+            t.period_p999_s.unwrap() * 1e6,
+            t.period_max_s.unwrap() * 1e6,
+            t.overruns
+        );
+    }
+    println!(
+        "master->slave: sent {} accepted {} lost {} rate {:?} Hz; slave->master: sent {} accepted {} lost {}; \
+         server loop took {} fresh",
+        cli_sent.sent.load(Ordering::Relaxed),
+        s.accepted,
+        s.lost,
+        s.rate_hz.map(|r| r.round()),
+        srv_sent.sent.load(Ordering::Relaxed),
+        c.accepted,
+        c.lost,
+        srv_fresh.load(Ordering::Relaxed)
+    );
+    assert_eq!(srv_report.timing.ticks, ticks);
+    assert_eq!(cli_report.timing.ticks, ticks);
+    assert_eq!((s.rejected, s.foreign, c.rejected, c.foreign), (0, 0, 0, 0));
+    assert!(s.accepted > 0 && c.accepted > 0);
+    // Every value the loop wrote was sent or superseded in the handoff;
+    // loopback TCP loses nothing, so every gap the receiver counts as lost
+    // is a superseded value.
+    assert_eq!(cli_pumped.written, ticks);
+    assert_eq!(cli_pumped.sent + cli_pumped.superseded, ticks);
+    assert_eq!(s.accepted, cli_pumped.sent);
+    assert_eq!(c.accepted, srv_pumped.sent);
+    assert!(s.lost <= cli_pumped.superseded);
+    assert!(c.rtt_p50_s.is_some() && s.rtt_p50_s.is_some());
+}
