@@ -12,4 +12,6 @@ pub mod control;
 pub mod device;
 pub mod hysteresis;
 pub mod protocol;
+pub mod safety;
+pub mod site;
 pub mod stability;

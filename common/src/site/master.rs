@@ -1,0 +1,106 @@
+//! The master site's sample: encoder and load cell in, motor torque and the
+//! state message's content out (DESIGN §2).
+
+use crate::control::filter::StateVariableFilter;
+use crate::control::master::{MasterController, MasterInputs, MasterParams};
+use crate::control::ControlError;
+use crate::device::MasterSensors;
+
+/// Master-site parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MasterSiteParams {
+    pub controller: MasterParams,
+    /// Cutoff of the filter that estimates theta' from the encoder [Hz].
+    pub velocity_cutoff_hz: f64,
+}
+
+/// What the master sends and applies after one sample.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MasterCycleOutputs {
+    /// Motor torque applied [N m] (0 after a refused input: an unpowered
+    /// handle is the master's safe state).
+    pub torque_nm: f64,
+    /// Encoder angle theta [rad], as measured.
+    pub theta_rad: f64,
+    /// Estimated theta' [rad/s].
+    pub theta_dot_rad_s: f64,
+    /// Desired theta'' from the impedance model [rad/s^2] (eq. 30 input).
+    pub theta_ddot_desired_rad_s2: f64,
+    /// Operator force Fh [N].
+    pub operator_force_n: f64,
+    /// Force rendered to the operator, kf * Ff(Fe received) [N].
+    pub reflected_force_n: f64,
+    pub saturated: bool,
+    /// The sample's inputs were refused (NaN, inf): torque set to 0.
+    pub refused: bool,
+}
+
+pub struct MasterSite {
+    ctrl: MasterController,
+    velocity: StateVariableFilter,
+    started: bool,
+    refused: u64,
+}
+
+impl MasterSite {
+    pub fn new(p: MasterSiteParams) -> Result<MasterSite, ControlError> {
+        Ok(MasterSite {
+            ctrl: MasterController::new(p.controller)?,
+            velocity: StateVariableFilter::new(p.velocity_cutoff_hz, p.controller.sample_rate_hz)?,
+            started: false,
+            refused: 0,
+        })
+    }
+
+    /// Samples refused for non-finite inputs so far.
+    pub fn refused(&self) -> u64 {
+        self.refused
+    }
+
+    /// One sample. `fe_received_n` is the latest cell force received from the
+    /// slave (held between arrivals), or None before the first one.
+    pub fn step(
+        &mut self,
+        sensors: &MasterSensors,
+        fe_received_n: Option<f64>,
+        dt_s: f64,
+    ) -> MasterCycleOutputs {
+        if !self.started && sensors.angle_rad.is_finite() {
+            // Start the estimator at rest at the first angle: no velocity spike.
+            self.velocity.reset(sensors.angle_rad);
+            self.ctrl.reset(fe_received_n.unwrap_or(0.0));
+            self.started = true;
+        }
+        let est = if sensors.angle_rad.is_finite() {
+            self.velocity.step(sensors.angle_rad)
+        } else {
+            self.velocity.state()
+        };
+        let inputs = MasterInputs {
+            theta_rad: sensors.angle_rad,
+            theta_dot_rad_s: est.dx,
+            operator_force_n: sensors.operator_force_n,
+            fe_received_n: fe_received_n.unwrap_or(0.0),
+        };
+        match self.ctrl.step(&inputs, dt_s) {
+            Ok(o) => MasterCycleOutputs {
+                torque_nm: o.torque_nm,
+                theta_rad: sensors.angle_rad,
+                theta_dot_rad_s: est.dx,
+                theta_ddot_desired_rad_s2: o.theta_ddot_desired_rad_s2,
+                operator_force_n: sensors.operator_force_n,
+                reflected_force_n: o.reflected_force_n,
+                saturated: o.saturated,
+                refused: false,
+            },
+            Err(_) => {
+                self.refused += 1;
+                MasterCycleOutputs {
+                    theta_rad: est.x,
+                    refused: true,
+                    ..Default::default()
+                }
+            }
+        }
+    }
+}
