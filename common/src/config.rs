@@ -12,6 +12,9 @@ use thiserror::Error;
 use crate::control::filter::FilterSpec;
 use crate::control::master::MasterParams;
 use crate::control::smcpe::SlaveParams;
+use crate::safety::SupervisorParams;
+use crate::site::master::MasterSiteParams;
+use crate::site::slave::SlaveSiteParams;
 use crate::stability::TwoPortParams;
 
 /// Why a configuration was refused. The message always names the key.
@@ -64,6 +67,9 @@ pub struct MasterConfig {
     pub rate_hz: f64,
     /// Motor torque limit [N m]; the command is clamped to +-this.
     pub torque_limit: f64,
+    /// Cutoff of the filter that estimates the handle's velocity from the
+    /// encoder [Hz].
+    pub velocity_cutoff_hz: f64,
     /// The impedance the operator should feel (j̄m, b̄m, k̄m).
     pub desired: RotaryImpedance,
     /// The identified motor (jm, bm, km).
@@ -233,6 +239,14 @@ impl Config {
         positive("master.lever_arm", m.lever_arm)?;
         rate("master.rate_hz", m.rate_hz)?;
         positive("master.torque_limit", m.torque_limit)?;
+        positive("master.velocity_cutoff_hz", m.velocity_cutoff_hz)?;
+        if m.velocity_cutoff_hz >= m.rate_hz / 2.0 {
+            return Err(range(
+                "master.velocity_cutoff_hz",
+                m.velocity_cutoff_hz,
+                "must be below half of master.rate_hz",
+            ));
+        }
         rotary("master.desired", &m.desired)?;
         rotary("master.plant", &m.plant)?;
         let s = &self.slave;
@@ -360,6 +374,38 @@ impl Config {
             force_filter: self.filters.force,
             torque_limit_nm: m.torque_limit,
             sample_rate_hz: m.rate_hz,
+        }
+    }
+
+    /// The slave site: controller, Hold ramp, and the supervisor's limits
+    /// for a session certified at `certified_delay_s`.
+    pub fn slave_site_params(&self, certified_delay_s: f64) -> SlaveSiteParams {
+        SlaveSiteParams {
+            controller: self.slave_params(),
+            hold_position_m: self.slave.safety.hold_position_m,
+            hold_ramp_m_per_s: self.slave.safety.hold_ramp_m_per_s,
+            supervisor: self.supervisor_params(certified_delay_s),
+        }
+    }
+
+    /// What the supervisor enforces for a session certified at `certified_delay_s`.
+    pub fn supervisor_params(&self, certified_delay_s: f64) -> SupervisorParams {
+        let sf = &self.slave.safety;
+        SupervisorParams {
+            watchdog_s: self.watchdog_s(certified_delay_s),
+            delay_excess_hold_s: self.link.delay_excess_hold_s,
+            certified_delay_s,
+            force_limit_n: sf.force_limit_n,
+            travel_min_m: sf.travel_min_m,
+            travel_max_m: sf.travel_max_m,
+        }
+    }
+
+    /// The master site: controller and velocity estimate.
+    pub fn master_site_params(&self) -> MasterSiteParams {
+        MasterSiteParams {
+            controller: self.master_params(),
+            velocity_cutoff_hz: self.master.velocity_cutoff_hz,
         }
     }
 
