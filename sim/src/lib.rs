@@ -5,4 +5,5 @@
 
 pub mod plot;
 pub mod record;
+pub mod relay;
 pub mod world;

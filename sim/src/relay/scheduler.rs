@@ -1,0 +1,306 @@
+//! The release queue of one direction ([`Lane`]) and the thread loop that
+//! serves it.
+//!
+//! Producers (socket readers) stamp each item on arrival, ask the direction's
+//! [`Impairer`] for its release instant (or a drop) and push it. The release
+//! thread waits on a condition variable until `spin_s` before the earliest
+//! release, then spins to the instant and sends. Measured on this machine
+//! (2 vCPU VM, shared): with the default 50 us timer slack a 1-10 ms wait
+//! wakes 85-110 us late at the median; with the slack at 1 ns, 35-50 us; a
+//! spin of 200 us then lands within ~1 us unless the thread is preempted.
+//! A tokio timer (1 ms wheel) could not meet the 50 us budget at all.
+
+use super::impair::{Decision, DirParams, Impairer};
+use super::stats::DirCounters;
+use std::cmp::Ordering as CmpOrdering;
+use std::collections::BinaryHeap;
+use std::ops::ControlFlow;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+struct Entry<T> {
+    at: Instant,
+    seq: u64,
+    len: usize,
+    item: T,
+}
+
+// Min-heap on (release instant, arrival sequence): equal instants keep order.
+impl<T> PartialEq for Entry<T> {
+    fn eq(&self, o: &Self) -> bool {
+        self.at == o.at && self.seq == o.seq
+    }
+}
+impl<T> Eq for Entry<T> {}
+impl<T> PartialOrd for Entry<T> {
+    fn partial_cmp(&self, o: &Self) -> Option<CmpOrdering> {
+        Some(self.cmp(o))
+    }
+}
+impl<T> Ord for Entry<T> {
+    fn cmp(&self, o: &Self) -> CmpOrdering {
+        (o.at, o.seq).cmp(&(self.at, self.seq))
+    }
+}
+
+struct State<T> {
+    heap: BinaryHeap<Entry<T>>,
+    next_seq: u64,
+    bytes: usize,
+    impairer: Impairer,
+    closed: bool,
+}
+
+/// What [`Lane::admit`] did with an item.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Admitted {
+    Queued,
+    DroppedLoss,
+    DroppedOverflow,
+    /// The lane is closed (relay stopping or the connection broken).
+    Closed,
+}
+
+/// One direction's queue of held items, shared by its producers and its
+/// release thread.
+pub struct Lane<T> {
+    state: Mutex<State<T>>,
+    /// Wakes the release thread: a new earliest item, or close.
+    release_cv: Condvar,
+    /// Wakes producers waiting for room.
+    room_cv: Condvar,
+    counters: Arc<DirCounters>,
+    max_bytes: usize,
+    spin: Duration,
+}
+
+impl<T> Lane<T> {
+    pub fn new(
+        impairer: Impairer,
+        counters: Arc<DirCounters>,
+        max_bytes: usize,
+        spin_s: f64,
+    ) -> Self {
+        Lane {
+            state: Mutex::new(State {
+                heap: BinaryHeap::new(),
+                next_seq: 0,
+                bytes: 0,
+                impairer,
+                closed: false,
+            }),
+            release_cv: Condvar::new(),
+            room_cv: Condvar::new(),
+            counters,
+            max_bytes,
+            spin: Duration::from_secs_f64(spin_s),
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State<T>> {
+        // A panicking holder cannot leave the queue inconsistent: every
+        // mutation is a single push or pop.
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Queue `item` (`len` bytes) that arrived at `arrival`. `may_drop`:
+    /// loss applies (UDP datagrams). `wait_for_room`: block while the lane is
+    /// full (TCP back-pressure) instead of dropping (UDP).
+    pub fn admit(
+        &self,
+        arrival: Instant,
+        item: T,
+        len: usize,
+        params: DirParams,
+        may_drop: bool,
+        wait_for_room: bool,
+    ) -> Admitted {
+        let c = &self.counters;
+        c.items.fetch_add(1, Ordering::Relaxed);
+        c.bytes.fetch_add(len as u64, Ordering::Relaxed);
+        let mut g = self.lock();
+        if wait_for_room {
+            while !g.closed && g.bytes > 0 && g.bytes + len > self.max_bytes {
+                g = self.room_cv.wait(g).unwrap_or_else(|e| e.into_inner());
+            }
+        } else if g.bytes + len > self.max_bytes {
+            c.dropped_overflow.fetch_add(1, Ordering::Relaxed);
+            return Admitted::DroppedOverflow;
+        }
+        if g.closed {
+            return Admitted::Closed;
+        }
+        let (at, order_held) = match g.impairer.decide(arrival, params, may_drop) {
+            Decision::Drop => {
+                c.dropped_loss.fetch_add(1, Ordering::Relaxed);
+                return Admitted::DroppedLoss;
+            }
+            Decision::Release { at, order_held } => (at, order_held),
+        };
+        if at > arrival {
+            c.delayed.fetch_add(1, Ordering::Relaxed);
+        }
+        if order_held {
+            c.order_held.fetch_add(1, Ordering::Relaxed);
+        }
+        let seq = g.next_seq;
+        g.next_seq += 1;
+        g.bytes += len;
+        g.heap.push(Entry { at, seq, len, item });
+        let is_head = g.heap.peek().is_some_and(|e| e.seq == seq);
+        c.queued(g.heap.len());
+        drop(g);
+        if is_head {
+            self.release_cv.notify_one();
+        }
+        Admitted::Queued
+    }
+
+    /// Stop accepting and wake everyone; the release loop returns without
+    /// sending what is left.
+    pub fn close(&self) {
+        self.lock().closed = true;
+        self.release_cv.notify_all();
+        self.room_cv.notify_all();
+    }
+
+    /// Serve the lane on the calling thread until it is closed or `send`
+    /// breaks. `send` gets each item at its release instant.
+    pub fn run(&self, mut send: impl FnMut(T) -> ControlFlow<()>) {
+        lower_timer_slack();
+        let mut g = self.lock();
+        loop {
+            if g.closed {
+                break;
+            }
+            let Some(at) = g.heap.peek().map(|e| e.at) else {
+                g = self.release_cv.wait(g).unwrap_or_else(|e| e.into_inner());
+                continue;
+            };
+            let now = Instant::now();
+            if at > now + self.spin {
+                g = self
+                    .release_cv
+                    .wait_timeout(g, at - now - self.spin)
+                    .unwrap_or_else(|e| e.into_inner())
+                    .0;
+                continue;
+            }
+            let Some(e) = g.heap.pop() else { continue };
+            g.bytes -= e.len;
+            drop(g);
+            self.room_cv.notify_all();
+            while Instant::now() < at {
+                std::hint::spin_loop();
+            }
+            let flow = send(e.item);
+            let late_s = Instant::now().saturating_duration_since(at).as_secs_f64();
+            self.counters.released(e.len, late_s);
+            if flow.is_break() {
+                g = self.lock();
+                break;
+            }
+            g = self.lock();
+        }
+        // Items never sent no longer count as queued.
+        let left = g.heap.len() as u64;
+        self.counters.queue_depth.fetch_sub(left, Ordering::Relaxed);
+        g.heap.clear();
+        g.bytes = 0;
+        g.closed = true;
+        drop(g);
+        self.room_cv.notify_all();
+    }
+}
+
+/// Timer slack of the calling thread to 1 ns, so timed waits end on time
+/// (the default 50 us slack alone would use the whole budget).
+pub(crate) fn lower_timer_slack() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: prctl with PR_SET_TIMERSLACK only changes this thread's slack.
+    unsafe {
+        libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::impair::Dir;
+    use super::*;
+
+    fn params(delay_s: f64) -> DirParams {
+        DirParams {
+            delay_s,
+            jitter_s: 0.0,
+            loss: 0.0,
+        }
+    }
+
+    #[test]
+    fn releases_in_release_order_not_push_order_when_reordering() {
+        let counters = Arc::new(DirCounters::default());
+        let lane = Arc::new(Lane::new(
+            Impairer::new(0, Dir::C2s, false),
+            counters.clone(),
+            1 << 20,
+            200e-6,
+        ));
+        let t0 = Instant::now();
+        // Pushed in order 0, 1, 2 with holds 30, 10, 20 ms.
+        for (k, d) in [(0u32, 0.03), (1, 0.01), (2, 0.02)] {
+            lane.admit(t0, k, 4, params(d), false, false);
+        }
+        let l2 = lane.clone();
+        let t = std::thread::spawn(move || {
+            let mut got = Vec::new();
+            l2.run(|k| {
+                got.push((k, t0.elapsed().as_secs_f64()));
+                if got.len() == 3 {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            });
+            got
+        });
+        let got = t.join().unwrap();
+        assert_eq!(got.iter().map(|g| g.0).collect::<Vec<_>>(), vec![1, 2, 0]);
+        for ((_, at), want) in got.iter().zip([0.01, 0.02, 0.03]) {
+            assert!(*at >= want, "released at {at} before {want}");
+        }
+        let s = counters.snapshot();
+        assert_eq!(
+            (s.items, s.forwarded, s.delayed, s.queue_depth),
+            (3, 3, 3, 0)
+        );
+        assert_eq!(s.max_queue_depth, 3);
+    }
+
+    #[test]
+    fn a_full_lane_drops_or_reports_closed() {
+        let counters = Arc::new(DirCounters::default());
+        let lane: Lane<()> = Lane::new(
+            Impairer::new(0, Dir::C2s, true),
+            counters.clone(),
+            65536,
+            200e-6,
+        );
+        let t0 = Instant::now();
+        assert_eq!(
+            lane.admit(t0, (), 60000, params(1.0), true, false),
+            Admitted::Queued
+        );
+        assert_eq!(
+            lane.admit(t0, (), 6000, params(1.0), true, false),
+            Admitted::DroppedOverflow
+        );
+        lane.close();
+        // A producer that would wait for room is released by close.
+        assert_eq!(
+            lane.admit(t0, (), 6000, params(1.0), false, true),
+            Admitted::Closed
+        );
+        assert_eq!(counters.snapshot().dropped_overflow, 1);
+    }
+}
