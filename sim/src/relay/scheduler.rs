@@ -50,6 +50,9 @@ struct State<T> {
     bytes: usize,
     impairer: Impairer,
     closed: bool,
+    /// Someone (the release thread or a producer) is in the sink: nobody
+    /// else may send, or order could break.
+    sending: bool,
 }
 
 /// What [`Lane::admit`] did with an item.
@@ -62,9 +65,18 @@ pub enum Admitted {
     Closed,
 }
 
+/// Where released items go (a socket send). A `Break` ends the lane (TCP
+/// end of stream).
+pub type Sink<T> = Box<dyn Fn(T) -> ControlFlow<()> + Send + Sync>;
+
 /// One direction's queue of held items, shared by its producers and its
 /// release thread.
+///
+/// An item already due when it arrives (no delay) and finding the queue
+/// empty and nobody sending is sent by the producer itself: that saves the
+/// cross-thread wake-up (~10 us here) at zero delay.
 pub struct Lane<T> {
+    sink: Sink<T>,
     state: Mutex<State<T>>,
     /// Wakes the release thread: a new earliest item, or close.
     release_cv: Condvar,
@@ -81,14 +93,17 @@ impl<T> Lane<T> {
         counters: Arc<DirCounters>,
         max_bytes: usize,
         spin_s: f64,
+        sink: Sink<T>,
     ) -> Self {
         Lane {
+            sink,
             state: Mutex::new(State {
                 heap: BinaryHeap::new(),
                 next_seq: 0,
                 bytes: 0,
                 impairer,
                 closed: false,
+                sending: false,
             }),
             release_cv: Condvar::new(),
             room_cv: Condvar::new(),
@@ -144,6 +159,13 @@ impl<T> Lane<T> {
         if order_held {
             c.order_held.fetch_add(1, Ordering::Relaxed);
         }
+        if g.heap.is_empty() && !g.sending && at <= Instant::now() {
+            g.sending = true;
+            drop(g);
+            c.queued(1);
+            self.send(at, item, len);
+            return Admitted::Queued;
+        }
         let seq = g.next_seq;
         g.next_seq += 1;
         g.bytes += len;
@@ -157,6 +179,29 @@ impl<T> Lane<T> {
         Admitted::Queued
     }
 
+    /// Send one item (the caller set `sending`), count it, clear `sending`.
+    /// Returns false when the sink ended the lane.
+    fn send(&self, at: Instant, item: T, len: usize) -> bool {
+        while Instant::now() < at {
+            std::hint::spin_loop();
+        }
+        let released = Instant::now();
+        let flow = (self.sink)(item);
+        self.counters
+            .released(len, released.saturating_duration_since(at).as_secs_f64());
+        let mut g = self.lock();
+        g.sending = false;
+        if flow.is_break() {
+            g.closed = true;
+        }
+        let wake = g.closed || !g.heap.is_empty();
+        drop(g);
+        if wake {
+            self.release_cv.notify_all();
+        }
+        flow.is_continue()
+    }
+
     /// Stop accepting and wake everyone; the release loop returns without
     /// sending what is left.
     pub fn close(&self) {
@@ -165,14 +210,18 @@ impl<T> Lane<T> {
         self.room_cv.notify_all();
     }
 
-    /// Serve the lane on the calling thread until it is closed or `send`
-    /// breaks. `send` gets each item at its release instant.
-    pub fn run(&self, mut send: impl FnMut(T) -> ControlFlow<()>) {
+    /// Serve the lane on the calling thread until it is closed or the sink
+    /// breaks: each item goes to the sink at its release instant.
+    pub fn run(&self) {
         lower_timer_slack();
         let mut g = self.lock();
         loop {
             if g.closed {
                 break;
+            }
+            if g.sending {
+                g = self.release_cv.wait(g).unwrap_or_else(|e| e.into_inner());
+                continue;
             }
             let Some(at) = g.heap.peek().map(|e| e.at) else {
                 g = self.release_cv.wait(g).unwrap_or_else(|e| e.into_inner());
@@ -189,18 +238,10 @@ impl<T> Lane<T> {
             }
             let Some(e) = g.heap.pop() else { continue };
             g.bytes -= e.len;
+            g.sending = true;
             drop(g);
             self.room_cv.notify_all();
-            while Instant::now() < at {
-                std::hint::spin_loop();
-            }
-            let flow = send(e.item);
-            let late_s = Instant::now().saturating_duration_since(at).as_secs_f64();
-            self.counters.released(e.len, late_s);
-            if flow.is_break() {
-                g = self.lock();
-                break;
-            }
+            self.send(at, e.item, e.len);
             g = self.lock();
         }
         // Items never sent no longer count as queued.
@@ -240,31 +281,31 @@ mod tests {
     #[test]
     fn releases_in_release_order_not_push_order_when_reordering() {
         let counters = Arc::new(DirCounters::default());
+        let t0 = Instant::now();
+        let got = Arc::new(Mutex::new(Vec::new()));
+        let g2 = got.clone();
         let lane = Arc::new(Lane::new(
             Impairer::new(0, Dir::C2s, false),
             counters.clone(),
             1 << 20,
             200e-6,
-        ));
-        let t0 = Instant::now();
-        // Pushed in order 0, 1, 2 with holds 30, 10, 20 ms.
-        for (k, d) in [(0u32, 0.03), (1, 0.01), (2, 0.02)] {
-            lane.admit(t0, k, 4, params(d), false, false);
-        }
-        let l2 = lane.clone();
-        let t = std::thread::spawn(move || {
-            let mut got = Vec::new();
-            l2.run(|k| {
+            Box::new(move |k: u32| {
+                let mut got = g2.lock().unwrap();
                 got.push((k, t0.elapsed().as_secs_f64()));
                 if got.len() == 3 {
                     ControlFlow::Break(())
                 } else {
                     ControlFlow::Continue(())
                 }
-            });
-            got
-        });
-        let got = t.join().unwrap();
+            }),
+        ));
+        // Pushed in order 0, 1, 2 with holds 30, 10, 20 ms.
+        for (k, d) in [(0u32, 0.03), (1, 0.01), (2, 0.02)] {
+            lane.admit(t0, k, 4, params(d), false, false);
+        }
+        let l2 = lane.clone();
+        std::thread::spawn(move || l2.run()).join().unwrap();
+        let got = got.lock().unwrap().clone();
         assert_eq!(got.iter().map(|g| g.0).collect::<Vec<_>>(), vec![1, 2, 0]);
         for ((_, at), want) in got.iter().zip([0.01, 0.02, 0.03]) {
             assert!(*at >= want, "released at {at} before {want}");
@@ -285,6 +326,7 @@ mod tests {
             counters.clone(),
             65536,
             200e-6,
+            Box::new(|_| ControlFlow::Continue(())),
         );
         let t0 = Instant::now();
         assert_eq!(
@@ -302,5 +344,40 @@ mod tests {
             Admitted::Closed
         );
         assert_eq!(counters.snapshot().dropped_overflow, 1);
+    }
+
+    #[test]
+    fn due_items_are_sent_at_once_but_never_overtake_held_ones() {
+        let counters = Arc::new(DirCounters::default());
+        let got = Arc::new(Mutex::new(Vec::new()));
+        let g2 = got.clone();
+        let lane = Arc::new(Lane::new(
+            Impairer::new(0, Dir::C2s, true),
+            counters.clone(),
+            1 << 20,
+            200e-6,
+            Box::new(move |k: u32| {
+                g2.lock().unwrap().push(k);
+                ControlFlow::Continue(())
+            }),
+        ));
+        let l2 = lane.clone();
+        let server = std::thread::spawn(move || l2.run());
+        // No delay, empty queue: sent by the producer before admit returns.
+        lane.admit(Instant::now(), 0, 1, params(0.0), false, false);
+        assert_eq!(*got.lock().unwrap(), vec![0]);
+        // Held 20 ms, then a zero-delay item: it must wait behind.
+        lane.admit(Instant::now(), 1, 1, params(0.02), false, false);
+        lane.admit(Instant::now(), 2, 1, params(0.0), false, false);
+        assert_eq!(*got.lock().unwrap(), vec![0]);
+        let t = Instant::now();
+        while got.lock().unwrap().len() < 3 && t.elapsed() < Duration::from_secs(5) {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert_eq!(*got.lock().unwrap(), vec![0, 1, 2]);
+        assert_eq!(counters.snapshot().order_held, 1);
+        lane.close();
+        server.join().unwrap();
+        assert_eq!(counters.snapshot().queue_depth, 0);
     }
 }

@@ -165,7 +165,7 @@ impl Conn {
         stats.sessions_active.fetch_sub(1, Ordering::Relaxed);
     }
 
-    fn lane(&self, dir: Dir) -> Arc<Lane<Chunk>> {
+    fn lane(&self, dir: Dir, writer: Writer) -> Arc<Lane<Chunk>> {
         let counters = match dir {
             Dir::C2s => self.shared.stats.c2s.clone(),
             Dir::S2c => self.shared.stats.s2c.clone(),
@@ -175,12 +175,22 @@ impl Conn {
             counters,
             self.cfg.max_queue_bytes,
             self.cfg.spin_s,
+            Box::new(move |c| writer.send(c)),
         ))
     }
 
     fn relay(&self, client: TcpStream, server: TcpStream) -> std::io::Result<()> {
-        let c2s = self.lane(Dir::C2s);
-        let s2c = self.lane(Dir::S2c);
+        let broken = Arc::new(AtomicBool::new(false));
+        let both = Arc::new([client.try_clone()?, server.try_clone()?]);
+        let writer = |dir, dst| Writer {
+            dst,
+            dir,
+            broken: broken.clone(),
+            both: both.clone(),
+            shared: self.shared.clone(),
+        };
+        let c2s = self.lane(Dir::C2s, writer(Dir::C2s, server.try_clone()?));
+        let s2c = self.lane(Dir::S2c, writer(Dir::S2c, client.try_clone()?));
         {
             let mut reg = self.registry.lock().unwrap_or_else(|e| e.into_inner());
             let h = ConnHandles {
@@ -195,25 +205,12 @@ impl Conn {
             }
             reg.insert(self.id, h);
         }
-        let broken = Arc::new(AtomicBool::new(false));
-        let both = [client.try_clone()?, server.try_clone()?];
-        let both = Arc::new(both);
         let mut threads = Vec::new();
-        for (dir, lane, dst) in [
-            (Dir::C2s, c2s.clone(), server.try_clone()?),
-            (Dir::S2c, s2c.clone(), client.try_clone()?),
-        ] {
-            let w = Writer {
-                dst,
-                dir,
-                broken: broken.clone(),
-                both: both.clone(),
-                shared: self.shared.clone(),
-            };
+        for lane in [c2s.clone(), s2c.clone()] {
             threads.push(
                 std::thread::Builder::new()
                     .name("relay-tcp-write".into())
-                    .spawn(move || lane.run(|c| w.send(c)))?,
+                    .spawn(move || lane.run())?,
             );
         }
         let shared = self.shared.clone();

@@ -51,17 +51,32 @@ pub(crate) fn start(cfg: &RelayConfig, shared: &Arc<Shared>) -> Result<Started, 
         .map_err(io_err("configure UDP", cfg.listen))?;
     let listen = Arc::new(listen);
     let fifo = !cfg.reorder;
+    let sh = shared.clone();
     let c2s: Arc<Lane<C2sItem>> = Arc::new(Lane::new(
         Impairer::new(cfg.seed, Dir::C2s, fifo),
         shared.stats.c2s.clone(),
         cfg.max_queue_bytes,
         cfg.spin_s,
+        Box::new(move |(sock, data): C2sItem| {
+            if sock.send(&data).is_err() {
+                sh.stats.c2s.send_errors.fetch_add(1, Ordering::Relaxed);
+            }
+            ControlFlow::Continue(())
+        }),
     ));
+    let sh = shared.clone();
+    let sock = listen.clone();
     let s2c: Arc<Lane<S2cItem>> = Arc::new(Lane::new(
         Impairer::new(cfg.seed, Dir::S2c, fifo),
         shared.stats.s2c.clone(),
         cfg.max_queue_bytes,
         cfg.spin_s,
+        Box::new(move |(addr, data): S2cItem| {
+            if sock.send_to(&data, addr).is_err() {
+                sh.stats.s2c.send_errors.fetch_add(1, Ordering::Relaxed);
+            }
+            ControlFlow::Continue(())
+        }),
     ));
 
     let mut threads = Vec::new();
@@ -71,35 +86,10 @@ pub(crate) fn start(cfg: &RelayConfig, shared: &Arc<Shared>) -> Result<Started, 
             .spawn(f)
             .map_err(io_err("start a thread for", cfg.listen))
     };
-
     let lane = c2s.clone();
-    let sh = shared.clone();
-    threads.push(spawn(
-        "relay-udp-c2s",
-        Box::new(move || {
-            lane.run(|(sock, data)| {
-                if sock.send(&data).is_err() {
-                    sh.stats.c2s.send_errors.fetch_add(1, Ordering::Relaxed);
-                }
-                ControlFlow::Continue(())
-            })
-        }),
-    )?);
-
+    threads.push(spawn("relay-udp-c2s", Box::new(move || lane.run()))?);
     let lane = s2c.clone();
-    let sh = shared.clone();
-    let sock = listen.clone();
-    threads.push(spawn(
-        "relay-udp-s2c",
-        Box::new(move || {
-            lane.run(|(addr, data)| {
-                if sock.send_to(&data, addr).is_err() {
-                    sh.stats.s2c.send_errors.fetch_add(1, Ordering::Relaxed);
-                }
-                ControlFlow::Continue(())
-            })
-        }),
-    )?);
+    threads.push(spawn("relay-udp-s2c", Box::new(move || lane.run()))?);
 
     let reader = ListenReader {
         listen,

@@ -1,0 +1,324 @@
+//! `teleop-sim link`: the network impairment relay (see `teleop_sim::relay`).
+//!
+//! Output on stdout, one line per event; with `--json` each line is one JSON
+//! object with an `"event"` key: `listening` (first line: the bound address,
+//! useful with port 0), `set` (a control command took effect), `error` (a
+//! control line was refused; the relay goes on), `stats` (periodic or on
+//! request) and `final` (at exit). Control commands are read from stdin, one
+//! per line (`t1 0.2`, `t2 0.05 jitter 0.001`, `loss 0.1`, `stats`, `quit`);
+//! end of stdin is not a stop. The relay stops on `quit`, SIGINT, SIGTERM or
+//! after `--duration`, then prints the final counters and exits 0.
+
+use anyhow::Context;
+use serde::Serialize;
+use std::io::BufRead;
+use std::net::{SocketAddr, ToSocketAddrs};
+use std::time::Duration;
+use teleop_sim::relay::{
+    self, parse_command, ControlCommand, LinkParams, Proto, RelayConfig, RelayHandle, RelayStats,
+};
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Transport to relay (Zenoh's `tcp/` or `udp/` locators).
+    #[arg(long, value_enum)]
+    pub proto: Proto,
+    /// Where clients connect: HOST:PORT (port 0: any free port, printed).
+    #[arg(long, value_name = "ADDR", value_parser = parse_addr)]
+    pub listen: SocketAddr,
+    /// The server to forward to: HOST:PORT.
+    #[arg(long, value_name = "ADDR", value_parser = parse_addr)]
+    pub target: SocketAddr,
+    /// Delay of what arrives on the listen side, client -> server
+    /// (master -> slave) [s].
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub t1: f64,
+    /// Delay of what the target sends back, server -> client
+    /// (slave -> master) [s].
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub t2: f64,
+    /// Jitter, both directions: each hold is delay + U(-jitter, +jitter),
+    /// never below 0 [s]. TCP order is kept whatever the jitter.
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub jitter: f64,
+    /// UDP only: probability that a datagram is dropped, each direction, 0..1.
+    #[arg(
+        long,
+        value_name = "P",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub loss: f64,
+    /// Seed of the loss and jitter draws.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub seed: u64,
+    /// UDP only: let jitter reorder datagrams (default: arrival order kept).
+    #[arg(long)]
+    pub reorder: bool,
+    /// Print the counters every this many seconds (0: only at exit).
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub stats_interval: f64,
+    /// Stop by itself after this many seconds (0: run until stopped).
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub duration: f64,
+    /// Each line on stdout is one JSON object.
+    #[arg(long)]
+    pub json: bool,
+    /// Sleep until this long before each release, then spin [us]. More: more
+    /// precise under load, more CPU.
+    #[arg(long, value_name = "US", default_value_t = relay::DEFAULT_SPIN_S * 1e6, allow_negative_numbers = true)]
+    pub spin_us: f64,
+    /// UDP only: forget a client address after this long without traffic [s].
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 60.0,
+        allow_negative_numbers = true
+    )]
+    pub udp_idle: f64,
+}
+
+fn parse_addr(s: &str) -> Result<SocketAddr, String> {
+    s.to_socket_addrs()
+        .map_err(|e| format!("`{s}`: {e} (expected HOST:PORT)"))?
+        .next()
+        .ok_or_else(|| format!("`{s}`: no address"))
+}
+
+fn seconds(flag: &str, v: f64) -> anyhow::Result<Option<Duration>> {
+    if !(v.is_finite() && v >= 0.0) {
+        anyhow::bail!("{flag} {v}: must be a finite number of seconds >= 0");
+    }
+    Ok((v > 0.0).then(|| Duration::from_secs_f64(v)))
+}
+
+impl Args {
+    fn config(&self) -> anyhow::Result<RelayConfig> {
+        let mut cfg = RelayConfig::new(self.proto, self.listen, self.target);
+        cfg.params = LinkParams {
+            t1_s: self.t1,
+            t2_s: self.t2,
+            jitter_s: self.jitter,
+            loss: self.loss,
+        };
+        cfg.seed = self.seed;
+        cfg.reorder = self.reorder;
+        cfg.spin_s = self.spin_us * 1e-6;
+        cfg.udp_idle_s = self.udp_idle;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+#[derive(Serialize)]
+#[serde(tag = "event", rename_all = "lowercase")]
+enum Event<'a> {
+    Listening {
+        proto: Proto,
+        listen: SocketAddr,
+        target: SocketAddr,
+        seed: u64,
+        params: LinkParams,
+    },
+    Set {
+        params: LinkParams,
+    },
+    Error {
+        message: &'a str,
+    },
+    Stats(&'a RelayStats),
+    Final(&'a RelayStats),
+}
+
+struct Printer {
+    json: bool,
+}
+
+impl Printer {
+    fn emit(&self, e: &Event) {
+        if self.json {
+            match serde_json::to_string(e) {
+                Ok(s) => println!("{s}"),
+                Err(err) => eprintln!("teleop-sim link: cannot print an event: {err}"),
+            }
+            return;
+        }
+        match e {
+            Event::Listening {
+                proto,
+                listen,
+                target,
+                seed,
+                params,
+            } => println!(
+                "listening: {proto} {listen} -> {target}  {}  seed {seed}",
+                fmt_params(params)
+            ),
+            Event::Set { params } => println!("set: {}", fmt_params(params)),
+            Event::Error { message } => println!("error: {message}"),
+            Event::Stats(s) => print_stats("stats", s),
+            Event::Final(s) => print_stats("final", s),
+        }
+    }
+}
+
+fn fmt_params(p: &LinkParams) -> String {
+    format!(
+        "t1 {} s  t2 {} s  jitter {} s  loss {}",
+        p.t1_s, p.t2_s, p.jitter_s, p.loss
+    )
+}
+
+fn print_stats(what: &str, s: &RelayStats) {
+    println!(
+        "{what}: {:.3} s  sessions {} opened, {} active, {} connect failures",
+        s.elapsed_s, s.sessions_opened, s.sessions_active, s.connect_failures
+    );
+    for (name, d) in [("c2s (t1)", &s.c2s), ("s2c (t2)", &s.s2c)] {
+        let us = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}", v * 1e6));
+        println!(
+            "  {name}: {} items {} bytes, forwarded {}, dropped {} loss {} overflow, \
+             {} send errors, delayed {}, order-held {}, queue {} (max {}), \
+             added delay p50 {} us p99 {} us max {} us",
+            d.items,
+            d.bytes,
+            d.forwarded,
+            d.dropped_loss,
+            d.dropped_overflow,
+            d.send_errors,
+            d.delayed,
+            d.order_held,
+            d.queue_depth,
+            d.max_queue_depth,
+            us(d.added_delay_p50_s),
+            us(d.added_delay_p99_s),
+            us(d.added_delay_max_s),
+        );
+    }
+}
+
+pub fn run(a: Args) -> anyhow::Result<i32> {
+    let cfg = a.config()?;
+    let interval = seconds("--stats-interval", a.stats_interval)?;
+    let duration = seconds("--duration", a.duration)?;
+    let relay = relay::start(&cfg)?;
+    let out = Printer { json: a.json };
+    out.emit(&Event::Listening {
+        proto: cfg.proto,
+        listen: relay.local_addr(),
+        target: cfg.target,
+        seed: cfg.seed,
+        params: relay.params(),
+    });
+    // The control plane (stdin, signals, timers) is not timing-critical:
+    // tokio on one thread. The data path runs on the relay's own threads.
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the control runtime")?;
+    let ended = rt.block_on(control_loop(&relay, &out, interval, duration));
+    rt.shutdown_background();
+    ended?;
+    let last = relay.stop();
+    out.emit(&Event::Final(&last));
+    Ok(0)
+}
+
+async fn control_loop(
+    relay: &RelayHandle,
+    out: &Printer,
+    interval: Option<Duration>,
+    duration: Option<Duration>,
+) -> anyhow::Result<()> {
+    // A plain thread reads stdin (blocking), the loop gets its lines; the
+    // channel closes at end of input.
+    let (tx, mut lines) = tokio::sync::mpsc::unbounded_channel::<String>();
+    std::thread::Builder::new()
+        .name("link-stdin".into())
+        .spawn(move || {
+            for line in std::io::stdin().lock().lines() {
+                let Ok(line) = line else { break };
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        })
+        .context("cannot start the stdin reader")?;
+    let mut stdin_open = true;
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .context("cannot watch SIGTERM")?;
+    let far = Duration::from_secs(86400 * 365);
+    let end = tokio::time::sleep(duration.unwrap_or(far));
+    tokio::pin!(end);
+    let mut tick = tokio::time::interval(interval.unwrap_or(far));
+    tick.tick().await;
+    loop {
+        tokio::select! {
+            _ = &mut end => return Ok(()),
+            _ = tokio::signal::ctrl_c() => return Ok(()),
+            _ = term.recv() => return Ok(()),
+            _ = tick.tick(), if interval.is_some() => out.emit(&Event::Stats(&relay.stats())),
+            line = lines.recv(), if stdin_open => match line {
+                Some(line) => {
+                    if apply(relay, out, &line) {
+                        return Ok(());
+                    }
+                }
+                // End of input (or an unreadable stdin): keep relaying.
+                None => stdin_open = false,
+            },
+        }
+    }
+}
+
+/// Act on one control line; true means quit.
+fn apply(relay: &RelayHandle, out: &Printer, line: &str) -> bool {
+    match parse_command(line) {
+        Ok(ControlCommand::Quit) => return true,
+        Ok(ControlCommand::Stats) => out.emit(&Event::Stats(&relay.stats())),
+        Ok(ControlCommand::Nothing) => {}
+        Ok(cmd @ ControlCommand::Set { .. }) => {
+            match relay.set_params(cmd.apply_to(relay.params())) {
+                Ok(()) => out.emit(&Event::Set {
+                    params: relay.params(),
+                }),
+                Err(e) => {
+                    let message = format!("control `{}`: {e}", line.trim());
+                    eprintln!("teleop-sim link: {message}");
+                    out.emit(&Event::Error { message: &message });
+                }
+            }
+        }
+        Err(e) => {
+            let message = format!("control: {e}");
+            eprintln!("teleop-sim link: {message}");
+            out.emit(&Event::Error { message: &message });
+        }
+    }
+    false
+}
