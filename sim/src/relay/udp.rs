@@ -30,6 +30,30 @@ struct Session {
     last_seen_ns: AtomicU64,
 }
 
+/// Socket receive buffer asked for (the kernel caps it at net.core.rmem_max):
+/// the default ~200 KiB holds only ~200 small datagrams, 20 ms at 10 kHz,
+/// less than a reader can be preempted for on a loaded machine.
+const RECV_BUFFER_BYTES: libc::c_int = 4 << 20;
+
+fn enlarge_receive_buffer(sock: &UdpSocket) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::fd::AsRawFd;
+        let v: libc::c_int = RECV_BUFFER_BYTES;
+        // SAFETY: setsockopt on a socket we own, with a pointer to a live
+        // c_int and its size. Failure only leaves the default size.
+        unsafe {
+            libc::setsockopt(
+                sock.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_RCVBUF,
+                (&v as *const libc::c_int).cast(),
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            );
+        }
+    }
+}
+
 fn is_timeout(e: &std::io::Error) -> bool {
     matches!(
         e.kind(),
@@ -43,6 +67,7 @@ fn io_err(what: &'static str, addr: SocketAddr) -> impl FnOnce(std::io::Error) -
 
 pub(crate) fn start(cfg: &RelayConfig, shared: &Arc<Shared>) -> Result<Started, RelayError> {
     let listen = UdpSocket::bind(cfg.listen).map_err(io_err("bind UDP", cfg.listen))?;
+    enlarge_receive_buffer(&listen);
     listen
         .set_read_timeout(Some(POLL))
         .map_err(io_err("configure UDP", cfg.listen))?;
@@ -183,6 +208,7 @@ impl ListenReader {
         };
         let sock = UdpSocket::bind(any)?;
         sock.connect(self.target)?;
+        enlarge_receive_buffer(&sock);
         sock.set_read_timeout(Some(POLL))?;
         let session = Arc::new(Session {
             sock: Arc::new(sock),
