@@ -93,6 +93,10 @@ pub struct Args {
     /// precise under load, more CPU.
     #[arg(long, value_name = "US", default_value_t = relay::DEFAULT_SPIN_S * 1e6, allow_negative_numbers = true)]
     pub spin_us: f64,
+    /// Run the relay's threads under SCHED_FIFO at this priority (1..99;
+    /// needs root or an rtprio limit, else a warning). Off by default.
+    #[arg(long, value_name = "N", allow_negative_numbers = true)]
+    pub rt_priority: Option<i32>,
     /// UDP only: forget a client address after this long without traffic [s].
     #[arg(
         long,
@@ -130,6 +134,7 @@ impl Args {
         cfg.reorder = self.reorder;
         cfg.spin_s = self.spin_us * 1e-6;
         cfg.udp_idle_s = self.udp_idle;
+        cfg.realtime_priority = self.rt_priority;
         cfg.validate()?;
         Ok(cfg)
     }

@@ -79,6 +79,11 @@ pub struct RelayConfig {
     /// Bytes a direction may hold before it pushes back (TCP: the reader waits)
     /// or drops (UDP, counted as `dropped_overflow`).
     pub max_queue_bytes: usize,
+    /// SCHED_FIFO priority (1..=99) for the relay's socket and release
+    /// threads, so a loaded machine does not preempt them; None: normal
+    /// scheduling. Refused (no CAP_SYS_NICE / rtprio limit): a warning, and
+    /// the relay runs without it.
+    pub realtime_priority: Option<i32>,
 }
 
 impl RelayConfig {
@@ -94,6 +99,7 @@ impl RelayConfig {
             spin_s: DEFAULT_SPIN_S,
             udp_idle_s: 60.0,
             max_queue_bytes: 64 << 20,
+            realtime_priority: None,
         }
     }
 
@@ -119,6 +125,13 @@ impl RelayConfig {
                 "--udp-idle {}: must be a finite number of seconds > 0",
                 self.udp_idle_s
             )));
+        }
+        if let Some(p) = self.realtime_priority {
+            if !(1..=99).contains(&p) {
+                return Err(RelayError::Invalid(format!(
+                    "--rt-priority {p}: SCHED_FIFO priorities are 1..=99"
+                )));
+            }
         }
         if self.max_queue_bytes < 65536 {
             return Err(RelayError::Invalid(format!(
@@ -162,6 +175,49 @@ pub(crate) struct Shared {
     pub stop: AtomicBool,
     pub stats: stats::RelayCounters,
     pub started: Instant,
+    pub realtime_priority: Option<i32>,
+    /// The SCHED_FIFO refusal is reported once, not per thread.
+    pub realtime_warned: AtomicBool,
+}
+
+impl Shared {
+    /// First thing in every data-path thread: 1 ns timer slack and, if
+    /// asked, real-time scheduling.
+    pub(crate) fn enter_data_thread(&self) {
+        scheduler::lower_timer_slack();
+        if let Some(p) = self.realtime_priority {
+            if let Err(e) = set_realtime(p) {
+                if !self.realtime_warned.swap(true, Ordering::Relaxed) {
+                    tracing::warn!("relay: {e}; running with normal scheduling");
+                }
+            }
+        }
+    }
+}
+
+/// SCHED_FIFO at `priority` for the calling thread.
+fn set_realtime(priority: i32) -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param {
+            sched_priority: priority,
+        };
+        // SAFETY: plain syscall on the current thread with a valid parameter.
+        let rc =
+            unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(format!(
+                "SCHED_FIFO {priority} refused: {} (needs CAP_SYS_NICE or an rtprio limit)",
+                std::io::Error::from_raw_os_error(rc)
+            ))
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        Err(format!("SCHED_FIFO {priority}: only on Linux"))
+    }
 }
 
 /// A running relay. Dropping it stops it.
@@ -252,6 +308,8 @@ pub fn start(cfg: &RelayConfig) -> Result<RelayHandle, RelayError> {
         stop: AtomicBool::new(false),
         stats: stats::RelayCounters::default(),
         started: Instant::now(),
+        realtime_priority: cfg.realtime_priority,
+        realtime_warned: AtomicBool::new(false),
     });
     let parts = match cfg.proto {
         Proto::Udp => udp::start(cfg, &shared)?,

@@ -211,9 +211,9 @@ impl<T> Lane<T> {
     }
 
     /// Serve the lane on the calling thread until it is closed or the sink
-    /// breaks: each item goes to the sink at its release instant.
+    /// breaks: each item goes to the sink at its release instant. Call
+    /// [`lower_timer_slack`] on the thread first, or waits end ~50 us late.
     pub fn run(&self) {
-        lower_timer_slack();
         let mut g = self.lock();
         loop {
             if g.closed {

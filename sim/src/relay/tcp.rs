@@ -207,10 +207,14 @@ impl Conn {
         }
         let mut threads = Vec::new();
         for lane in [c2s.clone(), s2c.clone()] {
+            let sh = self.shared.clone();
             threads.push(
                 std::thread::Builder::new()
                     .name("relay-tcp-write".into())
-                    .spawn(move || lane.run())?,
+                    .spawn(move || {
+                        sh.enter_data_thread();
+                        lane.run()
+                    })?,
             );
         }
         let shared = self.shared.clone();
@@ -231,6 +235,7 @@ impl Conn {
 
 /// Read `src` until end of stream, queueing each chunk, then the end mark.
 fn read_side(mut src: TcpStream, lane: &Lane<Chunk>, dir: Dir, shared: &Shared) {
+    shared.enter_data_thread();
     let mut buf = vec![0u8; READ_BUF];
     loop {
         let (chunk, len) = match src.read(&mut buf) {

@@ -111,10 +111,22 @@ pub(crate) fn start(cfg: &RelayConfig, shared: &Arc<Shared>) -> Result<Started, 
             .spawn(f)
             .map_err(io_err("start a thread for", cfg.listen))
     };
-    let lane = c2s.clone();
-    threads.push(spawn("relay-udp-c2s", Box::new(move || lane.run()))?);
-    let lane = s2c.clone();
-    threads.push(spawn("relay-udp-s2c", Box::new(move || lane.run()))?);
+    let (lane, sh) = (c2s.clone(), shared.clone());
+    threads.push(spawn(
+        "relay-udp-c2s",
+        Box::new(move || {
+            sh.enter_data_thread();
+            lane.run()
+        }),
+    )?);
+    let (lane, sh) = (s2c.clone(), shared.clone());
+    threads.push(spawn(
+        "relay-udp-s2c",
+        Box::new(move || {
+            sh.enter_data_thread();
+            lane.run()
+        }),
+    )?);
 
     let reader = ListenReader {
         listen,
@@ -147,6 +159,7 @@ struct ListenReader {
 
 impl ListenReader {
     fn run(self) {
+        self.shared.enter_data_thread();
         let sessions: Arc<Mutex<HashMap<SocketAddr, Arc<Session>>>> = Arc::default();
         let mut readers: Vec<JoinHandle<()>> = Vec::new();
         let mut buf = vec![0u8; MAX_DATAGRAM];
@@ -225,6 +238,7 @@ impl ListenReader {
         let h = std::thread::Builder::new()
             .name("relay-udp-session".into())
             .spawn(move || {
+                shared.enter_data_thread();
                 let mut buf = vec![0u8; MAX_DATAGRAM];
                 while !shared.stop.load(Ordering::Relaxed) {
                     match s.sock.recv(&mut buf) {
