@@ -9,7 +9,8 @@
 //! traffic sent straight to the receiver (the relay costs one extra hop).
 //!
 //! Run: `cargo bench -p teleop-sim --bench relay` (about 15 s).
-//! `RELAY_BENCH_N` changes the message count per case (default 2000).
+//! `RELAY_BENCH_N` changes the message count per case (default 2000);
+//! `RELAY_BENCH_RT=N` runs the relay's threads under SCHED_FIFO N.
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, UdpSocket};
@@ -121,6 +122,9 @@ fn run(proto: Proto, delay_s: Option<f64>, n: usize) -> Vec<f64> {
 
 fn start(proto: Proto, target: SocketAddr, d: f64) -> relay::RelayHandle {
     let mut cfg = RelayConfig::new(proto, lo(), target);
+    cfg.realtime_priority = std::env::var("RELAY_BENCH_RT")
+        .ok()
+        .and_then(|v| v.parse().ok());
     cfg.params = LinkParams {
         t1_s: d,
         t2_s: d,
@@ -132,7 +136,7 @@ fn start(proto: Proto, target: SocketAddr, d: f64) -> relay::RelayHandle {
 fn report_inside(s: &relay::RelayStats) {
     let us = |v: Option<f64>| v.map_or(f64::NAN, |v| v * 1e6);
     println!(
-        "    inside the relay (send returned - release): p50 {:.0} us  p99 {:.0} us  max {:.0} us",
+        "    inside the relay (release - scheduled): p50 {:.0} us  p99 {:.0} us  max {:.0} us",
         us(s.c2s.added_delay_p50_s),
         us(s.c2s.added_delay_p99_s),
         us(s.c2s.added_delay_max_s)
