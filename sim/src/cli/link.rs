@@ -11,7 +11,7 @@
 
 use anyhow::Context;
 use serde::Serialize;
-use std::io::BufRead;
+use std::io::{BufRead, Write};
 use std::net::{SocketAddr, ToSocketAddrs};
 use std::time::Duration;
 use teleop_sim::relay::{
@@ -19,6 +19,11 @@ use teleop_sim::relay::{
 };
 
 #[derive(clap::Args, Debug)]
+#[command(after_help = "\
+Control on stdin, one command per line (several settings per line apply together):
+  t1 0.2 | t2 0.05 jitter 0.001 | loss 0.1 (UDP) | stats | quit
+End of stdin does not stop the relay; quit, SIGINT, SIGTERM or --duration do, after
+printing the final counters. See docs/relay.md.")]
 pub struct Args {
     /// Transport to relay (Zenoh's `tcp/` or `udp/` locators).
     #[arg(long, value_enum)]
@@ -165,30 +170,40 @@ struct Printer {
 }
 
 impl Printer {
+    /// A reader that went away (closed pipe) must not stop the relay, so
+    /// write errors are ignored rather than panicking as `println!` would.
     fn emit(&self, e: &Event) {
-        if self.json {
+        let text = if self.json {
             match serde_json::to_string(e) {
-                Ok(s) => println!("{s}"),
-                Err(err) => eprintln!("teleop-sim link: cannot print an event: {err}"),
+                Ok(s) => s,
+                Err(err) => {
+                    serde_json::json!({"event": "error", "message": err.to_string()}).to_string()
+                }
             }
-            return;
-        }
-        match e {
-            Event::Listening {
-                proto,
-                listen,
-                target,
-                seed,
-                params,
-            } => println!(
-                "listening: {proto} {listen} -> {target}  {}  seed {seed}",
-                fmt_params(params)
-            ),
-            Event::Set { params } => println!("set: {}", fmt_params(params)),
-            Event::Error { message } => println!("error: {message}"),
-            Event::Stats(s) => print_stats("stats", s),
-            Event::Final(s) => print_stats("final", s),
-        }
+        } else {
+            text_of(e)
+        };
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "{text}").and_then(|_| out.flush());
+    }
+}
+
+fn text_of(e: &Event) -> String {
+    match e {
+        Event::Listening {
+            proto,
+            listen,
+            target,
+            seed,
+            params,
+        } => format!(
+            "listening: {proto} {listen} -> {target}  {}  seed {seed}",
+            fmt_params(params)
+        ),
+        Event::Set { params } => format!("set: {}", fmt_params(params)),
+        Event::Error { message } => format!("error: {message}"),
+        Event::Stats(s) => stats_text("stats", s),
+        Event::Final(s) => stats_text("final", s),
     }
 }
 
@@ -199,15 +214,15 @@ fn fmt_params(p: &LinkParams) -> String {
     )
 }
 
-fn print_stats(what: &str, s: &RelayStats) {
-    println!(
+fn stats_text(what: &str, s: &RelayStats) -> String {
+    let mut t = format!(
         "{what}: {:.3} s  sessions {} opened, {} active, {} connect failures",
         s.elapsed_s, s.sessions_opened, s.sessions_active, s.connect_failures
     );
     for (name, d) in [("c2s (t1)", &s.c2s), ("s2c (t2)", &s.s2c)] {
         let us = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}", v * 1e6));
-        println!(
-            "  {name}: {} items {} bytes, forwarded {}, dropped {} loss {} overflow, \
+        t += &format!(
+            "\n  {name}: {} items {} bytes, forwarded {}, dropped {} loss {} overflow, \
              {} send errors, delayed {}, order-held {}, queue {} (max {}), \
              added delay p50 {} us p99 {} us max {} us",
             d.items,
@@ -225,6 +240,7 @@ fn print_stats(what: &str, s: &RelayStats) {
             us(d.added_delay_max_s),
         );
     }
+    t
 }
 
 pub fn run(a: Args) -> anyhow::Result<i32> {
@@ -275,8 +291,9 @@ async fn control_loop(
         })
         .context("cannot start the stdin reader")?;
     let mut stdin_open = true;
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .context("cannot watch SIGTERM")?;
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut term = signal(SignalKind::terminate()).context("cannot watch SIGTERM")?;
+    let mut int = signal(SignalKind::interrupt()).context("cannot watch SIGINT")?;
     let far = Duration::from_secs(86400 * 365);
     let end = tokio::time::sleep(duration.unwrap_or(far));
     tokio::pin!(end);
@@ -285,7 +302,7 @@ async fn control_loop(
     loop {
         tokio::select! {
             _ = &mut end => return Ok(()),
-            _ = tokio::signal::ctrl_c() => return Ok(()),
+            _ = int.recv() => return Ok(()),
             _ = term.recv() => return Ok(()),
             _ = tick.tick(), if interval.is_some() => out.emit(&Event::Stats(&relay.stats())),
             line = lines.recv(), if stdin_open => match line {
