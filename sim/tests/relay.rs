@@ -261,6 +261,42 @@ fn udp_at_10_khz_for_1_s_loses_nothing_without_loss() {
     assert!(stats.c2s.max_queue_depth >= 50, "{stats:?}");
 }
 
+#[test]
+fn udp_jitter_with_reorder_reorders_and_loses_only_what_loss_drops() {
+    let _serial = serial();
+    const N: u64 = 2000;
+    let rx = UdpSocket::bind(lo()).unwrap();
+    let mut cfg = RelayConfig::new(Proto::Udp, lo(), rx.local_addr().unwrap());
+    cfg.params = LinkParams {
+        t1_s: 0.005,
+        jitter_s: 0.003,
+        loss: 0.1,
+        ..LinkParams::default()
+    };
+    cfg.reorder = true;
+    cfg.seed = 11;
+    let relay = relay::start(&cfg).unwrap();
+    let got = udp_numbers_through(rx, relay.local_addr(), N, Duration::from_micros(100));
+    let stats = relay.stop();
+    assert_eq!(stats.c2s.items, N);
+    assert_eq!(
+        got.len() as u64,
+        N - stats.c2s.dropped_loss,
+        "lost beyond the loss draw"
+    );
+    // Binomial(2000, 0.1): mean 200, sd 13.4; 5 sd either side.
+    assert!((133..=267).contains(&stats.c2s.dropped_loss), "{stats:?}");
+    let overtaken = got.windows(2).filter(|w| w[1] < w[0]).count();
+    assert!(
+        overtaken > 100,
+        "only {overtaken} reorderings with 3 ms jitter at 10 kHz"
+    );
+    let mut sorted = got.clone();
+    sorted.sort();
+    sorted.dedup();
+    assert_eq!(sorted.len(), got.len(), "duplicates");
+}
+
 /// Accept one connection; read 16-byte records (seq, send time) until end of
 /// stream; return (seq, one-way s) per record and whether the stream ended
 /// cleanly on a record boundary.

@@ -60,7 +60,8 @@ impl LatenessHistogram {
 /// Counters of one direction, shared by every queue of that direction.
 #[derive(Debug, Default)]
 pub struct DirCounters {
-    /// Datagrams or chunks received.
+    /// Datagrams or chunks received (TCP: the end of stream counts as one
+    /// item of 0 bytes, so `forwarded` shows it was delivered).
     pub items: AtomicU64,
     pub bytes: AtomicU64,
     /// Sent on (after their hold).
