@@ -10,7 +10,8 @@
 //!
 //! Run: `cargo bench -p teleop-sim --bench relay` (about 15 s).
 //! `RELAY_BENCH_N` changes the message count per case (default 2000);
-//! `RELAY_BENCH_RT=N` runs the relay's threads under SCHED_FIFO N.
+//! `RELAY_BENCH_RT=N` runs the relay's threads under SCHED_FIFO N;
+//! `RELAY_BENCH_SPIN_US` overrides the spin margin.
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, UdpSocket};
@@ -125,6 +126,12 @@ fn start(proto: Proto, target: SocketAddr, d: f64) -> relay::RelayHandle {
     cfg.realtime_priority = std::env::var("RELAY_BENCH_RT")
         .ok()
         .and_then(|v| v.parse().ok());
+    if let Some(us) = std::env::var("RELAY_BENCH_SPIN_US")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+    {
+        cfg.spin_s = us * 1e-6;
+    }
     cfg.params = LinkParams {
         t1_s: d,
         t2_s: d,
