@@ -236,13 +236,17 @@ impl<C: Compensator> Smcpe<C> {
     }
 
     /// Engage from where the stage is, without a jump: every filter at rest
-    /// at its present input, S = 0, and Pest = 0 (the force believed applied
-    /// is the model's holding force ks xs + Fe). `applied_voltage_v` is the
-    /// voltage on the amplifier now (the slew limit starts from it). If the
-    /// reference equals xs and Fe = 0 the first command asks the compensator
-    /// for xs, i.e. holds the stage; otherwise the error then follows the
-    /// desired impedance from rest. Non-finite values are taken as 0. The
-    /// compensator's own state is the caller's business.
+    /// at its present input, S = 0. The force believed applied is ks Hx(v)
+    /// for the voltage on the amplifier when the compensator predicts its
+    /// displacement ([`Compensator::predicted_displacement_m`]; Pest then
+    /// starts at the model's error, and with the reference at xs and Fe = 0
+    /// the first command is the voltage already applied, even where the
+    /// model is off), else the holding force ks xs + Fe (Pest = 0; the first
+    /// command asks the compensator for xs). Otherwise the error then follows
+    /// the desired impedance from rest. `applied_voltage_v` is the voltage on
+    /// the amplifier now (the slew limit starts from it). Non-finite values
+    /// are taken as 0. The compensator's own state is the caller's business:
+    /// it must have been told that voltage.
     pub fn reset(&mut self, i: &SlaveInputs, applied_voltage_v: f64) {
         let f = |v: f64| if v.is_finite() { v } else { 0.0 };
         let kp = self.p.position_scale_m_per_rad;
@@ -256,7 +260,14 @@ impl<C: Compensator> Smcpe<C> {
         self.est_fe.reset(fe);
         self.est_xr.reset(xr);
         self.est_vr.reset(vr);
-        self.uf_applied_n = self.p.plant_stiffness_n_per_m * xs + fe;
+        // The force believed applied: what the model says the voltage on
+        // the amplifier does (H_F = ks Hx, eq. 4) when the compensator knows
+        // it, else the holding force ks xs + Fe. With the former, Pest starts
+        // at the model's error here and the first command is that voltage.
+        self.uf_applied_n = match self.compensator.predicted_displacement_m() {
+            Some(x) if x.is_finite() => self.p.plant_stiffness_n_per_m * x,
+            _ => self.p.plant_stiffness_n_per_m * xs + fe,
+        };
         self.est_u.reset(self.uf_applied_n);
         // S = e' + (b̄s e + I)/m̄s = 0 with e' = 0 - xr'.
         self.integral_n_s =
@@ -342,20 +353,34 @@ impl<C: Compensator> Smcpe<C> {
             .clamp(self.voltage_v - max_step, self.voltage_v + max_step)
             .clamp(p.v_min_v, p.v_max_v);
         let saturated = v != v_raw;
-        if saturated {
-            // Anti-windup: the stage did not get uF. Tell the compensator what
-            // it got, freeze the integral in S, and keep feeding Pest the last
-            // force known to be applied (there is no forward model of Hx
-            // here): Pest's filter loop integrates like the integral of S and
-            // would otherwise wind up by ~1e5 N within 0.3 s.
-        } else {
-            self.integral_n_s += (kd * e + fe_f) * dt_s;
-            self.uf_applied_n = uf;
+        let increment_n_s = (kd * e + fe_f) * dt_s;
+        // Anti-windup by conditional integration: while the stage does not
+        // get uF, integrate only in the direction that leads out of the
+        // saturation (a larger integral lowers uF, so when v_raw is above v
+        // only positive increments). Freezing it outright latches: in Hold,
+        // an integral frozen at the wrong value can hold the command at an
+        // amplifier limit for ever, far from the safe position.
+        if !saturated || increment_n_s * (v_raw - v) > 0.0 {
+            self.integral_n_s += increment_n_s;
         }
         // Every sample, saturated or not: a compensator with a forward model
         // (PiCompensator) steps it with what the stage really got, so its
         // state never falls out of step with the stage.
         self.compensator.applied(v);
+        if !saturated {
+            self.uf_applied_n = uf;
+        } else if let Some(x) = self
+            .compensator
+            .predicted_displacement_m()
+            .filter(|x| x.is_finite())
+        {
+            // What the model says the voltage really applied does (H_F =
+            // ks Hx): Pest stays the model's error.
+            self.uf_applied_n = ks * x;
+        }
+        // Else keep feeding Pest the last force known to be applied: Pest's
+        // filter loop integrates like the integral of S and would wind up by
+        // ~1e5 N within 0.3 s on the unsaturated uF.
         self.voltage_v = v;
         Ok(SlaveOutputs {
             voltage_v: v,

@@ -88,6 +88,10 @@ impl Compensator for PiCompensator {
         self.forward.step(voltage_v);
         self.forward.sync_inverse(&mut self.inverse);
     }
+
+    fn predicted_displacement_m(&self) -> Option<f64> {
+        Some(self.forward.displacement_m())
+    }
 }
 
 #[cfg(test)]

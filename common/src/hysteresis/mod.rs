@@ -33,6 +33,14 @@ pub trait Compensator: Send {
     /// state to what the stage saw, so a saturated sample does not leave the
     /// inverse out of step with the stage.
     fn applied(&mut self, voltage_v: f64);
+    /// Quasi-static displacement [m] the compensator's forward model gives
+    /// for the voltages applied so far, if it has one. The slave controller
+    /// engages with it: the force the model believes applied is then ks
+    /// times this, not ks xs, so the first command is the voltage already
+    /// on the amplifier even where the model is off (a bumpless start).
+    fn predicted_displacement_m(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// A hysteresis-free stage, x = gain * v: for controller tests and for a
