@@ -104,3 +104,66 @@ impl MasterSite {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+
+    const DT: f64 = 1e-4;
+
+    fn site() -> MasterSite {
+        MasterSite::new(Config::preset("paper").unwrap().master_site_params()).unwrap()
+    }
+
+    fn sensors(angle_rad: f64, operator_force_n: f64) -> MasterSensors {
+        MasterSensors {
+            angle_rad,
+            operator_force_n,
+        }
+    }
+
+    #[test]
+    fn refused_input_gives_zero_torque_and_is_counted() {
+        let mut m = site();
+        // A pushing operator: the controller commands a torque.
+        let mut o = MasterCycleOutputs::default();
+        for k in 0..100 {
+            o = m.step(&sensors(0.001 * k as f64, 0.5), Some(1e-3), DT);
+        }
+        assert!(!o.refused);
+        assert!(o.torque_nm.abs() > 1e-4, "torque {}", o.torque_nm);
+        for (k, bad) in [
+            sensors(f64::NAN, 0.5),
+            sensors(0.1, f64::INFINITY),
+            sensors(f64::NEG_INFINITY, f64::NAN),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let o = m.step(bad, Some(1e-3), DT);
+            assert!(o.refused);
+            assert_eq!(o.torque_nm, 0.0);
+            assert!(o.theta_rad.is_finite() && o.theta_ddot_desired_rad_s2.is_finite());
+            assert_eq!(m.refused(), k as u64 + 1);
+        }
+        // A NaN force from the wire is refused the same way.
+        let o = m.step(&sensors(0.1, 0.5), Some(f64::NAN), DT);
+        assert!(o.refused && o.torque_nm == 0.0);
+        assert_eq!(m.refused(), 4);
+        // And good input works again.
+        let o = m.step(&sensors(0.1, 0.5), Some(1e-3), DT);
+        assert!(!o.refused && o.torque_nm != 0.0);
+    }
+
+    #[test]
+    fn first_sample_starts_the_velocity_estimate_at_rest() {
+        let mut m = site();
+        // Far from 0 at the first sample: no velocity spike.
+        let o = m.step(&sensors(2.5, 0.0), None, DT);
+        assert_eq!(o.theta_dot_rad_s, 0.0);
+        assert_eq!(o.reflected_force_n, 0.0);
+        let o = m.step(&sensors(2.5, 0.0), None, DT);
+        assert!(o.theta_dot_rad_s.abs() < 1e-12);
+    }
+}
