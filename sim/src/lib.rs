@@ -5,4 +5,5 @@
 
 pub mod plot;
 pub mod record;
+pub mod runner;
 pub mod world;

@@ -1,0 +1,490 @@
+//! The offline experiments: the whole teleoperator in one process on
+//! virtual time, deterministic for a seed (issue 3).
+//!
+//! Where things live:
+//! - [`scenario`]: the scenarios and their defaults, the `run.*` settings;
+//! - [`teleop`]: the teleoperated loop (SimMaster + MasterSite, SimStage +
+//!   SlaveSite, the link's delay lines);
+//! - [`open_loop`]: the sweep and feedforward experiments;
+//! - [`link`]: one direction of the link (sample-and-hold + delay);
+//! - [`identification`]: the PI model from the simulated sweeps, sweep CSVs;
+//! - [`metrics`], [`summary`]: the figures and summary.json;
+//! - [`figures`]: the PNG plots of a record.
+//!
+//! Use: [`RunRequest::prepare`] (config, `--set`, world, delays), then
+//! [`PreparedRun::execute`], then [`RunOutput::write`].
+
+pub mod clock;
+pub mod figures;
+pub mod identification;
+pub mod link;
+pub mod metrics;
+pub mod open_loop;
+pub mod scenario;
+pub mod summary;
+pub mod teleop;
+
+pub use scenario::{RunSettings, Scenario, RUN_KEYS, SCENARIO_NAMES};
+pub use summary::Summary;
+pub use teleop::{Teleop, TeleopSample, TeleopSetup};
+
+use crate::record::{write_csv, Row};
+use crate::world::{WorldError, WorldParams};
+use figures::Scales;
+use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
+use std::path::{Path, PathBuf};
+use summary::{pct_of_peak, Figures, HoldSummary, StabilitySummary};
+use teleop_common::config::{Config, ConfigError};
+use teleop_common::control::ControlError;
+use teleop_common::hysteresis::{HysteresisError, HysteresisModel, IdentifyOptions};
+use teleop_common::stability::{check_stability, StabilityError};
+
+/// Why a run could not be set up. Every message names the key or input.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("{0}")]
+    Config(ConfigError),
+    #[error("{context}: {error}")]
+    World { context: String, error: WorldError },
+    #[error("hysteresis model: {0}")]
+    Model(HysteresisError),
+    #[error("controller: {0}")]
+    Control(ControlError),
+    #[error("stability check: {0}")]
+    Stability(StabilityError),
+    #[error("`{key}`: {why}")]
+    Setting { key: String, why: String },
+}
+
+// Hand-written (not #[from]) so that the inner error is shown once, not
+// again as a `source` in anyhow's chain.
+impl From<ConfigError> for RunError {
+    fn from(e: ConfigError) -> Self {
+        RunError::Config(e)
+    }
+}
+impl From<HysteresisError> for RunError {
+    fn from(e: HysteresisError) -> Self {
+        RunError::Model(e)
+    }
+}
+impl From<ControlError> for RunError {
+    fn from(e: ControlError) -> Self {
+        RunError::Control(e)
+    }
+}
+impl From<StabilityError> for RunError {
+    fn from(e: StabilityError) -> Self {
+        RunError::Stability(e)
+    }
+}
+
+/// What the user asked for.
+#[derive(Debug, Clone)]
+pub struct RunRequest {
+    pub scenario: Scenario,
+    /// The config as loaded (preset or file), before `sets`.
+    pub config: Config,
+    /// "preset NAME" or the file's path, for the summary.
+    pub config_label: String,
+    pub preset: Option<String>,
+    /// `key=value`: config keys, `world.*` and `run.*`.
+    pub sets: Vec<String>,
+    pub t1_s: Option<f64>,
+    pub t2_s: Option<f64>,
+    pub seed: Option<u64>,
+    /// A model file (model, its path) instead of identifying one.
+    pub model: Option<(HysteresisModel, String)>,
+}
+
+/// A run with every setting resolved and validated.
+#[derive(Debug, Clone)]
+pub struct PreparedRun {
+    pub scenario: Scenario,
+    pub config: Config,
+    pub config_label: String,
+    pub preset: Option<String>,
+    pub world: WorldParams,
+    pub settings: RunSettings,
+    pub t1_s: f64,
+    pub t2_s: f64,
+    pub model: Option<(HysteresisModel, String)>,
+}
+
+/// Flatten a TOML table into (dotted key, value text) pairs.
+fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<(String, String)>) {
+    for (k, v) in table {
+        let key = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match v {
+            toml::Value::Table(t) => flatten(&key, t, out),
+            other => out.push((key, other.to_string())),
+        }
+    }
+}
+
+impl RunRequest {
+    /// Resolve the config (`--set` config and `world.*` keys), the world
+    /// (scenario defaults, then the config's `[world]`, then `--seed`), the
+    /// `run.*` settings and the delays. Unknown keys are refused by name.
+    pub fn prepare(self) -> Result<PreparedRun, RunError> {
+        let mut settings = RunSettings::defaults(self.scenario);
+        let mut config_sets = Vec::new();
+        for set in &self.sets {
+            let Some((key, value)) = set.split_once('=') else {
+                return Err(RunError::Setting {
+                    key: set.clone(),
+                    why: "expected key=value".into(),
+                });
+            };
+            let key = key.trim();
+            if key.starts_with("run.") {
+                settings.set(key, value.trim())?;
+            } else {
+                config_sets.push(set.clone());
+            }
+        }
+        let config = self.config.with_overrides(&config_sets)?;
+        let mut world = WorldParams::default();
+        for (k, v) in self.scenario.world_defaults(&config) {
+            world.set(&k, &v).map_err(|e| RunError::World {
+                context: format!("scenario default world.{k}={v}"),
+                error: e,
+            })?;
+        }
+        let mut given = Vec::new();
+        flatten("", &config.world, &mut given);
+        for (k, v) in given {
+            world.set(&k, &v).map_err(|e| RunError::World {
+                context: format!("`world.{k}={v}`"),
+                error: e,
+            })?;
+        }
+        if let Some(seed) = self.seed {
+            world
+                .set("seed", &seed.to_string())
+                .map_err(|e| RunError::World {
+                    context: "--seed".into(),
+                    error: e,
+                })?;
+        }
+        let (d1, d2) = self.scenario.default_delays_s();
+        let (t1_s, t2_s) = (self.t1_s.unwrap_or(d1), self.t2_s.unwrap_or(d2));
+        for (name, d) in [("--t1", t1_s), ("--t2", t2_s)] {
+            if !(d.is_finite() && (0.0..=10.0).contains(&d)) {
+                return Err(RunError::Setting {
+                    key: name.into(),
+                    why: format!("{d} s: must be a delay in [0, 10] s"),
+                });
+            }
+        }
+        if !self.scenario.is_teleoperated() && (t1_s > 0.0 || t2_s > 0.0) {
+            return Err(RunError::Setting {
+                key: "--t1/--t2".into(),
+                why: format!("the {} scenario has no link", self.scenario.name()),
+            });
+        }
+        Ok(PreparedRun {
+            scenario: self.scenario,
+            config,
+            config_label: self.config_label,
+            preset: self.preset,
+            world,
+            settings,
+            t1_s,
+            t2_s,
+            model: self.model,
+        })
+    }
+}
+
+/// A finished run.
+#[derive(Debug, Clone)]
+pub struct RunOutput {
+    pub summary: Summary,
+    /// One row per slave sample (run.csv).
+    pub rows: Vec<Row>,
+    /// kp theta_true + offset per row (teleoperated runs) [m].
+    pub master_scaled_m: Option<Vec<f64>>,
+    pub scales: Option<Scales>,
+    /// The model the run used (model.toml).
+    pub model: HysteresisModel,
+    /// The identification sweeps (train.csv, test.csv) of the sweep scenario.
+    pub sweeps: Option<(SweepRecord, SweepRecord)>,
+    /// Set when the gains are not absolutely stable at the run's delay.
+    pub stability_warning: Option<String>,
+}
+
+impl PreparedRun {
+    fn identification_options(&self) -> IdentifyOptions {
+        IdentifyOptions {
+            n_operators: self.settings.operators,
+            modified: self.settings.modified,
+            ..IdentifyOptions::default()
+        }
+    }
+
+    /// The model and its report: loaded, or identified on this world's
+    /// training sweep; judged on its held-out sweep either way.
+    pub fn model_fit(&self) -> Result<(ModelFit, SweepRecord, SweepRecord), RunError> {
+        let dt = 1.0 / self.config.slave.rate_hz;
+        let (train, test) = identification_sweeps(&self.world, dt)?;
+        let fit = match &self.model {
+            Some((m, path)) => judge_model(m.clone(), path.clone(), &test)?,
+            None => identify_model(&train, &test, &self.identification_options())?,
+        };
+        Ok((fit, train, test))
+    }
+
+    /// Run the scenario.
+    pub fn execute(&self) -> Result<RunOutput, RunError> {
+        let (fit, train, test) = self.model_fit()?;
+        let mut out = if self.scenario.is_teleoperated() {
+            self.execute_teleop(&fit)?
+        } else {
+            self.execute_open_loop(&fit)?
+        };
+        if self.scenario == Scenario::Sweep {
+            out.sweeps = Some((train, test));
+        }
+        Ok(out)
+    }
+
+    fn base_summary(&self, fit: &ModelFit) -> Summary {
+        Summary {
+            scenario: self.scenario.name().into(),
+            config: self.config_label.clone(),
+            preset: self.preset.clone(),
+            seed: self.world.seed,
+            t1_s: self.t1_s,
+            t2_s: self.t2_s,
+            duration_s: self.settings.duration_s,
+            steps: 0,
+            tracking_rms_nm: f64::NAN,
+            tracking_max_nm: f64::NAN,
+            tracking_rms_pct_travel: f64::NAN,
+            tracking_max_pct_travel: f64::NAN,
+            tracking_measured_rms_nm: f64::NAN,
+            tracking_vs_master_rms_nm: None,
+            force_tracking_rms_pct: None,
+            force_reflection_rms_pct: None,
+            puncture_time_s: None,
+            puncture_felt_s: None,
+            peak_force_n: 0.0,
+            voltage_saturated_pct: 0.0,
+            master_torque_saturated_pct: None,
+            hysteresis_width_pct_travel: None,
+            small_signal_width_pct_travel: None,
+            engaged_pct: None,
+            hold: None,
+            refused_samples: 0,
+            identification: fit.report.clone(),
+            stability: None,
+            realtime_factor: f64::NAN,
+            realtime_factor_cpu: f64::NAN,
+        }
+    }
+
+    fn fill_tracking(&self, s: &mut Summary, f: &Figures) {
+        let travel = self.config.slave.travel_m;
+        s.tracking_rms_nm = f.tracking.rms() * 1e9;
+        s.tracking_max_nm = f.tracking.max_abs() * 1e9;
+        s.tracking_rms_pct_travel = 100.0 * f.tracking.rms() / travel;
+        s.tracking_max_pct_travel = 100.0 * f.tracking.max_abs() / travel;
+        s.tracking_measured_rms_nm = f.measured.rms() * 1e9;
+        s.voltage_saturated_pct = if f.samples > 0 {
+            100.0 * f.saturated as f64 / f.samples as f64
+        } else {
+            0.0
+        };
+        s.peak_force_n = f.peak_force_n;
+        s.steps = f.samples;
+    }
+
+    fn execute_open_loop(&self, fit: &ModelFit) -> Result<RunOutput, RunError> {
+        let d = self.settings.duration_s;
+        let r = match self.scenario {
+            Scenario::Sweep => open_loop::run_sweep(&self.world, &self.config, d)?,
+            _ => open_loop::run_feedforward(&self.world, &self.config, &fit.model, d)?,
+        };
+        let mut f = Figures {
+            samples: r.rows.len() as u64,
+            saturated: r.saturated,
+            ..Figures::default()
+        };
+        for row in &r.rows[r.window_start..] {
+            if let (Some(x), Some(xs), Some(xr)) = (
+                row.true_position_m,
+                row.slave_position_m,
+                row.slave_reference_m,
+            ) {
+                f.tracking.push(x - xr);
+                f.measured.push(xs - xr);
+            }
+        }
+        let mut s = self.base_summary(fit);
+        self.fill_tracking(&mut s, &f);
+        let travel = self.config.slave.travel_m;
+        s.hysteresis_width_pct_travel = Some(100.0 * r.loop_width_m / travel);
+        s.small_signal_width_pct_travel = r.small_signal_width_m.map(|w| 100.0 * w / travel);
+        s.realtime_factor = d / r.wall_s.max(1e-9);
+        s.realtime_factor_cpu = d / r.cpu_s.max(1e-9);
+        Ok(RunOutput {
+            summary: s,
+            rows: r.rows,
+            master_scaled_m: None,
+            scales: None,
+            model: fit.model.clone(),
+            sweeps: None,
+            stability_warning: None,
+        })
+    }
+
+    fn execute_teleop(&self, fit: &ModelFit) -> Result<RunOutput, RunError> {
+        let cfg = &self.config;
+        let hold_s = cfg.exchange_hold_delay_s();
+        let round_trip = self.t1_s + self.t2_s;
+        let report = check_stability(&cfg.two_port(), round_trip + hold_s)?;
+        let stability_warning = (!report.absolutely_stable).then(|| {
+            format!(
+                "the gains of {} are NOT absolutely stable at T1 + T2 + exchange hold = {:.4} s \
+                 (eta_min = {:.3}; largest round trip they tolerate: {}); a live server would \
+                 refuse this session. Running anyway to show what happens.",
+                self.config_label,
+                round_trip + hold_s,
+                report.eta_min,
+                report
+                    .max_delay_s
+                    .map_or("none".to_string(), |t| format!("{t:.3e} s")),
+            )
+        });
+        let mut lp = Teleop::new(&TeleopSetup {
+            config: cfg,
+            world: &self.world,
+            model: &fit.model,
+            t1_s: self.t1_s,
+            t2_s: self.t2_s,
+            start_position_m: self.settings.start_position_m,
+            park_s: self.settings.park_s,
+        })?;
+        let n = (self.settings.duration_s * cfg.slave.rate_hz).round() as usize;
+        let mut rows = Vec::with_capacity(n);
+        let mut master = Vec::with_capacity(n);
+        let mut f = Figures::default();
+        let kf = cfg.scaling.force;
+        let watch = clock::Stopwatch::start();
+        for _ in 0..n {
+            let smp = lp.step();
+            accumulate(&mut f, &smp, kf);
+            master.push(smp.master_scaled_m);
+            rows.push(smp.row);
+        }
+        let (wall_s, cpu_s) = watch.elapsed();
+        let mut s = self.base_summary(fit);
+        self.fill_tracking(&mut s, &f);
+        s.tracking_vs_master_rms_nm = Some(f.vs_master.rms() * 1e9);
+        // Force tracking only means something if the needle touched a cell
+        // (otherwise the peak is the load cell's noise).
+        if f.peak_force_n > 0.0 {
+            s.force_tracking_rms_pct = pct_of_peak(f.force.rms(), f.peak_rendered_n);
+            s.force_reflection_rms_pct = pct_of_peak(f.reflection.rms(), f.peak_scaled_cell_n);
+        }
+        s.puncture_time_s = lp.punctured_at_s();
+        s.puncture_felt_s = lp.master().truth().puncture_felt_s;
+        s.master_torque_saturated_pct =
+            Some(100.0 * f.master_saturated as f64 / f.samples.max(1) as f64);
+        s.engaged_pct = Some(100.0 * f.engaged as f64 / f.samples.max(1) as f64);
+        s.hold = lp.hold().map(|(t_s, cause)| HoldSummary { t_s, cause });
+        s.refused_samples = lp.slave_site().refused() + lp.master_site().refused();
+        s.stability = Some(StabilitySummary {
+            round_trip_s: round_trip,
+            exchange_hold_s: hold_s,
+            report,
+        });
+        s.realtime_factor = self.settings.duration_s / wall_s.max(1e-9);
+        s.realtime_factor_cpu = self.settings.duration_s / cpu_s.max(1e-9);
+        Ok(RunOutput {
+            summary: s,
+            rows,
+            master_scaled_m: Some(master),
+            scales: Some(Scales {
+                kp_m_per_rad: lp.kp_m_per_rad(),
+                offset_m: lp.offset_m(),
+                kf,
+            }),
+            model: fit.model.clone(),
+            sweeps: None,
+            stability_warning,
+        })
+    }
+}
+
+/// One teleoperated sample into the figures.
+#[inline]
+fn accumulate(f: &mut Figures, s: &TeleopSample, kf: f64) {
+    let r = &s.row;
+    f.samples += 1;
+    f.saturated += u64::from(s.saturated);
+    f.master_saturated += u64::from(s.master_saturated);
+    f.peak_force_n = f.peak_force_n.max(s.cell_force_n);
+    if !s.engaged {
+        return;
+    }
+    f.engaged += 1;
+    let (x, xs, xr) = (
+        r.true_position_m.unwrap_or(f64::NAN),
+        r.slave_position_m.unwrap_or(f64::NAN),
+        r.slave_reference_m.unwrap_or(f64::NAN),
+    );
+    f.tracking.push(x - xr);
+    f.measured.push(xs - xr);
+    f.vs_master.push(x - s.master_scaled_m);
+    let (fh, rendered) = (
+        r.fh_n.unwrap_or(f64::NAN),
+        r.kf_fe_received_n.unwrap_or(f64::NAN),
+    );
+    f.force.push(fh - rendered);
+    f.reflection.push(rendered - kf * s.cell_force_n);
+    f.peak_rendered_n = f.peak_rendered_n.max(rendered.abs());
+    f.peak_scaled_cell_n = f.peak_scaled_cell_n.max((kf * s.cell_force_n).abs());
+}
+
+impl RunOutput {
+    /// run.csv, summary.json, model.toml, the PNGs, and for the sweep
+    /// train.csv and test.csv, into `dir` (created). Returns the files.
+    pub fn write(&self, dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.display()))?;
+        let mut files = Vec::new();
+        let p = dir.join("run.csv");
+        write_csv(&p, &self.rows)?;
+        files.push(p);
+        let p = dir.join("summary.json");
+        std::fs::write(&p, serde_json::to_string_pretty(&self.summary)? + "\n")
+            .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", p.display()))?;
+        files.push(p);
+        let p = dir.join("model.toml");
+        std::fs::write(&p, self.model.to_toml_string()?)
+            .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", p.display()))?;
+        files.push(p);
+        if let Some((train, test)) = &self.sweeps {
+            for (name, rec) in [("train.csv", train), ("test.csv", test)] {
+                let p = dir.join(name);
+                identification::write_sweep_csv(&p, rec)?;
+                files.push(p);
+            }
+        }
+        let title = format!("{} ({})", self.summary.scenario, self.summary.config);
+        files.extend(figures::write_figures(
+            dir,
+            &title,
+            &self.rows,
+            self.scales,
+            self.master_scaled_m.as_deref(),
+        )?);
+        Ok(files)
+    }
+}

@@ -1,0 +1,117 @@
+//! summary.json: the figures of one run. Definitions (also in
+//! docs/SIMULATION.md):
+//!
+//! - tracking error = true needle position - the reference the slave
+//!   followed at that sample (kp (theta + offset) as received, i.e. delayed
+//!   by T1 and the exchange, after Fp; for the open-loop scenarios the
+//!   desired position). Counted over engaged samples (teleoperated) or
+//!   after the first cycle (open loop). `tracking_measured_*` uses the
+//!   strain gauge instead (what the controller sees: 1 nm noise, one sample
+//!   late). `tracking_vs_master_rms_nm` compares with the master's
+//!   undelayed kp (theta_true + offset) instead.
+//! - force tracking error = Fh (handle load cell) - kf Fe as received and
+//!   rendered (what the master's impedance adds, b̄m theta' + j̄m theta''
+//!   over Lm, and noise), RMS over engaged samples as % of the peak
+//!   |kf Fe| rendered; `force_reflection_rms_pct` compares the rendered
+//!   kf Fe with kf times the true cell force at the same instant (what T2,
+//!   the exchange, Ff and the load cell's noise do), as % of its peak. Both
+//!   null without contact.
+//! - peak_force_n: the largest true cell force.
+//! - voltage_saturated_pct: samples whose command the amplifier range or the
+//!   slew limit clipped; master_torque_saturated_pct the same for the
+//!   master's torque limit.
+//! - realtime_factor: simulated time / wall-clock time of the loop;
+//!   realtime_factor_cpu: the same over the loop thread's CPU time, which a
+//!   loaded machine does not distort. Neither is deterministic; everything
+//!   else is, for a seed.
+
+use super::identification::IdentificationReport;
+use super::metrics::Stats;
+use serde::Serialize;
+use teleop_common::protocol::messages::HoldCause;
+use teleop_common::stability::StabilityReport;
+
+/// The stability check of the run's delay.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StabilitySummary {
+    /// T1 + T2 of the run [s].
+    pub round_trip_s: f64,
+    /// The exchange's worst-case sample-and-hold added to it [s].
+    pub exchange_hold_s: f64,
+    #[serde(flatten)]
+    pub report: StabilityReport,
+}
+
+/// When and why the slave first left Engaged.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct HoldSummary {
+    pub t_s: f64,
+    pub cause: HoldCause,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    pub scenario: String,
+    /// "preset NAME" or the config file.
+    pub config: String,
+    /// The preset's name, when the config is one.
+    pub preset: Option<String>,
+    pub seed: u64,
+    pub t1_s: f64,
+    pub t2_s: f64,
+    pub duration_s: f64,
+    /// Slave samples simulated (each with its master and link events).
+    pub steps: u64,
+    pub tracking_rms_nm: f64,
+    pub tracking_max_nm: f64,
+    pub tracking_rms_pct_travel: f64,
+    pub tracking_max_pct_travel: f64,
+    pub tracking_measured_rms_nm: f64,
+    pub tracking_vs_master_rms_nm: Option<f64>,
+    pub force_tracking_rms_pct: Option<f64>,
+    pub force_reflection_rms_pct: Option<f64>,
+    pub puncture_time_s: Option<f64>,
+    /// When the simulated hand felt it (run time) [s].
+    pub puncture_felt_s: Option<f64>,
+    pub peak_force_n: f64,
+    pub voltage_saturated_pct: f64,
+    /// Slave samples at which the master's torque command was clipped by
+    /// its limit (teleoperated) [%].
+    pub master_torque_saturated_pct: Option<f64>,
+    /// Loop width of the last cycle (open loop) [% of travel]: position
+    /// against voltage (sweep) or against the desired position (feedforward).
+    pub hysteresis_width_pct_travel: Option<f64>,
+    /// The same for a 10%-of-stroke triangle (sweep).
+    pub small_signal_width_pct_travel: Option<f64>,
+    /// Share of samples engaged (teleoperated) [%].
+    pub engaged_pct: Option<f64>,
+    pub hold: Option<HoldSummary>,
+    /// Samples the sites refused for non-finite input (slave + master).
+    pub refused_samples: u64,
+    pub identification: IdentificationReport,
+    pub stability: Option<StabilitySummary>,
+    pub realtime_factor: f64,
+    pub realtime_factor_cpu: f64,
+}
+
+/// Error statistics of a run, before they become a [`Summary`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Figures {
+    pub tracking: Stats,
+    pub measured: Stats,
+    pub vs_master: Stats,
+    pub force: Stats,
+    pub reflection: Stats,
+    pub peak_rendered_n: f64,
+    pub peak_scaled_cell_n: f64,
+    pub peak_force_n: f64,
+    pub saturated: u64,
+    pub master_saturated: u64,
+    pub samples: u64,
+    pub engaged: u64,
+}
+
+/// x / peak in %, or None when there was no force to speak of.
+pub fn pct_of_peak(rms: f64, peak: f64) -> Option<f64> {
+    (peak > 0.0 && rms.is_finite()).then(|| 100.0 * rms / peak)
+}
