@@ -1,6 +1,9 @@
 //! The `teleop-sim` subcommands, one file each.
 
+mod identify;
+mod plot;
 mod preset;
+mod run;
 mod stability;
 
 use clap::{Parser, Subcommand};
@@ -24,6 +27,12 @@ pub enum Command {
     Preset(preset::Args),
     /// Check Llewellyn's absolute stability of a config at a round-trip delay.
     Stability(stability::Args),
+    /// Run an offline experiment on virtual time (sweep, feedforward, free, inject, inject-delay).
+    Run(run::Args),
+    /// Fit the PI hysteresis model to recorded sweeps and write the model file.
+    Identify(identify::Args),
+    /// Plot a record (run.csv, server.csv, client.csv) again.
+    Plot(plot::Args),
 }
 
 /// Where the control configuration comes from: a file or a preset.
@@ -58,5 +67,8 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {
         Command::Preset(a) => preset::run(a),
         Command::Stability(a) => stability::run(a),
+        Command::Run(a) => run::run(a),
+        Command::Identify(a) => identify::run(a),
+        Command::Plot(a) => plot::run(a),
     }
 }

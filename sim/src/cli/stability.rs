@@ -58,7 +58,7 @@ fn print_text(o: &Output, cfg: &teleop_common::config::Config) {
         if r.absolutely_stable { "yes" } else { "NO" }
     );
     let at = match r.omega_at_min_rad_s {
-        Some(w) if w == 0.0 => "in the limit omega -> 0".to_string(),
+        Some(0.0) => "in the limit omega -> 0".to_string(),
         Some(w) => format!(
             "at omega = {w:.6} rad/s ({:.4} Hz)",
             w / std::f64::consts::TAU
