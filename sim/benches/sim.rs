@@ -1,9 +1,13 @@
 //! Cost of one 10 kHz step of the simulated world (read + write), per
-//! device. Budget: world + controllers < 250 ns per step (400x real time).
+//! device, and of the whole teleoperated loop (world, both sites, link).
+//! Budget: world + controllers < 250 ns per step (400x real time).
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::measurement::{Measurement, ValueFormatter};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use std::hint::black_box;
+use teleop_common::config::Config;
 use teleop_common::device::{MasterDevice, StageDriver};
+use teleop_sim::runner::{RunRequest, Scenario, Teleop, TeleopSetup};
 use teleop_sim::world::{Sweep, WorldParams};
 
 const DT: f64 = 1e-4;
@@ -55,5 +59,111 @@ fn benches(c: &mut Criterion) {
     });
 }
 
-criterion_group!(sim, benches);
-criterion_main!(sim);
+/// A teleoperated loop of `scenario` with `preset`, built as `run` builds it.
+fn teleop(scenario: Scenario, preset: &str) -> Teleop {
+    let p = RunRequest {
+        scenario,
+        config: Config::preset(preset).unwrap(),
+        config_label: preset.into(),
+        preset: Some(preset.into()),
+        sets: vec![],
+        t1_s: None,
+        t2_s: None,
+        seed: None,
+        model: None,
+    }
+    .prepare()
+    .unwrap();
+    let (fit, _, _) = p.model_fit().unwrap();
+    Teleop::new(&TeleopSetup {
+        config: &p.config,
+        world: &p.world,
+        model: &fit.model,
+        t1_s: p.t1_s,
+        t2_s: p.t2_s,
+        start_position_m: p.settings.start_position_m,
+        park_s: p.settings.park_s,
+    })
+    .unwrap()
+}
+
+/// One slave sample of the whole loop (with its master sample and link
+/// events): what `teleop-sim run` does per step, without storing the row.
+/// The needle goes through the whole injection (about 10 s of simulated
+/// time every 100k iterations), then keeps holding at the start.
+fn loop_benches<M: Measurement + 'static>(c: &mut Criterion<M>, suffix: &str) {
+    for (name, scenario, preset) in [
+        ("teleop_step_inject_loopback", Scenario::Inject, "loopback"),
+        ("teleop_step_inject_delay_wan", Scenario::InjectDelay, "wan"),
+    ] {
+        let mut lp = teleop(scenario, preset);
+        c.bench_function(&format!("{name}{suffix}"), |b| {
+            b.iter(|| black_box(lp.step()))
+        });
+    }
+}
+
+fn loop_benches_wall(c: &mut Criterion) {
+    loop_benches(c, "");
+}
+
+fn loop_benches_cpu(c: &mut Criterion<CpuTime>) {
+    loop_benches(c, "_cpu");
+}
+
+/// The bench thread's CPU time (CLOCK_THREAD_CPUTIME_ID) instead of wall
+/// time: on a machine shared with other work, wall time also counts the
+/// time the thread waited for a core.
+struct CpuTime;
+
+impl Measurement for CpuTime {
+    type Intermediate = f64;
+    type Value = f64;
+    fn start(&self) -> f64 {
+        teleop_sim::runner::clock::thread_cpu_s()
+    }
+    fn end(&self, start: f64) -> f64 {
+        (teleop_sim::runner::clock::thread_cpu_s() - start) * 1e9
+    }
+    fn add(&self, a: &f64, b: &f64) -> f64 {
+        a + b
+    }
+    fn zero(&self) -> f64 {
+        0.0
+    }
+    fn to_f64(&self, v: &f64) -> f64 {
+        *v
+    }
+    fn formatter(&self) -> &dyn ValueFormatter {
+        &NanosCpu
+    }
+}
+
+struct NanosCpu;
+
+impl ValueFormatter for NanosCpu {
+    fn scale_values(&self, _typical: f64, _values: &mut [f64]) -> &'static str {
+        "ns (CPU)"
+    }
+    fn scale_throughputs(&self, _typical: f64, t: &Throughput, values: &mut [f64]) -> &'static str {
+        let n = match *t {
+            Throughput::Elements(n) => n as f64,
+            _ => 1.0,
+        };
+        for v in values {
+            *v = n * 1e9 / *v;
+        }
+        "elem/s (CPU)"
+    }
+    fn scale_for_machines(&self, _values: &mut [f64]) -> &'static str {
+        "ns"
+    }
+}
+
+criterion_group!(sim, benches, loop_benches_wall);
+criterion_group! {
+    name = sim_cpu;
+    config = Criterion::default().with_measurement(CpuTime);
+    targets = loop_benches_cpu
+}
+criterion_main!(sim, sim_cpu);

@@ -234,7 +234,8 @@ impl Teleop {
         let t = t_ns as f64 * 1e-9;
         let fe_rx = self.s2m.receive(t_ns);
         let sensors = self.master.read(t);
-        self.master_true_angle_rad = self.master.truth().angle_rad;
+        // Not truth(): it copies the whole state, on the 10 kHz path.
+        self.master_true_angle_rad = self.master.motor().state().angle_rad;
         let out = self.master_site.step(&sensors, fe_rx, self.dt_master_s);
         // The simulated hand may watch the rendered force (felt_force = hint).
         self.master.reflected_force_hint(out.reflected_force_n);
@@ -254,7 +255,8 @@ impl Teleop {
         let t = t_ns as f64 * 1e-9;
         let master = self.m2s.receive(t_ns);
         let sensors: StageSensors = self.stage.read(t);
-        let truth = self.stage.truth();
+        let true_position_m = self.stage.plant().state().position_m;
+        let cell_force_n = self.stage.cell().state().force_n;
         let inputs = SlaveCycleInputs {
             now_s: t,
             sensors,
@@ -290,13 +292,13 @@ impl Teleop {
                 s_m_per_s: Some(out.s_m_per_s),
                 pest_n: Some(out.pest_n),
                 state: Some(state),
-                true_position_m: Some(truth.position_m),
+                true_position_m: Some(true_position_m),
             },
             engaged: out.state == ServerState::Engaged,
             saturated: out.saturated,
             master_saturated: self.master_out.saturated,
             master_scaled_m: self.kp_m_per_rad * self.master_true_angle_rad + self.offset_m,
-            cell_force_n: truth.force_n,
+            cell_force_n,
         }
     }
 }
