@@ -105,11 +105,24 @@ fn bounds(series: &[Series]) -> ((f64, f64), (f64, f64)) {
     (pad(x0, x1), pad(y0, y1))
 }
 
-/// Draw panels stacked vertically into one PNG.
+/// Draw panels stacked vertically into one PNG (indexed colour, so that a
+/// figure of noisy signals stays a few hundred KB).
 pub fn plot_panels(path: &Path, title: &str, panels: &[Panel]) -> anyhow::Result<()> {
-    fonts();
+    const WIDTH: u32 = 1100;
     let height = 60 + 320 * panels.len() as u32;
-    let root = BitMapBackend::new(path, (1100, height)).into_drawing_area();
+    let mut rgb = vec![0u8; (WIDTH * height * 3) as usize];
+    draw_panels(&mut rgb, (WIDTH, height), title, panels)?;
+    write_indexed_png(path, WIDTH, height, &rgb)
+}
+
+fn draw_panels(
+    rgb: &mut [u8],
+    size: (u32, u32),
+    title: &str,
+    panels: &[Panel],
+) -> anyhow::Result<()> {
+    fonts();
+    let root = BitMapBackend::with_buffer(rgb, size).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
     let root = root.titled(title, ("sans-serif", 24)).map_err(plot_err)?;
     let areas = root.split_evenly((panels.len().max(1), 1));
@@ -148,6 +161,67 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[Panel]) -> anyhow::Result
             .map_err(plot_err)?;
     }
     root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+/// Encode an RGB image as an 8-bit indexed PNG: the 256 most frequent
+/// colours form the palette (a plot has a dozen plus the text's
+/// anti-aliasing shades), any other pixel takes its nearest entry.
+fn write_indexed_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> anyhow::Result<()> {
+    use std::collections::HashMap;
+    let mut counts: HashMap<[u8; 3], u64> = HashMap::new();
+    for px in rgb.chunks_exact(3) {
+        *counts.entry([px[0], px[1], px[2]]).or_insert(0) += 1;
+    }
+    let mut by_count: Vec<([u8; 3], u64)> = counts.into_iter().collect();
+    // Most frequent first; ties by colour, so the file is reproducible.
+    by_count.sort_unstable_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+    let palette: Vec<[u8; 3]> = by_count.iter().take(256).map(|c| c.0).collect();
+    let mut index: HashMap<[u8; 3], u8> = HashMap::new();
+    for (i, c) in palette.iter().enumerate() {
+        index.insert(*c, i as u8);
+    }
+    let nearest = |c: [u8; 3]| -> u8 {
+        let d = |p: &[u8; 3]| -> i32 {
+            (0..3)
+                .map(|k| (p[k] as i32 - c[k] as i32).pow(2))
+                .sum::<i32>()
+        };
+        let mut best = 0;
+        for (i, p) in palette.iter().enumerate() {
+            if d(p) < d(&palette[best]) {
+                best = i;
+            }
+        }
+        best as u8
+    };
+    let mut indices = Vec::with_capacity((width * height) as usize);
+    for px in rgb.chunks_exact(3) {
+        let c = [px[0], px[1], px[2]];
+        let i = match index.get(&c) {
+            Some(&i) => i,
+            None => {
+                let i = nearest(c);
+                index.insert(c, i);
+                i
+            }
+        };
+        indices.push(i);
+    }
+    let file = std::fs::File::create(path)
+        .map_err(|e| anyhow::anyhow!("cannot create {}: {e}", path.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    enc.set_color(png::ColorType::Indexed);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.set_compression(png::Compression::Best);
+    enc.set_palette(palette.concat());
+    let mut w = enc
+        .write_header()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    w.write_image_data(&indices)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    w.finish()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     Ok(())
 }
 

@@ -203,6 +203,73 @@ pub fn hysteresis_figure(path: &Path, title: &str, rows: &[Row]) -> anyhow::Resu
     draw(path, title, &panels)
 }
 
+/// The paper's pair (Figs 8-9, 10-11) in one figure: master and slave
+/// positions, then the operator's force against the reflected force.
+pub fn teleop_figure(
+    path: &Path,
+    title: &str,
+    rows: &[Row],
+    scales: Scales,
+    master: MasterTrace,
+) -> anyhow::Result<bool> {
+    let mut pos = Vec::new();
+    if let Some(m) = master {
+        pos.push(Series::new(
+            "master kp*theta (undelayed)",
+            rows.iter().zip(m).map(|(r, &x)| (r.t_s, x * 1e6)).collect(),
+        ));
+    }
+    pos.push(series(
+        "slave reference (as received)",
+        rows,
+        |r| r.slave_reference_m,
+        1e6,
+        t,
+    ));
+    pos.push(series(
+        "slave position (true)",
+        rows,
+        |r| r.true_position_m,
+        1e6,
+        t,
+    ));
+    let force = vec![
+        series("Fh, operator (handle load cell)", rows, |r| r.fh_n, 1.0, t),
+        series(
+            "kf*Fe as received and rendered",
+            rows,
+            |r| r.kf_fe_received_n,
+            1.0,
+            t,
+        ),
+        series(
+            "kf*Fe at the slave (undelayed)",
+            rows,
+            |r| r.fe_n,
+            scales.kf,
+            t,
+        ),
+    ];
+    let panels: Vec<Panel> = [
+        panel(
+            "Master-slave position tracking",
+            "t [s]",
+            "position [um]",
+            pos,
+        ),
+        panel(
+            "Master-slave force tracking",
+            "t [s]",
+            "force at the handle [N]",
+            force,
+        ),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    draw(path, title, &panels)
+}
+
 /// S, Pest and the voltage over time.
 pub fn controller_figure(path: &Path, title: &str, rows: &[Row]) -> anyhow::Result<bool> {
     let panels: Vec<Panel> = [
@@ -246,7 +313,8 @@ fn draw(path: &Path, title: &str, panels: &[Panel]) -> anyhow::Result<bool> {
 }
 
 /// Every figure the rows support, into `dir`: position.png, force.png,
-/// hysteresis.png, controller.png. Returns the files written.
+/// hysteresis.png, teleop.png (with scales), controller.png. Returns the
+/// files written.
 pub fn write_figures(
     dir: &Path,
     title: &str,
@@ -282,6 +350,10 @@ pub fn write_figures(
         "hysteresis.png",
         hysteresis_figure(&p, &format!("{title}: hysteresis"), rows)?,
     );
+    if let Some(sc) = scales {
+        let p = dir.join("teleop.png");
+        emit("teleop.png", teleop_figure(&p, title, rows, sc, master)?);
+    }
     let p = dir.join("controller.png");
     let has_ctrl = rows
         .iter()
