@@ -174,13 +174,13 @@ pub fn hysteresis_figure(path: &Path, title: &str, rows: &[Row]) -> anyhow::Resu
     let pos = |r: &Row| r.true_position_m.or(r.slave_position_m);
     let panels: Vec<Panel> = [
         panel(
-            "Before compensation: position against amplifier voltage",
+            "Position against amplifier voltage: the hysteresis before compensation",
             "voltage [V]",
             "position [um]",
             vec![series("stage", rows, pos, 1e6, |r| r.voltage_v)],
         ),
         panel(
-            "After compensation: position against reference",
+            "Position against the reference: what compensation (if any) leaves",
             "reference [um]",
             "position [um]",
             vec![
