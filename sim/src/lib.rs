@@ -6,4 +6,5 @@
 pub mod plot;
 pub mod record;
 pub mod relay;
+pub mod runner;
 pub mod world;

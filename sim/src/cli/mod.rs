@@ -1,7 +1,10 @@
 //! The `teleop-sim` subcommands, one file each.
 
+mod identify;
 mod link;
+mod plot;
 mod preset;
+mod run;
 mod stability;
 
 use clap::{Parser, Subcommand};
@@ -28,6 +31,12 @@ pub enum Command {
     /// Relay TCP or UDP with delay, jitter and loss (no netem here); stdin takes
     /// commands such as `t1 0.2`.
     Link(link::Args),
+    /// Run an offline experiment on virtual time (sweep, feedforward, free, inject, inject-delay).
+    Run(run::Args),
+    /// Fit the PI hysteresis model to recorded sweeps and write the model file.
+    Identify(identify::Args),
+    /// Plot a record (run.csv, server.csv, client.csv) again.
+    Plot(plot::Args),
 }
 
 /// Where the control configuration comes from: a file or a preset.
@@ -63,5 +72,8 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Preset(a) => preset::run(a),
         Command::Stability(a) => stability::run(a),
         Command::Link(a) => link::run(a),
+        Command::Run(a) => run::run(a),
+        Command::Identify(a) => identify::run(a),
+        Command::Plot(a) => plot::run(a),
     }
 }
