@@ -8,7 +8,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use teleop_common::control::filter::{FilterSpec, LowPass, StateVariableFilter};
 use teleop_common::control::master::{MasterController, MasterInputs, MasterParams};
 use teleop_common::control::smcpe::{SlaveInputs, SlaveParams, Smcpe};
-use teleop_common::hysteresis::LinearCompensator;
+use teleop_common::hysteresis::{HysteresisModel, LinearCompensator};
 
 fn benches(c: &mut Criterion) {
     let p = SlaveParams {
@@ -31,6 +31,37 @@ fn benches(c: &mut Criterion) {
                 theta_ddot_desired_rad_s2: 0.0,
             };
             black_box(slave.step(black_box(&i), 1e-4).unwrap())
+        })
+    });
+
+    // The full slave step the loop runs: SMCPE with the inverse PI of 20
+    // operators (target: within 1 us).
+    let n = 20;
+    let thresholds: Vec<f64> = (0..n).map(|i| 7.0 * i as f64 / n as f64).collect();
+    let weights: Vec<f64> = (0..n)
+        .map(|i| {
+            if i == 0 {
+                6e-6
+            } else {
+                4e-7 / (1.0 + i as f64)
+            }
+        })
+        .collect();
+    let model = HysteresisModel::plain(5.0, 50e-6, thresholds, weights).unwrap();
+    let mut full = Smcpe::new(p, model.compensator(5.0).unwrap()).unwrap();
+    c.bench_function("slave_step_smcpe_pi20", |b| {
+        b.iter(|| {
+            k = k.wrapping_add(1);
+            // A 64-sample triangle of +-32 nm: reversals keep the plays moving.
+            let x = 50e-6 + 1e-9 * ((k % 64) as f64 - 32.0).abs();
+            let i = SlaveInputs {
+                xs_m: x,
+                fe_n: 1e-3,
+                theta_rad: x / kp,
+                theta_dot_rad_s: 0.0,
+                theta_ddot_desired_rad_s2: 0.0,
+            };
+            black_box(full.step(black_box(&i), 1e-4).unwrap())
         })
     });
 
