@@ -9,7 +9,8 @@
 //! traffic sent straight to the receiver (the relay costs one extra hop).
 //!
 //! Run: `cargo bench -p teleop-sim --bench relay` (about 15 s).
-//! `RELAY_BENCH_N` changes the message count per case (default 2000);
+//! `RELAY_BENCH_N` changes the message count per case (default 2000; 50
+//! with `--test`, the smoke run CI makes);
 //! `RELAY_BENCH_RT=N` runs the relay's threads under SCHED_FIFO N;
 //! `RELAY_BENCH_SPIN_US` overrides the spin margin.
 
@@ -151,10 +152,12 @@ fn report_inside(s: &relay::RelayStats) {
 }
 
 fn main() {
+    // `cargo bench -- --test` (CI's smoke run) only checks that it runs.
+    let smoke = std::env::args().any(|a| a == "--test");
     let n: usize = std::env::var("RELAY_BENCH_N")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(2000);
+        .unwrap_or(if smoke { 50 } else { 2000 });
     println!("relay added latency, loopback, {n} messages of 16 B every 1 ms per case");
     for proto in [Proto::Udp, Proto::Tcp] {
         let mut direct = run(proto, None, n);
