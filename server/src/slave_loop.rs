@@ -1,0 +1,929 @@
+//! The slave loop: one tick per stage sample on its own thread, talking to
+//! the async side only through lock-free handoffs and atomics, never waiting
+//! on the network.
+//!
+//! Per tick: read the stage, take the newest master state (if any), run the
+//! slave site (SMCPE under the supervisor, `teleop_common::site::slave`),
+//! write the voltage, every link period hand a `SlaveState` to the publisher,
+//! push a record row, publish a snapshot for status and summary.
+//!
+//! What the loop is doing, as [`Mode`]:
+//! - `Parked` (reported Idle) until the first session: the server follows its
+//!   own reference, a ramp from where the stage rests to the safe position
+//!   at the Hold speed, then holds it there in closed loop. (A fresh stage
+//!   rests at 0 V, 0 m, below the engaged travel, so engaging a client from
+//!   there would trip the position limit at once.)
+//! - `Session`: a handshake was accepted and its first master message
+//!   arrived; the site is Engaged, or in Hold with its cause. Only a new
+//!   handshake engages again.
+//! - `Stopping` (Ctrl-C, SIGTERM, --duration): Hold with cause Shutdown, the
+//!   stage ramps to the safe position, then the voltage ramps to 0 V at the
+//!   slew limit, bounded in time; then the loop ends.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use teleop_common::config::Config;
+use teleop_common::device::{StageDriver, StageSensors};
+use teleop_common::hysteresis::PiCompensator;
+use teleop_common::protocol::link::HeaderBuilder;
+use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
+use teleop_common::safety::SupervisorParams;
+use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlaveSite};
+use teleop_net::handoff::{LatestReader, LatestWriter};
+use teleop_net::pubsub::Received;
+use teleop_net::record::RowSink;
+use teleop_net::rt_loop::{Flow, Tick};
+use teleop_sim::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
+use teleop_sim::world::SimStage;
+
+/// A stage driver that may also know the truth (the simulated one does).
+pub trait ServerStage: StageDriver {
+    /// True needle position [m], when known.
+    fn true_position_m(&self) -> Option<f64> {
+        None
+    }
+    /// Whether the cell's membrane has broken, when known.
+    fn punctured(&self) -> Option<bool> {
+        None
+    }
+}
+
+impl ServerStage for SimStage {
+    fn true_position_m(&self) -> Option<f64> {
+        Some(self.truth().position_m)
+    }
+    fn punctured(&self) -> Option<bool> {
+        Some(self.truth().punctured)
+    }
+}
+
+/// Set by the async side, read by the loop every tick.
+#[derive(Debug)]
+pub struct LoopFlags {
+    /// Stop: hold (Shutdown), ramp down, end the loop.
+    pub shutdown: AtomicBool,
+    /// The session holder's liveliness token is present.
+    pub peer_alive: AtomicBool,
+}
+
+impl Default for LoopFlags {
+    fn default() -> Self {
+        Self {
+            shutdown: AtomicBool::new(false),
+            peer_alive: AtomicBool::new(false),
+        }
+    }
+}
+
+/// A handshake was accepted: engage on the first master message that carries
+/// `token`, with the limits the handshake certified.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EngageCommand {
+    pub token: u64,
+    pub limits: SupervisorParams,
+    /// When it was accepted [s, loop clock]; it expires after
+    /// [`SlaveLoopParams::first_message_timeout_s`].
+    pub accepted_at_s: f64,
+}
+
+/// A transition into Hold during a session.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct HoldEvent {
+    /// Loop time [s since the first tick].
+    pub at_s: f64,
+    pub cause: Option<HoldCause>,
+    /// Time since the last accepted master message when it happened [s]:
+    /// how long a lost client went unnoticed.
+    pub since_last_master_s: Option<f64>,
+}
+
+/// Most hold events kept (preallocated; later ones are only counted).
+pub const MAX_HOLD_EVENTS: usize = 64;
+
+/// Figures of the current (or last) session, in loop time [s since the first tick].
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SessionStats {
+    pub token: u64,
+    pub engaged_at_s: Option<f64>,
+    /// Samples spent Engaged.
+    pub engaged_samples: u64,
+    /// Sum of (xs - xr)^2 over the engaged samples [m^2].
+    pub error_sq_sum_m2: f64,
+    /// Largest |Fe| measured while engaged [N].
+    pub peak_force_n: f64,
+    /// Master messages the loop took (fresh values).
+    pub master_messages: u64,
+    pub first_master_at_s: Option<f64>,
+    pub last_master_at_s: Option<f64>,
+    /// When the simulated cell's membrane broke, if it did in this session.
+    pub puncture_at_s: Option<f64>,
+}
+
+impl SessionStats {
+    /// RMS of the position tracking error while engaged [m].
+    pub fn tracking_rms_m(&self) -> Option<f64> {
+        (self.engaged_samples > 0)
+            .then(|| (self.error_sq_sum_m2 / self.engaged_samples as f64).sqrt())
+    }
+
+    /// Average rate of the master messages the loop took [Hz].
+    pub fn master_rate_hz(&self) -> Option<f64> {
+        match (self.first_master_at_s, self.last_master_at_s) {
+            (Some(a), Some(b)) if b > a && self.master_messages > 1 => {
+                Some((self.master_messages - 1) as f64 / (b - a))
+            }
+            _ => None,
+        }
+    }
+}
+
+/// What the loop shows the async side (status, summary), every link period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Snapshot {
+    /// Loop time [s since the first tick].
+    pub t_s: f64,
+    pub state: ServerState,
+    pub cause: Option<HoldCause>,
+    /// Token of the current session, if any.
+    pub token: Option<u64>,
+    pub stopping: bool,
+    pub position_m: f64,
+    pub reference_m: f64,
+    pub force_n: f64,
+    pub voltage_v: f64,
+    pub session: SessionStats,
+    pub sessions: u64,
+    pub hold_events: u64,
+    /// Samples whose inputs the controller refused (NaN, inf).
+    pub refused_samples: u64,
+    /// Accepted handshakes whose first master message never came.
+    pub expired_engagements: u64,
+    /// Master messages of another token that reached the loop (sent before
+    /// a session switch).
+    pub stale_messages: u64,
+}
+
+/// What the loop hands over when it ends.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FinalReport {
+    pub last: Snapshot,
+    pub holds: Vec<HoldEvent>,
+    /// The stage reached the safe position and 0 V before the time bound.
+    pub ramped_down: bool,
+    /// Loop ticks run.
+    pub ticks: u64,
+    /// Loop time of the last tick [s].
+    pub elapsed_s: f64,
+}
+
+/// Fixed parameters of the loop.
+#[derive(Debug, Clone)]
+pub struct SlaveLoopParams {
+    pub cfg: Config,
+    /// Ticks per SlaveState message: slave.rate_hz / link.rate_hz, rounded.
+    pub link_every: u64,
+    /// An accepted handshake expires if no master message with its token
+    /// arrives within this [s].
+    pub first_message_timeout_s: f64,
+    /// Longest shutdown ramp [s] before the loop ends anyway.
+    pub shutdown_timeout_s: f64,
+}
+
+impl SlaveLoopParams {
+    pub fn new(cfg: Config) -> Self {
+        let link_every = (cfg.slave.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64;
+        // The slowest ramp to the safe position crosses the whole travel.
+        let ramp_s = cfg.slave.travel_m / cfg.slave.safety.hold_ramp_m_per_s;
+        let volts_s = (cfg.slave.amplifier.max_v - cfg.slave.amplifier.min_v)
+            / cfg.slave.amplifier.slew_v_per_s;
+        Self {
+            cfg,
+            link_every,
+            first_message_timeout_s: 3.0,
+            shutdown_timeout_s: ramp_s + volts_s + 1.0,
+        }
+    }
+}
+
+/// The loop's ends of the handoffs.
+pub struct LoopIo {
+    pub master_rx: LatestReader<Received<MasterState>>,
+    pub commands: LatestReader<EngageCommand>,
+    pub slave_tx: LatestWriter<SlaveState>,
+    pub snapshot_tx: LatestWriter<Snapshot>,
+    pub final_tx: LatestWriter<FinalReport>,
+    pub flags: Arc<LoopFlags>,
+    pub record: Option<RowSink<Row>>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Mode {
+    /// Not started: the first tick parks.
+    Start,
+    /// No session yet: following the server's own reference to the safe position.
+    Parked {
+        ramp_ref_m: f64,
+    },
+    Session {
+        token: u64,
+    },
+    Stopping {
+        since_s: f64,
+        phase: StopPhase,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum StopPhase {
+    /// The site's Hold ramp takes the stage to the safe position.
+    ToSafePosition { settled_since_s: Option<f64> },
+    /// Open loop: the voltage ramps to 0 V at the slew limit.
+    VoltageToZero,
+}
+
+/// The loop body. Built on the async side, moved into the loop thread.
+pub struct SlaveLoop<D: ServerStage> {
+    p: SlaveLoopParams,
+    site: SlaveSite<PiCompensator>,
+    stage: D,
+    io: LoopIo,
+    mode: Mode,
+    pending: Option<EngageCommand>,
+    headers: HeaderBuilder,
+    t0_s: Option<f64>,
+    last_master_rx_s: Option<f64>,
+    last_rtt_s: Option<f64>,
+    last_theta_rad: f64,
+    last_fh_n: f64,
+    voltage_v: f64,
+    reference_m: f64,
+    s_m_per_s: f64,
+    pest_n: f64,
+    ramped_down: bool,
+    session: SessionStats,
+    sessions: u64,
+    holds: Vec<HoldEvent>,
+    hold_events: u64,
+    expired: u64,
+    stale: u64,
+    last_reported: ServerState,
+    ticks: u64,
+    last_snapshot: Option<Snapshot>,
+}
+
+impl<D: ServerStage> SlaveLoop<D> {
+    pub fn new(p: SlaveLoopParams, site: SlaveSite<PiCompensator>, stage: D, io: LoopIo) -> Self {
+        Self {
+            p,
+            voltage_v: site.voltage_v(),
+            site,
+            stage,
+            io,
+            mode: Mode::Start,
+            pending: None,
+            headers: HeaderBuilder::new(),
+            t0_s: None,
+            last_master_rx_s: None,
+            last_rtt_s: None,
+            last_theta_rad: 0.0,
+            last_fh_n: 0.0,
+            reference_m: 0.0,
+            s_m_per_s: 0.0,
+            pest_n: 0.0,
+            ramped_down: false,
+            session: SessionStats::default(),
+            sessions: 0,
+            holds: Vec::with_capacity(MAX_HOLD_EVENTS),
+            hold_events: 0,
+            expired: 0,
+            stale: 0,
+            last_reported: ServerState::Idle,
+            ticks: 0,
+            last_snapshot: None,
+        }
+    }
+
+    /// Limits while parked: no watchdog, no delay check (there is no link),
+    /// the travel's upper limit and the force limit as configured, and any
+    /// position below it (the stage starts at 0 m).
+    fn park_limits(&self) -> SupervisorParams {
+        let cfg = &self.p.cfg;
+        SupervisorParams {
+            watchdog_s: 1e9,
+            delay_excess_hold_s: cfg.link.delay_excess_hold_s,
+            certified_delay_s: 1e9,
+            force_limit_n: cfg.slave.safety.force_limit_n,
+            travel_min_m: -cfg.slave.travel_m,
+            travel_max_m: cfg.slave.safety.travel_max_m,
+        }
+    }
+
+    fn kp(&self) -> f64 {
+        self.p.cfg.scaling.position
+    }
+
+    /// The server's own reference as a master sample (offset 0 at parking).
+    fn park_sample(&self, ref_m: f64, speed_m_per_s: f64) -> MasterSample {
+        MasterSample {
+            theta_rad: ref_m / self.kp(),
+            theta_dot_rad_s: speed_m_per_s / self.kp(),
+            theta_ddot_desired_rad_s2: 0.0,
+        }
+    }
+
+    /// One tick of the loop (the `spawn_loop` body).
+    pub fn tick(&mut self, tick: &Tick) -> Flow {
+        let now = tick.now_s;
+        let t0 = *self.t0_s.get_or_insert(now);
+        let t = now - t0;
+        // The controllers' sample time is the nominal period: filters run at
+        // slave.rate_hz and every voltage step stays within slew x period,
+        // even after a late tick. A simulated stage advances the same.
+        let dt = tick.period_s;
+        self.ticks += 1;
+        let sensors = self.stage.read(now);
+
+        if let Some(cmd) = self.io.commands.take_new() {
+            self.pending = Some(*cmd);
+        }
+        if self
+            .pending
+            .is_some_and(|c| now - c.accepted_at_s > self.p.first_message_timeout_s)
+        {
+            self.pending = None;
+            self.expired += 1;
+        }
+        if self.io.flags.shutdown.load(Ordering::Relaxed)
+            && !matches!(self.mode, Mode::Stopping { .. })
+        {
+            self.site.hold(now, HoldCause::Shutdown, &sensors);
+            self.pending = None;
+            self.mode = Mode::Stopping {
+                since_s: now,
+                phase: StopPhase::ToSafePosition {
+                    settled_since_s: None,
+                },
+            };
+        }
+
+        let fresh = self.take_master(now, &sensors);
+        let safety = &self.p.cfg.slave.safety;
+        let (hold_pos, ramp_speed) = (safety.hold_position_m, safety.hold_ramp_m_per_s);
+
+        let (master, last_rx, peer_alive, rtt) = match self.mode {
+            Mode::Start => {
+                let x0 = if sensors.position_m.is_finite() {
+                    sensors.position_m
+                } else {
+                    hold_pos
+                };
+                let limits = self.park_limits();
+                let sample = self.park_sample(x0, 0.0);
+                self.site.engage(now, limits, &sensors, sample);
+                self.mode = Mode::Parked { ramp_ref_m: x0 };
+                (Some(sample), Some(now), true, None)
+            }
+            Mode::Parked { ramp_ref_m } => {
+                let to_go = hold_pos - ramp_ref_m;
+                let step = ramp_speed * dt;
+                let (r, v) = if to_go.abs() <= step {
+                    (hold_pos, 0.0)
+                } else {
+                    (
+                        ramp_ref_m + step.copysign(to_go),
+                        ramp_speed.copysign(to_go),
+                    )
+                };
+                self.mode = Mode::Parked { ramp_ref_m: r };
+                (Some(self.park_sample(r, v)), Some(now), true, None)
+            }
+            Mode::Session { .. } => (
+                fresh,
+                self.last_master_rx_s,
+                self.io.flags.peer_alive.load(Ordering::Relaxed),
+                self.last_rtt_s,
+            ),
+            Mode::Stopping { .. } => (None, Some(now), true, None),
+        };
+
+        let applied = if let Mode::Stopping {
+            phase: StopPhase::VoltageToZero,
+            ..
+        } = self.mode
+        {
+            let step = self.p.cfg.slave.amplifier.slew_v_per_s * dt;
+            let v = self.voltage_v - self.voltage_v.clamp(-step, step);
+            self.stage.write_voltage(v, dt)
+        } else {
+            let out = self.site.step(
+                &SlaveCycleInputs {
+                    now_s: now,
+                    sensors,
+                    master,
+                    last_master_rx_s: last_rx,
+                    peer_alive,
+                    rtt_s: rtt,
+                },
+                dt,
+            );
+            self.reference_m = out.reference_m;
+            self.s_m_per_s = out.s_m_per_s;
+            self.pest_n = out.pest_n;
+            self.stage.write_voltage(out.voltage_v, dt)
+        };
+        self.voltage_v = applied;
+
+        let (state, cause) = self.reported_state();
+        self.account(t, now, &sensors, state, cause);
+        let flow = self.advance_stop(now, &sensors, hold_pos);
+
+        if tick.index.is_multiple_of(self.p.link_every) {
+            self.publish(now, &sensors, state, cause);
+        }
+        if let Some(sink) = &self.io.record {
+            sink.push(Row {
+                t_s: t,
+                master_angle_rad: self.last_master_rx_s.map(|_| self.last_theta_rad),
+                slave_reference_m: Some(self.reference_m),
+                slave_position_m: Some(sensors.position_m),
+                voltage_v: Some(applied),
+                fe_n: Some(sensors.force_n),
+                fh_n: self.last_master_rx_s.map(|_| self.last_fh_n),
+                kf_fe_received_n: None,
+                s_m_per_s: Some(self.s_m_per_s),
+                pest_n: Some(self.pest_n),
+                state: Some(state_code(state)),
+                true_position_m: self.stage.true_position_m(),
+            });
+        }
+        let snap = self.snapshot(t, &sensors, state, cause);
+        if tick.index.is_multiple_of(self.p.link_every) || flow == Flow::Stop {
+            self.io.snapshot_tx.write(snap);
+        }
+        self.last_snapshot = Some(snap);
+        if flow == Flow::Stop {
+            self.io.final_tx.write(FinalReport {
+                last: snap,
+                holds: self.holds.clone(),
+                ramped_down: self.ramped_down,
+                ticks: self.ticks,
+                elapsed_s: t,
+            });
+        }
+        flow
+    }
+
+    /// Take the newest master message: engage a pending session on its first
+    /// message, follow the current one, count the rest. Returns the sample
+    /// to hand the site when it belongs to the current session.
+    fn take_master(&mut self, now: f64, sensors: &StageSensors) -> Option<MasterSample> {
+        let r = *self.io.master_rx.take_new()?;
+        if matches!(self.mode, Mode::Stopping { .. }) {
+            return None;
+        }
+        let m = &r.msg;
+        let sample = MasterSample {
+            theta_rad: m.theta_rad,
+            theta_dot_rad_s: m.theta_dot_rad_s,
+            theta_ddot_desired_rad_s2: m.theta_ddot_desired_rad_s2,
+        };
+        let t = now - self.t0_s.unwrap_or(now);
+        let rx_t = r.received_at_s - self.t0_s.unwrap_or(now);
+        if let Some(cmd) = self.pending.filter(|c| c.token == m.session_token) {
+            self.pending = None;
+            self.site.engage(now, cmd.limits, sensors, sample);
+            self.mode = Mode::Session { token: cmd.token };
+            self.headers.reset();
+            self.sessions += 1;
+            self.session = SessionStats {
+                token: cmd.token,
+                engaged_at_s: Some(t),
+                ..SessionStats::default()
+            };
+        } else if !matches!(self.mode, Mode::Session { token } if token == m.session_token) {
+            self.stale += 1;
+            return None;
+        }
+        self.headers.on_peer_message(&m.header, r.received_at_s);
+        self.last_master_rx_s = Some(r.received_at_s);
+        if r.rtt_s.is_some() {
+            self.last_rtt_s = r.rtt_s;
+        }
+        self.last_theta_rad = m.theta_rad;
+        self.last_fh_n = m.operator_force_n;
+        let s = &mut self.session;
+        s.master_messages += 1;
+        s.first_master_at_s.get_or_insert(rx_t);
+        s.last_master_at_s = Some(rx_t);
+        Some(sample)
+    }
+
+    /// The state the world sees: parking is Idle, stopping is Hold (Shutdown).
+    fn reported_state(&self) -> (ServerState, Option<HoldCause>) {
+        match self.mode {
+            Mode::Start | Mode::Parked { .. } => match self.site.state() {
+                ServerState::Hold => (ServerState::Hold, self.site.cause()),
+                _ => (ServerState::Idle, None),
+            },
+            Mode::Session { .. } => (self.site.state(), self.site.cause()),
+            Mode::Stopping { .. } => (ServerState::Hold, Some(HoldCause::Shutdown)),
+        }
+    }
+
+    /// Session figures and hold events.
+    fn account(
+        &mut self,
+        t: f64,
+        now: f64,
+        sensors: &StageSensors,
+        state: ServerState,
+        cause: Option<HoldCause>,
+    ) {
+        let in_session = matches!(self.mode, Mode::Session { .. } | Mode::Stopping { .. })
+            && self.session.engaged_at_s.is_some();
+        if in_session && state == ServerState::Engaged {
+            let s = &mut self.session;
+            s.engaged_samples += 1;
+            let e = sensors.position_m - self.reference_m;
+            if e.is_finite() {
+                s.error_sq_sum_m2 += e * e;
+            }
+            if sensors.force_n.is_finite() {
+                s.peak_force_n = s.peak_force_n.max(sensors.force_n.abs());
+            }
+        }
+        if in_session
+            && self.session.puncture_at_s.is_none()
+            && self.stage.punctured() == Some(true)
+        {
+            self.session.puncture_at_s = Some(t);
+        }
+        if in_session && state == ServerState::Hold && self.last_reported == ServerState::Engaged {
+            self.hold_events += 1;
+            if self.holds.len() < MAX_HOLD_EVENTS {
+                self.holds.push(HoldEvent {
+                    at_s: t,
+                    cause,
+                    since_last_master_s: self.last_master_rx_s.map(|r| (now - r).max(0.0)),
+                });
+            }
+        }
+        self.last_reported = state;
+    }
+
+    /// Shutdown progress: safe position first (closed loop), then 0 V (open
+    /// loop, slew-limited), within the time bound.
+    fn advance_stop(&mut self, now: f64, sensors: &StageSensors, hold_pos: f64) -> Flow {
+        let Mode::Stopping { since_s, phase } = self.mode else {
+            return Flow::Continue;
+        };
+        if now - since_s > self.p.shutdown_timeout_s {
+            return Flow::Stop;
+        }
+        match phase {
+            StopPhase::ToSafePosition { settled_since_s } => {
+                // At the safe position when the ramp is done and the stage
+                // is within 100 nm of it, for 50 ms.
+                let there = (self.reference_m - hold_pos).abs() < 1e-12
+                    && (sensors.position_m - hold_pos).abs() < 100e-9;
+                let settled = match (there, settled_since_s) {
+                    (false, _) => None,
+                    (true, None) => Some(now),
+                    (true, s) => s,
+                };
+                let phase = if settled.is_some_and(|s| now - s >= 0.05) {
+                    StopPhase::VoltageToZero
+                } else {
+                    StopPhase::ToSafePosition {
+                        settled_since_s: settled,
+                    }
+                };
+                self.mode = Mode::Stopping { since_s, phase };
+                Flow::Continue
+            }
+            StopPhase::VoltageToZero => {
+                if self.voltage_v == 0.0 {
+                    self.ramped_down = true;
+                    Flow::Stop
+                } else {
+                    Flow::Continue
+                }
+            }
+        }
+    }
+
+    fn publish(
+        &mut self,
+        now: f64,
+        sensors: &StageSensors,
+        state: ServerState,
+        cause: Option<HoldCause>,
+    ) {
+        let token = match self.mode {
+            Mode::Session { token } => token,
+            Mode::Stopping { .. } => self.session.token,
+            _ => 0,
+        };
+        let header = self.headers.next(now);
+        self.io.slave_tx.write(SlaveState {
+            header,
+            session_token: token,
+            position_m: sensors.position_m,
+            reference_m: self.reference_m,
+            force_n: sensors.force_n,
+            voltage_v: self.voltage_v,
+            sliding_s: self.s_m_per_s,
+            pest_n: self.pest_n,
+            server_state: state,
+            hold_cause: if state == ServerState::Hold {
+                cause
+            } else {
+                None
+            },
+        });
+    }
+
+    fn snapshot(
+        &self,
+        t: f64,
+        sensors: &StageSensors,
+        state: ServerState,
+        cause: Option<HoldCause>,
+    ) -> Snapshot {
+        Snapshot {
+            t_s: t,
+            state,
+            cause,
+            token: match self.mode {
+                Mode::Session { token } => Some(token),
+                _ => None,
+            },
+            stopping: matches!(self.mode, Mode::Stopping { .. }),
+            position_m: sensors.position_m,
+            reference_m: self.reference_m,
+            force_n: sensors.force_n,
+            voltage_v: self.voltage_v,
+            session: self.session,
+            sessions: self.sessions,
+            hold_events: self.hold_events,
+            refused_samples: self.site.refused(),
+            expired_engagements: self.expired,
+            stale_messages: self.stale,
+        }
+    }
+
+    /// The last snapshot taken (for tests).
+    pub fn last_snapshot(&self) -> Option<&Snapshot> {
+        self.last_snapshot.as_ref()
+    }
+
+    pub fn stage(&self) -> &D {
+        &self.stage
+    }
+}
+
+fn state_code(s: ServerState) -> u8 {
+    match s {
+        ServerState::Idle => STATE_IDLE,
+        ServerState::Engaged => STATE_ENGAGED,
+        ServerState::Hold => STATE_HOLD,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use teleop_common::protocol::Header;
+    use teleop_net::handoff::latest;
+    use teleop_sim::world::WorldParams;
+
+    struct Rig {
+        lp: SlaveLoop<SimStage>,
+        master_tx: LatestWriter<Received<MasterState>>,
+        cmd_tx: LatestWriter<EngageCommand>,
+        flags: Arc<LoopFlags>,
+        final_rx: LatestReader<FinalReport>,
+        _slave_rx: LatestReader<SlaveState>,
+        _snap_rx: LatestReader<Snapshot>,
+        cfg: Config,
+        k: u64,
+        voltages: Vec<f64>,
+    }
+
+    impl Rig {
+        fn new() -> Rig {
+            let cfg = Config::preset("loopback").unwrap();
+            let world = WorldParams::default();
+            let (model, _) = crate::model::identify_sim_stage(&world, 1e-4).unwrap();
+            let (stage, _) = world.build().unwrap();
+            let site = SlaveSite::new(
+                cfg.slave_site_params(cfg.certified_delay_s(None)),
+                model.compensator(0.0).unwrap(),
+            )
+            .unwrap();
+            let (master_tx, master_rx) = latest();
+            let (cmd_tx, commands) = latest();
+            let (slave_tx, _slave_rx) = latest();
+            let (snapshot_tx, _snap_rx) = latest();
+            let (final_tx, final_rx) = latest();
+            let flags = Arc::new(LoopFlags::default());
+            let io = LoopIo {
+                master_rx,
+                commands,
+                slave_tx,
+                snapshot_tx,
+                final_tx,
+                flags: flags.clone(),
+                record: None,
+            };
+            let lp = SlaveLoop::new(SlaveLoopParams::new(cfg.clone()), site, stage, io);
+            Rig {
+                lp,
+                master_tx,
+                cmd_tx,
+                flags,
+                final_rx,
+                _slave_rx,
+                _snap_rx,
+                cfg,
+                k: 0,
+                voltages: Vec::new(),
+            }
+        }
+
+        fn now(&self) -> f64 {
+            self.k as f64 * 1e-4
+        }
+
+        fn tick(&mut self) -> Flow {
+            let t = self.now();
+            let flow = self.lp.tick(&Tick {
+                index: self.k,
+                deadline_s: t,
+                now_s: t,
+                period_s: 1e-4,
+                dt_s: 1e-4,
+            });
+            self.voltages.push(self.lp.voltage_v);
+            self.k += 1;
+            flow
+        }
+
+        fn send(&mut self, token: u64, seq: u64, theta: f64, theta_dot: f64) {
+            let t = self.now();
+            self.master_tx.write(Received {
+                msg: MasterState {
+                    header: Header {
+                        seq,
+                        sent_at_s: t,
+                        echo_peer_sent_at_s: None,
+                        echo_hold_s: 0.0,
+                    },
+                    session_token: token,
+                    theta_rad: theta,
+                    theta_dot_rad_s: theta_dot,
+                    theta_ddot_desired_rad_s2: 0.0,
+                    operator_force_n: 0.0,
+                },
+                received_at_s: t,
+                rtt_s: Some(200e-6),
+            });
+        }
+
+        fn snap(&self) -> Snapshot {
+            *self.lp.last_snapshot().unwrap()
+        }
+    }
+
+    #[test]
+    fn parks_engages_tracks_holds_on_the_watchdog_and_ramps_down() {
+        let mut rig = Rig::new();
+        let hold_pos = rig.cfg.slave.safety.hold_position_m;
+        // Parked: Idle, at the safe position in closed loop.
+        for _ in 0..5000 {
+            assert_eq!(rig.tick(), Flow::Continue);
+        }
+        let s = rig.snap();
+        assert_eq!(s.state, ServerState::Idle);
+        assert!(
+            (s.position_m - hold_pos).abs() < 100e-9,
+            "parked at {}",
+            s.position_m
+        );
+
+        // A handshake was accepted; the first master message engages.
+        let token = 0xABCD;
+        let t = rig.cfg.certified_delay_s(None);
+        rig.flags.peer_alive.store(true, Ordering::Relaxed);
+        rig.cmd_tx.write(EngageCommand {
+            token,
+            limits: rig.cfg.supervisor_params(t),
+            accepted_at_s: rig.now(),
+        });
+        // A message of another session is ignored.
+        rig.send(77, 0, 1.0, 0.0);
+        rig.tick();
+        assert_eq!(rig.snap().state, ServerState::Idle);
+        assert_eq!(rig.snap().stale_messages, 1);
+        // 1 s of a 0.6 rad/s ramp (19 um), master messages at 1 kHz.
+        let w = 0.6;
+        for k in 0..10_000u64 {
+            if k % 10 == 0 {
+                rig.send(token, k / 10, w * k as f64 * 1e-4, w);
+            }
+            rig.tick();
+        }
+        let s = rig.snap();
+        assert_eq!(s.state, ServerState::Engaged);
+        assert_eq!(s.token, Some(token));
+        let kp = rig.cfg.scaling.position;
+        assert!(
+            (s.reference_m - (hold_pos + kp * w * 0.9999)).abs() < 0.2e-6,
+            "reference {}",
+            s.reference_m
+        );
+        let rms = s.session.tracking_rms_m().unwrap();
+        println!(
+            "parked at {:e} m; engaged tracking rms {rms:e} m, reference {:e} m",
+            hold_pos, s.reference_m
+        );
+        assert!(rms < 100e-9, "tracking rms {rms:e} m");
+        assert!((s.session.master_rate_hz().unwrap() - 1000.0).abs() < 1.0);
+
+        // The master goes silent: Hold on the watchdog, within its time.
+        let watchdog = rig.cfg.watchdog_s(t);
+        while rig.snap().state == ServerState::Engaged {
+            rig.tick();
+            assert!(rig.k < 60_000, "never held");
+        }
+        assert_eq!(rig.snap().cause, Some(HoldCause::Watchdog));
+        let ev = rig.lp.holds[0];
+        let late = ev.since_last_master_s.unwrap();
+        assert!(
+            late > watchdog && late <= watchdog + 2e-4,
+            "{late} vs {watchdog}"
+        );
+
+        // Shutdown: safe position, then 0 V, then the loop ends.
+        rig.flags.shutdown.store(true, Ordering::Relaxed);
+        while rig.tick() == Flow::Continue {
+            assert!(rig.k < 200_000, "never stopped");
+        }
+        let fin = rig.final_rx.latest().unwrap().clone();
+        assert!(fin.ramped_down);
+        assert_eq!(fin.last.voltage_v, 0.0);
+        assert_eq!(fin.holds[0].cause, Some(HoldCause::Watchdog));
+        // Never a voltage step beyond the slew limit.
+        let max_step = rig.cfg.slave.amplifier.slew_v_per_s * 1e-4 * (1.0 + 1e-9);
+        let worst = rig
+            .voltages
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max);
+        assert!(worst <= max_step, "voltage step {worst} V > {max_step} V");
+    }
+
+    #[test]
+    fn a_lost_peer_holds_at_once_and_a_new_handshake_engages_again() {
+        let mut rig = Rig::new();
+        for _ in 0..3000 {
+            rig.tick();
+        }
+        let t = rig.cfg.certified_delay_s(None);
+        for (n, token) in [(1u64, 11u64), (2, 12)] {
+            rig.flags.peer_alive.store(true, Ordering::Relaxed);
+            rig.cmd_tx.write(EngageCommand {
+                token,
+                limits: rig.cfg.supervisor_params(t),
+                accepted_at_s: rig.now(),
+            });
+            for k in 0..2000u64 {
+                if k % 10 == 0 {
+                    rig.send(token, k / 10, 0.1, 0.0);
+                }
+                rig.tick();
+            }
+            assert_eq!(rig.snap().state, ServerState::Engaged);
+            assert_eq!(rig.snap().sessions, n);
+            rig.flags.peer_alive.store(false, Ordering::Relaxed);
+            rig.send(token, 999, 0.1, 0.0);
+            rig.tick();
+            assert_eq!(rig.snap().state, ServerState::Hold);
+            assert_eq!(rig.snap().cause, Some(HoldCause::PeerLost));
+            for _ in 0..1000 {
+                rig.tick();
+            }
+        }
+        // An accepted handshake whose client never sends expires.
+        rig.cmd_tx.write(EngageCommand {
+            token: 13,
+            limits: rig.cfg.supervisor_params(t),
+            accepted_at_s: rig.now(),
+        });
+        for _ in 0..31_000 {
+            rig.tick();
+        }
+        assert_eq!(rig.snap().expired_engagements, 1);
+        assert_eq!(rig.snap().state, ServerState::Hold);
+    }
+}
