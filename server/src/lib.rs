@@ -1,8 +1,15 @@
-//! teleop-server: the slave site. The binary is a thin wrapper around
-//! [`node::run`]; the pieces are here so that they are tested alone:
+//! teleop-server: the slave site. The binary (`main.rs`) is a thin wrapper
+//! around [`node::run`]; the pieces are here so that they are tested alone
+//! and reused:
+//! - [`cli`]: the command line;
 //! - [`model`]: the hysteresis model (a file, or identified from the simulated stage);
 //! - [`handshake`]: the pure Accept/Refuse decision (version, scaling, Llewellyn);
-//! - [`slave_loop`]: the 10 kHz loop body (parking, sessions, Hold, shutdown ramp).
+//! - [`slave_loop`]: the loop body (parking, sessions, Hold, shutdown ramp);
+//! - [`node`]: the Zenoh side around the loop thread, and the exit summary;
+//! - [`world`]: the simulated world's parameters from the config.
+pub mod cli;
 pub mod handshake;
 pub mod model;
+pub mod node;
 pub mod slave_loop;
+pub mod world;

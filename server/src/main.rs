@@ -1,3 +1,88 @@
+//! teleop-server binary: parse, set up, run, print the summary.
+
+use clap::Parser;
+use teleop_server::cli::Args;
+use teleop_server::node::{self, ServerSetup};
+use teleop_server::{model, world};
+use tracing::info;
+
+fn setup(args: Args) -> anyhow::Result<ServerSetup> {
+    args.validate()?;
+    let (cfg, cfg_name) = args.load_config()?;
+    let world = world::world_params(&cfg)?;
+    let (model, model_origin) = match &args.model {
+        Some(path) => (
+            model::load_model_file(path)?,
+            model::ModelOrigin::File {
+                path: path.display().to_string(),
+            },
+        ),
+        None => {
+            let (m, origin) = model::identify_sim_stage(&world, 1.0 / cfg.slave.rate_hz)?;
+            if let model::ModelOrigin::Identified { training, held_out } = &origin {
+                info!(
+                    "no --model given: identified a PI model from the simulated stage \
+                     (training sweep rms {:.2} %, held-out sweep rms {:.2} % of range)",
+                    training.rms_pct, held_out.rms_pct
+                );
+            }
+            (m, origin)
+        }
+    };
+    let (stage, _) = world.build().map_err(|e| anyhow::anyhow!("world: {e}"))?;
+    Ok(ServerSetup {
+        args,
+        cfg,
+        cfg_name,
+        model,
+        model_origin,
+        stage,
+    })
+}
+
 fn main() {
-    println!("teleop-server");
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    let json = args.json;
+    let setup = match setup(args) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("teleop-server: error: {e:#}");
+            std::process::exit(2);
+        }
+    };
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("teleop-server: cannot start the async runtime: {e}");
+            std::process::exit(1);
+        }
+    };
+    match runtime.block_on(node::run(setup)) {
+        Ok(summary) => {
+            if json {
+                match serde_json::to_string(&summary) {
+                    Ok(s) => println!("{s}"),
+                    Err(e) => eprintln!("teleop-server: cannot encode the summary: {e}"),
+                }
+            } else {
+                node::print_text(&summary);
+            }
+            std::process::exit(0);
+        }
+        Err(e) => {
+            eprintln!("teleop-server: error: {e:#}");
+            std::process::exit(1);
+        }
+    }
 }

@@ -1,0 +1,137 @@
+//! Command line of teleop-server.
+
+use clap::Parser;
+use std::path::PathBuf;
+use teleop_common::config::Config;
+use teleop_net::ZenohArgs;
+
+/// Listen endpoint when neither --listen nor a Zenoh config file is given:
+/// loopback on a fixed port, so a client knows where to connect (Zenoh
+/// cannot report the port it picked for `:0`).
+pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
+
+/// Stage drivers this build knows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Driver {
+    /// The simulated piezo stage, needle and cell of teleop-sim (`[world]` table).
+    Sim,
+}
+
+/// teleop-server: the slave site. Runs the piezo stage loop, answers the
+/// handshake (Llewellyn's absolute stability on the combined two-port at the
+/// measured delay), follows one client's master state and reflects force.
+///
+/// Exit status: 0 after a clean stop (Ctrl-C, SIGTERM, --duration), 2 on bad
+/// input (config, model file, flags), 1 on a runtime failure.
+#[derive(Parser, Debug, Clone)]
+#[command(name = "teleop-server", version)]
+pub struct Args {
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+    /// Rig name: every key is under teleop/@v1/<rig>/.
+    #[arg(long, default_value = "rig")]
+    pub rig: String,
+    /// A TOML config file (`teleop-sim preset loopback` prints one).
+    #[arg(long, value_name = "FILE", conflicts_with = "preset")]
+    pub config: Option<PathBuf>,
+    /// A built-in preset: paper, loopback or wan [default: loopback].
+    #[arg(long, value_name = "NAME")]
+    pub preset: Option<String>,
+    /// Override one config key, e.g. --set link.delay_excess_hold_s=0.2
+    /// (repeatable; world.* keys reach the simulated world).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// PI hysteresis model file (from `teleop-sim identify`). Without it the
+    /// model is identified from the simulated stage at start.
+    #[arg(long, value_name = "FILE")]
+    pub model: Option<PathBuf>,
+    /// Stage driver.
+    #[arg(long, value_enum, default_value = "sim")]
+    pub driver: Driver,
+    /// Accept gains that fail the stability check (logged loudly): for
+    /// research on the paper's gains only.
+    #[arg(long)]
+    pub allow_unstable: bool,
+    /// Write one CSV row per loop sample (the simulator's record format).
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<PathBuf>,
+    /// Stop after this many seconds (as if Ctrl-C had been pressed).
+    #[arg(long, value_name = "SECONDS")]
+    pub duration: Option<f64>,
+    /// Print the exit summary as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Busy-wait this long before each loop deadline [us]; 0 = sleep only.
+    /// Spinning buys timing accuracy with CPU that Zenoh may need on a
+    /// machine with few cores.
+    #[arg(long, value_name = "US", default_value_t = 10.0)]
+    pub spin_us: f64,
+    /// Round-trip probes the server sends to a client at the handshake.
+    #[arg(long, value_name = "N", default_value_t = 20)]
+    pub probes: usize,
+    /// Publish the status on teleop/@v1/<rig>/status/server this often [s].
+    #[arg(long, value_name = "SECONDS", default_value_t = 0.5)]
+    pub status_every: f64,
+}
+
+impl Args {
+    /// The config, from the file or the preset, with the overrides; and a
+    /// name for it (for logs and the summary).
+    pub fn load_config(&self) -> anyhow::Result<(Config, String)> {
+        let (cfg, name) = match (&self.config, &self.preset) {
+            (Some(path), _) => {
+                let text = std::fs::read_to_string(path)
+                    .map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
+                let cfg = Config::from_toml_str(&text)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                (cfg, path.display().to_string())
+            }
+            (None, name) => {
+                let name = name.as_deref().unwrap_or("loopback");
+                (Config::preset(name)?, format!("preset {name}"))
+            }
+        };
+        let cfg = if self.set.is_empty() {
+            cfg
+        } else {
+            cfg.with_overrides(&self.set)?
+        };
+        Ok((cfg, name))
+    }
+
+    /// Flags that make no sense, named.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if let Some(d) = self.duration {
+            if !(d.is_finite() && d > 0.0) {
+                anyhow::bail!("--duration {d}: must be a number of seconds > 0");
+            }
+        }
+        if !(self.spin_us.is_finite() && (0.0..=10_000.0).contains(&self.spin_us)) {
+            anyhow::bail!("--spin-us {}: must be between 0 and 10000", self.spin_us);
+        }
+        if !(self.status_every.is_finite() && self.status_every >= 0.01) {
+            anyhow::bail!(
+                "--status-every {}: must be at least 0.01 s",
+                self.status_every
+            );
+        }
+        if self.probes == 0 || self.probes > 1000 {
+            anyhow::bail!("--probes {}: must be between 1 and 1000", self.probes);
+        }
+        teleop_common::protocol::Keys::new(&self.rig).map_err(|e| anyhow::anyhow!("--rig: {e}"))?;
+        Ok(())
+    }
+
+    /// The Zenoh options with the fixed default listen endpoint filled in
+    /// when nothing else says where to listen.
+    pub fn zenoh_args(&self) -> ZenohArgs {
+        let mut z = self.zenoh.clone();
+        let env_file = std::env::var(zenoh::Config::DEFAULT_CONFIG_PATH_ENV)
+            .ok()
+            .filter(|s| !s.is_empty());
+        if z.listen.is_empty() && z.zenoh_config.is_none() && env_file.is_none() {
+            z.listen.push(DEFAULT_LISTEN.to_string());
+        }
+        z
+    }
+}
