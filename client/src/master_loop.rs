@@ -1,0 +1,234 @@
+//! The master loop: one tick per handle sample on its own thread, talking to
+//! the async side only through lock-free handoffs and atomics.
+//!
+//! Per tick: read the encoder and the handle's load cell, take the newest
+//! slave state (if any) and hold its force between arrivals, run the master
+//! site (impedance control with the velocity estimate,
+//! `teleop_common::site::master`), write the torque, tell a simulated hand
+//! what it feels, every link period hand a `MasterState` to the publisher,
+//! push a record row, publish a snapshot for the status line and summary.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use teleop_common::device::MasterDevice;
+use teleop_common::protocol::link::HeaderBuilder;
+use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
+use teleop_common::site::master::MasterSite;
+use teleop_net::handoff::{LatestReader, LatestWriter};
+use teleop_net::pubsub::Received;
+use teleop_net::record::RowSink;
+use teleop_net::rt_loop::{Flow, Tick};
+use teleop_sim::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
+use teleop_sim::world::{InjectionPhase, SimMaster};
+
+/// A master device that may also know what the operator did (the simulated one does).
+pub trait ClientDevice: MasterDevice {
+    /// When the (simulated) operator felt the puncture [s of device time].
+    fn puncture_felt_s(&self) -> Option<f64> {
+        None
+    }
+    /// The operator's task is finished.
+    fn task_done(&self) -> bool {
+        false
+    }
+}
+
+impl ClientDevice for SimMaster {
+    fn puncture_felt_s(&self) -> Option<f64> {
+        self.truth().puncture_felt_s
+    }
+    fn task_done(&self) -> bool {
+        self.truth().phase == InjectionPhase::Done
+    }
+}
+
+/// What the loop shows the async side, every link period and at its end.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ClientSnapshot {
+    /// Loop time [s since the first tick].
+    pub t_s: f64,
+    pub ticks: u64,
+    pub theta_rad: f64,
+    pub operator_force_n: f64,
+    /// Force rendered at the handle, kf Ff(Fe received) [N].
+    pub reflected_force_n: f64,
+    pub torque_nm: f64,
+    /// The last slave state received, if any.
+    pub server_state: Option<ServerState>,
+    pub hold_cause: Option<HoldCause>,
+    pub slave_position_m: Option<f64>,
+    pub slave_reference_m: Option<f64>,
+    pub slave_force_n: Option<f64>,
+    /// Slave states the loop took (fresh values).
+    pub slave_messages: u64,
+    pub first_slave_at_s: Option<f64>,
+    pub last_slave_at_s: Option<f64>,
+    /// Last round trip from a header echo [s].
+    pub rtt_s: Option<f64>,
+    /// Samples whose inputs the controller refused (torque 0).
+    pub refused_samples: u64,
+    /// When the simulated operator felt the puncture [s, loop time].
+    pub puncture_felt_s: Option<f64>,
+    pub task_done: bool,
+    /// The loop ended.
+    pub finished: bool,
+}
+
+impl ClientSnapshot {
+    /// Average rate of the slave states taken [Hz].
+    pub fn slave_rate_hz(&self) -> Option<f64> {
+        match (self.first_slave_at_s, self.last_slave_at_s) {
+            (Some(a), Some(b)) if b > a && self.slave_messages > 1 => {
+                Some((self.slave_messages - 1) as f64 / (b - a))
+            }
+            _ => None,
+        }
+    }
+}
+
+/// The loop's ends of the handoffs.
+pub struct MasterIo {
+    pub slave_rx: LatestReader<Received<SlaveState>>,
+    pub master_tx: LatestWriter<MasterState>,
+    pub snapshot_tx: LatestWriter<ClientSnapshot>,
+    /// Set by the async side: end the loop after this tick.
+    pub stop: Arc<AtomicBool>,
+    pub record: Option<RowSink<Row>>,
+}
+
+/// Fixed parameters of the loop.
+#[derive(Debug, Clone, Copy)]
+pub struct MasterLoopParams {
+    /// Session token from the Accept.
+    pub token: u64,
+    /// Ticks per MasterState message: master.rate_hz / link.rate_hz, rounded.
+    pub link_every: u64,
+    /// End after this many ticks (--duration), if set.
+    pub max_ticks: Option<u64>,
+}
+
+pub struct MasterLoop<D: ClientDevice> {
+    p: MasterLoopParams,
+    site: MasterSite,
+    device: D,
+    io: MasterIo,
+    headers: HeaderBuilder,
+    fe_received_n: Option<f64>,
+    t0_s: Option<f64>,
+    snap: ClientSnapshot,
+}
+
+impl<D: ClientDevice> MasterLoop<D> {
+    pub fn new(p: MasterLoopParams, site: MasterSite, device: D, io: MasterIo) -> Self {
+        Self {
+            p,
+            site,
+            device,
+            io,
+            headers: HeaderBuilder::new(),
+            fe_received_n: None,
+            t0_s: None,
+            snap: ClientSnapshot::default(),
+        }
+    }
+
+    pub fn snapshot(&self) -> &ClientSnapshot {
+        &self.snap
+    }
+
+    /// One tick (the `spawn_loop` body).
+    pub fn tick(&mut self, tick: &Tick) -> Flow {
+        let now = tick.now_s;
+        let t0 = *self.t0_s.get_or_insert(now);
+        let t = now - t0;
+        // Nominal sample time, as on the slave: the simulated handle and hand
+        // advance one period per tick.
+        let dt = tick.period_s;
+        let sensors = self.device.read(now);
+        if let Some(r) = self.io.slave_rx.take_new() {
+            let m = &r.msg;
+            if m.session_token == self.p.token {
+                self.headers.on_peer_message(&m.header, r.received_at_s);
+                self.fe_received_n = Some(m.force_n);
+                let s = &mut self.snap;
+                s.server_state = Some(m.server_state);
+                s.hold_cause = m.hold_cause;
+                s.slave_position_m = Some(m.position_m);
+                s.slave_reference_m = Some(m.reference_m);
+                s.slave_force_n = Some(m.force_n);
+                s.slave_messages += 1;
+                let rx_t = r.received_at_s - t0;
+                s.first_slave_at_s.get_or_insert(rx_t);
+                s.last_slave_at_s = Some(rx_t);
+                if r.rtt_s.is_some() {
+                    s.rtt_s = r.rtt_s;
+                }
+            }
+        }
+        let out = self.site.step(&sensors, self.fe_received_n, dt);
+        let torque = self.device.write_torque(out.torque_nm, dt);
+        self.device.reflected_force_hint(out.reflected_force_n);
+
+        if tick.index.is_multiple_of(self.p.link_every) && !out.refused {
+            let header = self.headers.next(now);
+            self.io.master_tx.write(MasterState {
+                header,
+                session_token: self.p.token,
+                theta_rad: out.theta_rad,
+                theta_dot_rad_s: out.theta_dot_rad_s,
+                theta_ddot_desired_rad_s2: out.theta_ddot_desired_rad_s2,
+                operator_force_n: out.operator_force_n,
+            });
+        }
+        let s = &mut self.snap;
+        s.t_s = t;
+        s.ticks += 1;
+        s.theta_rad = out.theta_rad;
+        s.operator_force_n = out.operator_force_n;
+        s.reflected_force_n = out.reflected_force_n;
+        s.torque_nm = torque;
+        s.refused_samples = self.site.refused();
+        if s.puncture_felt_s.is_none() {
+            // Device time starts with the loop: one period per tick.
+            s.puncture_felt_s = self.device.puncture_felt_s();
+        }
+        s.task_done = self.device.task_done();
+        if let Some(sink) = &self.io.record {
+            sink.push(Row {
+                t_s: t,
+                master_angle_rad: Some(out.theta_rad),
+                slave_reference_m: s.slave_reference_m,
+                slave_position_m: s.slave_position_m,
+                voltage_v: None,
+                fe_n: s.slave_force_n,
+                fh_n: Some(out.operator_force_n),
+                kf_fe_received_n: Some(out.reflected_force_n),
+                s_m_per_s: None,
+                pest_n: None,
+                state: s.server_state.map(state_code),
+                true_position_m: None,
+            });
+        }
+        let stop =
+            self.io.stop.load(Ordering::Relaxed) || self.p.max_ticks.is_some_and(|m| s.ticks >= m);
+        if stop {
+            s.finished = true;
+        }
+        if tick.index.is_multiple_of(self.p.link_every) || stop {
+            self.io.snapshot_tx.write(*s);
+        }
+        if stop {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        }
+    }
+}
+
+fn state_code(s: ServerState) -> u8 {
+    match s {
+        ServerState::Idle => STATE_IDLE,
+        ServerState::Engaged => STATE_ENGAGED,
+        ServerState::Hold => STATE_HOLD,
+    }
+}

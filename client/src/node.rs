@@ -1,0 +1,493 @@
+//! The client process: the Zenoh side (async) around the master loop thread.
+//!
+//! Sequence: open the session; declare the liveliness token, the probe
+//! queryable (the server measures the round trip to it), the slave-state
+//! subscriber and the master-state publisher; wait for the server's session
+//! queryable; measure the round trip with `--probes` probes; send the
+//! handshake. Refused: print the reason, exit 3. Accepted: filter the slave
+//! stream by the token, wait until the server's subscriber matches the
+//! master-state publisher (puts before that are dropped at the writer), then
+//! start the master loop and the pump.
+
+use crate::cli::Args;
+use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams};
+use crate::status_line::StatusLine;
+use anyhow::{anyhow, Context};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use teleop_common::config::Config;
+use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
+use teleop_common::protocol::{
+    HandshakeAccept, HandshakeReply, HandshakeRequest, HoldCause, Keys, MasterImpedance, PeerState,
+    Side, SlaveState, Status, PROTOCOL_VERSION,
+};
+use teleop_common::site::master::MasterSite;
+use teleop_net::handoff::latest;
+use teleop_net::pubsub::{
+    declare_alive_token, declare_state_subscriber, declare_status_publisher, publish_status,
+    wait_for_subscribers, watch_liveliness, Liveness, StatePublisher,
+};
+use teleop_net::query::{measure_rtt, request, serve_probes, wait_for_queryable};
+use teleop_net::record::Recorder;
+use teleop_net::rt_loop::{spawn_loop, LoopConfig};
+use teleop_net::{open_session, MonotonicClock};
+use teleop_sim::record::Row;
+use teleop_sim::world::SimMaster;
+use tracing::{info, warn};
+
+/// Key of this client's probe queryable; the server's `node::client_probe_key`
+/// builds the same.
+pub fn client_probe_key(keys: &Keys, client_id: &str) -> String {
+    format!("{}/probe/client/{client_id}", keys.prefix())
+}
+
+/// Everything the client was started with, resolved.
+pub struct ClientSetup {
+    pub args: Args,
+    pub cfg: Config,
+    pub cfg_name: String,
+    pub device: SimMaster,
+}
+
+/// How the handshake went.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HandshakeOutcome {
+    Accepted,
+    Refused,
+    /// No server answered.
+    NoServer,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RecordInfo {
+    pub path: PathBuf,
+    pub rows_written: u64,
+    pub rows_dropped: u64,
+}
+
+/// The exit summary (text, or JSON with --json). Times are loop time.
+#[derive(Debug, Clone, Serialize)]
+pub struct ClientSummary {
+    pub client_id: String,
+    pub rig: String,
+    pub config: String,
+    pub handshake: HandshakeOutcome,
+    /// The refusal (or why no server answered), in words.
+    pub refusal: Option<String>,
+    pub accept: Option<HandshakeAccept>,
+    /// Round trip the client's probes measured before the handshake [s].
+    pub probe_rtt_p50_s: Option<f64>,
+    pub probe_rtt_p99_s: Option<f64>,
+    pub stop_reason: String,
+    /// Achieved master loop rate: ticks / elapsed [Hz].
+    pub master_rate_hz: Option<f64>,
+    pub master_loop: Option<LoopTimingSummary>,
+    /// Slave states the loop took per second [Hz].
+    pub link_rate_to_master_hz: Option<f64>,
+    /// The slave-state stream, as the subscriber saw it.
+    pub link_to_master: LinkSummary,
+    pub master_states_sent: u64,
+    /// Round trip from the state headers' echoes [us].
+    pub rtt_p50_us: Option<f64>,
+    pub rtt_p99_us: Option<f64>,
+    pub server_state_final: Option<String>,
+    pub server_hold_cause_final: Option<HoldCause>,
+    /// When the simulated operator felt the puncture [s after engagement].
+    pub puncture_felt_s: Option<f64>,
+    pub task_done: bool,
+    pub refused_samples: u64,
+    pub record: Option<RecordInfo>,
+}
+
+impl ClientSummary {
+    /// The process exit status this summary calls for.
+    pub fn exit_code(&self) -> i32 {
+        match self.handshake {
+            HandshakeOutcome::Accepted if self.stop_reason == "server lost" => 4,
+            HandshakeOutcome::Accepted => 0,
+            HandshakeOutcome::Refused => 3,
+            HandshakeOutcome::NoServer => 4,
+        }
+    }
+
+    fn empty(args: &Args, cfg_name: &str) -> Self {
+        ClientSummary {
+            client_id: args.client_id.clone(),
+            rig: args.rig.clone(),
+            config: cfg_name.to_string(),
+            handshake: HandshakeOutcome::NoServer,
+            refusal: None,
+            accept: None,
+            probe_rtt_p50_s: None,
+            probe_rtt_p99_s: None,
+            stop_reason: String::new(),
+            master_rate_hz: None,
+            master_loop: None,
+            link_rate_to_master_hz: None,
+            link_to_master: LinkSummary::default(),
+            master_states_sent: 0,
+            rtt_p50_us: None,
+            rtt_p99_us: None,
+            server_state_final: None,
+            server_hold_cause_final: None,
+            puncture_felt_s: None,
+            task_done: false,
+            refused_samples: 0,
+            record: None,
+        }
+    }
+}
+
+/// The handshake request for this config.
+pub fn request_from_config(
+    cfg: &Config,
+    client_id: &str,
+    measured_rtt_p99_s: Option<f64>,
+) -> HandshakeRequest {
+    HandshakeRequest {
+        protocol_version: PROTOCOL_VERSION,
+        client_id: client_id.to_string(),
+        master: MasterImpedance {
+            inertia_kg_m2: cfg.master.desired.inertia,
+            damping_n_m_s_per_rad: cfg.master.desired.damping,
+            stiffness_n_m_per_rad: cfg.master.desired.stiffness,
+            lever_arm_m: cfg.master.lever_arm,
+        },
+        position_scale_m_per_rad: cfg.scaling.position,
+        force_scale: cfg.scaling.force,
+        force_filter: cfg.filters.force,
+        link_rate_hz: cfg.link.rate_hz,
+        master_rate_hz: cfg.master.rate_hz,
+        declared_delay_bound_s: cfg.link.delay_bound_s,
+        measured_rtt_p99_s,
+        allow_unstable: false,
+    }
+}
+
+/// Waits for Ctrl-C or SIGTERM; returns which.
+async fn stop_signal() -> String {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    let term = async {
+        match term.as_mut() {
+            Some(t) => {
+                t.recv().await;
+            }
+            None => std::future::pending::<()>().await,
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => "SIGINT".into(),
+        _ = term => "SIGTERM".into(),
+    }
+}
+
+/// Run the client: handshake, session, summary.
+pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
+    let ClientSetup {
+        args,
+        cfg,
+        cfg_name,
+        device,
+    } = setup;
+    let mut summary = ClientSummary::empty(&args, &cfg_name);
+    let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
+    let clock = MonotonicClock::new();
+    let zargs = args.zenoh_args();
+    let session = open_session(&zargs).await?;
+    info!(
+        "zenoh session open ({}), rig {}, client {}",
+        teleop_net::zenoh_opts::describe(&zargs),
+        keys.rig(),
+        args.client_id
+    );
+    let alive_key = keys
+        .alive_client(&args.client_id)
+        .map_err(|e| anyhow!("--client-id: {e}"))?;
+    let alive_token = declare_alive_token(&session, &alive_key).await?;
+    let probes = serve_probes(&session, &client_probe_key(&keys, &args.client_id)).await?;
+    let (subscriber, slave_rx) =
+        declare_state_subscriber::<SlaveState, _>(&session, &keys.slave_state, clock).await?;
+    let publisher = StatePublisher::declare(&session, &keys.master_state).await?;
+    let sent = publisher.counters();
+    let status_pub = declare_status_publisher(&session, &keys.status_client).await?;
+    let server_alive = Arc::new(AtomicBool::new(false));
+    let sa = server_alive.clone();
+    let _watch = watch_liveliness(&session, &keys.alive_server, move |c| {
+        sa.store(matches!(c, Liveness::Alive(_)), Ordering::Relaxed);
+    })
+    .await?;
+
+    // Find the server, measure, handshake.
+    let wait = Duration::from_secs_f64(args.wait_server);
+    if !wait_for_queryable(&session, &keys.session, wait).await? {
+        summary.refusal = Some(format!(
+            "no server answered on {} within {:.1} s: is teleop-server running for rig {:?}, \
+             and does --connect reach it?",
+            keys.session,
+            wait.as_secs_f64(),
+            keys.rig()
+        ));
+        summary.stop_reason = "no server".into();
+        let _ = session.close().await;
+        return Ok(summary);
+    }
+    let rtt = measure_rtt(
+        &session,
+        &keys.probe,
+        clock,
+        args.probes,
+        Duration::from_millis(2),
+        Duration::from_secs(2),
+    )
+    .await
+    .context("measuring the round trip to the server")?;
+    summary.probe_rtt_p50_s = rtt.p50_s;
+    summary.probe_rtt_p99_s = rtt.p99_s;
+    info!(
+        "round trip to the server: {} of {} probes, p50 {:.1} us, p99 {:.1} us",
+        rtt.answered,
+        rtt.sent,
+        rtt.p50_s.unwrap_or(f64::NAN) * 1e6,
+        rtt.p99_s.unwrap_or(f64::NAN) * 1e6
+    );
+    let req = request_from_config(&cfg, &args.client_id, rtt.p99_s);
+    let reply: HandshakeReply = request(&session, &keys.session, &req, Duration::from_secs(20))
+        .await
+        .context("handshake")?;
+    let accept = match reply {
+        HandshakeReply::Refuse(r) => {
+            summary.handshake = HandshakeOutcome::Refused;
+            summary.refusal = Some(r.to_string());
+            summary.stop_reason = "refused".into();
+            drop(alive_token);
+            let _ = session.close().await;
+            return Ok(summary);
+        }
+        HandshakeReply::Accept(a) => a,
+    };
+    summary.handshake = HandshakeOutcome::Accepted;
+    summary.accept = Some(accept.clone());
+    info!(
+        "handshake accepted: T = {:.3} ms certified, eta_min = {:.4}, slave at {} Hz, link at {} Hz",
+        accept.certified_delay_s * 1e3,
+        accept.eta_min,
+        accept.slave_rate_hz,
+        accept.link_rate_hz
+    );
+    subscriber.set_session_token(Some(accept.session_token));
+    if !wait_for_subscribers(publisher.publisher(), Duration::from_secs(5)).await? {
+        warn!("the server's master-state subscriber did not match within 5 s; sending anyway");
+    }
+
+    // The loop.
+    let (master_tx, master_rx) = latest();
+    let (snapshot_tx, mut snapshot_rx) = latest::<ClientSnapshot>();
+    let stop = Arc::new(AtomicBool::new(false));
+    let recorder = match &args.record {
+        Some(p) => Some(Recorder::<Row>::create(p, 30_000)?),
+        None => None,
+    };
+    let site =
+        MasterSite::new(cfg.master_site_params()).map_err(|e| anyhow!("master controller: {e}"))?;
+    let period_s = 1.0 / cfg.master.rate_hz;
+    let params = MasterLoopParams {
+        token: accept.session_token,
+        link_every: (cfg.master.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64,
+        max_ticks: args.duration.map(|d| (d / period_s).round() as u64),
+    };
+    let io = MasterIo {
+        slave_rx,
+        master_tx,
+        snapshot_tx,
+        stop: stop.clone(),
+        record: recorder.as_ref().map(|r| r.sink()),
+    };
+    let mut body = MasterLoop::new(params, site, device, io);
+    let mut handle = spawn_loop(
+        LoopConfig::new("master-loop", period_s).with_spin_margin_s(args.spin_us * 1e-6),
+        clock,
+        move |t| body.tick(t),
+    )
+    .context("cannot start the master loop thread")?;
+    let mut timing_rx = std::mem::replace(&mut handle.timing, latest().1);
+    let pump = tokio::spawn(publisher.pump(master_rx));
+
+    // Status line and status JSON until the loop ends or a stop.
+    let mut line = StatusLine::new(args.json);
+    let every = Duration::from_secs_f64(args.status_every);
+    let mut snap = ClientSnapshot::default();
+    let mut timing = LoopTimingSummary::default();
+    let mut next_status = tokio::time::Instant::now() + every;
+    let signal = stop_signal();
+    tokio::pin!(signal);
+    let stop_reason = loop {
+        tokio::select! {
+            r = &mut signal => break r,
+            _ = tokio::time::sleep(Duration::from_millis(10)) => {}
+        }
+        if let Some(s) = snapshot_rx.take_new() {
+            snap = *s;
+        }
+        if let Some(t) = timing_rx.take_new() {
+            timing = t.clone();
+        }
+        if handle.is_finished() {
+            break "duration".to_string();
+        }
+        if !server_alive.load(Ordering::Relaxed) {
+            warn!("the server's liveliness token is gone");
+            break "server lost".to_string();
+        }
+        if tokio::time::Instant::now() >= next_status {
+            next_status += every;
+            let link = subscriber.summary(clock.now_s());
+            line.show(&snap, &timing, &link);
+            let status = Status {
+                side: Side::Client,
+                id: args.client_id.clone(),
+                time_s: clock.now_s(),
+                state: match snap.server_state {
+                    Some(teleop_common::protocol::ServerState::Engaged) => PeerState::Engaged,
+                    Some(teleop_common::protocol::ServerState::Hold) => PeerState::Hold,
+                    _ => PeerState::Connecting,
+                },
+                hold_cause: snap.hold_cause,
+                session_token: Some(accept.session_token),
+                peer: Some(keys.rig().to_string()),
+                loop_timing: timing.clone(),
+                link,
+                certified_delay_s: Some(accept.certified_delay_s),
+                message: None,
+            };
+            if let Err(e) = publish_status(&status_pub, &status).await {
+                warn!("status: {e:#}");
+            }
+        }
+    };
+    line.finish();
+    stop.store(true, Ordering::Relaxed);
+    let report = tokio::task::spawn_blocking(move || handle.join())
+        .await
+        .map_err(|e| anyhow!("joining the master loop: {e}"))?
+        .map_err(|e| anyhow!("{e}"))?;
+    // The session is over: say so at once (the server holds on the lost
+    // token within milliseconds instead of waiting for its watchdog).
+    drop(alive_token);
+    if let Some(s) = snapshot_rx.take_new() {
+        snap = *s;
+    }
+    if tokio::time::timeout(Duration::from_secs(2), pump)
+        .await
+        .is_err()
+    {
+        warn!("the master-state publisher did not finish within 2 s");
+    }
+    probes.abort();
+    if let Some(r) = recorder {
+        let s = r.finish()?;
+        summary.record = Some(RecordInfo {
+            path: s.path,
+            rows_written: s.rows_written,
+            rows_dropped: s.rows_dropped,
+        });
+    }
+    let link = subscriber.summary(clock.now_s());
+    drop(subscriber);
+    summary.stop_reason = stop_reason;
+    summary.master_rate_hz = (snap.t_s > 0.0).then(|| (snap.ticks - 1) as f64 / snap.t_s);
+    summary.master_loop = Some(report.timing);
+    summary.link_rate_to_master_hz = snap.slave_rate_hz();
+    summary.rtt_p50_us = link.rtt_p50_s.map(|r| r * 1e6);
+    summary.rtt_p99_us = link.rtt_p99_s.map(|r| r * 1e6);
+    summary.link_to_master = link;
+    summary.master_states_sent = sent.sent.load(Ordering::Relaxed);
+    summary.server_state_final = snap.server_state.map(|s| s.to_string());
+    summary.server_hold_cause_final = snap.hold_cause;
+    summary.puncture_felt_s = snap.puncture_felt_s;
+    summary.task_done = snap.task_done;
+    summary.refused_samples = snap.refused_samples;
+    if let Err(e) = session.close().await {
+        warn!("closing the zenoh session: {e}");
+    }
+    Ok(summary)
+}
+
+/// The summary as text, for a person.
+pub fn print_text(s: &ClientSummary) {
+    let opt = |v: Option<f64>, scale: f64, unit: &str| {
+        v.map_or("-".to_string(), |x| format!("{:.1} {unit}", x * scale))
+    };
+    println!(
+        "teleop-client summary (client {}, rig {}, {})",
+        s.client_id, s.rig, s.config
+    );
+    match (&s.handshake, &s.accept) {
+        (HandshakeOutcome::Accepted, Some(a)) => println!(
+            "  handshake: accepted, T = {:.3} ms certified, eta_min = {:.4} (probes: rtt p50 {} p99 {})",
+            a.certified_delay_s * 1e3,
+            a.eta_min,
+            opt(s.probe_rtt_p50_s, 1e6, "us"),
+            opt(s.probe_rtt_p99_s, 1e6, "us")
+        ),
+        (HandshakeOutcome::Refused, _) => println!(
+            "  handshake: REFUSED: {}",
+            s.refusal.as_deref().unwrap_or("?")
+        ),
+        _ => println!(
+            "  handshake: no server: {}",
+            s.refusal.as_deref().unwrap_or("?")
+        ),
+    }
+    if s.handshake != HandshakeOutcome::Accepted {
+        return;
+    }
+    println!(
+        "  stopped by: {}; server state at the end: {}{}",
+        s.stop_reason,
+        s.server_state_final.as_deref().unwrap_or("-"),
+        s.server_hold_cause_final
+            .map_or(String::new(), |c| format!(" ({c})"))
+    );
+    if let Some(t) = &s.master_loop {
+        println!(
+            "  master loop: {} at {} ticks; period p50 {} p99 {} p99.9 {} max {}; overruns {} (missed {})",
+            opt(s.master_rate_hz, 1.0, "Hz"),
+            t.ticks,
+            opt(t.period_p50_s, 1e6, "us"),
+            opt(t.period_p99_s, 1e6, "us"),
+            opt(t.period_p999_s, 1e6, "us"),
+            opt(t.period_max_s, 1e6, "us"),
+            t.overruns,
+            t.missed_ticks
+        );
+    }
+    let l = &s.link_to_master;
+    println!(
+        "  link slave->master: {} received; rtt p50 {} p99 {}; one-way ~{}; lost {}, late {}, rejected {}, foreign {}",
+        opt(s.link_rate_to_master_hz, 1.0, "Hz"),
+        opt(s.rtt_p50_us, 1.0, "us"),
+        opt(s.rtt_p99_us, 1.0, "us"),
+        opt(l.one_way_estimate_s, 1e6, "us"),
+        l.lost,
+        l.late,
+        l.rejected,
+        l.foreign
+    );
+    println!(
+        "  master states sent: {}; operator felt the puncture: {}",
+        s.master_states_sent,
+        opt(s.puncture_felt_s, 1.0, "s")
+    );
+    if let Some(r) = &s.record {
+        println!(
+            "  record: {} ({} rows, {} dropped)",
+            r.path.display(),
+            r.rows_written,
+            r.rows_dropped
+        );
+    }
+}
