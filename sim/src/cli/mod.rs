@@ -1,5 +1,6 @@
 //! The `teleop-sim` subcommands, one file each.
 
+mod demo;
 mod preset;
 mod stability;
 
@@ -24,6 +25,9 @@ pub enum Command {
     Preset(preset::Args),
     /// Check Llewellyn's absolute stability of a config at a round-trip delay.
     Stability(stability::Args),
+    /// Run teleop-server and teleop-client as two processes over Zenoh on
+    /// loopback: the injection scenario, a live status line, a summary, plots.
+    Demo(demo::Args),
 }
 
 /// Where the control configuration comes from: a file or a preset.
@@ -58,5 +62,6 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {
         Command::Preset(a) => preset::run(a),
         Command::Stability(a) => stability::run(a),
+        Command::Demo(a) => demo::run(a),
     }
 }

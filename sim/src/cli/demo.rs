@@ -1,0 +1,582 @@
+//! `teleop-sim demo`: the whole system on one machine. Starts teleop-server
+//! and teleop-client as two OS processes talking Zenoh over loopback TCP (a
+//! free port), runs the injection scenario with the simulated operator for
+//! `--duration`, relays the client's status line, stops the server
+//! (SIGTERM: Hold, ramp down, records flushed), then prints a summary (also
+//! as one JSON object with --json) and writes the plots.
+//!
+//! teleop-sim does not link the server or the client: it runs their
+//! binaries, found next to its own executable. Under `cargo run` (the
+//! environment variable CARGO is set) it first builds them with the same
+//! profile, so `cargo run --release -p teleop-sim -- demo` works from a
+//! fresh clone.
+//!
+//! Exit status: 0 when the handshake was accepted and the session ran, 3
+//! when it was refused (after the summary), 1 when a process failed.
+
+use super::ConfigSource;
+use anyhow::{anyhow, bail, Context};
+use serde_json::{json, Value};
+use std::io::{BufRead, BufReader, IsTerminal, Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use teleop_sim::plot::{plot_panels, Panel, Series};
+use teleop_sim::record::{read_csv, Row};
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(flatten)]
+    pub source: ConfigSource,
+    /// Length of the session [s] (the injection takes about 10 s).
+    #[arg(long, default_value_t = 15.0, value_name = "SECONDS")]
+    pub duration: f64,
+    /// Directory for the records (server.csv, client.csv), the logs and the plots.
+    #[arg(long, default_value = "demo-out", value_name = "DIR")]
+    pub out: PathBuf,
+    /// Print the summary as one JSON object on stdout as well.
+    #[arg(long)]
+    pub json: bool,
+    /// Loopback TCP port for the server [default: a free one].
+    #[arg(long)]
+    pub port: Option<u16>,
+    /// Config override for both sides, KEY=VALUE (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Start the server with --allow-unstable (accepts gains that fail the check).
+    #[arg(long)]
+    pub allow_unstable: bool,
+    /// Busy-wait before each loop deadline [us], both loops [default: the binaries'].
+    #[arg(long, value_name = "US")]
+    pub spin_us: Option<f64>,
+    /// Directory with teleop-server and teleop-client [default: next to this executable].
+    #[arg(long, value_name = "DIR")]
+    pub bin_dir: Option<PathBuf>,
+}
+
+fn exe_name(name: &str) -> String {
+    format!("{name}{}", std::env::consts::EXE_SUFFIX)
+}
+
+/// Build the two binaries with this executable's profile when run by cargo.
+fn build_binaries(bin_dir: &Path) -> anyhow::Result<()> {
+    let Ok(cargo) = std::env::var("CARGO") else {
+        return Ok(());
+    };
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .map(|ws| ws.join("Cargo.toml"))
+        .filter(|p| p.is_file());
+    let release = bin_dir.file_name().is_some_and(|n| n == "release");
+    let mut cmd = Command::new(&cargo);
+    cmd.arg("build");
+    if release {
+        cmd.arg("--release");
+    }
+    if let Some(m) = &manifest {
+        cmd.arg("--manifest-path").arg(m);
+    }
+    cmd.args(["-p", "teleop-server", "-p", "teleop-client"]);
+    eprintln!(
+        "demo: building teleop-server and teleop-client first ({} build{} -p teleop-server -p teleop-client)",
+        cargo,
+        if release { " --release" } else { "" }
+    );
+    let status = cmd
+        .stdout(Stdio::null())
+        .status()
+        .with_context(|| format!("cannot run {cargo}"))?;
+    if !status.success() {
+        bail!("building teleop-server and teleop-client failed ({status})");
+    }
+    Ok(())
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").context("no free loopback port")?;
+    Ok(l.local_addr()?.port())
+}
+
+/// Copy a child's stderr to `log`; report when a line contains `marker`,
+/// and hand lines starting with `[` (status lines) to `status`.
+fn pump_stderr(
+    from: impl Read + Send + 'static,
+    log: PathBuf,
+    marker: Option<&'static str>,
+    ready: Option<mpsc::Sender<()>>,
+    status: Option<mpsc::Sender<String>>,
+) -> anyhow::Result<std::thread::JoinHandle<()>> {
+    let mut file =
+        std::fs::File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
+    Ok(std::thread::spawn(move || {
+        for line in BufReader::new(from).lines().map_while(Result::ok) {
+            let _ = writeln!(file, "{line}");
+            if let (Some(m), Some(tx)) = (marker, &ready) {
+                if line.contains(m) {
+                    let _ = tx.send(());
+                }
+            }
+            if let Some(tx) = &status {
+                if line.starts_with('[') {
+                    let _ = tx.send(line);
+                }
+            }
+        }
+    }))
+}
+
+fn read_stdout(child: &mut Child) -> std::thread::JoinHandle<String> {
+    let mut out = child.stdout.take();
+    std::thread::spawn(move || {
+        let mut s = String::new();
+        if let Some(o) = out.as_mut() {
+            let _ = o.read_to_string(&mut s);
+        }
+        s
+    })
+}
+
+/// Wait for `child` up to `timeout`; kill it after that.
+fn wait_bounded(child: &mut Child, timeout: Duration) -> anyhow::Result<std::process::ExitStatus> {
+    let start = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait()? {
+            return Ok(s);
+        }
+        if start.elapsed() > timeout {
+            let _ = child.kill();
+            return Ok(child.wait()?);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn terminate(child: &Child) {
+    // SAFETY: kill(2) on a child we started and have not reaped.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+}
+
+/// The last JSON object printed on a child's stdout.
+fn last_json(stdout: &str) -> Option<Value> {
+    stdout
+        .lines()
+        .rev()
+        .find_map(|l| serde_json::from_str::<Value>(l.trim()).ok())
+}
+
+fn tail(path: &Path, n: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(n)..].join("\n")
+}
+
+pub fn run(a: Args) -> anyhow::Result<i32> {
+    if !(a.duration.is_finite() && a.duration > 0.0 && a.duration <= 3600.0) {
+        bail!("--duration {}: must be between 0 and 3600 s", a.duration);
+    }
+    // Load once here, so a bad config is reported before anything starts.
+    a.source.load(Some("loopback"))?.with_overrides(&a.set)?;
+    let bin_dir = match &a.bin_dir {
+        Some(d) => d.clone(),
+        None => std::env::current_exe()?
+            .parent()
+            .ok_or_else(|| anyhow!("the executable has no directory"))?
+            .to_path_buf(),
+    };
+    if a.bin_dir.is_none() {
+        build_binaries(&bin_dir)?;
+    }
+    let server_bin = bin_dir.join(exe_name("teleop-server"));
+    let client_bin = bin_dir.join(exe_name("teleop-client"));
+    for b in [&server_bin, &client_bin] {
+        if !b.is_file() {
+            bail!(
+                "{} not found: build it with `cargo build --release -p teleop-server -p teleop-client` \
+                 (or run the demo through cargo, which does that)",
+                b.display()
+            );
+        }
+    }
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let port = match a.port {
+        Some(p) => p,
+        None => free_port()?,
+    };
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut common: Vec<String> = vec!["--rig".into(), "demo".into()];
+    match (&a.source.config, &a.source.preset) {
+        (Some(p), _) => {
+            common.push("--config".into());
+            common.push(p.display().to_string());
+        }
+        (None, p) => {
+            common.push("--preset".into());
+            common.push(p.clone().unwrap_or_else(|| "loopback".into()));
+        }
+    }
+    for s in &a.set {
+        common.push("--set".into());
+        common.push(s.clone());
+    }
+    if let Some(s) = a.spin_us {
+        common.push("--spin-us".into());
+        common.push(s.to_string());
+    }
+    let preset_label = common[3].clone();
+
+    // Server.
+    let server_csv = a.out.join("server.csv");
+    let client_csv = a.out.join("client.csv");
+    let mut cmd = Command::new(&server_bin);
+    cmd.args(["--listen", &endpoint])
+        .args(&common)
+        .arg("--record")
+        .arg(&server_csv)
+        .arg("--json");
+    if a.allow_unstable {
+        cmd.arg("--allow-unstable");
+    }
+    let mut server = cmd
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .with_context(|| format!("cannot start {}", server_bin.display()))?;
+    let server_out = read_stdout(&mut server);
+    let (ready_tx, ready_rx) = mpsc::channel();
+    let server_log = a.out.join("server.log");
+    let server_err = pump_stderr(
+        server
+            .stderr
+            .take()
+            .ok_or_else(|| anyhow!("no server stderr"))?,
+        server_log.clone(),
+        Some("ready:"),
+        Some(ready_tx),
+        None,
+    )?;
+    eprintln!(
+        "demo: teleop-server listening on {endpoint} ({preset_label}); log in {}",
+        server_log.display()
+    );
+    let start = Instant::now();
+    loop {
+        if ready_rx.recv_timeout(Duration::from_millis(50)).is_ok() {
+            break;
+        }
+        if let Some(st) = server.try_wait()? {
+            bail!(
+                "teleop-server exited before it was ready ({st}):\n{}",
+                tail(&server_log, 20)
+            );
+        }
+        if start.elapsed() > Duration::from_secs(60) {
+            let _ = server.kill();
+            bail!(
+                "teleop-server was not ready within 60 s:\n{}",
+                tail(&server_log, 20)
+            );
+        }
+    }
+
+    // Client.
+    let mut client = Command::new(&client_bin)
+        .args(["--connect", &endpoint])
+        .args(&common)
+        .args(["--client-id", "demo-operator", "--json"])
+        .arg("--record")
+        .arg(&client_csv)
+        .arg("--duration")
+        .arg(a.duration.to_string())
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .with_context(|| format!("cannot start {}", client_bin.display()))?;
+    let client_out = read_stdout(&mut client);
+    let (status_tx, status_rx) = mpsc::channel::<String>();
+    let client_log = a.out.join("client.log");
+    let client_err = pump_stderr(
+        client
+            .stderr
+            .take()
+            .ok_or_else(|| anyhow!("no client stderr"))?,
+        client_log.clone(),
+        None,
+        None,
+        Some(status_tx),
+    )?;
+    eprintln!(
+        "demo: teleop-client connecting, {} s of the injection task; log in {}",
+        a.duration,
+        client_log.display()
+    );
+    let tty = std::io::stderr().is_terminal();
+    let deadline = Instant::now() + Duration::from_secs_f64(a.duration + 60.0);
+    let client_status = loop {
+        while let Ok(line) = status_rx.try_recv() {
+            if tty {
+                eprint!("\r{line}\x1b[K");
+            } else {
+                eprintln!("{line}");
+            }
+        }
+        if let Some(st) = client.try_wait()? {
+            break st;
+        }
+        if Instant::now() > deadline {
+            let _ = client.kill();
+            break client.wait()?;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    while let Ok(line) = status_rx.try_recv() {
+        if !tty {
+            eprintln!("{line}");
+        }
+    }
+    if tty {
+        eprintln!();
+    }
+    terminate(&server);
+    let server_status = wait_bounded(&mut server, Duration::from_secs(30))?;
+    let _ = server_err.join();
+    let _ = client_err.join();
+    let server_json = last_json(&server_out.join().unwrap_or_default());
+    let client_json = last_json(&client_out.join().unwrap_or_default());
+    let Some(cj) = client_json else {
+        bail!(
+            "teleop-client ended ({client_status}) without a summary:\n{}",
+            tail(&client_log, 20)
+        );
+    };
+    let sj = server_json.unwrap_or(Value::Null);
+    if sj.is_null() {
+        eprintln!(
+            "demo: teleop-server ended ({server_status}) without a summary:\n{}",
+            tail(&server_log, 20)
+        );
+    }
+
+    let accepted = cj["handshake"] == "accepted";
+    let mut plots = Vec::new();
+    if accepted {
+        match write_plots(&a.out, &server_csv, &client_csv, &sj) {
+            Ok(p) => plots = p,
+            Err(e) => eprintln!("demo: plots not written: {e:#}"),
+        }
+    }
+    let summary = summarise(&a, &preset_label, &cj, &sj, &plots);
+    print_text(&summary);
+    if a.json {
+        println!("{summary}");
+    }
+    Ok(if accepted {
+        if client_status.success() {
+            0
+        } else {
+            1
+        }
+    } else {
+        3
+    })
+}
+
+/// The demo's summary object.
+fn summarise(a: &Args, preset: &str, c: &Value, s: &Value, plots: &[PathBuf]) -> Value {
+    let accepted = c["handshake"] == "accepted";
+    json!({
+        "handshake": if accepted { "accepted" } else { "refused" },
+        "refusal": if accepted { Value::Null } else { c["refusal"].clone() },
+        "config": preset,
+        "duration_s": a.duration,
+        "certified_delay_s": c["accept"]["certified_delay_s"],
+        "eta_min": c["accept"]["eta_min"],
+        "slave_rate_hz": s["slave_rate_hz"],
+        "master_rate_hz": c["master_rate_hz"],
+        "link_rate_to_slave_hz": s["link_rate_to_slave_hz"],
+        "link_rate_to_master_hz": c["link_rate_to_master_hz"],
+        "rtt_p50_us": c["rtt_p50_us"],
+        "rtt_p99_us": c["rtt_p99_us"],
+        "slave_period_p99_us": s["slave_loop"]["period_p99_s"].as_f64().map(|p| p * 1e6),
+        "master_period_p99_us": c["master_loop"]["period_p99_s"].as_f64().map(|p| p * 1e6),
+        "slave_overruns": s["slave_loop"]["overruns"],
+        "master_overruns": c["master_loop"]["overruns"],
+        "tracking_rms_nm": s["tracking_rms_nm"],
+        "peak_force_n": s["peak_force_n"],
+        "puncture_time_s": s["puncture_time_s"],
+        "puncture_felt_s": c["puncture_felt_s"],
+        // The server's state as the client last saw it, at the end of the
+        // session (the server then holds, and stops when the demo ends it).
+        "server_state_final": c["server_state_final"],
+        "server_holds": s["holds"],
+        "server_ramped_down": s["ramped_down"],
+        "out_dir": a.out.display().to_string(),
+        "plots": plots.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+    })
+}
+
+fn print_text(v: &Value) {
+    let num = |k: &str, scale: f64, unit: &str, digits: usize| {
+        v[k].as_f64().map_or("-".to_string(), |x| {
+            format!("{:.*} {unit}", digits, x * scale)
+                .trim_end()
+                .to_string()
+        })
+    };
+    println!(
+        "demo summary ({}, {} s)",
+        v["config"].as_str().unwrap_or("?"),
+        v["duration_s"]
+    );
+    if v["handshake"] == "accepted" {
+        println!(
+            "  handshake: accepted, certified round trip T = {}, eta_min = {}",
+            num("certified_delay_s", 1e3, "ms", 3),
+            num("eta_min", 1.0, "", 4)
+        );
+    } else {
+        println!(
+            "  handshake: REFUSED: {}",
+            v["refusal"].as_str().unwrap_or("(no reason given)")
+        );
+        return;
+    }
+    println!(
+        "  loops: slave {} (period p99 {}, {} overruns), master {} (period p99 {}, {} overruns)",
+        num("slave_rate_hz", 1.0, "Hz", 1),
+        num("slave_period_p99_us", 1.0, "us", 1),
+        v["slave_overruns"],
+        num("master_rate_hz", 1.0, "Hz", 1),
+        num("master_period_p99_us", 1.0, "us", 1),
+        v["master_overruns"]
+    );
+    println!(
+        "  link: master->slave {}, slave->master {}; round trip p50 {} p99 {}",
+        num("link_rate_to_slave_hz", 1.0, "Hz", 1),
+        num("link_rate_to_master_hz", 1.0, "Hz", 1),
+        num("rtt_p50_us", 1.0, "us", 0),
+        num("rtt_p99_us", 1.0, "us", 0)
+    );
+    println!(
+        "  tracking error rms {}, peak cell force {}",
+        num("tracking_rms_nm", 1.0, "nm", 1),
+        num("peak_force_n", 1e3, "mN", 3)
+    );
+    println!(
+        "  puncture: {} after engagement (the operator felt it at {})",
+        num("puncture_time_s", 1.0, "s", 3),
+        num("puncture_felt_s", 1.0, "s", 3)
+    );
+    println!(
+        "  server state at the end of the session: {}",
+        v["server_state_final"].as_str().unwrap_or("-")
+    );
+    if let Some(p) = v["plots"].as_array() {
+        for p in p {
+            println!("  plot: {}", p.as_str().unwrap_or(""));
+        }
+    }
+}
+
+fn series(rows: &[Row], t0: f64, f: impl Fn(&Row) -> Option<f64>) -> Vec<(f64, f64)> {
+    rows.iter()
+        .filter_map(|r| f(r).map(|y| (r.t_s - t0, y)))
+        .collect()
+}
+
+/// Position tracking and forces, on session time (server rows shifted by
+/// its engagement time; the client's loop starts at engagement).
+fn write_plots(
+    out: &Path,
+    server_csv: &Path,
+    client_csv: &Path,
+    s: &Value,
+) -> anyhow::Result<Vec<PathBuf>> {
+    let srv = read_csv(server_csv)?;
+    let cli = read_csv(client_csv)?;
+    let t0 = s["engaged_at_s"].as_f64().unwrap_or(0.0);
+    let um = |v: Option<f64>| v.map(|x| x * 1e6);
+    let tracking = out.join("tracking.png");
+    plot_panels(
+        &tracking,
+        "Loopback demo: position tracking at the slave",
+        &[
+            Panel {
+                title: "stage position".into(),
+                x_label: "session time [s]".into(),
+                y_label: "position [um]".into(),
+                series: vec![
+                    Series::new(
+                        "reference xr (from the master)",
+                        series(&srv, t0, |r| um(r.slave_reference_m)),
+                    ),
+                    Series::new(
+                        "position xs (strain gauge)",
+                        series(&srv, t0, |r| um(r.slave_position_m)),
+                    ),
+                ],
+            },
+            Panel {
+                title: "tracking error".into(),
+                x_label: "session time [s]".into(),
+                y_label: "xs - xr [nm]".into(),
+                series: vec![Series::new(
+                    "error",
+                    series(&srv, t0, |r| {
+                        Some((r.slave_position_m? - r.slave_reference_m?) * 1e9)
+                            .filter(|_| r.state == Some(teleop_sim::record::STATE_ENGAGED))
+                    }),
+                )],
+            },
+            Panel {
+                title: "amplifier input".into(),
+                x_label: "session time [s]".into(),
+                y_label: "voltage [V]".into(),
+                series: vec![Series::new("v", series(&srv, t0, |r| r.voltage_v))],
+            },
+        ],
+    )?;
+    let forces = out.join("forces.png");
+    plot_panels(
+        &forces,
+        "Loopback demo: forces",
+        &[
+            Panel {
+                title: "needle force at the slave".into(),
+                x_label: "session time [s]".into(),
+                y_label: "Fe [mN]".into(),
+                series: vec![Series::new(
+                    "Fe (load cell)",
+                    series(&srv, t0, |r| r.fe_n.map(|f| f * 1e3)),
+                )],
+            },
+            Panel {
+                title: "forces at the master handle".into(),
+                x_label: "session time [s]".into(),
+                y_label: "force [N]".into(),
+                series: vec![
+                    Series::new("operator Fh", series(&cli, 0.0, |r| r.fh_n)),
+                    Series::new(
+                        "reflected kf Fe (received, filtered)",
+                        series(&cli, 0.0, |r| r.kf_fe_received_n),
+                    ),
+                ],
+            },
+            Panel {
+                title: "handle angle".into(),
+                x_label: "session time [s]".into(),
+                y_label: "theta [rad]".into(),
+                series: vec![Series::new(
+                    "theta",
+                    series(&cli, 0.0, |r| r.master_angle_rad),
+                )],
+            },
+        ],
+    )?;
+    Ok(vec![tracking, forces])
+}
