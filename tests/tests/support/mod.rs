@@ -1,0 +1,274 @@
+//! Helpers shared by the integration tests: find (and, under cargo, build)
+//! the binaries, pick free loopback ports, start the server and the client
+//! as real processes, read their output and JSON summaries.
+//!
+//! Each test file holds one scenario, so cargo runs them one after another:
+//! every scenario runs two 10 kHz loops, and several at once on a 2-core
+//! machine would starve each other.
+
+#![allow(dead_code)]
+
+use serde_json::Value;
+use std::io::{BufRead, BufReader, Read};
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::{Duration, Instant};
+
+/// target/<profile>/, the directory of the binaries: this test executable
+/// is target/<profile>/deps/<name>-<hash>.
+fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    exe.parent()
+        .and_then(|deps| deps.parent())
+        .expect("target/<profile>/deps/<test>")
+        .to_path_buf()
+}
+
+/// Build teleop-server and teleop-client once per test binary when run by
+/// cargo (a no-op when `cargo test --workspace` already built them), so a
+/// test never runs a stale binary.
+fn ensure_built() {
+    static BUILT: OnceLock<()> = OnceLock::new();
+    BUILT.get_or_init(|| {
+        let Ok(cargo) = std::env::var("CARGO") else {
+            return;
+        };
+        let dir = bin_dir();
+        let release = dir.file_name().is_some_and(|n| n == "release");
+        let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
+        let mut cmd = Command::new(cargo);
+        cmd.arg("build").arg("--manifest-path").arg(manifest);
+        if release {
+            cmd.arg("--release");
+        }
+        cmd.args(["-p", "teleop-server", "-p", "teleop-client"]);
+        // Cargo sets these for the running program; a build script that
+        // watches one (ring watches CARGO_MANIFEST_DIR) would see a change
+        // and rebuild half the tree (zenoh included) on every run.
+        for (k, _) in std::env::vars_os() {
+            let k = k.to_string_lossy().into_owned();
+            if k.starts_with("CARGO_PKG_")
+                || k.starts_with("CARGO_BIN_")
+                || matches!(
+                    k.as_str(),
+                    "CARGO_MANIFEST_DIR"
+                        | "CARGO_MANIFEST_PATH"
+                        | "CARGO_CRATE_NAME"
+                        | "CARGO_PRIMARY_PACKAGE"
+                        | "CARGO_TARGET_TMPDIR"
+                        | "OUT_DIR"
+                )
+            {
+                cmd.env_remove(&k);
+            }
+        }
+        let status = cmd.status().expect("running cargo build");
+        assert!(status.success(), "building the binaries failed: {status}");
+    });
+}
+
+pub fn bin(name: &str) -> PathBuf {
+    ensure_built();
+    let p = bin_dir().join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        p.is_file(),
+        "{} not found: run `cargo build --release -p teleop-server -p teleop-client` or `cargo test --workspace`",
+        p.display()
+    );
+    p
+}
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+pub fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// A running server or client: stderr lines are collected as they come.
+pub struct Proc {
+    pub name: String,
+    child: Child,
+    stdout: Option<std::thread::JoinHandle<String>>,
+    stderr: Arc<Mutex<Vec<String>>>,
+    stderr_thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// How a process ended.
+pub struct Ended {
+    pub status: ExitStatus,
+    pub stdout: String,
+    pub stderr: String,
+}
+
+impl Ended {
+    /// The JSON summary (the last JSON line on stdout).
+    pub fn json(&self) -> Value {
+        self.stdout
+            .lines()
+            .rev()
+            .find_map(|l| serde_json::from_str::<Value>(l.trim()).ok())
+            .unwrap_or_else(|| {
+                panic!(
+                    "no JSON summary on stdout ({}):\nstdout:\n{}\nstderr:\n{}",
+                    self.status, self.stdout, self.stderr
+                )
+            })
+    }
+}
+
+impl Proc {
+    pub fn spawn(name: &str, bin_name: &str, args: &[String]) -> Proc {
+        let mut child = Command::new(bin(bin_name))
+            .args(args)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {bin_name}: {e}"));
+        let mut out = child.stdout.take().unwrap();
+        let stdout = std::thread::spawn(move || {
+            let mut s = String::new();
+            let _ = out.read_to_string(&mut s);
+            s
+        });
+        let err = child.stderr.take().unwrap();
+        let lines = Arc::new(Mutex::new(Vec::new()));
+        let l2 = lines.clone();
+        let stderr_thread = std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                l2.lock().unwrap().push(line);
+            }
+        });
+        Proc {
+            name: name.to_string(),
+            child,
+            stdout: Some(stdout),
+            stderr: lines,
+            stderr_thread: Some(stderr_thread),
+        }
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    pub fn stderr_text(&self) -> String {
+        self.stderr.lock().unwrap().join("\n")
+    }
+
+    /// Wait until a stderr line contains `pat`; panics after `timeout` or if
+    /// the process ends first.
+    pub fn wait_for_line(&mut self, pat: &str, timeout: Duration) {
+        let start = Instant::now();
+        loop {
+            if self.stderr.lock().unwrap().iter().any(|l| l.contains(pat)) {
+                return;
+            }
+            if let Ok(Some(st)) = self.child.try_wait() {
+                // Let the reader catch up with the last lines.
+                std::thread::sleep(Duration::from_millis(100));
+                if self.stderr.lock().unwrap().iter().any(|l| l.contains(pat)) {
+                    return;
+                }
+                panic!(
+                    "{} ended ({st}) before printing {pat:?}:\n{}",
+                    self.name,
+                    self.stderr_text()
+                );
+            }
+            assert!(
+                start.elapsed() < timeout,
+                "{} did not print {pat:?} within {timeout:?}:\n{}",
+                self.name,
+                self.stderr_text()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Send SIGTERM (the clean stop).
+    pub fn terminate(&self) {
+        // SAFETY: kill(2) on our own, not yet reaped child.
+        unsafe {
+            libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM);
+        }
+    }
+
+    /// kill -9.
+    pub fn kill9(&mut self) {
+        self.child.kill().expect("SIGKILL");
+    }
+
+    /// Wait for the end, at most `timeout` (then kill and panic).
+    pub fn wait(mut self, timeout: Duration) -> Ended {
+        let start = Instant::now();
+        let status = loop {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                break st;
+            }
+            if start.elapsed() > timeout {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                panic!(
+                    "{} did not end within {timeout:?}:\n{}",
+                    self.name,
+                    self.stderr_text()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let stdout = self.stdout.take().unwrap().join().unwrap_or_default();
+        if let Some(t) = self.stderr_thread.take() {
+            let _ = t.join();
+        }
+        Ended {
+            status,
+            stdout,
+            stderr: self.stderr_text(),
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        // A failed test must not leave processes behind.
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn strings(a: &[&str]) -> Vec<String> {
+    a.iter().map(|s| s.to_string()).collect()
+}
+
+/// Start a server listening on `port` with `extra` flags; returns once it
+/// is ready (model identified, queryables declared, loop running).
+pub fn server(port: u16, extra: &[&str]) -> Proc {
+    let mut args = strings(&["--listen", &endpoint(port), "--rig", "t", "--json"]);
+    args.extend(strings(extra));
+    let mut p = Proc::spawn("teleop-server", "teleop-server", &args);
+    p.wait_for_line("ready:", Duration::from_secs(60));
+    p
+}
+
+/// Start a client connecting to `port` with `extra` flags.
+pub fn client(port: u16, extra: &[&str]) -> Proc {
+    let mut args = strings(&["--connect", &endpoint(port), "--rig", "t", "--json"]);
+    args.extend(strings(extra));
+    Proc::spawn("teleop-client", "teleop-client", &args)
+}
+
+/// Seconds, as the tests wait for processes.
+pub fn secs(s: f64) -> Duration {
+    Duration::from_secs_f64(s)
+}
