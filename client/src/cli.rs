@@ -67,6 +67,11 @@ pub struct Args {
     /// Busy-wait this long before each loop deadline [us]; 0 = sleep only.
     #[arg(long, value_name = "US", default_value_t = 10.0)]
     pub spin_us: f64,
+    /// Run the loop thread SCHED_FIFO at this priority (1-99; needs
+    /// CAP_SYS_NICE or an rtprio limit). Falls back to normal scheduling,
+    /// with a warning, when refused.
+    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(i32).range(1..=99))]
+    pub rt_priority: Option<i32>,
     /// Round-trip probes sent to the server before the handshake.
     #[arg(long, value_name = "N", default_value_t = 20)]
     pub probes: usize,

@@ -308,7 +308,10 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     };
     let mut body = MasterLoop::new(params, site, device, io);
     let mut handle = spawn_loop(
-        LoopConfig::new("master-loop", period_s).with_spin_margin_s(args.spin_us * 1e-6),
+        loop_config(
+            LoopConfig::new("master-loop", period_s).with_spin_margin_s(args.spin_us * 1e-6),
+            args.rt_priority,
+        ),
         clock,
         move |t| body.tick(t),
     )
@@ -489,5 +492,13 @@ pub fn print_text(s: &ClientSummary) {
             r.rows_written,
             r.rows_dropped
         );
+    }
+}
+
+/// The loop thread's scheduling: SCHED_FIFO when asked for.
+fn loop_config(c: LoopConfig, rt_priority: Option<i32>) -> LoopConfig {
+    match rt_priority {
+        Some(p) => c.with_realtime_priority(p),
+        None => c,
     }
 }

@@ -66,6 +66,11 @@ pub struct Args {
     /// machine with few cores.
     #[arg(long, value_name = "US", default_value_t = 10.0)]
     pub spin_us: f64,
+    /// Run the loop thread SCHED_FIFO at this priority (1-99; needs
+    /// CAP_SYS_NICE or an rtprio limit). Falls back to normal scheduling,
+    /// with a warning, when refused.
+    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(i32).range(1..=99))]
+    pub rt_priority: Option<i32>,
     /// Round-trip probes the server sends to a client at the handshake.
     #[arg(long, value_name = "N", default_value_t = 20)]
     pub probes: usize,

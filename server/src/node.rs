@@ -319,13 +319,35 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let mut body = SlaveLoop::new(params, site, stage, io);
     let period_s = 1.0 / cfg.slave.rate_hz;
     let mut handle = spawn_loop(
-        LoopConfig::new("slave-loop", period_s).with_spin_margin_s(args.spin_us * 1e-6),
+        loop_config(
+            LoopConfig::new("slave-loop", period_s).with_spin_margin_s(args.spin_us * 1e-6),
+            args.rt_priority,
+        ),
         clock,
         move |t| body.tick(t),
     )
     .context("cannot start the slave loop thread")?;
     let mut timing_rx = std::mem::replace(&mut handle.timing, latest().1);
     let pump = tokio::spawn(publisher.pump(slave_rx));
+    // Park first: no handshake is answered before the stage rests at the
+    // safe position.
+    let parking = tokio::time::Instant::now();
+    loop {
+        if let Some(s) = snapshot_rx.take_new().copied() {
+            *lock(&shared.latest) = Some(s);
+            if s.ready {
+                break;
+            }
+        }
+        if handle.is_finished() || parking.elapsed() > Duration::from_secs(10) {
+            flags.shutdown.store(true, Ordering::Relaxed);
+            anyhow::bail!(
+                "the stage did not settle at the safe position ({} m) within 10 s",
+                cfg.slave.safety.hold_position_m
+            );
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
 
     // Queryables.
     let probe_task = serve_counted_probes(shared.clone()).await?;
@@ -805,4 +827,12 @@ pub fn print_text(s: &ServerSummary) {
         "  stage ramped down: {}",
         if s.ramped_down { "yes" } else { "NO" }
     );
+}
+
+/// The loop thread's scheduling: SCHED_FIFO when asked for.
+fn loop_config(c: LoopConfig, rt_priority: Option<i32>) -> LoopConfig {
+    match rt_priority {
+        Some(p) => c.with_realtime_priority(p),
+        None => c,
+    }
 }

@@ -97,6 +97,12 @@ pub struct HoldEvent {
     pub since_last_master_s: Option<f64>,
 }
 
+/// The stage is at the safe position when within this of it [m] ...
+pub const SETTLE_TOLERANCE_M: f64 = 100e-9;
+/// ... for this long [s] (parking before a session, and before the voltage
+/// ramps to 0 V at shutdown).
+pub const SETTLE_TIME_S: f64 = 0.05;
+
 /// Most hold events kept (preallocated; later ones are only counted).
 pub const MAX_HOLD_EVENTS: usize = 64;
 
@@ -147,6 +153,8 @@ pub struct Snapshot {
     /// Token of the current session, if any.
     pub token: Option<u64>,
     pub stopping: bool,
+    /// Parked and settled, or past parking: handshakes can engage.
+    pub ready: bool,
     pub position_m: f64,
     pub reference_m: f64,
     pub force_n: f64,
@@ -220,9 +228,11 @@ pub struct LoopIo {
 enum Mode {
     /// Not started: the first tick parks.
     Start,
-    /// No session yet: following the server's own reference to the safe position.
+    /// No session yet: following the server's own reference to the safe
+    /// position; settled once there (see [`SETTLE_TOLERANCE_M`]).
     Parked {
         ramp_ref_m: f64,
+        settled_since_s: Option<f64>,
     },
     Session {
         token: u64,
@@ -380,10 +390,16 @@ impl<D: ServerStage> SlaveLoop<D> {
                 let limits = self.park_limits();
                 let sample = self.park_sample(x0, 0.0);
                 self.site.engage(now, limits, &sensors, sample);
-                self.mode = Mode::Parked { ramp_ref_m: x0 };
+                self.mode = Mode::Parked {
+                    ramp_ref_m: x0,
+                    settled_since_s: None,
+                };
                 (Some(sample), Some(now), true, None)
             }
-            Mode::Parked { ramp_ref_m } => {
+            Mode::Parked {
+                ramp_ref_m,
+                settled_since_s,
+            } => {
                 let to_go = hold_pos - ramp_ref_m;
                 let step = ramp_speed * dt;
                 let (r, v) = if to_go.abs() <= step {
@@ -394,7 +410,16 @@ impl<D: ServerStage> SlaveLoop<D> {
                         ramp_speed.copysign(to_go),
                     )
                 };
-                self.mode = Mode::Parked { ramp_ref_m: r };
+                let at_rest =
+                    r == hold_pos && (sensors.position_m - hold_pos).abs() < SETTLE_TOLERANCE_M;
+                self.mode = Mode::Parked {
+                    ramp_ref_m: r,
+                    settled_since_s: if at_rest {
+                        settled_since_s.or(Some(now))
+                    } else {
+                        None
+                    },
+                };
                 (Some(self.park_sample(r, v)), Some(now), true, None)
             }
             Mode::Session { .. } => (
@@ -456,7 +481,7 @@ impl<D: ServerStage> SlaveLoop<D> {
                 true_position_m: self.stage.true_position_m(),
             });
         }
-        let snap = self.snapshot(t, &sensors, state, cause);
+        let snap = self.snapshot(now, t, &sensors, state, cause);
         if tick.index.is_multiple_of(self.p.link_every) || flow == Flow::Stop {
             self.io.snapshot_tx.write(snap);
         }
@@ -489,7 +514,15 @@ impl<D: ServerStage> SlaveLoop<D> {
         };
         let t = now - self.t0_s.unwrap_or(now);
         let rx_t = r.received_at_s - self.t0_s.unwrap_or(now);
-        if let Some(cmd) = self.pending.filter(|c| c.token == m.session_token) {
+        let pending = self.pending.filter(|c| c.token == m.session_token);
+        if pending.is_some()
+            && !self.parked(now)
+            && matches!(self.mode, Mode::Start | Mode::Parked { .. })
+        {
+            // Still on the way to the safe position: engage on a later message.
+            return None;
+        }
+        if let Some(cmd) = pending {
             self.pending = None;
             self.site.engage(now, cmd.limits, sensors, sample);
             self.mode = Mode::Session { token: cmd.token };
@@ -583,15 +616,15 @@ impl<D: ServerStage> SlaveLoop<D> {
         match phase {
             StopPhase::ToSafePosition { settled_since_s } => {
                 // At the safe position when the ramp is done and the stage
-                // is within 100 nm of it, for 50 ms.
+                // has settled there.
                 let there = (self.reference_m - hold_pos).abs() < 1e-12
-                    && (sensors.position_m - hold_pos).abs() < 100e-9;
+                    && (sensors.position_m - hold_pos).abs() < SETTLE_TOLERANCE_M;
                 let settled = match (there, settled_since_s) {
                     (false, _) => None,
                     (true, None) => Some(now),
                     (true, s) => s,
                 };
-                let phase = if settled.is_some_and(|s| now - s >= 0.05) {
+                let phase = if settled.is_some_and(|s| now - s >= SETTLE_TIME_S) {
                     StopPhase::VoltageToZero
                 } else {
                     StopPhase::ToSafePosition {
@@ -645,6 +678,7 @@ impl<D: ServerStage> SlaveLoop<D> {
 
     fn snapshot(
         &self,
+        now: f64,
         t: f64,
         sensors: &StageSensors,
         state: ServerState,
@@ -659,6 +693,7 @@ impl<D: ServerStage> SlaveLoop<D> {
                 _ => None,
             },
             stopping: matches!(self.mode, Mode::Stopping { .. }),
+            ready: !matches!(self.mode, Mode::Start | Mode::Parked { .. }) || self.parked(now),
             position_m: sensors.position_m,
             reference_m: self.reference_m,
             force_n: sensors.force_n,
@@ -670,6 +705,11 @@ impl<D: ServerStage> SlaveLoop<D> {
             expired_engagements: self.expired,
             stale_messages: self.stale,
         }
+    }
+
+    /// Parked at the safe position and settled there: ready for a session.
+    fn parked(&self, now: f64) -> bool {
+        matches!(self.mode, Mode::Parked { settled_since_s: Some(s), .. } if now - s >= SETTLE_TIME_S)
     }
 
     /// The last snapshot taken (for tests).
@@ -881,6 +921,47 @@ mod tests {
             .map(|w| (w[1] - w[0]).abs())
             .fold(0.0, f64::max);
         assert!(worst <= max_step, "voltage step {worst} V > {max_step} V");
+    }
+
+    #[test]
+    fn a_session_accepted_while_parking_engages_only_once_settled() {
+        let mut rig = Rig::new();
+        let hold_pos = rig.cfg.slave.safety.hold_position_m;
+        let t = rig.cfg.certified_delay_s(None);
+        rig.flags.peer_alive.store(true, Ordering::Relaxed);
+        rig.cmd_tx.write(EngageCommand {
+            token: 5,
+            limits: rig.cfg.supervisor_params(t),
+            accepted_at_s: 0.0,
+        });
+        let mut engaged_at = None;
+        for k in 0..5000u64 {
+            if k % 10 == 0 {
+                rig.send(5, k / 10, 0.0, 0.0);
+            }
+            rig.tick();
+            let s = rig.snap();
+            if k == 0 {
+                assert!(!s.ready);
+            }
+            if s.state == ServerState::Engaged && engaged_at.is_none() {
+                engaged_at = Some(k);
+                assert!(s.ready);
+                assert!(
+                    (s.position_m - hold_pos).abs() < SETTLE_TOLERANCE_M,
+                    "{}",
+                    s.position_m
+                );
+            }
+        }
+        let k = engaged_at.expect("never engaged");
+        // 2 um at 20 um/s, then the settling time.
+        assert!(
+            k as f64 * 1e-4 >= 0.1 + SETTLE_TIME_S - 1e-9,
+            "engaged at tick {k}"
+        );
+        assert_eq!(rig.snap().state, ServerState::Engaged);
+        assert_eq!(rig.snap().hold_events, 0);
     }
 
     #[test]

@@ -50,6 +50,10 @@ pub struct Args {
     /// Busy-wait before each loop deadline [us], both loops [default: the binaries'].
     #[arg(long, value_name = "US")]
     pub spin_us: Option<f64>,
+    /// Run both loop threads SCHED_FIFO at this priority (1-99; needs
+    /// CAP_SYS_NICE or an rtprio limit).
+    #[arg(long, value_name = "PRIORITY")]
+    pub rt_priority: Option<i32>,
     /// Directory with teleop-server and teleop-client [default: next to this executable].
     #[arg(long, value_name = "DIR")]
     pub bin_dir: Option<PathBuf>,
@@ -245,6 +249,10 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     if let Some(s) = a.spin_us {
         common.push("--spin-us".into());
         common.push(s.to_string());
+    }
+    if let Some(p) = a.rt_priority {
+        common.push("--rt-priority".into());
+        common.push(p.to_string());
     }
     let preset_label = common[3].clone();
 
