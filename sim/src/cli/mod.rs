@@ -1,5 +1,6 @@
 //! The `teleop-sim` subcommands, one file each.
 
+mod demo;
 mod identify;
 mod link;
 mod plot;
@@ -37,6 +38,9 @@ pub enum Command {
     Identify(identify::Args),
     /// Plot a record (run.csv, server.csv, client.csv) again.
     Plot(plot::Args),
+    /// Run teleop-server and teleop-client as two processes over Zenoh on
+    /// loopback: the injection scenario, a live status line, a summary, plots.
+    Demo(demo::Args),
 }
 
 /// Where the control configuration comes from: a file or a preset.
@@ -75,5 +79,6 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Run(a) => run::run(a),
         Command::Identify(a) => identify::run(a),
         Command::Plot(a) => plot::run(a),
+        Command::Demo(a) => demo::run(a),
     }
 }
