@@ -235,6 +235,18 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         let _ = session.close().await;
         return Ok(summary);
     }
+    // Warm-up: the first queries on a fresh route are slower (ms) than the
+    // link is; they would inflate the p99 that enters the certificate.
+    measure_rtt(
+        &session,
+        &keys.probe,
+        clock,
+        3,
+        Duration::from_millis(1),
+        Duration::from_secs(2),
+    )
+    .await
+    .context("probing the server")?;
     let rtt = measure_rtt(
         &session,
         &keys.probe,

@@ -339,12 +339,20 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
                 break;
             }
         }
-        if handle.is_finished() || parking.elapsed() > Duration::from_secs(10) {
-            flags.shutdown.store(true, Ordering::Relaxed);
-            anyhow::bail!(
-                "the stage did not settle at the safe position ({} m) within 10 s",
-                cfg.slave.safety.hold_position_m
+        if handle.is_finished() {
+            anyhow::bail!("the slave loop ended while parking");
+        }
+        if parking.elapsed() > Duration::from_secs(3) {
+            // Serve anyway: the handshake says why it cannot engage (and a
+            // refusal for unstable gains is the more useful answer).
+            warn!(
+                "the stage has not settled within {:.0} nm of the safe position ({:.2} um) \
+                 after 3 s: the slave controller may not be stable with these gains; \
+                 no session can engage until it settles",
+                crate::slave_loop::SETTLE_TOLERANCE_M * 1e9,
+                cfg.slave.safety.hold_position_m * 1e6
             );
+            break;
         }
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
@@ -654,6 +662,16 @@ async fn handle_handshake(
         waited += 1;
     }
     let probe_key = client_probe_key(&sh.keys, &id);
+    // Warm-up, as on the client: a fresh route's first queries are slow.
+    let _ = measure_rtt(
+        &sh.session,
+        &probe_key,
+        sh.clock,
+        3,
+        Duration::from_millis(1),
+        Duration::from_secs(2),
+    )
+    .await;
     let server_p99 = match measure_rtt(
         &sh.session,
         &probe_key,
@@ -702,6 +720,16 @@ async fn handle_handshake(
         }
         Decision::Accept(c) => c,
     };
+    let ready = lock(&sh.latest).is_some_and(|s| s.ready);
+    if !ready {
+        let r = Refusal::BadRequest(format!(
+            "the stage is not at rest at the safe position ({:.2} um): the slave controller has \
+             not settled, so no session can engage",
+            sh.cfg.slave.safety.hold_position_m * 1e6
+        ));
+        warn!("handshake from {id} refused: {r}");
+        return refuse(r);
+    }
     if cert.unstable_override {
         warn!(
             "!!! ACCEPTING GAINS THAT ARE NOT ABSOLUTELY STABLE (--allow-unstable): eta_min = {:.4} \

@@ -748,6 +748,7 @@ mod tests {
         cfg: Config,
         k: u64,
         voltages: Vec<f64>,
+        last_sent: Option<Received<MasterState>>,
     }
 
     impl Rig {
@@ -788,6 +789,7 @@ mod tests {
                 cfg,
                 k: 0,
                 voltages: Vec::new(),
+                last_sent: None,
             }
         }
 
@@ -809,9 +811,14 @@ mod tests {
             flow
         }
 
+        /// The message `send` would write now (for tests that alter it).
+        fn master_rx_peek(&mut self) -> &Received<MasterState> {
+            self.last_sent.as_ref().unwrap()
+        }
+
         fn send(&mut self, token: u64, seq: u64, theta: f64, theta_dot: f64) {
             let t = self.now();
-            self.master_tx.write(Received {
+            let r = Received {
                 msg: MasterState {
                     header: Header {
                         seq,
@@ -827,7 +834,9 @@ mod tests {
                 },
                 received_at_s: t,
                 rtt_s: Some(200e-6),
-            });
+            };
+            self.last_sent = Some(r);
+            self.master_tx.write(r);
         }
 
         fn snap(&self) -> Snapshot {
@@ -962,6 +971,50 @@ mod tests {
         );
         assert_eq!(rig.snap().state, ServerState::Engaged);
         assert_eq!(rig.snap().hold_events, 0);
+    }
+
+    #[test]
+    fn a_round_trip_above_the_certified_delay_holds_after_the_set_time() {
+        let mut rig = Rig::new();
+        for _ in 0..3000 {
+            rig.tick();
+        }
+        let t = rig.cfg.certified_delay_s(None);
+        rig.flags.peer_alive.store(true, Ordering::Relaxed);
+        rig.cmd_tx.write(EngageCommand {
+            token: 3,
+            limits: rig.cfg.supervisor_params(t),
+            accepted_at_s: rig.now(),
+        });
+        // Messages keep coming, but their echoes say the round trip is 2 T.
+        let mut seq = 0;
+        let mut held_after = None;
+        for k in 0..20_000u64 {
+            if k % 10 == 0 {
+                rig.send(3, seq, 0.0, 0.0);
+                seq += 1;
+                if k > 1000 {
+                    let t0 = rig.now();
+                    let mut m = *rig.master_rx_peek();
+                    m.rtt_s = Some(2.0 * t);
+                    m.received_at_s = t0;
+                    rig.master_tx.write(m);
+                }
+            }
+            rig.tick();
+            if rig.snap().state == ServerState::Hold {
+                held_after = Some(k);
+                break;
+            }
+        }
+        let k = held_after.expect("never held");
+        assert_eq!(rig.snap().cause, Some(HoldCause::DelayAboveCertified));
+        let excess_s = (k - 1000) as f64 * 1e-4;
+        let need = rig.cfg.link.delay_excess_hold_s;
+        assert!(
+            excess_s >= need && excess_s < need + 0.01,
+            "held after {excess_s} s"
+        );
     }
 
     #[test]
