@@ -1134,3 +1134,59 @@ fn steps_do_not_allocate() {
     let (_, n) = counting::count(|| std::hint::black_box(vec![1u8; 16]));
     assert!(n >= 1);
 }
+
+/// A running controller that takes a new reference (a new session after
+/// parking or Hold) keeps what Pest has learned: with a model 10 % off,
+/// `retarget` leaves the command and the position where they were, while
+/// `reset` forgets Pest and the stage dips until it is learned again.
+#[test]
+fn retarget_keeps_the_learned_perturbation_so_a_new_session_is_bumpless() {
+    fn hx_off(v: f64) -> f64 {
+        1.1 * GAIN_M_PER_V * v
+    }
+    let p = slave_params(283.0);
+    let x0 = 20e-6;
+    let v0 = x0 / (1.1 * GAIN_M_PER_V);
+    let mut c = engaged(&p, linear(), x0, v0);
+    let mut st = Stage::new(&p, hx_off, x0);
+    let th = handle(&p, x0, 0.0, 0.0);
+    let mut before = SlaveOutputs::default();
+    for _ in 0..5000 {
+        before = c.step(&inputs(st.x, 0.0, th), DT).unwrap();
+        st.advance(before.voltage_v, 0.0, 0.0);
+    }
+    // Pest = ks x0 (1 - 1/1.1) = 0.55 N.
+    assert!(
+        (before.pest_n - 0.545).abs() < 0.05,
+        "Pest {}",
+        before.pest_n
+    );
+    // The new session's handle angle is elsewhere; the reference starts
+    // where the stage is (the site's offset).
+    let th2 = handle(&p, st.x, 0.0, 0.0);
+    let mut twin = c.clone();
+    c.retarget(&inputs(st.x, 0.0, th2));
+    twin.reset(&inputs(st.x, 0.0, th2), before.voltage_v);
+    let worst = |mut ctl: Smcpe<LinearCompensator>| {
+        let mut s2 = Stage::new(&p, hx_off, st.x);
+        s2.v = st.v;
+        let (mut dv, mut de) = (0.0f64, 0.0f64);
+        for _ in 0..500 {
+            let out = ctl.step(&inputs(s2.x, 0.0, th2), DT).unwrap();
+            s2.advance(out.voltage_v, 0.0, 0.0);
+            dv = dv.max((out.voltage_v - before.voltage_v).abs());
+            de = de.max((s2.x - st.x).abs());
+        }
+        (dv, de)
+    };
+    let (dv_retarget, dx_retarget) = worst(c);
+    let (dv_reset, dx_reset) = worst(twin);
+    assert!(
+        dv_retarget < 0.01 && dx_retarget < 5e-9,
+        "retarget moved v by {dv_retarget} V, x by {dx_retarget:e} m"
+    );
+    assert!(
+        dx_reset > 20.0 * dx_retarget.max(1e-9) && dv_reset > 0.1,
+        "reset: v {dv_reset} V, x {dx_reset:e} m (expected a bump)"
+    );
+}

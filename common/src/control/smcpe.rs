@@ -264,6 +264,31 @@ impl<C: Compensator> Smcpe<C> {
         self.voltage_v = f(applied_voltage_v).clamp(self.p.v_min_v, self.p.v_max_v);
     }
 
+    /// Follow a new reference while running, without a bump: the plant side
+    /// (the estimator filter on xs, Fe and the past uF) keeps its state, so
+    /// Pest keeps what it has learned (a hysteresis-model offset, say) and
+    /// the command does not move; only the reference filters restart at rest
+    /// at the new reference, and the integral is set so that S = 0. This is
+    /// how a running controller takes a new session (after parking or
+    /// Hold); [`Smcpe::reset`] is for one that was not running, and would
+    /// here forget Pest and step the command toward the bare model inverse.
+    /// Non-finite values are taken as 0.
+    pub fn retarget(&mut self, i: &SlaveInputs) {
+        let f = |v: f64| if v.is_finite() { v } else { 0.0 };
+        let kp = self.p.position_scale_m_per_rad;
+        let xr = kp * f(i.theta_rad);
+        let vr = kp * f(i.theta_dot_rad_s);
+        self.ref_x.reset(xr);
+        self.ref_v.reset(vr);
+        self.ref_a.reset(kp * f(i.theta_ddot_desired_rad_s2));
+        self.est_xr.reset(xr);
+        self.est_vr.reset(vr);
+        // S = e' + (b̄s e + I)/m̄s = 0 with e = F[xs] - xr, e' = F[xs]' - xr'.
+        let x = self.est_x.state();
+        self.integral_n_s =
+            self.p.desired_mass_kg * (vr - x.dx) - self.p.desired_damping_n_s_per_m * (x.x - xr);
+    }
+
     /// One sample (DESIGN §4). `dt_s` is the time since the last sample: it
     /// integrates S and scales the slew limit; the filters run at
     /// `sample_rate_hz`.

@@ -138,9 +138,17 @@ impl<C: Compensator> SlaveSite<C> {
         };
         self.offset_rad = xs / kp - master.theta_rad;
         self.last_master = master;
-        let v = self.smcpe.last_voltage_v();
-        self.smcpe
-            .reset(&self.inputs(sensors, master, self.offset_rad), v);
+        let inputs = self.inputs(sensors, master, self.offset_rad);
+        if self.supervisor.state() == ServerState::Idle {
+            // Not running: start every filter at rest here.
+            let v = self.smcpe.last_voltage_v();
+            self.smcpe.reset(&inputs, v);
+        } else {
+            // Running (a new session after Hold, or a server's own parking
+            // reference): keep what Pest has learned, or the command would
+            // step toward the bare model inverse and the stage dip.
+            self.smcpe.retarget(&inputs);
+        }
         self.supervisor.engage(now_s, limits);
     }
 
