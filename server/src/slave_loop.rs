@@ -845,6 +845,40 @@ mod tests {
     }
 
     #[test]
+    fn engaging_from_the_parked_stage_is_bumpless() {
+        // Parked, SMCPE has learned the PI model's offset in Pest; the new
+        // session must not forget it (the stage would dip by ~1 um, toward
+        // the travel limit 1 um below the safe position).
+        let mut rig = Rig::new();
+        for _ in 0..5000 {
+            rig.tick();
+        }
+        let x_park = rig.snap().position_m;
+        let v_park = rig.lp.voltage_v;
+        let t = rig.cfg.certified_delay_s(None);
+        rig.flags.peer_alive.store(true, Ordering::Relaxed);
+        rig.cmd_tx.write(EngageCommand {
+            token: 9,
+            limits: rig.cfg.supervisor_params(t),
+            accepted_at_s: rig.now(),
+        });
+        let (mut dx, mut dv) = (0.0f64, 0.0f64);
+        for k in 0..500u64 {
+            if k % 10 == 0 {
+                rig.send(9, k / 10, 0.0, 0.0);
+            }
+            rig.tick();
+            let s = rig.snap();
+            assert_eq!(s.state, ServerState::Engaged);
+            dx = dx.max((s.position_m - x_park).abs());
+            dv = dv.max((s.voltage_v - v_park).abs());
+        }
+        println!("engage: dx {dx:e} m, dv {dv} V");
+        assert!(dx < 200e-9, "the stage moved {dx:e} m at engagement");
+        assert!(dv < 0.6, "the voltage moved {dv} V at engagement");
+    }
+
+    #[test]
     fn parks_engages_tracks_holds_on_the_watchdog_and_ramps_down() {
         let mut rig = Rig::new();
         let hold_pos = rig.cfg.slave.safety.hold_position_m;
