@@ -6,6 +6,7 @@ mod support;
 use std::time::Duration;
 use support::*;
 use teleop_common::protocol::*;
+use teleop_net::pubsub::declare_status_subscriber;
 use teleop_net::{open_session, ZenohArgs};
 
 /// The encoding of `msg` with the first occurrence of the f64 `marker`
@@ -64,6 +65,16 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
         .await
         .unwrap();
     let keys = Keys::new("t").unwrap();
+    // Both sides publish their status as JSON; the garbage published on the
+    // status keys below must not be taken for one.
+    let statuses = std::sync::Arc::new(std::sync::Mutex::new(Vec::<Status>::new()));
+    let st = statuses.clone();
+    let _status_sub =
+        declare_status_subscriber(&z, &format!("{}/status/*", keys.prefix()), move |_, s| {
+            st.lock().unwrap().push(s)
+        })
+        .await
+        .unwrap();
     let header = Header {
         seq: 5,
         sent_at_s: 1.0,
@@ -135,6 +146,28 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
                 }
             }
         }
+    }
+    // Statuses come every 0.5 s.
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    {
+        let got = statuses.lock().unwrap();
+        let server = got
+            .iter()
+            .find(|s| s.side == Side::Server)
+            .expect("a server status");
+        let client = got
+            .iter()
+            .find(|s| s.side == Side::Client)
+            .expect("a client status");
+        assert_eq!(server.state, PeerState::Engaged, "{server:?}");
+        assert_eq!(client.state, PeerState::Engaged, "{client:?}");
+        assert_eq!(server.peer.as_deref(), Some("operator"));
+        assert!(
+            server.loop_timing.ticks > 0 && server.link.accepted > 0,
+            "{server:?}"
+        );
+        assert!(server.certified_delay_s.is_some());
+        assert!(client.link.rtt_p50_s.is_some(), "{client:?}");
     }
     z.close().await.unwrap();
     let queries = 3 * m_payloads.iter().step_by(5).count();
