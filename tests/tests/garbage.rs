@@ -53,7 +53,7 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
     let port = free_port();
     let (srv, cli) = tokio::task::spawn_blocking(move || {
         let srv = server(port, &["--set", "link.watchdog_s=0.2"]);
-        let mut cli = client(port, &["--duration", "4"]);
+        let mut cli = client(port, &["--duration", "6"]);
         cli.wait_for_line("ENGAGED", secs(30.0));
         (srv, cli)
     })

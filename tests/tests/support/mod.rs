@@ -25,9 +25,44 @@ fn bin_dir() -> PathBuf {
         .to_path_buf()
 }
 
+/// Newest modification time of the workspace's sources and manifests.
+fn newest_source() -> Option<std::time::SystemTime> {
+    fn walk(dir: &std::path::Path, newest: &mut Option<std::time::SystemTime>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, newest);
+            } else if let Ok(t) = e.metadata().and_then(|m| m.modified()) {
+                if newest.is_none_or(|n| t > n) {
+                    *newest = Some(t);
+                }
+            }
+        }
+    }
+    let ws = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut newest = None;
+    for c in ["common", "net", "sim", "server", "client"] {
+        walk(&ws.join(c).join("src"), &mut newest);
+        walk(&ws.join(c).join("presets"), &mut newest);
+        if let Ok(t) = std::fs::metadata(ws.join(c).join("Cargo.toml")).and_then(|m| m.modified()) {
+            newest = newest.max(Some(t));
+        }
+    }
+    for f in ["Cargo.toml", "Cargo.lock"] {
+        if let Ok(t) = std::fs::metadata(ws.join(f)).and_then(|m| m.modified()) {
+            newest = newest.max(Some(t));
+        }
+    }
+    newest
+}
+
 /// Build teleop-server and teleop-client once per test binary when run by
-/// cargo (a no-op when `cargo test --workspace` already built them), so a
-/// test never runs a stale binary.
+/// cargo and a binary is missing or older than the sources (after
+/// `cargo test --workspace` they are fresh: no build, so no second feature
+/// set compiled), so a test never runs a stale binary.
 fn ensure_built() {
     static BUILT: OnceLock<()> = OnceLock::new();
     BUILT.get_or_init(|| {
@@ -35,6 +70,17 @@ fn ensure_built() {
             return;
         };
         let dir = bin_dir();
+        let newest = newest_source();
+        let fresh = ["teleop-server", "teleop-client"].iter().all(|b| {
+            let p = dir.join(format!("{b}{}", std::env::consts::EXE_SUFFIX));
+            match (std::fs::metadata(p).and_then(|m| m.modified()), newest) {
+                (Ok(t), Some(n)) => t >= n,
+                _ => false,
+            }
+        });
+        if fresh {
+            return;
+        }
         let release = dir.file_name().is_some_and(|n| n == "release");
         let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../Cargo.toml");
         let mut cmd = Command::new(cargo);
