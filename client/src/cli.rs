@@ -22,6 +22,9 @@ pub enum Device {
 /// that the pair is absolutely stable at the measured delay), then runs the
 /// handle's impedance loop, sends its state and renders the force it gets.
 ///
+/// Without --connect or a Zenoh config file it connects to
+/// tcp/127.0.0.1:7447, the server's default listen endpoint.
+///
 /// Exit status: 0 after a session that ended normally (--duration, Ctrl-C,
 /// SIGTERM), 2 on bad input, 3 when the server refused the handshake (the
 /// reason is printed), 4 when no server answered or the server went away,

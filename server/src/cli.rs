@@ -21,6 +21,10 @@ pub enum Driver {
 /// handshake (Llewellyn's absolute stability on the combined two-port at the
 /// measured delay), follows one client's master state and reflects force.
 ///
+/// Without --listen or a Zenoh config file it listens on tcp/127.0.0.1:7447
+/// (where teleop-client connects by default), not on the :0 the Zenoh
+/// options below mention.
+///
 /// Exit status: 0 after a clean stop (Ctrl-C, SIGTERM, --duration), 2 on bad
 /// input (config, model file, flags), 1 on a runtime failure.
 #[derive(Parser, Debug, Clone)]
