@@ -394,14 +394,6 @@ impl<C: Compensator> Smcpe<C> {
         self.compensator.applied(v);
         if !saturated {
             self.uf_applied_n = uf;
-        } else if let Some(x) = self
-            .compensator
-            .predicted_displacement_m()
-            .filter(|x| x.is_finite())
-        {
-            // What the model says the voltage really applied does (H_F =
-            // ks Hx): Pest stays the model's error.
-            self.uf_applied_n = ks * x;
         }
         // Else keep feeding Pest the last force known to be applied: Pest's
         // filter loop integrates like the integral of S and would wind up by
