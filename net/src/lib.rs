@@ -7,11 +7,13 @@
 //! - [`pubsub`]: state/status publishers and subscribers, liveliness;
 //! - [`query`]: typed request/reply (handshake, round-trip probes);
 //! - [`record`]: CSV recorder that never blocks the loop;
+//! - [`config_file`]: the control config from a file or a preset, with overrides;
 //! - [`clock`]: the monotonic clock the loop and the callbacks share.
 //!
 //! Messages, keys and the codec are in `teleop_common::protocol`.
 
 pub mod clock;
+pub mod config_file;
 pub mod handoff;
 pub mod pubsub;
 pub mod query;

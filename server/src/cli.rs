@@ -87,25 +87,12 @@ impl Args {
     /// The config, from the file or the preset, with the overrides; and a
     /// name for it (for logs and the summary).
     pub fn load_config(&self) -> anyhow::Result<(Config, String)> {
-        let (cfg, name) = match (&self.config, &self.preset) {
-            (Some(path), _) => {
-                let text = std::fs::read_to_string(path)
-                    .map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
-                let cfg = Config::from_toml_str(&text)
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-                (cfg, path.display().to_string())
-            }
-            (None, name) => {
-                let name = name.as_deref().unwrap_or("loopback");
-                (Config::preset(name)?, format!("preset {name}"))
-            }
-        };
-        let cfg = if self.set.is_empty() {
-            cfg
-        } else {
-            cfg.with_overrides(&self.set)?
-        };
-        Ok((cfg, name))
+        teleop_net::config_file::load_config(
+            self.config.as_deref(),
+            self.preset.as_deref(),
+            "loopback",
+            &self.set,
+        )
     }
 
     /// Flags that make no sense, named.
