@@ -113,6 +113,8 @@ pub struct MasterLoop<D: ClientDevice> {
     device: D,
     io: MasterIo,
     headers: HeaderBuilder,
+    /// UNIX time minus the loop clock [s], for the records' `unix_s`.
+    unix_offset_s: Option<f64>,
     fe_received_n: Option<f64>,
     t0_s: Option<f64>,
     snap: ClientSnapshot,
@@ -126,10 +128,19 @@ impl<D: ClientDevice> MasterLoop<D> {
             device,
             io,
             headers: HeaderBuilder::new(),
+            unix_offset_s: None,
             fe_received_n: None,
             t0_s: None,
             snap: ClientSnapshot::default(),
         }
+    }
+
+    /// Stamp outgoing master states with wall-clock send times
+    /// (`Clock::unix_offset_s` of the loop clock) so the server measures T1.
+    pub fn with_unix_offset(mut self, unix_offset_s: Option<f64>) -> Self {
+        self.headers = HeaderBuilder::new().with_unix_offset(unix_offset_s);
+        self.unix_offset_s = unix_offset_s;
+        self
     }
 
     pub fn snapshot(&self) -> &ClientSnapshot {
@@ -196,6 +207,7 @@ impl<D: ClientDevice> MasterLoop<D> {
         if let Some(sink) = &self.io.record {
             sink.push(Row {
                 t_s: t,
+                unix_s: self.unix_offset_s.map(|o| now + o),
                 master_angle_rad: Some(out.theta_rad),
                 slave_reference_m: s.slave_reference_m,
                 slave_position_m: s.slave_position_m,

@@ -318,7 +318,8 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         stop: stop.clone(),
         record: recorder.as_ref().map(|r| r.sink()),
     };
-    let mut body = MasterLoop::new(params, site, device, io);
+    let mut body =
+        MasterLoop::new(params, site, device, io).with_unix_offset(clock.unix_offset_s());
     let mut handle = spawn_loop(
         loop_config(
             LoopConfig::new("master-loop", period_s).with_spin_margin_s(args.spin_us * 1e-6),

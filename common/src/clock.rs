@@ -5,6 +5,13 @@
 /// A monotonic time source, in seconds since an arbitrary origin.
 pub trait Clock {
     fn now_s(&self) -> f64;
+    /// UNIX time minus this clock's time [s], for a clock tied to the wall
+    /// clock (the live sites); `None` for virtual time. It lets messages
+    /// carry wall-clock send stamps for one-way delay measurement without
+    /// reading the system clock in the loop.
+    fn unix_offset_s(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// A clock that only moves when told to: for tests and for virtual-time

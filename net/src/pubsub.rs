@@ -301,10 +301,12 @@ where
     C: Clock + Send + Sync + 'static,
 {
     let (writer, reader) = latest::<Received<T>>();
+    let mut stats = LinkStats::new();
+    stats.set_unix_offset(clock.unix_offset_s());
     let shared = Arc::new(SubShared {
         inner: Mutex::new(SubInner {
             writer,
-            stats: LinkStats::new(),
+            stats,
             session_token: None,
             last_error: None,
         }),

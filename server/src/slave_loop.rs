@@ -260,6 +260,8 @@ pub struct SlaveLoop<D: ServerStage> {
     mode: Mode,
     pending: Option<EngageCommand>,
     headers: HeaderBuilder,
+    /// UNIX time minus the loop clock [s], for the records' `unix_s`.
+    unix_offset_s: Option<f64>,
     t0_s: Option<f64>,
     last_master_rx_s: Option<f64>,
     last_rtt_s: Option<f64>,
@@ -292,6 +294,7 @@ impl<D: ServerStage> SlaveLoop<D> {
             mode: Mode::Start,
             pending: None,
             headers: HeaderBuilder::new(),
+            unix_offset_s: None,
             t0_s: None,
             last_master_rx_s: None,
             last_rtt_s: None,
@@ -311,6 +314,14 @@ impl<D: ServerStage> SlaveLoop<D> {
             ticks: 0,
             last_snapshot: None,
         }
+    }
+
+    /// Stamp outgoing slave states with wall-clock send times
+    /// (`Clock::unix_offset_s` of the loop clock) so the client measures T2.
+    pub fn with_unix_offset(mut self, unix_offset_s: Option<f64>) -> Self {
+        self.headers = HeaderBuilder::new().with_unix_offset(unix_offset_s);
+        self.unix_offset_s = unix_offset_s;
+        self
     }
 
     /// Limits while parked: no watchdog, no delay check (there is no link),
@@ -468,6 +479,7 @@ impl<D: ServerStage> SlaveLoop<D> {
         if let Some(sink) = &self.io.record {
             sink.push(Row {
                 t_s: t,
+                unix_s: self.unix_offset_s.map(|o| now + o),
                 master_angle_rad: self.last_master_rx_s.map(|_| self.last_theta_rad),
                 slave_reference_m: Some(self.reference_m),
                 slave_position_m: Some(sensors.position_m),
@@ -823,6 +835,7 @@ mod tests {
                     header: Header {
                         seq,
                         sent_at_s: t,
+                        sent_at_unix_s: None,
                         echo_peer_sent_at_s: None,
                         echo_hold_s: 0.0,
                     },

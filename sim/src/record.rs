@@ -10,6 +10,11 @@ use std::path::Path;
 pub struct Row {
     /// Time since the start of the run [s].
     pub t_s: f64,
+    /// Wall-clock (UNIX) time of the sample [s], on the live sides: aligns
+    /// the server's and the client's records (exactly on one host, to the
+    /// clock synchronisation between hosts). Empty in offline runs.
+    #[serde(default)]
+    pub unix_s: Option<f64>,
     /// Master handle angle theta [rad].
     pub master_angle_rad: Option<f64>,
     /// Slave reference xr = kp * theta as used by the slave (delayed, filtered) [m].

@@ -78,6 +78,7 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
     let header = Header {
         seq: 5,
         sent_at_s: 1.0,
+        sent_at_unix_s: Some(1.8e9),
         echo_peer_sent_at_s: Some(0.5),
         echo_hold_s: 1e-4,
     };

@@ -124,6 +124,7 @@ mod tests {
         Header {
             seq,
             sent_at_s: 12.345_678,
+            sent_at_unix_s: Some(1.8e9 + 0.25),
             echo_peer_sent_at_s: Some(3.25),
             echo_hold_s: 87e-6,
         }

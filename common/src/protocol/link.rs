@@ -349,11 +349,20 @@ pub struct HeaderBuilder {
     next_seq: u64,
     echo_peer_sent_at_s: Option<f64>,
     echo_received_at_s: f64,
+    /// UNIX time minus the sender's clock [s] (`Clock::unix_offset_s`).
+    unix_offset_s: Option<f64>,
 }
 
 impl HeaderBuilder {
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// Stamp `sent_at_unix_s = now_s + unix_offset_s` on every header, for
+    /// one-way delay measurement at the receiver; `None` leaves it out.
+    pub fn with_unix_offset(mut self, unix_offset_s: Option<f64>) -> Self {
+        self.unix_offset_s = unix_offset_s;
+        self
     }
 
     /// A peer message with header `peer` arrived at `received_at_s` (own clock).
@@ -373,14 +382,19 @@ impl HeaderBuilder {
         Header {
             seq,
             sent_at_s: now_s,
+            sent_at_unix_s: self.unix_offset_s.map(|o| now_s + o),
             echo_peer_sent_at_s: echo,
             echo_hold_s: hold,
         }
     }
 
-    /// New session: sequence restarts at 0 and the echo is forgotten.
+    /// New session: sequence restarts at 0 and the echo is forgotten (the
+    /// wall-clock offset is a property of the clock and is kept).
     pub fn reset(&mut self) {
-        *self = Self::default();
+        *self = Self {
+            unix_offset_s: self.unix_offset_s,
+            ..Self::default()
+        };
     }
 }
 
@@ -467,6 +481,11 @@ pub struct LinkStats {
     rtt: LogHistogram,
     rtt_last_s: Option<f64>,
     one_way: OneWayJitter,
+    /// Wall-clock one-way delay, `received_unix - sent_at_unix_s` [s].
+    one_way_wall: LogHistogram,
+    one_way_wall_last_s: Option<f64>,
+    /// UNIX time minus the receiver's clock [s]; `None`: no wall clock.
+    unix_offset_s: Option<f64>,
     rate: RateEstimator,
     last_accepted_at_s: Option<f64>,
 }
@@ -487,9 +506,18 @@ impl LinkStats {
             rtt: LogHistogram::for_times(),
             rtt_last_s: None,
             one_way: OneWayJitter::new(0.5),
+            one_way_wall: LogHistogram::for_times(),
+            one_way_wall_last_s: None,
+            unix_offset_s: None,
             rate: RateEstimator::new(1.0),
             last_accepted_at_s: None,
         }
+    }
+
+    /// Measure wall-clock one-way delays: `unix_offset_s` is UNIX time minus
+    /// the clock that stamps arrivals (`Clock::unix_offset_s`).
+    pub fn set_unix_offset(&mut self, unix_offset_s: Option<f64>) {
+        self.unix_offset_s = unix_offset_s;
     }
 
     /// A decoded message of the current session arrived at `received_at_s`
@@ -503,6 +531,13 @@ impl LinkStats {
                 self.rtt_last_s = Some(rtt);
             }
             self.one_way.record(header.sent_at_s, received_at_s);
+            if let (Some(sent), Some(offset)) = (header.sent_at_unix_s, self.unix_offset_s) {
+                // Negative values (clocks apart) count as underflow in the
+                // histogram and stay visible in the last value.
+                let d = received_at_s + offset - sent;
+                self.one_way_wall.record(d);
+                self.one_way_wall_last_s = Some(d);
+            }
             self.rate.record(received_at_s);
             self.last_accepted_at_s = Some(received_at_s);
         }
@@ -530,6 +565,7 @@ impl LinkStats {
     pub fn reset_interval(&mut self) {
         self.rtt.reset();
         self.one_way.reset_histogram();
+        self.one_way_wall.reset();
     }
 
     pub fn rtt_histogram(&self) -> &LogHistogram {
@@ -559,6 +595,9 @@ impl LinkStats {
             rtt_p99_s: self.rtt.quantile(0.99),
             rtt_max_s: self.rtt.max(),
             one_way_estimate_s: rtt_p50_s.map(|r| 0.5 * r),
+            one_way_last_s: self.one_way_wall_last_s,
+            one_way_p50_s: self.one_way_wall.quantile(0.5),
+            one_way_p99_s: self.one_way_wall.quantile(0.99),
             one_way_excess_p99_s: self.one_way.histogram().quantile(0.99),
             rate_hz: self.rate.rate_hz(),
             age_s: self.last_accepted_at_s.map(|t| (now_s - t).max(0.0)),
@@ -584,6 +623,12 @@ pub struct LinkSummary {
     pub rtt_max_s: Option<f64>,
     /// rtt_p50 / 2: only an estimate; T1 and T2 cannot be separated (module doc).
     pub one_way_estimate_s: Option<f64>,
+    /// This direction's one-way delay from wall-clock stamps [s]: last,
+    /// median, p99. Exact when both sites share a clock (one host) or are
+    /// synchronised (PTP ~1 us, NTP ~1 ms); `None` without stamps.
+    pub one_way_last_s: Option<f64>,
+    pub one_way_p50_s: Option<f64>,
+    pub one_way_p99_s: Option<f64>,
     /// p99 of this direction's one-way delay above its recent minimum [s].
     pub one_way_excess_p99_s: Option<f64>,
     /// Accepted messages per second.
@@ -599,6 +644,9 @@ impl Validate for LinkSummary {
         optional("rtt_p99_s", self.rtt_p99_s, finite)?;
         optional("rtt_max_s", self.rtt_max_s, finite)?;
         optional("one_way_estimate_s", self.one_way_estimate_s, finite)?;
+        optional("one_way_last_s", self.one_way_last_s, finite)?;
+        optional("one_way_p50_s", self.one_way_p50_s, finite)?;
+        optional("one_way_p99_s", self.one_way_p99_s, finite)?;
         optional("one_way_excess_p99_s", self.one_way_excess_p99_s, finite)?;
         optional("rate_hz", self.rate_hz, finite)?;
         optional("age_s", self.age_s, finite)
@@ -894,6 +942,7 @@ mod tests {
             let h = Header {
                 seq,
                 sent_at_s: t - 2e-3 + 500.0, // peer clock, 2 ms one way
+                sent_at_unix_s: None,
                 echo_peer_sent_at_s: Some(t - 5e-3),
                 echo_hold_s: 1e-3, // rtt = 4 ms
             };

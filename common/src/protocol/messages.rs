@@ -36,6 +36,11 @@ pub struct Header {
     pub seq: u64,
     /// Sender's own monotonic clock when this message was sent [s].
     pub sent_at_s: f64,
+    /// Sender's wall clock (UNIX time) when this message was sent [s], if it
+    /// has one. The receiver's `received_unix - sent_at_unix_s` is the
+    /// one-way delay when both sites' clocks agree: exact on one host, off by
+    /// the clock difference between hosts (NTP: ~1 ms, PTP: ~1 us).
+    pub sent_at_unix_s: Option<f64>,
     /// `sent_at_s` of the last peer message the sender received, copied
     /// verbatim: it is on the *receiver's* clock. `None` before any.
     pub echo_peer_sent_at_s: Option<f64>,
@@ -58,6 +63,7 @@ impl Header {
 impl Validate for Header {
     fn validate(&self) -> Result<(), ValidationError> {
         finite("header.sent_at_s", self.sent_at_s)?;
+        optional("header.sent_at_unix_s", self.sent_at_unix_s, finite)?;
         optional(
             "header.echo_peer_sent_at_s",
             self.echo_peer_sent_at_s,

@@ -11,6 +11,13 @@
 //! profile, so `cargo run --release -p teleop-sim -- demo` works from a
 //! fresh clone.
 //!
+//! With `--t1`/`--t2` (and `--jitter`, `--loss`, `--link-proto`,
+//! `--delay-step`) the client reaches the server through the delay relay of
+//! `teleop-sim link`, run in this process: client -> relay -> server. Both
+//! sides measure the one-way delays they experience from the wall-clock stamps
+//! of the messages (one host: one clock), and the summary sets them beside the
+//! configured ones.
+//!
 //! Exit status: 0 when the handshake was accepted and the session ran, 3
 //! when it was refused (after the summary), 1 when a process failed.
 
@@ -24,6 +31,54 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use teleop_sim::plot::{plot_panels, Panel, Series};
 use teleop_sim::record::{read_csv, Row};
+use teleop_sim::relay::{self, LinkParams, Proto, RelayConfig, RelayHandle};
+
+/// How far a measured one-way delay may be from the configured one and
+/// still agree: 5 % of the configured delay or 1 ms, whichever is larger.
+pub const DELAY_AGREEMENT_REL: f64 = 0.05;
+pub const DELAY_AGREEMENT_ABS_S: f64 = 1e-3;
+
+/// Whether a measured delay agrees with the configured one.
+pub fn delay_agrees(configured_s: f64, measured_s: f64) -> bool {
+    (measured_s - configured_s).abs() <= (DELAY_AGREEMENT_REL * configured_s).max(DELAY_AGREEMENT_ABS_S)
+}
+
+/// A change of the relay's delays during the run: `AT_S:T1_S:T2_S`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DelayStep {
+    /// Seconds after the client starts.
+    pub at_s: f64,
+    pub t1_s: f64,
+    pub t2_s: f64,
+}
+
+impl std::str::FromStr for DelayStep {
+    type Err = String;
+    fn from_str(text: &str) -> Result<Self, String> {
+        let parts: Vec<&str> = text.split(':').collect();
+        let [at, t1, t2] = parts.as_slice() else {
+            return Err(format!(
+                "{text:?}: expected AT_S:T1_S:T2_S (seconds after the client starts, then the new one-way delays)"
+            ));
+        };
+        let num = |what: &str, v: &str| -> Result<f64, String> {
+            let x: f64 = v
+                .trim()
+                .parse()
+                .map_err(|_| format!("{text:?}: {what} {v:?} is not a number"))?;
+            if x.is_finite() && x >= 0.0 && x <= 60.0 {
+                Ok(x)
+            } else {
+                Err(format!("{text:?}: {what} {v} must be within 0..=60 s"))
+            }
+        };
+        Ok(DelayStep {
+            at_s: num("AT_S", at)?,
+            t1_s: num("T1_S", t1)?,
+            t2_s: num("T2_S", t2)?,
+        })
+    }
+}
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -60,6 +115,48 @@ pub struct Args {
     /// Directory with teleop-server and teleop-client [default: next to this executable].
     #[arg(long, value_name = "DIR")]
     pub bin_dir: Option<PathBuf>,
+    /// One-way delay master -> slave added by the relay [s]. Any of the
+    /// link flags puts the relay between the client and the server.
+    #[arg(long, value_name = "SECONDS")]
+    pub t1: Option<f64>,
+    /// One-way delay slave -> master added by the relay [s].
+    #[arg(long, value_name = "SECONDS")]
+    pub t2: Option<f64>,
+    /// Half-width of the relay's uniform jitter, both directions [s].
+    #[arg(long, value_name = "SECONDS")]
+    pub jitter: Option<f64>,
+    /// Relay drop probability per datagram, each direction (UDP only).
+    #[arg(long, value_name = "FRACTION")]
+    pub loss: Option<f64>,
+    /// Zenoh transport between the sites, and the relay's protocol.
+    #[arg(long, value_enum, default_value_t = Proto::Tcp)]
+    pub link_proto: Proto,
+    /// Change the relay's delays during the run: AT_S:T1_S:T2_S, seconds
+    /// after the client starts (repeatable). Raising them above the
+    /// certified T puts the server in Hold.
+    #[arg(long = "delay-step", value_name = "AT_S:T1_S:T2_S")]
+    pub delay_steps: Vec<DelayStep>,
+    /// Seed of the relay's jitter and loss draws.
+    #[arg(long, default_value_t = 1)]
+    pub link_seed: u64,
+}
+
+impl Args {
+    /// The relay's starting settings, when any link flag asks for one.
+    fn link_params(&self) -> Option<LinkParams> {
+        let wanted = self.t1.is_some()
+            || self.t2.is_some()
+            || self.jitter.is_some()
+            || self.loss.is_some()
+            || self.link_proto == Proto::Udp
+            || !self.delay_steps.is_empty();
+        wanted.then(|| LinkParams {
+            t1_s: self.t1.unwrap_or(0.0),
+            t2_s: self.t2.unwrap_or(0.0),
+            jitter_s: self.jitter.unwrap_or(0.0),
+            loss: self.loss.unwrap_or(0.0),
+        })
+    }
 }
 
 fn exe_name(name: &str) -> String {
@@ -120,9 +217,17 @@ fn build_binaries(bin_dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn free_port() -> anyhow::Result<u16> {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").context("no free loopback port")?;
-    Ok(l.local_addr()?.port())
+fn free_port(proto: Proto) -> anyhow::Result<u16> {
+    Ok(match proto {
+        Proto::Tcp => std::net::TcpListener::bind("127.0.0.1:0")
+            .context("no free loopback TCP port")?
+            .local_addr()?
+            .port(),
+        Proto::Udp => std::net::UdpSocket::bind("127.0.0.1:0")
+            .context("no free loopback UDP port")?
+            .local_addr()?
+            .port(),
+    })
 }
 
 /// Copy a child's stderr to `log`; report when a line contains `marker`,
@@ -206,6 +311,21 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     }
     // Load once here, so a bad config is reported before anything starts.
     a.source.load(Some("loopback"))?.with_overrides(&a.set)?;
+    let link = a.link_params();
+    if let Some(p) = &link {
+        let mut c = RelayConfig::new(a.link_proto, ([127, 0, 0, 1], 0).into(), ([127, 0, 0, 1], 0).into());
+        c.params = *p;
+        c.validate().map_err(|e| anyhow!("{e}"))?;
+        for st in &a.delay_steps {
+            if st.at_s >= a.duration {
+                bail!(
+                    "--delay-step at {} s: after the end of the {} s session",
+                    st.at_s,
+                    a.duration
+                );
+            }
+        }
+    }
     let bin_dir = match &a.bin_dir {
         Some(d) => d.clone(),
         None => std::env::current_exe()?
@@ -231,9 +351,9 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
         .with_context(|| format!("cannot create {}", a.out.display()))?;
     let port = match a.port {
         Some(p) => p,
-        None => free_port()?,
+        None => free_port(a.link_proto)?,
     };
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let endpoint = format!("{}/127.0.0.1:{port}", a.link_proto);
     let mut common: Vec<String> = vec!["--rig".into(), "demo".into()];
     match (&a.source.config, &a.source.preset) {
         (Some(p), _) => {
@@ -314,9 +434,41 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
         }
     }
 
+    // The relay, when asked for: the client connects to it, it to the server.
+    let relay: Option<RelayHandle> = match &link {
+        None => None,
+        Some(p) => {
+            let mut c = RelayConfig::new(
+                a.link_proto,
+                ([127, 0, 0, 1], 0).into(),
+                ([127, 0, 0, 1], port).into(),
+            );
+            c.params = *p;
+            c.seed = a.link_seed;
+            let h = relay::start(&c).map_err(|e| {
+                let _ = server.kill();
+                anyhow!("cannot start the delay relay: {e}")
+            })?;
+            eprintln!(
+                "demo: relay on {} -> {endpoint}: t1 {} s, t2 {} s, jitter {} s, loss {}",
+                h.local_addr(),
+                p.t1_s,
+                p.t2_s,
+                p.jitter_s,
+                p.loss
+            );
+            Some(h)
+        }
+    };
+    let client_endpoint = match &relay {
+        Some(h) => format!("{}/{}", a.link_proto, h.local_addr()),
+        None => endpoint.clone(),
+    };
+
     // Client.
+    let client_started = Instant::now();
     let mut client = Command::new(&client_bin)
-        .args(["--connect", &endpoint])
+        .args(["--connect", &client_endpoint])
         .args(&common)
         .args(["--client-id", "demo-operator", "--json"])
         .arg("--record")
@@ -348,7 +500,34 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     );
     let tty = std::io::stderr().is_terminal();
     let deadline = Instant::now() + Duration::from_secs_f64(a.duration + 60.0);
+    let mut steps = a.delay_steps.clone();
+    steps.sort_by(|x, y| x.at_s.total_cmp(&y.at_s));
+    let mut steps = steps.into_iter().peekable();
+    let mut applied_steps = Vec::new();
     let client_status = loop {
+        if let Some(h) = &relay {
+            while let Some(st) = steps.next_if(|st| client_started.elapsed().as_secs_f64() >= st.at_s) {
+                let p = LinkParams {
+                    t1_s: st.t1_s,
+                    t2_s: st.t2_s,
+                    ..h.params()
+                };
+                let at = client_started.elapsed().as_secs_f64();
+                match h.set_params(p) {
+                    Ok(()) => {
+                        if tty {
+                            eprintln!();
+                        }
+                        eprintln!(
+                            "demo: at {at:.2} s the relay's delays are now t1 {} s, t2 {} s",
+                            st.t1_s, st.t2_s
+                        );
+                        applied_steps.push(json!({"at_s": at, "t1_s": st.t1_s, "t2_s": st.t2_s}));
+                    }
+                    Err(e) => eprintln!("demo: delay step at {} s refused: {e}", st.at_s),
+                }
+            }
+        }
         while let Ok(line) = status_rx.try_recv() {
             if tty {
                 eprint!("\r{line}\x1b[K");
@@ -375,6 +554,7 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     }
     terminate(&server);
     let server_status = wait_bounded(&mut server, Duration::from_secs(30))?;
+    let relay_stats = relay.map(|h| h.stop());
     let _ = server_err.join();
     let _ = client_err.join();
     let server_json = last_json(&server_out.join().unwrap_or_default());
@@ -401,7 +581,15 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
             Err(e) => eprintln!("demo: plots not written: {e:#}"),
         }
     }
-    let summary = summarise(&a, &preset_label, &cj, &sj, &plots);
+    let link_report = LinkReport {
+        configured: link.unwrap_or_default(),
+        proto: a.link_proto,
+        steps: applied_steps,
+        relay: relay_stats
+            .map(|r| serde_json::to_value(r).unwrap_or(Value::Null))
+            .unwrap_or(Value::Null),
+    };
+    let summary = summarise(&a, &preset_label, &cj, &sj, &link_report, &plots);
     print_text(&summary);
     if a.json {
         println!("{summary}");
@@ -417,10 +605,65 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     })
 }
 
+/// What the demo knows about the link it made.
+struct LinkReport {
+    /// The relay's starting settings (all zero without a relay).
+    configured: LinkParams,
+    proto: Proto,
+    /// Delay steps applied: `{at_s, t1_s, t2_s}`.
+    steps: Vec<Value>,
+    /// The relay's final counters (null without a relay).
+    relay: Value,
+}
+
+/// The configured and measured delays. The one-way figures are the medians
+/// of what each receiver measured from the wall-clock stamps; the round
+/// trip is the client's median from the header echoes (DESIGN §8).
+fn delay_fields(l: &LinkReport, c: &Value, s: &Value) -> serde_json::Map<String, Value> {
+    let p = &l.configured;
+    let t1_measured = s["link_to_slave"]["one_way_p50_s"].as_f64();
+    let t2_measured = c["link_to_master"]["one_way_p50_s"].as_f64();
+    let rtt_measured = c["link_to_master"]["rtt_p50_s"].as_f64();
+    // With delay steps the medians mix several settings: no verdict.
+    let agree = if l.steps.is_empty() {
+        match (t1_measured, t2_measured) {
+            (Some(m1), Some(m2)) => Value::Bool(delay_agrees(p.t1_s, m1) && delay_agrees(p.t2_s, m2)),
+            _ => Value::Null,
+        }
+    } else {
+        Value::Null
+    };
+    let mut m = serde_json::Map::new();
+    m.insert("link_proto".into(), json!(l.proto.to_string()));
+    m.insert("t1_configured_s".into(), json!(p.t1_s));
+    m.insert("t2_configured_s".into(), json!(p.t2_s));
+    m.insert("jitter_configured_s".into(), json!(p.jitter_s));
+    m.insert("loss_configured".into(), json!(p.loss));
+    m.insert("t1_measured_s".into(), json!(t1_measured));
+    m.insert("t2_measured_s".into(), json!(t2_measured));
+    m.insert("t1_measured_p99_s".into(), s["link_to_slave"]["one_way_p99_s"].clone());
+    m.insert("t2_measured_p99_s".into(), c["link_to_master"]["one_way_p99_s"].clone());
+    m.insert("rtt_measured_s".into(), json!(rtt_measured));
+    m.insert("rtt_measured_p99_s".into(), c["link_to_master"]["rtt_p99_s"].clone());
+    m.insert("delays_agree".into(), agree);
+    m.insert("lost_to_slave".into(), s["link_to_slave"]["lost"].clone());
+    m.insert("lost_to_master".into(), c["link_to_master"]["lost"].clone());
+    m.insert("delay_steps".into(), Value::Array(l.steps.clone()));
+    m.insert("relay".into(), l.relay.clone());
+    m
+}
+
 /// The demo's summary object.
-fn summarise(a: &Args, preset: &str, c: &Value, s: &Value, plots: &[PathBuf]) -> Value {
+fn summarise(
+    a: &Args,
+    preset: &str,
+    c: &Value,
+    s: &Value,
+    l: &LinkReport,
+    plots: &[PathBuf],
+) -> Value {
     let accepted = c["handshake"] == "accepted";
-    json!({
+    let mut v = json!({
         "handshake": if accepted { "accepted" } else { "refused" },
         "refusal": if accepted { Value::Null } else { c["refusal"].clone() },
         "config": preset,
@@ -454,7 +697,11 @@ fn summarise(a: &Args, preset: &str, c: &Value, s: &Value, plots: &[PathBuf]) ->
         "server_ramped_down": s["ramped_down"],
         "out_dir": a.out.display().to_string(),
         "plots": plots.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
-    })
+    });
+    if let Value::Object(m) = &mut v {
+        m.extend(delay_fields(l, c, s));
+    }
+    v
 }
 
 fn print_text(v: &Value) {
@@ -499,6 +746,37 @@ fn print_text(v: &Value) {
         num("rtt_p50_us", 1.0, "us", 0),
         num("rtt_p99_us", 1.0, "us", 0)
     );
+    println!(
+        "  delays ({}): configured t1 {} t2 {} (jitter {}, loss {}); measured t1 {} t2 {}, round trip {}{}",
+        v["link_proto"].as_str().unwrap_or("?"),
+        num("t1_configured_s", 1e3, "ms", 3),
+        num("t2_configured_s", 1e3, "ms", 3),
+        num("jitter_configured_s", 1e3, "ms", 3),
+        v["loss_configured"],
+        num("t1_measured_s", 1e3, "ms", 3),
+        num("t2_measured_s", 1e3, "ms", 3),
+        num("rtt_measured_s", 1e3, "ms", 3),
+        match v["delays_agree"].as_bool() {
+            Some(true) => "; they agree (within 5 % or 1 ms)",
+            Some(false) => "; they DO NOT agree within 5 % or 1 ms",
+            None => "",
+        }
+    );
+    if let Some(steps) = v["delay_steps"].as_array().filter(|s| !s.is_empty()) {
+        for st in steps {
+            println!(
+                "  delay step at {:.2} s: t1 {} s, t2 {} s",
+                st["at_s"].as_f64().unwrap_or(f64::NAN),
+                st["t1_s"],
+                st["t2_s"]
+            );
+        }
+    }
+    if let Some(holds) = v["server_holds"].as_array().filter(|h| !h.is_empty()) {
+        for h in holds {
+            println!("  server hold: {h}");
+        }
+    }
     println!(
         "  tracking error rms {}, peak cell force {}",
         num("tracking_rms_nm", 1.0, "nm", 1),

@@ -282,6 +282,7 @@ impl Teleop {
         TeleopSample {
             row: Row {
                 t_s: t,
+                unix_s: None,
                 master_angle_rad: Some(self.master_sensors.angle_rad),
                 slave_reference_m: Some(out.reference_m),
                 slave_position_m: Some(sensors.position_m),
