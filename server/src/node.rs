@@ -316,8 +316,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
             .map_err(|e| anyhow!("hysteresis model: {e}"))?,
     )
     .map_err(|e| anyhow!("slave controller: {e}"))?;
-    let mut body =
-        SlaveLoop::new(params, site, stage, io).with_unix_offset(clock.unix_offset_s());
+    let mut body = SlaveLoop::new(params, site, stage, io).with_unix_offset(clock.unix_offset_s());
     let period_s = 1.0 / cfg.slave.rate_hz;
     let mut handle = spawn_loop(
         loop_config(

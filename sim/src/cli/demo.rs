@@ -40,7 +40,8 @@ pub const DELAY_AGREEMENT_ABS_S: f64 = 1e-3;
 
 /// Whether a measured delay agrees with the configured one.
 pub fn delay_agrees(configured_s: f64, measured_s: f64) -> bool {
-    (measured_s - configured_s).abs() <= (DELAY_AGREEMENT_REL * configured_s).max(DELAY_AGREEMENT_ABS_S)
+    (measured_s - configured_s).abs()
+        <= (DELAY_AGREEMENT_REL * configured_s).max(DELAY_AGREEMENT_ABS_S)
 }
 
 /// A change of the relay's delays during the run: `AT_S:T1_S:T2_S`.
@@ -313,7 +314,11 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     a.source.load(Some("loopback"))?.with_overrides(&a.set)?;
     let link = a.link_params();
     if let Some(p) = &link {
-        let mut c = RelayConfig::new(a.link_proto, ([127, 0, 0, 1], 0).into(), ([127, 0, 0, 1], 0).into());
+        let mut c = RelayConfig::new(
+            a.link_proto,
+            ([127, 0, 0, 1], 0).into(),
+            ([127, 0, 0, 1], 0).into(),
+        );
         c.params = *p;
         c.validate().map_err(|e| anyhow!("{e}"))?;
         for st in &a.delay_steps {
@@ -506,7 +511,9 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     let mut applied_steps = Vec::new();
     let client_status = loop {
         if let Some(h) = &relay {
-            while let Some(st) = steps.next_if(|st| client_started.elapsed().as_secs_f64() >= st.at_s) {
+            while let Some(st) =
+                steps.next_if(|st| client_started.elapsed().as_secs_f64() >= st.at_s)
+            {
                 let p = LinkParams {
                     t1_s: st.t1_s,
                     t2_s: st.t2_s,
@@ -627,7 +634,9 @@ fn delay_fields(l: &LinkReport, c: &Value, s: &Value) -> serde_json::Map<String,
     // With delay steps the medians mix several settings: no verdict.
     let agree = if l.steps.is_empty() {
         match (t1_measured, t2_measured) {
-            (Some(m1), Some(m2)) => Value::Bool(delay_agrees(p.t1_s, m1) && delay_agrees(p.t2_s, m2)),
+            (Some(m1), Some(m2)) => {
+                Value::Bool(delay_agrees(p.t1_s, m1) && delay_agrees(p.t2_s, m2))
+            }
             _ => Value::Null,
         }
     } else {
@@ -641,10 +650,19 @@ fn delay_fields(l: &LinkReport, c: &Value, s: &Value) -> serde_json::Map<String,
     m.insert("loss_configured".into(), json!(p.loss));
     m.insert("t1_measured_s".into(), json!(t1_measured));
     m.insert("t2_measured_s".into(), json!(t2_measured));
-    m.insert("t1_measured_p99_s".into(), s["link_to_slave"]["one_way_p99_s"].clone());
-    m.insert("t2_measured_p99_s".into(), c["link_to_master"]["one_way_p99_s"].clone());
+    m.insert(
+        "t1_measured_p99_s".into(),
+        s["link_to_slave"]["one_way_p99_s"].clone(),
+    );
+    m.insert(
+        "t2_measured_p99_s".into(),
+        c["link_to_master"]["one_way_p99_s"].clone(),
+    );
     m.insert("rtt_measured_s".into(), json!(rtt_measured));
-    m.insert("rtt_measured_p99_s".into(), c["link_to_master"]["rtt_p99_s"].clone());
+    m.insert(
+        "rtt_measured_p99_s".into(),
+        c["link_to_master"]["rtt_p99_s"].clone(),
+    );
     m.insert("delays_agree".into(), agree);
     m.insert("lost_to_slave".into(), s["link_to_slave"]["lost"].clone());
     m.insert("lost_to_master".into(), c["link_to_master"]["lost"].clone());

@@ -59,7 +59,7 @@ fn newest_source() -> Option<std::time::SystemTime> {
     newest
 }
 
-/// Build teleop-server and teleop-client once per test binary when run by
+/// Build teleop-server, teleop-client and teleop-sim once per test binary when run by
 /// cargo and a binary is missing or older than the sources (after
 /// `cargo test --workspace` they are fresh: no build, so no second feature
 /// set compiled), so a test never runs a stale binary.
@@ -71,13 +71,15 @@ fn ensure_built() {
         };
         let dir = bin_dir();
         let newest = newest_source();
-        let fresh = ["teleop-server", "teleop-client"].iter().all(|b| {
-            let p = dir.join(format!("{b}{}", std::env::consts::EXE_SUFFIX));
-            match (std::fs::metadata(p).and_then(|m| m.modified()), newest) {
-                (Ok(t), Some(n)) => t >= n,
-                _ => false,
-            }
-        });
+        let fresh = ["teleop-server", "teleop-client", "teleop-sim"]
+            .iter()
+            .all(|b| {
+                let p = dir.join(format!("{b}{}", std::env::consts::EXE_SUFFIX));
+                match (std::fs::metadata(p).and_then(|m| m.modified()), newest) {
+                    (Ok(t), Some(n)) => t >= n,
+                    _ => false,
+                }
+            });
         if fresh {
             return;
         }
@@ -88,7 +90,14 @@ fn ensure_built() {
         if release {
             cmd.arg("--release");
         }
-        cmd.args(["-p", "teleop-server", "-p", "teleop-client"]);
+        cmd.args([
+            "-p",
+            "teleop-server",
+            "-p",
+            "teleop-client",
+            "-p",
+            "teleop-sim",
+        ]);
         // Cargo sets these for the running program; a build script that
         // watches one (ring watches CARGO_MANIFEST_DIR) would see a change
         // and rebuild half the tree (zenoh included) on every run.
@@ -119,7 +128,7 @@ pub fn bin(name: &str) -> PathBuf {
     let p = bin_dir().join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
     assert!(
         p.is_file(),
-        "{} not found: run `cargo build --release -p teleop-server -p teleop-client` or `cargo test --workspace`",
+        "{} not found: run `cargo build --release -p teleop-server -p teleop-client -p teleop-sim` or `cargo test --workspace`",
         p.display()
     );
     p
@@ -317,4 +326,163 @@ pub fn client(port: u16, extra: &[&str]) -> Proc {
 /// Seconds, as the tests wait for processes.
 pub fn secs(s: f64) -> Duration {
     Duration::from_secs_f64(s)
+}
+
+/// `tcp/127.0.0.1:<port>` or `udp/...`.
+pub fn endpoint_proto(proto: &str, port: u16) -> String {
+    format!("{proto}/127.0.0.1:{port}")
+}
+
+/// A free loopback UDP port.
+pub fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A running `teleop-sim link` relay: its JSON events as they come, and its
+/// stdin for run-time commands (`t1 0.2`, `stats`, `quit`).
+pub struct Relay {
+    child: Child,
+    stdin: Option<std::process::ChildStdin>,
+    events: Arc<Mutex<Vec<Value>>>,
+    /// The port the relay listens on (the real one: it was asked for 0).
+    pub port: u16,
+}
+
+impl Relay {
+    /// Start a relay in front of `target_port` with `extra` flags (`--t1`,
+    /// `--jitter`, ...); returns once it listens.
+    pub fn start(proto: &str, target_port: u16, extra: &[&str]) -> Relay {
+        let mut args = strings(&[
+            "link",
+            "--proto",
+            proto,
+            "--listen",
+            "127.0.0.1:0",
+            "--target",
+            &format!("127.0.0.1:{target_port}"),
+            "--json",
+        ]);
+        args.extend(strings(extra));
+        let mut child = Command::new(bin("teleop-sim"))
+            .args(&args)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start teleop-sim link: {e}"));
+        let stdin = child.stdin.take();
+        let out = child.stdout.take().unwrap();
+        let events = Arc::new(Mutex::new(Vec::new()));
+        let ev = events.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                    ev.lock().unwrap().push(v);
+                }
+            }
+        });
+        let mut r = Relay {
+            child,
+            stdin,
+            events,
+            port: 0,
+        };
+        let listening = r.wait_event("listening", secs(30.0));
+        let listen = listening["listen"].as_str().unwrap_or_default().to_string();
+        r.port = listen
+            .rsplit(':')
+            .next()
+            .and_then(|p| p.parse().ok())
+            .unwrap_or_else(|| panic!("relay printed no listen port: {listening}"));
+        r
+    }
+
+    /// Send one control line on the relay's stdin.
+    pub fn command(&mut self, line: &str) {
+        use std::io::Write;
+        let stdin = self.stdin.as_mut().expect("relay stdin");
+        writeln!(stdin, "{line}").expect("writing to the relay's stdin");
+        stdin.flush().unwrap();
+    }
+
+    /// The first event named `name` (waits for it).
+    pub fn wait_event(&mut self, name: &str, timeout: Duration) -> Value {
+        let start = Instant::now();
+        loop {
+            if let Some(v) = self
+                .events
+                .lock()
+                .unwrap()
+                .iter()
+                .find(|v| v["event"] == name)
+            {
+                return v.clone();
+            }
+            if let Ok(Some(st)) = self.child.try_wait() {
+                std::thread::sleep(Duration::from_millis(100));
+                if let Some(v) = self
+                    .events
+                    .lock()
+                    .unwrap()
+                    .iter()
+                    .find(|v| v["event"] == name)
+                {
+                    return v.clone();
+                }
+                panic!("the relay ended ({st}) before its {name:?} event");
+            }
+            assert!(
+                start.elapsed() < timeout,
+                "the relay printed no {name:?} event within {timeout:?}"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Stop it (`quit`) and return its final counters.
+    pub fn stop(mut self) -> Value {
+        self.command("quit");
+        self.wait_event("final", secs(30.0))
+    }
+}
+
+impl Drop for Relay {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// Start a server listening on `<proto>/127.0.0.1:<port>`.
+pub fn server_on(proto: &str, port: u16, extra: &[&str]) -> Proc {
+    let mut args = strings(&[
+        "--listen",
+        &endpoint_proto(proto, port),
+        "--rig",
+        "t",
+        "--json",
+    ]);
+    args.extend(strings(extra));
+    let mut p = Proc::spawn("teleop-server", "teleop-server", &args);
+    p.wait_for_line("ready:", Duration::from_secs(60));
+    p
+}
+
+/// Start a client connecting to `<proto>/127.0.0.1:<port>`.
+pub fn client_on(proto: &str, port: u16, extra: &[&str]) -> Proc {
+    let mut args = strings(&[
+        "--connect",
+        &endpoint_proto(proto, port),
+        "--rig",
+        "t",
+        "--json",
+    ]);
+    args.extend(strings(extra));
+    Proc::spawn("teleop-client", "teleop-client", &args)
 }

@@ -1,0 +1,35 @@
+//! Raising the delay above the certified T during a run puts the server in
+//! Hold: engaged through a relay adding nothing, then `t1 0.012 t2 0.002` on
+//! the relay's stdin makes the round trip ~14 ms > T = 10.2 ms.
+
+mod support;
+use support::*;
+
+#[test]
+fn raising_the_delay_mid_run_puts_the_server_in_hold() {
+    let port = free_port();
+    let srv = server_on("tcp", port, &["--preset", "loopback"]);
+    let mut relay = Relay::start("tcp", port, &[]);
+    let mut cli = client_on(
+        "tcp",
+        relay.port,
+        &["--preset", "loopback", "--duration", "4"],
+    );
+    cli.wait_for_line("ENGAGED", secs(60.0));
+    relay.command("t1 0.012 t2 0.002");
+    relay.wait_event("set", secs(10.0));
+    let cli = cli.wait(secs(60.0));
+    let c = cli.json();
+    assert_eq!(c["handshake"], "accepted", "{c}");
+    assert_eq!(c["server_state_final"], "hold", "{c}\n{}", cli.stderr);
+    assert_eq!(c["server_hold_cause_final"], "DelayAboveCertified", "{c}");
+    srv.terminate();
+    let s = srv.wait(secs(30.0)).json();
+    let holds = s["holds"].as_array().expect("holds");
+    assert_eq!(holds[0]["cause"], "DelayAboveCertified", "{s}");
+    // The round trip measured at the end is above T.
+    let t = c["accept"]["certified_delay_s"].as_f64().unwrap();
+    let rtt = c["link_to_master"]["rtt_last_s"].as_f64().unwrap();
+    assert!(rtt > t, "rtt {rtt} T {t}");
+    drop(relay);
+}
