@@ -7,4 +7,5 @@ pub mod plot;
 pub mod record;
 pub mod relay;
 pub mod runner;
+pub mod transparency;
 pub mod world;

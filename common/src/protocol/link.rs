@@ -506,7 +506,10 @@ impl LinkStats {
             rtt: LogHistogram::for_times(),
             rtt_last_s: None,
             one_way: OneWayJitter::new(0.5),
-            one_way_wall: LogHistogram::for_times(),
+            // 1000 per decade (0.12 %): the one-way figures are compared
+            // with configured delays to 5 %, and both directions must not
+            // land in one bucket.
+            one_way_wall: LogHistogram::new(1e-6, 7, 1000),
             one_way_wall_last_s: None,
             unix_offset_s: None,
             rate: RateEstimator::new(1.0),

@@ -32,6 +32,7 @@ use std::time::{Duration, Instant};
 use teleop_sim::plot::{plot_panels, Panel, Series};
 use teleop_sim::record::{read_csv, Row};
 use teleop_sim::relay::{self, LinkParams, Proto, RelayConfig, RelayHandle};
+use teleop_sim::transparency::session_metrics;
 
 /// How far a measured one-way delay may be from the configured one and
 /// still agree: 5 % of the configured delay or 1 ms, whichever is larger.
@@ -307,11 +308,21 @@ fn tail(path: &Path, n: usize) -> String {
 }
 
 pub fn run(a: Args) -> anyhow::Result<i32> {
+    let (code, summary) = session(&a)?;
+    print_text(&summary);
+    if a.json {
+        println!("{summary}");
+    }
+    Ok(code)
+}
+
+/// Run one demo session; returns the exit status and the summary object.
+pub fn session(a: &Args) -> anyhow::Result<(i32, Value)> {
     if !(a.duration.is_finite() && a.duration > 0.0 && a.duration <= 3600.0) {
         bail!("--duration {}: must be between 0 and 3600 s", a.duration);
     }
     // Load once here, so a bad config is reported before anything starts.
-    a.source.load(Some("loopback"))?.with_overrides(&a.set)?;
+    let cfg = a.source.load(Some("loopback"))?.with_overrides(&a.set)?;
     let link = a.link_params();
     if let Some(p) = &link {
         let mut c = RelayConfig::new(
@@ -582,10 +593,20 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
 
     let accepted = cj["handshake"] == "accepted";
     let mut plots = Vec::new();
+    let mut metrics = Value::Null;
     if accepted {
         match write_plots(&a.out, &server_csv, &client_csv, &sj) {
             Ok(p) => plots = p,
             Err(e) => eprintln!("demo: plots not written: {e:#}"),
+        }
+        match transparency_of(
+            &server_csv,
+            &client_csv,
+            cfg.scaling.position,
+            cfg.scaling.force,
+        ) {
+            Ok(m) => metrics = m,
+            Err(e) => eprintln!("demo: transparency not computed: {e:#}"),
         }
     }
     let link_report = LinkReport {
@@ -596,12 +617,9 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
             .map(|r| serde_json::to_value(r).unwrap_or(Value::Null))
             .unwrap_or(Value::Null),
     };
-    let summary = summarise(&a, &preset_label, &cj, &sj, &link_report, &plots);
-    print_text(&summary);
-    if a.json {
-        println!("{summary}");
-    }
-    Ok(if accepted {
+    let mut summary = summarise(a, &preset_label, &cj, &sj, &link_report, &plots);
+    summary["transparency"] = metrics;
+    let code = if accepted {
         if client_status.success() {
             0
         } else {
@@ -609,7 +627,22 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
         }
     } else {
         3
-    })
+    };
+    Ok((code, summary))
+}
+
+/// Position and force tracking and the operator's feel, from the records
+/// (`teleop_sim::transparency`).
+fn transparency_of(
+    server_csv: &Path,
+    client_csv: &Path,
+    kp: f64,
+    kf: f64,
+) -> anyhow::Result<Value> {
+    let m = session_metrics(&read_csv(server_csv)?, &read_csv(client_csv)?, kp, kf)?;
+    let mut v = serde_json::to_value(m)?;
+    v["force_error_rms_pct"] = json!(m.force_error_rms_pct());
+    Ok(v)
 }
 
 /// What the demo knows about the link it made.
@@ -631,8 +664,10 @@ fn delay_fields(l: &LinkReport, c: &Value, s: &Value) -> serde_json::Map<String,
     let t1_measured = s["link_to_slave"]["one_way_p50_s"].as_f64();
     let t2_measured = c["link_to_master"]["one_way_p50_s"].as_f64();
     let rtt_measured = c["link_to_master"]["rtt_p50_s"].as_f64();
-    // With delay steps the medians mix several settings: no verdict.
-    let agree = if l.steps.is_empty() {
+    // With delay steps the medians mix several settings: no verdict. With
+    // jitter neither: order is kept, so a message waits for the one before
+    // it and the median delay lies above the configured one.
+    let agree = if l.steps.is_empty() && p.jitter_s == 0.0 {
         match (t1_measured, t2_measured) {
             (Some(m1), Some(m2)) => {
                 Value::Bool(delay_agrees(p.t1_s, m1) && delay_agrees(p.t2_s, m2))
@@ -705,6 +740,7 @@ fn summarise(
         "slave_missed_ticks": s["slave_loop"]["missed_ticks"],
         "master_missed_ticks": c["master_loop"]["missed_ticks"],
         "tracking_rms_nm": s["tracking_rms_nm"],
+        "server_engaged_at_s": s["engaged_at_s"],
         "peak_force_n": s["peak_force_n"],
         "puncture_time_s": s["puncture_time_s"],
         "puncture_felt_s": c["puncture_felt_s"],
@@ -722,7 +758,7 @@ fn summarise(
     v
 }
 
-fn print_text(v: &Value) {
+pub fn print_text(v: &Value) {
     let num = |k: &str, scale: f64, unit: &str, digits: usize| {
         v[k].as_f64().map_or("-".to_string(), |x| {
             format!("{:.*} {unit}", digits, x * scale)
@@ -758,7 +794,7 @@ fn print_text(v: &Value) {
         v["master_overruns"]
     );
     println!(
-        "  link: master->slave {}, slave->master {}; round trip p50 {} p99 {}",
+        "  fresh states taken by the loops: master->slave {}, slave->master {}; round trip p50 {} p99 {}",
         num("link_rate_to_slave_hz", 1.0, "Hz", 1),
         num("link_rate_to_master_hz", 1.0, "Hz", 1),
         num("rtt_p50_us", 1.0, "us", 0),
@@ -794,6 +830,24 @@ fn print_text(v: &Value) {
         for h in holds {
             println!("  server hold: {h}");
         }
+    }
+    let tr = &v["transparency"];
+    if tr.is_object() {
+        let f = |k: &str, scale: f64, unit: &str, d: usize| {
+            tr[k]
+                .as_f64()
+                .map_or("-".into(), |x| format!("{:.*} {unit}", d, x * scale))
+        };
+        println!(
+            "  transparency: master-slave position error rms {} (max {}), force at the handle off by {} rms ({} % of peak), felt the puncture {} late, at {} of the peak force, needle went on {} after it",
+            f("position_error_rms_m", 1e6, "um", 3),
+            f("position_error_max_m", 1e6, "um", 3),
+            f("force_error_rms_n", 1e3, "mN", 2),
+            tr["force_error_rms_pct"].as_f64().map_or("-".into(), |x| format!("{x:.1}")),
+            f("felt_puncture_lag_s", 1e3, "ms", 1),
+            tr["felt_peak_ratio"].as_f64().map_or("-".into(), |x| format!("{:.0} %", 100.0 * x)),
+            f("overshoot_after_puncture_m", 1e6, "um", 3),
+        );
     }
     println!(
         "  tracking error rms {}, peak cell force {}",

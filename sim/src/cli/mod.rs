@@ -1,5 +1,6 @@
 //! The `teleop-sim` subcommands, one file each.
 
+mod delay_effects;
 mod demo;
 mod identify;
 mod link;
@@ -41,6 +42,10 @@ pub enum Command {
     /// Run teleop-server and teleop-client as two processes over Zenoh on
     /// loopback: the injection scenario, a live status line, a summary, plots.
     Demo(demo::Args),
+    /// Run the demo through the delay relay at several delays (0, 10, 100,
+    /// 400 ms round trip, and with jitter) and tabulate and plot what the
+    /// delay does to tracking, force and the operator's feel.
+    DelayEffects(delay_effects::Args),
 }
 
 /// Where the control configuration comes from: a file or a preset.
@@ -80,5 +85,6 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Identify(a) => identify::run(a),
         Command::Plot(a) => plot::run(a),
         Command::Demo(a) => demo::run(a),
+        Command::DelayEffects(a) => delay_effects::run(a),
     }
 }

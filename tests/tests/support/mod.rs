@@ -59,7 +59,7 @@ fn newest_source() -> Option<std::time::SystemTime> {
     newest
 }
 
-/// Build teleop-server, teleop-client and teleop-sim once per test binary when run by
+/// Build teleop-server, teleop-client, teleop-sim and teleop-router once per test binary when run by
 /// cargo and a binary is missing or older than the sources (after
 /// `cargo test --workspace` they are fresh: no build, so no second feature
 /// set compiled), so a test never runs a stale binary.
@@ -128,7 +128,7 @@ pub fn bin(name: &str) -> PathBuf {
     let p = bin_dir().join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
     assert!(
         p.is_file(),
-        "{} not found: run `cargo build --release -p teleop-server -p teleop-client -p teleop-sim` or `cargo test --workspace`",
+        "{} not found: run `cargo build --release --bins -p teleop-server -p teleop-client -p teleop-sim -p teleop-net` or `cargo test --workspace`",
         p.display()
     );
     p
@@ -485,4 +485,28 @@ pub fn client_on(proto: &str, port: u16, extra: &[&str]) -> Proc {
     ]);
     args.extend(strings(extra));
     Proc::spawn("teleop-client", "teleop-client", &args)
+}
+
+/// Start a `teleop-router` with these Zenoh flags; returns once it routes.
+pub fn router(args: &[&str]) -> Proc {
+    let mut p = Proc::spawn("teleop-router", "teleop-router", &strings(args));
+    p.wait_for_line("routing", Duration::from_secs(30));
+    p
+}
+
+/// Start a server (`teleop-server --rig t --json` + `args`, nothing else
+/// implied); returns once it is ready.
+pub fn server_with(args: &[&str]) -> Proc {
+    let mut all = strings(&["--rig", "t", "--json"]);
+    all.extend(strings(args));
+    let mut p = Proc::spawn("teleop-server", "teleop-server", &all);
+    p.wait_for_line("ready:", Duration::from_secs(60));
+    p
+}
+
+/// Start a client (`teleop-client --rig t --json` + `args`).
+pub fn client_with(args: &[&str]) -> Proc {
+    let mut all = strings(&["--rig", "t", "--json"]);
+    all.extend(strings(args));
+    Proc::spawn("teleop-client", "teleop-client", &all)
 }
