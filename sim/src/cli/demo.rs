@@ -68,7 +68,7 @@ impl std::str::FromStr for DelayStep {
                 .trim()
                 .parse()
                 .map_err(|_| format!("{text:?}: {what} {v:?} is not a number"))?;
-            if x.is_finite() && x >= 0.0 && x <= 60.0 {
+            if x.is_finite() && (0.0..=60.0).contains(&x) {
                 Ok(x)
             } else {
                 Err(format!("{text:?}: {what} {v} must be within 0..=60 s"))
