@@ -226,7 +226,8 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     if !wait_for_queryable(&session, &keys.session, wait).await? {
         summary.refusal = Some(format!(
             "no server answered on {} within {:.1} s: is teleop-server running for rig {:?}, \
-             and does --connect reach it?",
+             and does --connect reach it (with a secured Zenoh config: does the CA accept the \
+             server's certificate, and the server this user and password)?",
             keys.session,
             wait.as_secs_f64(),
             keys.rig()

@@ -77,6 +77,15 @@ impl ZenohArgs {
 fn parse_endpoints(flag: &str, list: &[String]) -> anyhow::Result<Vec<String>> {
     list.iter()
         .map(|e| {
+            if e.starts_with("tls/") {
+                bail!(
+                    "--{flag} {e:?}: Zenoh's tls/ link is not built in: in Zenoh 1.10 it reads \
+                     and writes one TLS connection from two tasks at once \
+                     (eclipse-zenoh/zenoh#2557) and broke within a second under the \
+                     teleoperation streams; use quic/ (TLS 1.3 inside QUIC), see \
+                     deploy/zenoh/*-secure.json5 and docs/DEPLOYMENT.md"
+                );
+            }
             EndPoint::from_str(e)
                 .map(|ep| ep.to_string())
                 .map_err(|err| {
@@ -233,6 +242,21 @@ mod tests {
             .unwrap()
             .contains("tcp/127.0.0.1:0"));
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
+    }
+
+    #[test]
+    fn tls_endpoints_are_refused_with_the_reason() {
+        let args = ZenohArgs {
+            listen: vec!["tls/127.0.0.1:7448".into()],
+            ..Default::default()
+        };
+        let err = build_config(&args, None).unwrap_err().to_string();
+        assert!(err.contains("--listen") && err.contains("quic/"), "{err}");
+        let quic = ZenohArgs {
+            listen: vec!["quic/127.0.0.1:7448".into()],
+            ..Default::default()
+        };
+        assert!(build_config(&quic, None).is_ok());
     }
 
     #[test]

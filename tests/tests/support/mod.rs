@@ -180,7 +180,21 @@ impl Ended {
 
 impl Proc {
     pub fn spawn(name: &str, bin_name: &str, args: &[String]) -> Proc {
-        let mut child = Command::new(bin(bin_name))
+        Self::spawn_in(None, name, bin_name, args)
+    }
+
+    /// Like [`Proc::spawn`], in the working directory `dir` when given.
+    pub fn spawn_in(
+        dir: Option<&std::path::Path>,
+        name: &str,
+        bin_name: &str,
+        args: &[String],
+    ) -> Proc {
+        let mut cmd = Command::new(bin(bin_name));
+        if let Some(d) = dir {
+            cmd.current_dir(d);
+        }
+        let mut child = cmd
             .args(args)
             .env("RUST_LOG", "info,zenoh=warn")
             .stdin(Stdio::null())
@@ -302,7 +316,7 @@ impl Drop for Proc {
     }
 }
 
-fn strings(a: &[&str]) -> Vec<String> {
+pub fn strings(a: &[&str]) -> Vec<String> {
     a.iter().map(|s| s.to_string()).collect()
 }
 
