@@ -9,6 +9,10 @@ use teleop_common::clock::Clock;
 #[derive(Debug, Clone, Copy)]
 pub struct MonotonicClock {
     origin: Instant,
+    /// The origin as CLOCK_MONOTONIC nanoseconds (read right after
+    /// `origin`; both are CLOCK_MONOTONIC on Linux), for absolute-deadline
+    /// sleeps (`clock_nanosleep(TIMER_ABSTIME)`).
+    origin_mono_ns: i128,
 }
 
 impl Default for MonotonicClock {
@@ -20,9 +24,16 @@ impl Default for MonotonicClock {
 impl MonotonicClock {
     /// A clock whose zero is now.
     pub fn new() -> Self {
+        let origin = Instant::now();
         Self {
-            origin: Instant::now(),
+            origin,
+            origin_mono_ns: monotonic_ns(),
         }
+    }
+
+    /// CLOCK_MONOTONIC time [ns] of clock time `t_s`.
+    pub fn monotonic_ns_at(&self, t_s: f64) -> i128 {
+        self.origin_mono_ns + (t_s * 1e9).round() as i128
     }
 
     pub fn now_s(&self) -> f64 {
@@ -38,5 +49,38 @@ impl MonotonicClock {
 impl Clock for MonotonicClock {
     fn now_s(&self) -> f64 {
         MonotonicClock::now_s(self)
+    }
+}
+
+/// CLOCK_MONOTONIC now [ns].
+pub fn monotonic_ns() -> i128 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as i128 * 1_000_000_000 + ts.tv_nsec as i128
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn monotonic_origin_matches_the_instant_origin() {
+        let c = MonotonicClock::new();
+        std::thread::sleep(Duration::from_millis(20));
+        // A time read between two CLOCK_MONOTONIC reads maps between them
+        // (to the gap between the two origin reads, well below 1 ms).
+        let before = monotonic_ns();
+        let t = c.now_s();
+        let after = monotonic_ns();
+        let at = c.monotonic_ns_at(t);
+        assert!(
+            at >= before - 1_000_000 && at <= after + 1_000_000,
+            "{before} {at} {after}"
+        );
+        assert!(t >= 0.02);
     }
 }

@@ -1,11 +1,21 @@
 //! Periodic loop runner for a dedicated OS thread (the 10 kHz control loops).
 //!
 //! Deadlines are absolute (`t0 + k * period`), so timing errors do not
-//! accumulate. Each wait sleeps until shortly before the deadline and spins
-//! the rest, because an OS sleep alone overshoots by tens of microseconds
-//! (timer slack is 50 us by default; the runner lowers it to 1 ns). A tick
-//! whose work runs past the next deadline is an overrun; deadlines already
-//! past are skipped rather than run in a burst, and counted.
+//! accumulate. Each wait sleeps until shortly before the deadline with an
+//! absolute-deadline sleep (`clock_nanosleep(CLOCK_MONOTONIC,
+//! TIMER_ABSTIME)`: no drift from computing a relative duration, and a
+//! preemption between reading the clock and sleeping costs nothing) and
+//! spins the rest, because an OS sleep alone wakes late by tens of
+//! microseconds (timer slack is 50 us by default; the runner lowers it to
+//! 1 ns). A tick whose work runs past the next deadline is an overrun;
+//! deadlines already past are skipped rather than run in a burst, and
+//! counted.
+//!
+//! Before the first tick the loop thread can also ask for SCHED_FIFO, pin
+//! itself to a CPU, lock the process's memory (`mlockall`) and pre-fault
+//! its stack; each request that is refused is logged once, clearly, and
+//! reported in [`LoopReport::setup`]. See docs/PERFORMANCE.md for what each
+//! buys on a 2-core VM.
 //!
 //! The clock is a trait so the scheduling logic is tested with a fake clock.
 
@@ -14,7 +24,6 @@ use crate::handoff::{latest, LatestReader, LatestWriter};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::Duration;
 use teleop_common::protocol::link::{LoopTiming, LoopTimingSummary};
 
 /// Time source and waiting strategy of a loop.
@@ -38,12 +47,41 @@ impl LoopClock for SpinSleepClock {
     }
 
     fn sleep_until(&self, deadline_s: f64) {
-        let ahead = deadline_s - self.clock.now_s() - self.spin_margin_s;
-        if ahead > 0.0 {
-            std::thread::sleep(Duration::from_secs_f64(ahead));
+        let wake_s = deadline_s - self.spin_margin_s;
+        if wake_s > self.clock.now_s() {
+            sleep_until_monotonic_ns(self.clock.monotonic_ns_at(wake_s));
         }
         while self.clock.now_s() < deadline_s {
             std::hint::spin_loop();
+        }
+    }
+}
+
+/// Sleep until CLOCK_MONOTONIC reaches `target_ns` (absolute deadline;
+/// restarts after signals).
+pub fn sleep_until_monotonic_ns(target_ns: i128) {
+    #[cfg(target_os = "linux")]
+    {
+        let ts = libc::timespec {
+            tv_sec: (target_ns / 1_000_000_000) as libc::time_t,
+            tv_nsec: (target_ns % 1_000_000_000) as libc::c_long,
+        };
+        // SAFETY: valid timespec; a null remainder is allowed with TIMER_ABSTIME.
+        while unsafe {
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                std::ptr::null_mut(),
+            )
+        } == libc::EINTR
+        {}
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let now = crate::clock::monotonic_ns();
+        if target_ns > now {
+            std::thread::sleep(std::time::Duration::from_nanos((target_ns - now) as u64));
         }
     }
 }
@@ -150,6 +188,13 @@ pub struct LoopConfig {
     pub realtime_priority: Option<i32>,
     /// Publish a timing summary every this many seconds of loop time.
     pub summary_every_s: f64,
+    /// Pin the loop thread to this CPU (0-based); `None` = any CPU.
+    pub cpu: Option<usize>,
+    /// Lock the whole process's pages in RAM (`mlockall(MCL_CURRENT |
+    /// MCL_FUTURE)`) so the loop never takes a page fault. Process-wide;
+    /// only attempted when the memlock limit is unlimited (or as root):
+    /// with a finite limit, later allocations of other threads would fail.
+    pub lock_memory: bool,
 }
 
 impl LoopConfig {
@@ -160,7 +205,19 @@ impl LoopConfig {
             spin_margin_s: 50e-6,
             realtime_priority: None,
             summary_every_s: 0.5,
+            cpu: None,
+            lock_memory: false,
         }
+    }
+
+    pub fn with_cpu(mut self, cpu: usize) -> Self {
+        self.cpu = Some(cpu);
+        self
+    }
+
+    pub fn with_lock_memory(mut self, lock: bool) -> Self {
+        self.lock_memory = lock;
+        self
     }
 
     pub fn with_realtime_priority(mut self, priority: i32) -> Self {
@@ -189,6 +246,63 @@ pub struct LoopReport {
     pub timing: LoopTimingSummary,
     /// Result of the real-time priority request, if one was made.
     pub realtime: Option<Result<(), String>>,
+    /// Results of the CPU pinning and memory locking requests.
+    pub setup: LoopSetup,
+}
+
+/// What the loop thread asked the OS for before its first tick, and what it
+/// got (`None`: not asked).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LoopSetup {
+    pub realtime: Option<Result<(), String>>,
+    pub cpu: Option<Result<usize, String>>,
+    pub lock_memory: Option<Result<(), String>>,
+}
+
+impl LoopSetup {
+    /// Prepare the calling thread as `config` asks: timer slack 1 ns,
+    /// memory locked and stack pre-faulted, CPU pinned, SCHED_FIFO. Logs one
+    /// line per request (info when granted, warn when refused).
+    pub fn apply(config: &LoopConfig) -> LoopSetup {
+        let name = &config.name;
+        lower_timer_slack();
+        let lock_memory = config.lock_memory.then(|| {
+            let r = try_lock_memory();
+            match &r {
+                Ok(()) => tracing::info!(thread = %name, "process memory locked (mlockall)"),
+                Err(e) => tracing::warn!(
+                    thread = %name,
+                    "memory not locked ({e}); the loop may take page faults"
+                ),
+            }
+            r
+        });
+        prefault_stack();
+        let cpu = config.cpu.map(|c| {
+            let r = try_pin_to_cpu(c).map(|()| c);
+            match &r {
+                Ok(c) => tracing::info!(thread = %name, cpu = c, "loop thread pinned"),
+                Err(e) => tracing::warn!(thread = %name, "loop thread not pinned ({e})"),
+            }
+            r
+        });
+        let realtime = config.realtime_priority.map(|p| {
+            let r = try_realtime_priority(p);
+            match &r {
+                Ok(()) => tracing::info!(thread = %name, priority = p, "loop runs SCHED_FIFO"),
+                Err(e) => tracing::warn!(
+                    thread = %name,
+                    "no real-time priority ({e}); the loop runs SCHED_OTHER and may jitter more"
+                ),
+            }
+            r
+        });
+        LoopSetup {
+            realtime,
+            cpu,
+            lock_memory,
+        }
+    }
 }
 
 impl LoopHandle {
@@ -256,20 +370,7 @@ where
     let thread = std::thread::Builder::new()
         .name(config.name.clone())
         .spawn(move || {
-            lower_timer_slack();
-            let realtime = config.realtime_priority.map(|p| {
-                let r = try_realtime_priority(p);
-                match &r {
-                    Ok(()) => {
-                        tracing::info!(thread = %config.name, priority = p, "loop runs SCHED_FIFO")
-                    }
-                    Err(e) => tracing::warn!(
-                        thread = %config.name,
-                        "no real-time priority ({e}); the loop runs SCHED_OTHER and may jitter more"
-                    ),
-                }
-                r
-            });
+            let setup = LoopSetup::apply(&config);
             let spin = SpinSleepClock {
                 clock,
                 spin_margin_s: config.spin_margin_s,
@@ -290,7 +391,8 @@ where
             LoopReport {
                 exit,
                 timing: summary,
-                realtime,
+                realtime: setup.realtime.clone(),
+                setup,
             }
         })?;
     Ok(LoopHandle {
@@ -328,6 +430,91 @@ pub fn try_realtime_priority(priority: i32) -> Result<(), String> {
     }
 }
 
+/// Pin the calling thread to `cpu`.
+pub fn try_pin_to_cpu(cpu: usize) -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: sysconf has no preconditions.
+        let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+        if n > 0 && cpu >= n as usize {
+            return Err(format!("CPU {cpu} does not exist (CPUs 0..{})", n - 1));
+        }
+        // SAFETY: a zeroed cpu_set_t is the empty set; CPU_SET stays in bounds
+        // (cpu < CPU_SETSIZE is checked by the libc macro's caller below).
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            if cpu >= 8 * std::mem::size_of::<libc::cpu_set_t>() {
+                return Err(format!("CPU {cpu} is beyond CPU_SETSIZE"));
+            }
+            libc::CPU_SET(cpu, &mut set);
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0 {
+                Ok(())
+            } else {
+                Err(format!(
+                    "sched_setaffinity to CPU {cpu} refused: {}",
+                    std::io::Error::last_os_error()
+                ))
+            }
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        Err(format!("pinning to CPU {cpu}: only implemented on Linux"))
+    }
+}
+
+/// Lock all current and future pages of the process in RAM, if the memlock
+/// limit allows it without risking later allocation failures.
+pub fn try_lock_memory() -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        let mut lim = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
+        // SAFETY: valid pointer; geteuid has no preconditions.
+        let (rc, root) = unsafe {
+            (
+                libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut lim),
+                libc::geteuid() == 0,
+            )
+        };
+        if !root && (rc != 0 || lim.rlim_cur != libc::RLIM_INFINITY) {
+            return Err(format!(
+                "the memlock limit is {} KiB, not unlimited (`ulimit -l`); locking all future \
+                 pages could make allocations fail",
+                lim.rlim_cur / 1024
+            ));
+        }
+        // SAFETY: plain syscall.
+        if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
+            Ok(())
+        } else {
+            Err(format!(
+                "mlockall refused: {}",
+                std::io::Error::last_os_error()
+            ))
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        Err("mlockall: only implemented on Linux".into())
+    }
+}
+
+/// Touch the next 256 KiB of the calling thread's stack so that the loop
+/// does not fault stack pages in during its first deep calls.
+fn prefault_stack() {
+    let mut buf = [0u8; 256 * 1024];
+    // black_box keeps the writes.
+    std::hint::black_box(&mut buf);
+    for i in (0..buf.len()).step_by(4096) {
+        // SAFETY: in bounds; volatile so the touch is not optimised away.
+        unsafe { std::ptr::write_volatile(&mut buf[i], 1) };
+    }
+    std::hint::black_box(&buf);
+}
+
 /// Timer slack of the calling thread to 1 ns, so sleeps end on time.
 fn lower_timer_slack() {
     #[cfg(target_os = "linux")]
@@ -341,6 +528,7 @@ fn lower_timer_slack() {
 mod tests {
     use super::*;
     use std::cell::Cell;
+    use std::time::Duration;
 
     /// Time moves only when the loop sleeps or the body works.
     struct FakeClock {
@@ -481,6 +669,19 @@ mod tests {
         assert_eq!(report.exit, LoopExit::StopFlag);
         assert!(report.timing.ticks >= 50);
         assert!(report.realtime.is_none());
+    }
+
+    #[test]
+    fn a_cpu_that_does_not_exist_is_refused_by_name() {
+        let e = try_pin_to_cpu(100_000).unwrap_err();
+        assert!(e.contains("100000"), "{e}");
+        // And the setup reports it instead of failing the loop.
+        let cfg = LoopConfig::new("x", 1e-3).with_cpu(100_000);
+        let setup = std::thread::spawn(move || LoopSetup::apply(&cfg))
+            .join()
+            .unwrap();
+        assert!(setup.cpu.unwrap().is_err());
+        assert!(setup.realtime.is_none() && setup.lock_memory.is_none());
     }
 
     #[test]
