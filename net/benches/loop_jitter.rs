@@ -13,6 +13,14 @@
 //!   cargo bench -p teleop-net --bench loop_jitter -- --sweep [--duration 10]
 //!   cargo bench -p teleop-net --bench loop_jitter -- --test    (smoke: 0.2 s)
 //!
+//!   cargo bench -p teleop-net --bench loop_jitter -- --hwlat [--prio 50] [--cpu 1] [--duration 10]
+//!
+//! `--hwlat` measures the floor under any loop: a thread that only reads the
+//! clock in a tight loop (in 0.5 s bursts with 0.1 s pauses, so SCHED_FIFO
+//! stays below the kernel's RT throttling) and counts the gaps between
+//! consecutive reads; a gap is time the thread did not run (an interrupt,
+//! another task, or the host not running this vCPU).
+//!
 //! `--sleep rel` is the runner's former wait (a relative `thread::sleep`
 //! then the spin), kept here for comparison.
 
@@ -218,6 +226,66 @@ fn header() {
     );
 }
 
+/// Gaps between consecutive clock reads of a spinning thread.
+fn hwlat(duration_s: f64, prio: Option<i32>, cpu: Option<usize>) {
+    let mut cfg = LoopConfig::new("hwlat", 1e-4);
+    cfg.realtime_priority = prio;
+    cfg.cpu = cpu;
+    let t = std::thread::spawn(move || {
+        let setup = LoopSetup::apply(&cfg);
+        let clock = MonotonicClock::new();
+        let limits_us = [2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 1000.0];
+        let mut counts = [0u64; 7];
+        let (mut max_gap, mut lost, mut spun) = (0.0f64, 0.0f64, 0.0f64);
+        let end = clock.now_s() + duration_s;
+        while clock.now_s() < end {
+            let burst_end = (clock.now_s() + 0.5).min(end);
+            let mut prev = clock.now_s();
+            let start = prev;
+            while prev < burst_end {
+                let now = clock.now_s();
+                let gap = now - prev;
+                if gap > 2e-6 {
+                    lost += gap;
+                    max_gap = max_gap.max(gap);
+                    for (c, l) in counts.iter_mut().zip(limits_us) {
+                        if gap * 1e6 > l {
+                            *c += 1;
+                        }
+                    }
+                }
+                prev = now;
+            }
+            spun += prev - start;
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        (setup, limits_us, counts, max_gap, lost, spun)
+    });
+    let (setup, limits, counts, max_gap, lost, spun) = t.join().unwrap();
+    println!(
+        "hwlat: {:.1} s spinning ({}, {}): time not running {:.3}%, largest gap {:.1} us",
+        spun,
+        match &setup.realtime {
+            Some(Ok(())) => format!("SCHED_FIFO {}", prio.unwrap_or(0)),
+            Some(Err(e)) => format!("SCHED_OTHER, FIFO refused: {e}"),
+            None => "SCHED_OTHER".into(),
+        },
+        match &setup.cpu {
+            Some(Ok(c)) => format!("cpu{c}"),
+            Some(Err(e)) => format!("not pinned: {e}"),
+            None => "any cpu".into(),
+        },
+        100.0 * lost / spun.max(1e-9),
+        max_gap * 1e6
+    );
+    for (l, c) in limits.iter().zip(counts) {
+        println!(
+            "  gaps > {l:>6} us: {c:>8}  ({:.1} per second)",
+            c as f64 / spun.max(1e-9)
+        );
+    }
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let smoke = has(&args, "--test");
@@ -233,6 +301,10 @@ fn main() {
         mlock: has(&args, "--mlock"),
         relative: flag::<String>(&args, "--sleep", "abs".into()) == "rel",
     };
+    if has(&args, "--hwlat") {
+        hwlat(duration, single.prio, single.cpu);
+        return;
+    }
     let cases: Vec<Case> = if has(&args, "--sweep") {
         let mut v = Vec::new();
         for (relative, spin_us, prio, cpu, mlock) in [

@@ -8,6 +8,12 @@
 //! are overwritten, and counted). That is what a control loop needs from a
 //! state stream: never block, never queue, always the latest.
 //!
+//! For an *outgoing* state stream whose every value should be sent (the
+//! link at the loop rate, 10 kHz), [`queue`] is a lock-free single-producer
+//! single-consumer ring instead: a sender task that is late by a few periods
+//! (a wake-up delayed by the OS or the host) sends the values it missed
+//! instead of losing them; only a full ring drops (the newest, counted).
+//!
 //! One writer and one reader ([`LatestWriter`] and [`LatestReader`] are not
 //! `Clone`). A zenoh callback may run on several threads at once, so that
 //! side wraps its writer in a mutex *on the async side*; the loop side never
@@ -180,9 +186,259 @@ impl<T: Send> LatestReader<T> {
     }
 }
 
+// ---------------------------------------------------------------------------
+// Bounded SPSC queue
+
+struct QueueShared<T> {
+    slots: Box<[UnsafeCell<std::mem::MaybeUninit<T>>]>,
+    mask: usize,
+    /// Next slot to read (written by the reader only).
+    head: std::sync::atomic::AtomicUsize,
+    /// Next slot to write (written by the writer only).
+    tail: std::sync::atomic::AtomicUsize,
+    pushed: AtomicU64,
+    dropped: AtomicU64,
+    writer_gone: AtomicBool,
+    notify: Notify,
+}
+
+// SAFETY: slot `i` is written only by the writer while `tail <= i < head +
+// capacity` says it is free, and read only by the reader while `head <= i <
+// tail` says it is full; the Release stores / Acquire loads of `head` and
+// `tail` order those accesses. T crosses threads by value, hence T: Send.
+unsafe impl<T: Send> Sync for QueueShared<T> {}
+unsafe impl<T: Send> Send for QueueShared<T> {}
+
+impl<T> Drop for QueueShared<T> {
+    fn drop(&mut self) {
+        let (h, t) = (*self.head.get_mut(), *self.tail.get_mut());
+        let mut i = h;
+        while i != t {
+            // SAFETY: slots in [head, tail) hold initialised values; we have
+            // exclusive access in drop.
+            unsafe { (*self.slots[i & self.mask].get()).assume_init_drop() };
+            i = i.wrapping_add(1);
+        }
+    }
+}
+
+/// The writing end of a [`queue`]: [`QueueWriter::push`] never blocks.
+pub struct QueueWriter<T> {
+    shared: Arc<QueueShared<T>>,
+}
+
+/// The reading end of a [`queue`].
+pub struct QueueReader<T> {
+    shared: Arc<QueueShared<T>>,
+}
+
+/// A new, empty queue of at least `capacity` values (rounded up to a power
+/// of two, at least 2); all memory is allocated here.
+pub fn queue<T: Send>(capacity: usize) -> (QueueWriter<T>, QueueReader<T>) {
+    let cap = capacity.max(2).next_power_of_two();
+    let slots = (0..cap)
+        .map(|_| UnsafeCell::new(std::mem::MaybeUninit::uninit()))
+        .collect::<Vec<_>>()
+        .into_boxed_slice();
+    let shared = Arc::new(QueueShared {
+        slots,
+        mask: cap - 1,
+        head: std::sync::atomic::AtomicUsize::new(0),
+        tail: std::sync::atomic::AtomicUsize::new(0),
+        pushed: AtomicU64::new(0),
+        dropped: AtomicU64::new(0),
+        writer_gone: AtomicBool::new(false),
+        notify: Notify::new(),
+    });
+    (
+        QueueWriter {
+            shared: shared.clone(),
+        },
+        QueueReader { shared },
+    )
+}
+
+impl<T: Send> QueueWriter<T> {
+    /// Append `value`; `false` (and counted in `dropped`) if the queue is
+    /// full. Wait-free, no allocation; wakes an async reader.
+    pub fn push(&mut self, value: T) -> bool {
+        let q = &*self.shared;
+        let t = q.tail.load(Ordering::Relaxed);
+        let h = q.head.load(Ordering::Acquire);
+        q.pushed.fetch_add(1, Ordering::Relaxed);
+        if t.wrapping_sub(h) > q.mask {
+            q.dropped.fetch_add(1, Ordering::Relaxed);
+            q.notify.notify_one();
+            return false;
+        }
+        // SAFETY: slot t is free (t - h < capacity) and only the writer writes.
+        unsafe { (*q.slots[t & q.mask].get()).write(value) };
+        q.tail.store(t.wrapping_add(1), Ordering::Release);
+        q.notify.notify_one();
+        true
+    }
+
+    /// Values pushed so far (including dropped ones).
+    pub fn pushed(&self) -> u64 {
+        self.shared.pushed.load(Ordering::Relaxed)
+    }
+}
+
+impl<T> Drop for QueueWriter<T> {
+    fn drop(&mut self) {
+        self.shared.writer_gone.store(true, Ordering::Release);
+        self.shared.notify.notify_one();
+    }
+}
+
+impl<T: Send> QueueReader<T> {
+    /// The oldest value not read yet. Wait-free.
+    pub fn pop(&mut self) -> Option<T> {
+        let q = &*self.shared;
+        let h = q.head.load(Ordering::Relaxed);
+        let t = q.tail.load(Ordering::Acquire);
+        if h == t {
+            return None;
+        }
+        // SAFETY: slot h is full (h != t) and only the reader reads it; the
+        // head store below hands it back to the writer.
+        let v = unsafe { (*q.slots[h & q.mask].get()).assume_init_read() };
+        q.head.store(h.wrapping_add(1), Ordering::Release);
+        Some(v)
+    }
+
+    /// Values waiting.
+    pub fn len(&self) -> usize {
+        let q = &*self.shared;
+        q.tail
+            .load(Ordering::Acquire)
+            .wrapping_sub(q.head.load(Ordering::Relaxed))
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Wait until a value is waiting. Returns `false` once the writer is
+    /// gone and nothing is left.
+    pub async fn changed(&mut self) -> bool {
+        loop {
+            let notified = self.shared.notify.notified();
+            if !self.is_empty() {
+                return true;
+            }
+            if self.shared.writer_gone.load(Ordering::Acquire) {
+                return !self.is_empty();
+            }
+            notified.await;
+        }
+    }
+
+    /// Values pushed so far, by the writer (including dropped ones).
+    pub fn pushed(&self) -> u64 {
+        self.shared.pushed.load(Ordering::Relaxed)
+    }
+
+    /// Values the writer dropped because the queue was full.
+    pub fn dropped(&self) -> u64 {
+        self.shared.dropped.load(Ordering::Relaxed)
+    }
+
+    /// Capacity [values].
+    pub fn capacity(&self) -> usize {
+        self.shared.mask + 1
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn queue_keeps_order_and_drops_the_newest_when_full() {
+        let (mut w, mut r) = queue::<u32>(3);
+        assert_eq!(r.capacity(), 4);
+        assert_eq!(r.pop(), None);
+        for k in 1..=6 {
+            w.push(k);
+        }
+        assert_eq!((r.pushed(), r.dropped(), r.len()), (6, 2, 4));
+        assert_eq!(r.pop(), Some(1));
+        assert!(w.push(7));
+        let rest: Vec<u32> = std::iter::from_fn(|| r.pop()).collect();
+        assert_eq!(rest, vec![2, 3, 4, 7]);
+    }
+
+    #[test]
+    fn queue_drops_what_is_left_exactly_once() {
+        let token = Arc::new(());
+        let (mut w, mut r) = queue::<Arc<()>>(8);
+        for _ in 0..5 {
+            w.push(token.clone());
+        }
+        drop(r.pop());
+        assert_eq!(Arc::strong_count(&token), 5);
+        drop(w);
+        drop(r);
+        assert_eq!(Arc::strong_count(&token), 1);
+    }
+
+    #[test]
+    fn queue_crosses_threads_without_loss_or_reordering() {
+        let (mut w, mut r) = queue::<[u64; 8]>(64);
+        let n = 200_000u64;
+        let writer = std::thread::spawn(move || {
+            let mut k = 1;
+            while k <= n {
+                if w.push([k; 8]) {
+                    k += 1;
+                } else {
+                    // Full: a real writer would lose it; here retry so the
+                    // order check below sees every value.
+                    std::hint::spin_loop();
+                }
+            }
+        });
+        let mut next = 1;
+        while next <= n {
+            if let Some(v) = r.pop() {
+                assert!(v.iter().all(|&x| x == next), "got {v:?}, want {next}");
+                next += 1;
+            }
+        }
+        writer.join().unwrap();
+        assert_eq!(r.pushed() - r.dropped(), n);
+    }
+
+    #[test]
+    fn async_queue_reader_sees_every_value_and_ends_with_the_writer() {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let (mut w, mut r) = queue::<u64>(4096);
+        let seen = rt.spawn(async move {
+            let mut seen = Vec::new();
+            while r.changed().await {
+                while let Some(v) = r.pop() {
+                    seen.push(v);
+                }
+            }
+            seen
+        });
+        let writer = std::thread::spawn(move || {
+            for k in 1..=1000u64 {
+                assert!(w.push(k));
+                if k % 100 == 0 {
+                    std::thread::sleep(std::time::Duration::from_millis(1));
+                }
+            }
+        });
+        writer.join().unwrap();
+        let seen = rt.block_on(seen).unwrap();
+        assert_eq!(seen, (1..=1000).collect::<Vec<_>>());
+    }
 
     #[test]
     fn reads_see_the_latest_and_count_overwrites() {

@@ -9,7 +9,7 @@
 //! - puts made before a remote subscriber is matched are dropped at the
 //!   writer, so [`wait_for_subscribers`] must succeed before engaging.
 
-use crate::handoff::{latest, LatestReader, LatestWriter};
+use crate::handoff::{latest, LatestReader, LatestWriter, QueueReader};
 use anyhow::{anyhow, Context};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -203,7 +203,38 @@ impl StatePublisher {
     }
 }
 
-/// What a [`StatePublisher::pump`] did: of the `written` values, `superseded`
+impl StatePublisher {
+    /// Send every value the loop pushes into `reader`, in order, until the
+    /// loop's writer is dropped. Unlike [`StatePublisher::pump`], a wake-up
+    /// that comes a few loop periods late sends the values written in the
+    /// meantime instead of superseding them: use it for a stream sent at the
+    /// loop rate (10 kHz), where every late wake-up of the pump would
+    /// otherwise be a sequence gap. `superseded` counts the values dropped
+    /// because the queue was full.
+    pub async fn pump_queue<T>(mut self, mut reader: QueueReader<T>) -> PumpReport
+    where
+        T: Serialize + Validate + Send,
+    {
+        let mut last_log = std::time::Instant::now() - Duration::from_secs(2);
+        while reader.changed().await {
+            while let Some(msg) = reader.pop() {
+                if let Err(e) = self.send(&msg).await {
+                    if last_log.elapsed() >= Duration::from_secs(1) {
+                        tracing::warn!("{e:#}");
+                        last_log = std::time::Instant::now();
+                    }
+                }
+            }
+        }
+        PumpReport {
+            written: reader.pushed(),
+            superseded: reader.dropped(),
+            sent: self.counters.sent.load(Ordering::Relaxed),
+        }
+    }
+}
+
+/// What a [`StatePublisher::pump`] (or [`StatePublisher::pump_queue`]) did: of the `written` values, `superseded`
 /// were replaced by a newer one before the pump got to them (a sequence gap
 /// the receiver counts as lost without any network loss), `sent` were put.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
