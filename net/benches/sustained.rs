@@ -74,8 +74,8 @@ struct Opts {
     use_queue: bool,
 }
 
-/// Queue depth of the outgoing handoff [values]: 6.4 ms at 10 kHz.
-const QUEUE_DEPTH: usize = 64;
+/// Queue depth of the outgoing handoff [values]: 25.6 ms at 10 kHz.
+const QUEUE_DEPTH: usize = 256;
 
 enum Tx<T> {
     Latest(LatestWriter<T>),

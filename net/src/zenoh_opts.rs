@@ -3,7 +3,9 @@
 //! Without a config file the defaults suit one machine running several
 //! sessions (tests, simulation): peer mode, listen on loopback only
 //! (`tcp/127.0.0.1:0`, an OS-chosen port), multicast scouting off, so
-//! sessions meet only through explicit `--connect` endpoints. A Zenoh JSON5
+//! sessions meet only through explicit `--connect` endpoints, and the
+//! real-time priority's transmission queue is deepened (see
+//! [`REALTIME_TX_QUEUE_BATCHES`]). A Zenoh JSON5
 //! file (`--zenoh-config`, else the `ZENOH_CONFIG` environment variable)
 //! replaces those defaults; flags given on the command line override it.
 
@@ -15,6 +17,18 @@ use zenoh::config::EndPoint;
 
 /// Default listen endpoint without a config file: loopback, any free port.
 pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:0";
+
+/// Batches in the transmission queue of the RealTime priority (zenoh's
+/// default is 2, its maximum 16). The state streams are express (one batch
+/// per message) at up to 10 kHz: with 2 batches, a transmit task that does
+/// not run for ~0.2 ms + `wait_before_drop` drops messages, which a shared
+/// 2-core VM does several times a minute (docs/PERFORMANCE.md, sustained).
+pub const REALTIME_TX_QUEUE_BATCHES: u32 = 16;
+
+/// How long a Drop message waits for a free batch before it is dropped [us]
+/// (zenoh's default is 1000). Only the sending task waits (the loops hand
+/// their messages over through a handoff and never wait).
+pub const DROP_WAIT_US: u32 = 5000;
 
 /// Zenoh role of this process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -149,6 +163,18 @@ pub fn build_config(args: &ZenohArgs, env_config: Option<&str>) -> anyhow::Resul
     if args.no_multicast_scouting || !from_file {
         set(&mut config, "scouting/multicast/enabled", "false")?;
     }
+    if !from_file {
+        set(
+            &mut config,
+            "transport/link/tx/queue/size/real_time",
+            &REALTIME_TX_QUEUE_BATCHES.to_string(),
+        )?;
+        set(
+            &mut config,
+            "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+            &DROP_WAIT_US.to_string(),
+        )?;
+    }
     Ok(config)
 }
 
@@ -233,6 +259,16 @@ mod tests {
             .unwrap()
             .contains("tcp/127.0.0.1:0"));
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
+        assert_eq!(
+            c.get_json("transport/link/tx/queue/size/real_time")
+                .unwrap(),
+            "16"
+        );
+        assert_eq!(
+            c.get_json("transport/link/tx/queue/congestion_control/drop/wait_before_drop")
+                .unwrap(),
+            "5000"
+        );
     }
 
     #[test]
