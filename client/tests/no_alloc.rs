@@ -141,7 +141,7 @@ fn master_tick_does_not_allocate_after_warm_up() {
     };
     // Warm-up.
     for i in 0..5000u64 {
-        if i % link_every == 0 {
+        if i.is_multiple_of(link_every) {
             slave(&mut slave_tx, k as f64 * period, i);
         }
         tick(&mut lp, &mut k);
@@ -151,7 +151,7 @@ fn master_tick_does_not_allocate_after_warm_up() {
     // Measured: 3 s with slave states, then 2 s with the slave silent.
     let mut with_slave = 0;
     for i in 0..30_000u64 {
-        if i % link_every == 0 {
+        if i.is_multiple_of(link_every) {
             slave(&mut slave_tx, k as f64 * period, i);
         }
         with_slave += allocations_in(|| {

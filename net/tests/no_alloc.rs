@@ -109,7 +109,7 @@ fn the_runner_and_the_handoffs_do_not_allocate_per_tick() {
                     // The async side's reads, here on the same thread.
                     let _ = state_rx.take_new();
                     let _ = q_rx.pop();
-                    if ticks % 1000 == 0 {
+                    if ticks.is_multiple_of(1000) {
                         let _ = summary_rx.latest();
                     }
                     if t.index == 49_999 {

@@ -160,7 +160,7 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     // Engage and run a while (warm-up of the session path).
     for i in 0..2000u64 {
         let t = k as f64 * period;
-        if i % link_every == 0 {
+        if i.is_multiple_of(link_every) {
             send(&mut master_tx, t, 0.3 * i as f64 * period);
         }
         tick(&mut lp, &mut k);
@@ -172,7 +172,7 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     let mut session_allocs = 0;
     for i in 0..30_000u64 {
         let t = k as f64 * period;
-        if i % link_every == 0 {
+        if i.is_multiple_of(link_every) {
             send(&mut master_tx, t, 0.3 * (2000 + i) as f64 * period);
         }
         session_allocs += allocations_in(|| {
