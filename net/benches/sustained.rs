@@ -15,7 +15,8 @@
 //! never left the sender (the pump task fell behind the loop).
 //!
 //!   cargo bench -p teleop-net --bench sustained -- [--duration 60] [--rate-hz 10000]
-//!       [--spin-us 10] [--prio 0] [--port 17462] [--handoff queue|latest]
+//!       [--spin-us 10] [--prio 0] [--port 17462] [--handoff queue|latest] [--cc drop|block]
+//!       [--queue-depth 256]
 //!   cargo bench -p teleop-net --bench sustained -- --test     (smoke: 1 s)
 
 #[path = "support/mod.rs"]
@@ -31,6 +32,7 @@ use teleop_net::handoff::{latest, queue, LatestWriter, QueueWriter};
 use teleop_net::pubsub::{declare_state_subscriber, wait_for_subscribers, StatePublisher};
 use teleop_net::rt_loop::{spawn_loop, Flow, LoopConfig};
 use teleop_net::{open_session, MonotonicClock};
+use zenoh::qos::CongestionControl;
 
 const KEY_M: &str = "bench/sustained/m";
 const KEY_S: &str = "bench/sustained/s";
@@ -72,9 +74,13 @@ struct Opts {
     /// Outgoing handoff: `queue` (`handoff::queue` + `pump_queue`) or
     /// `latest` (the triple buffer + `pump`).
     use_queue: bool,
+    /// State publishers with `CongestionControl::Block` instead of Drop.
+    block: bool,
+    /// Depth of the outgoing queue handoff [values].
+    queue_depth: usize,
 }
 
-/// Queue depth of the outgoing handoff [values]: 25.6 ms at 10 kHz.
+/// Default queue depth of the outgoing handoff [values]: 25.6 ms at 10 kHz.
 const QUEUE_DEPTH: usize = 256;
 
 enum Tx<T> {
@@ -129,6 +135,8 @@ fn main() {
         spin_us: flag(&args, "--spin-us", 10.0),
         prio: flag(&args, "--prio", 0),
         use_queue: flag::<String>(&args, "--handoff", "queue".into()) == "queue",
+        block: flag::<String>(&args, "--cc", "drop".into()) == "block",
+        queue_depth: flag(&args, "--queue-depth", QUEUE_DEPTH),
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -152,6 +160,10 @@ fn main() {
         &opts.prio.to_string(),
         "--handoff",
         if opts.use_queue { "queue" } else { "latest" },
+        "--cc",
+        if opts.block { "block" } else { "drop" },
+        "--queue-depth",
+        &opts.queue_depth.to_string(),
     ]
     .iter()
     .map(|s| s.to_string())
@@ -173,14 +185,15 @@ fn main() {
 
 fn print_report(o: &Opts, m: &SideReport, s: &SideReport) {
     println!(
-        "sustained: {} Hz each direction, {} s, outgoing handoff {}, loop spin {} us, {}",
+        "sustained: {} Hz each direction, {} s, outgoing handoff {}, congestion {}, loop spin {} us, {}",
         o.rate_hz,
         o.duration_s,
         if o.use_queue {
-            format!("queue({QUEUE_DEPTH}) + pump_queue")
+            format!("queue({}) + pump_queue", o.queue_depth)
         } else {
             "latest + pump".to_string()
         },
+        if o.block { "Block" } else { "Drop" },
         o.spin_us,
         if o.prio > 0 {
             format!("SCHED_FIFO {}", o.prio)
@@ -244,7 +257,12 @@ async fn side(
     } else {
         (KEY_S, KEY_M)
     };
-    let publisher = StatePublisher::declare(&session, out_key)
+    let cc = if o.block {
+        CongestionControl::Block
+    } else {
+        CongestionControl::Drop
+    };
+    let publisher = StatePublisher::declare_with(&session, out_key, cc)
         .await
         .expect("publisher");
     let period = 1.0 / o.rate_hz;
@@ -267,7 +285,7 @@ async fn side(
                 "the peer never subscribed"
             );
             let (mut tx, pump) = if o.use_queue {
-                let (w, r) = queue::<$out>(QUEUE_DEPTH);
+                let (w, r) = queue::<$out>(o.queue_depth);
                 (Tx::Queue(w), tokio::spawn(publisher.pump_queue(r)))
             } else {
                 let (w, r) = latest::<$out>();

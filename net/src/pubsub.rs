@@ -45,11 +45,24 @@ pub async fn declare_state_publisher(
     session: &Session,
     key: &str,
 ) -> anyhow::Result<Publisher<'static>> {
+    declare_state_publisher_with(session, key, CongestionControl::Drop).await
+}
+
+/// A state publisher (express, real-time priority) with the given
+/// congestion control. `Block` makes the *sender* wait for a free batch
+/// instead of zenoh dropping the message: only for a stream sent by
+/// [`StatePublisher::pump_queue`], whose queue absorbs the wait so that the
+/// loop never waits (docs/PERFORMANCE.md, sustained).
+pub async fn declare_state_publisher_with(
+    session: &Session,
+    key: &str,
+    congestion: CongestionControl,
+) -> anyhow::Result<Publisher<'static>> {
     session
         .declare_publisher(key.to_string())
         .express(true)
         .priority(Priority::RealTime)
-        .congestion_control(CongestionControl::Drop)
+        .congestion_control(congestion)
         .await
         .map_err(|e| anyhow!("cannot declare the state publisher on {key}: {e}"))
 }
@@ -139,8 +152,18 @@ pub struct StatePublisher {
 
 impl StatePublisher {
     pub async fn declare(session: &Session, key: &str) -> anyhow::Result<Self> {
+        Self::declare_with(session, key, CongestionControl::Drop).await
+    }
+
+    /// As [`StatePublisher::declare`], with the given congestion control
+    /// (see [`declare_state_publisher_with`]).
+    pub async fn declare_with(
+        session: &Session,
+        key: &str,
+        congestion: CongestionControl,
+    ) -> anyhow::Result<Self> {
         Ok(Self {
-            publisher: declare_state_publisher(session, key).await?,
+            publisher: declare_state_publisher_with(session, key, congestion).await?,
             encoder: Encoder::new(),
             counters: Arc::default(),
         })
