@@ -21,7 +21,8 @@ use crate::cli::Args;
 use crate::handshake::{self, Decision};
 use crate::model::ModelOrigin;
 use crate::slave_loop::{
-    EngageCommand, FinalReport, HoldEvent, LoopFlags, LoopIo, SlaveLoop, SlaveLoopParams, Snapshot,
+    EngageCommand, FinalReport, HoldEvent, LoopFlags, LoopIo, OperatorHold, SlaveLoop,
+    SlaveLoopParams, Snapshot,
 };
 use anyhow::{anyhow, Context};
 use serde::Serialize;
@@ -34,8 +35,9 @@ use teleop_common::config::Config;
 use teleop_common::hysteresis::HysteresisModel;
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
 use teleop_common::protocol::{
-    HandshakeReply, HandshakeRequest, HoldCause, Keys, MasterState, PeerState, Probe, ProbeReply,
-    Refusal, ServerState, Side, Status, PROTOCOL_VERSION,
+    HandshakeReply, HandshakeRequest, HoldCause, Keys, MasterState, OperatorAction,
+    OperatorCommand, OperatorCommandReply, PeerState, Probe, ProbeReply, Refusal, ServerState,
+    Side, Status, PROTOCOL_VERSION,
 };
 use teleop_common::site::slave::SlaveSite;
 use teleop_net::handoff::{latest, LatestWriter};
@@ -293,6 +295,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     // The loop and its handoffs.
     let (slave_tx, slave_rx) = latest();
     let (cmd_tx, commands) = latest();
+    let (hold_tx, operator) = latest();
     let (snapshot_tx, mut snapshot_rx) = latest();
     let (final_tx, mut final_rx) = latest::<FinalReport>();
     let recorder = match &args.record {
@@ -302,6 +305,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let io = LoopIo {
         master_rx,
         commands,
+        operator,
         slave_tx,
         snapshot_tx,
         final_tx,
@@ -360,6 +364,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     // Queryables.
     let probe_task = serve_counted_probes(shared.clone()).await?;
     let hs_task = serve_handshakes(shared.clone(), cmd_tx).await?;
+    let command_task = serve_operator_commands(shared.clone(), hold_tx).await?;
     info!(
         "ready: rig {}, slave loop at {} Hz, link at {} Hz, model {}",
         keys.rig(),
@@ -427,6 +432,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         .map_err(|e| anyhow!("{e}"))?;
     hs_task.abort();
     probe_task.abort();
+    command_task.abort();
     let pumped = tokio::time::timeout(Duration::from_secs(2), pump).await;
     if pumped.is_err() {
         warn!("the slave-state publisher did not finish within 2 s");
@@ -582,6 +588,80 @@ async fn serve_counted_probes(sh: Arc<Shared>) -> anyhow::Result<tokio::task::Jo
             }
         }
     }))
+}
+
+/// Answer operator commands (hold): only the current session's holder may
+/// command it; the loop gets the request through a handoff (it never waits).
+async fn serve_operator_commands(
+    sh: Arc<Shared>,
+    mut hold_tx: LatestWriter<OperatorHold>,
+) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    let q = declare_typed_queryable::<OperatorCommand>(&sh.session, &sh.keys.command).await?;
+    Ok(tokio::spawn(async move {
+        while let Some(incoming) = q.recv().await {
+            let reply = match &incoming.request {
+                Ok(c) => decide_command(&sh, c, &mut hold_tx),
+                Err((e, version)) => {
+                    warn!("operator command: unusable request: {e}");
+                    OperatorCommandReply::Refused {
+                        seq: 0,
+                        reason: match version {
+                            Some(v) if *v != PROTOCOL_VERSION => format!(
+                                "protocol version {v}, the server speaks {PROTOCOL_VERSION}"
+                            ),
+                            _ => format!("the command does not decode: {e}"),
+                        },
+                    }
+                }
+            };
+            if let Err(e) = incoming.reply(&reply).await {
+                warn!("operator command reply: {e:#}");
+            }
+        }
+    }))
+}
+
+fn decide_command(
+    sh: &Shared,
+    c: &OperatorCommand,
+    hold_tx: &mut LatestWriter<OperatorHold>,
+) -> OperatorCommandReply {
+    let refuse = |reason: String| {
+        warn!(
+            "operator command {} #{} from {} refused: {reason}",
+            c.action, c.seq, c.client_id
+        );
+        OperatorCommandReply::Refused { seq: c.seq, reason }
+    };
+    if c.protocol_version != PROTOCOL_VERSION {
+        return refuse(format!(
+            "protocol version {}, the server speaks {PROTOCOL_VERSION}",
+            c.protocol_version
+        ));
+    }
+    if sh.flags.shutdown.load(Ordering::Relaxed) {
+        return refuse("the server is shutting down (already holding)".into());
+    }
+    let (holder, token) = {
+        let h = lock(&sh.holder);
+        (h.client_id.clone(), h.token)
+    };
+    if holder.as_deref() != Some(c.client_id.as_str()) || token != Some(c.session_token) {
+        return refuse(format!(
+            "not the current session (the rig is held by {}; handshake first)",
+            holder.as_deref().unwrap_or("nobody")
+        ));
+    }
+    match c.action {
+        OperatorAction::Hold => hold_tx.write(OperatorHold {
+            token: c.session_token,
+        }),
+    }
+    info!(
+        "operator command {} #{} from {}: applied",
+        c.action, c.seq, c.client_id
+    );
+    OperatorCommandReply::Applied { seq: c.seq }
 }
 
 async fn serve_handshakes(

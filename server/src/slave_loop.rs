@@ -86,6 +86,14 @@ pub struct EngageCommand {
     pub accepted_at_s: f64,
 }
 
+/// The operator asked for a hold (an `OperatorCommand` that the async side
+/// checked against the current session): applied on the next tick if the
+/// loop is still in session `token`; ignored otherwise.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OperatorHold {
+    pub token: u64,
+}
+
 /// A transition into Hold during a session.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct HoldEvent {
@@ -217,6 +225,8 @@ impl SlaveLoopParams {
 pub struct LoopIo {
     pub master_rx: LatestReader<Received<MasterState>>,
     pub commands: LatestReader<EngageCommand>,
+    /// Operator hold requests (from the command queryable).
+    pub operator: LatestReader<OperatorHold>,
     pub slave_tx: LatestWriter<SlaveState>,
     pub snapshot_tx: LatestWriter<Snapshot>,
     pub final_tx: LatestWriter<FinalReport>,
@@ -376,6 +386,9 @@ impl<D: ServerStage> SlaveLoop<D> {
             };
         }
 
+        if let Some(h) = self.io.operator.take_new().copied() {
+            self.operator_hold(now, h, &sensors);
+        }
         let fresh = self.take_master(now, &sensors);
         let safety = &self.p.cfg.slave.safety;
         let (hold_pos, ramp_speed) = (safety.hold_position_m, safety.hold_ramp_m_per_s);
@@ -496,6 +509,21 @@ impl<D: ServerStage> SlaveLoop<D> {
             });
         }
         flow
+    }
+
+    /// An operator hold for session `h.token`: hold it now if it is the
+    /// current one (Engaged or already held: a hold of a hold keeps the
+    /// first cause), and forget an accepted engagement of that token that
+    /// has not started yet.
+    fn operator_hold(&mut self, now: f64, h: OperatorHold, sensors: &StageSensors) {
+        if self.pending.is_some_and(|c| c.token == h.token) {
+            self.pending = None;
+        }
+        if matches!(self.mode, Mode::Session { token } if token == h.token)
+            && self.site.state() == ServerState::Engaged
+        {
+            self.site.hold(now, HoldCause::OperatorRequest, sensors);
+        }
     }
 
     /// Take the newest master message: engage a pending session on its first
@@ -741,6 +769,7 @@ mod tests {
         lp: SlaveLoop<SimStage>,
         master_tx: LatestWriter<Received<MasterState>>,
         cmd_tx: LatestWriter<EngageCommand>,
+        hold_tx: LatestWriter<OperatorHold>,
         flags: Arc<LoopFlags>,
         final_rx: LatestReader<FinalReport>,
         _slave_rx: LatestReader<SlaveState>,
@@ -764,6 +793,7 @@ mod tests {
             .unwrap();
             let (master_tx, master_rx) = latest();
             let (cmd_tx, commands) = latest();
+            let (hold_tx, operator) = latest();
             let (slave_tx, _slave_rx) = latest();
             let (snapshot_tx, _snap_rx) = latest();
             let (final_tx, final_rx) = latest();
@@ -771,6 +801,7 @@ mod tests {
             let io = LoopIo {
                 master_rx,
                 commands,
+                operator,
                 slave_tx,
                 snapshot_tx,
                 final_tx,
@@ -782,6 +813,7 @@ mod tests {
                 lp,
                 master_tx,
                 cmd_tx,
+                hold_tx,
                 flags,
                 final_rx,
                 _slave_rx,
@@ -1093,5 +1125,65 @@ mod tests {
         }
         assert_eq!(rig.snap().expired_engagements, 1);
         assert_eq!(rig.snap().state, ServerState::Hold);
+    }
+
+    #[test]
+    fn an_operator_hold_holds_its_session_only_and_a_new_handshake_engages_again() {
+        let mut rig = Rig::new();
+        for _ in 0..3000 {
+            rig.tick();
+        }
+        let t = rig.cfg.certified_delay_s(None);
+        rig.flags.peer_alive.store(true, Ordering::Relaxed);
+        rig.cmd_tx.write(EngageCommand {
+            token: 21,
+            limits: rig.cfg.supervisor_params(t),
+            accepted_at_s: rig.now(),
+        });
+        let mut seq = 0;
+        let mut run = |rig: &mut Rig, token: u64, ticks: u64| {
+            for k in 0..ticks {
+                if k % 10 == 0 {
+                    rig.send(token, seq, 0.1, 0.0);
+                    seq += 1;
+                }
+                rig.tick();
+            }
+        };
+        run(&mut rig, 21, 2000);
+        assert_eq!(rig.snap().state, ServerState::Engaged);
+        // A hold for another (stale) session is ignored.
+        rig.hold_tx.write(OperatorHold { token: 20 });
+        run(&mut rig, 21, 100);
+        assert_eq!(rig.snap().state, ServerState::Engaged);
+        // The current session's hold holds, with its cause.
+        rig.hold_tx.write(OperatorHold { token: 21 });
+        run(&mut rig, 21, 100);
+        assert_eq!(rig.snap().state, ServerState::Hold);
+        assert_eq!(rig.snap().cause, Some(HoldCause::OperatorRequest));
+        // Master messages of the held session do not engage it again.
+        run(&mut rig, 21, 2000);
+        assert_eq!(rig.snap().state, ServerState::Hold);
+        assert_eq!(rig.snap().cause, Some(HoldCause::OperatorRequest));
+        // A new handshake (new token) from the same client engages again.
+        rig.cmd_tx.write(EngageCommand {
+            token: 22,
+            limits: rig.cfg.supervisor_params(t),
+            accepted_at_s: rig.now(),
+        });
+        seq = 0;
+        let mut run2 = |rig: &mut Rig, token: u64, ticks: u64| {
+            for k in 0..ticks {
+                if k % 10 == 0 {
+                    rig.send(token, seq, 0.1, 0.0);
+                    seq += 1;
+                }
+                rig.tick();
+            }
+        };
+        run2(&mut rig, 22, 2000);
+        assert_eq!(rig.snap().state, ServerState::Engaged);
+        assert_eq!(rig.snap().sessions, 2);
+        assert_eq!(rig.snap().token, Some(22));
     }
 }

@@ -101,6 +101,9 @@ pub struct Keys {
     pub alive_server: String,
     /// Liveliness key expression matching every client's token.
     pub alive_client_any: String,
+    /// Queryable of the server: operator commands
+    /// ([`super::messages::OperatorCommand`], e.g. hold).
+    pub command: String,
 }
 
 impl Keys {
@@ -119,6 +122,7 @@ impl Keys {
             status_client: format!("{prefix}/status/client"),
             alive_server: format!("{prefix}/alive/server"),
             alive_client_any: format!("{prefix}/alive/client/*"),
+            command: format!("{prefix}/command"),
             prefix,
         })
     }
@@ -166,6 +170,7 @@ mod tests {
             "teleop/@v1/bench-1/alive/client/op_a"
         );
         assert_eq!(k.alive_client_any, "teleop/@v1/bench-1/alive/client/*");
+        assert_eq!(k.command, "teleop/@v1/bench-1/command");
     }
 
     #[test]

@@ -614,3 +614,125 @@ impl Validate for Status {
         Ok(())
     }
 }
+
+/// What an operator can ask of the server during a session, beside the
+/// handshake (engaging again is a new handshake: a new session).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum OperatorAction {
+    /// Hold the stage now (cause [`HoldCause::OperatorRequest`]): it ramps to
+    /// the safe position as for any hold; only a new handshake engages again.
+    Hold,
+}
+
+impl fmt::Display for OperatorAction {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            OperatorAction::Hold => "hold",
+        })
+    }
+}
+
+/// Client -> server on the command queryable (`Keys::command`): an operator
+/// request for the session `session_token`. A command for another session
+/// (an old token, another client's) is refused, never applied.
+///
+/// `protocol_version` is the first field, as in [`HandshakeRequest`], so a
+/// server can name a version mismatch even when the rest does not decode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OperatorCommand {
+    pub protocol_version: u16,
+    /// Who asks; a key-expression chunk, as in the handshake.
+    pub client_id: String,
+    /// Token of the session the command is for (from [`HandshakeAccept`]).
+    pub session_token: u64,
+    /// Per-client counter, +1 per command, for logs and duplicates.
+    pub seq: u64,
+    pub action: OperatorAction,
+}
+
+impl Validate for OperatorCommand {
+    fn validate(&self) -> Result<(), ValidationError> {
+        validate_name("client id", &self.client_id)
+            .map_err(|e| ValidationError::new("client_id", e.to_string()))?;
+        if self.session_token == 0 {
+            return Err(ValidationError::new(
+                "session_token",
+                "is 0, which no session has",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Server -> client: what became of an [`OperatorCommand`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum OperatorCommandReply {
+    /// Handed to the slave loop; the state stream shows the effect.
+    Applied { seq: u64 },
+    /// Not applied, and why (stale session, version, shutting down, ...).
+    Refused { seq: u64, reason: String },
+}
+
+impl Validate for OperatorCommandReply {
+    fn validate(&self) -> Result<(), ValidationError> {
+        match self {
+            OperatorCommandReply::Applied { .. } => Ok(()),
+            OperatorCommandReply::Refused { reason, .. } => text("reason", reason, MAX_TEXT_LEN),
+        }
+    }
+}
+
+#[cfg(test)]
+mod operator_command_tests {
+    use super::super::codec::{decode, encode_to_vec, peek_protocol_version, CodecError};
+    use super::*;
+
+    fn hold() -> OperatorCommand {
+        OperatorCommand {
+            protocol_version: PROTOCOL_VERSION,
+            client_id: "op-1".into(),
+            session_token: 0xABCD,
+            seq: 3,
+            action: OperatorAction::Hold,
+        }
+    }
+
+    #[test]
+    fn command_and_replies_round_trip() {
+        let bytes = encode_to_vec(&hold()).unwrap();
+        assert_eq!(decode::<OperatorCommand>(&bytes).unwrap(), hold());
+        assert_eq!(peek_protocol_version(&bytes), Some(PROTOCOL_VERSION));
+        for r in [
+            OperatorCommandReply::Applied { seq: 3 },
+            OperatorCommandReply::Refused {
+                seq: 4,
+                reason: "not the current session".into(),
+            },
+        ] {
+            let b = encode_to_vec(&r).unwrap();
+            assert_eq!(decode::<OperatorCommandReply>(&b).unwrap(), r);
+        }
+    }
+
+    #[test]
+    fn bad_commands_are_refused_naming_the_field() {
+        let mut c = hold();
+        c.client_id = "a/b".into();
+        assert!(matches!(encode_to_vec(&c), Err(CodecError::Invalid(e)) if e.field == "client_id"));
+        let mut c = hold();
+        c.session_token = 0;
+        assert!(
+            matches!(encode_to_vec(&c), Err(CodecError::Invalid(e)) if e.field == "session_token")
+        );
+        let r = OperatorCommandReply::Refused {
+            seq: 1,
+            reason: "bad\nline".into(),
+        };
+        assert!(matches!(encode_to_vec(&r), Err(CodecError::Invalid(e)) if e.field == "reason"));
+        // Truncations never decode.
+        let bytes = encode_to_vec(&hold()).unwrap();
+        for cut in 0..bytes.len() {
+            assert!(decode::<OperatorCommand>(&bytes[..cut]).is_err(), "{cut}");
+        }
+    }
+}
