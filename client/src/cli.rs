@@ -9,6 +9,17 @@ use teleop_net::ZenohArgs;
 /// config file says otherwise: the server's default listen endpoint.
 pub const DEFAULT_CONNECT: &str = "tcp/127.0.0.1:7447";
 
+/// How the client shows the session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Ui {
+    /// The dashboard when stdout is a terminal, plain status lines otherwise.
+    Auto,
+    /// The live terminal dashboard (needs a terminal on stdout and stdin).
+    Dashboard,
+    /// One status line per --status-every (a log line when not a terminal).
+    Lines,
+}
+
 /// Master devices this build knows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Device {
@@ -54,9 +65,25 @@ pub struct Args {
     #[arg(long, value_enum, default_value = "sim")]
     pub device: Device,
     /// The simulated hand follows this scripted trajectory instead of its
-    /// task: CSV lines `time_s,angle_rad` (see the crate docs, `script` module).
-    #[arg(long, value_name = "FILE")]
+    /// task. CSV, one `time_s,angle_rad` point per line: seconds since the
+    /// session started (strictly increasing) and the handle angle the hand
+    /// pulls toward (1 rad = 31.8 um of stage); linearly interpolated, held
+    /// before the first and after the last point; a `time_s,angle_rad`
+    /// header, blank lines and `#` comments are skipped.
+    #[arg(long, value_name = "FILE", conflicts_with = "keyboard")]
     pub script: Option<PathBuf>,
+    /// The simulated hand follows a target angle you move with the keys of
+    /// the dashboard (Up/Right/+ and Down/Left/-: 0.05 rad = 1.6 um;
+    /// PageUp/PageDown: 0.3 rad; 0: back to the start), for users without a
+    /// haptic master. No force is felt by the user: the reflected force is
+    /// shown on the dashboard only. Needs the dashboard.
+    #[arg(long)]
+    pub keyboard: bool,
+    /// Dashboard or status lines (auto: the dashboard when stdout is a
+    /// terminal). Dashboard keys: e engage (handshake again), h hold,
+    /// q quit.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub ui: Ui,
     /// End the session after this many seconds of engagement.
     #[arg(long, value_name = "SECONDS")]
     pub duration: Option<f64>,
@@ -95,6 +122,35 @@ impl Args {
             "loopback",
             &self.set,
         )
+    }
+
+    /// Whether the dashboard runs: `--ui dashboard`, or `auto` with stdout
+    /// (and stdin, for the keys) on a terminal; never with --json, whose
+    /// summary goes to stdout.
+    pub fn dashboard(&self, stdout_tty: bool, stdin_tty: bool) -> anyhow::Result<bool> {
+        let on = match self.ui {
+            Ui::Lines => false,
+            Ui::Auto => stdout_tty && stdin_tty && !self.json,
+            Ui::Dashboard => {
+                if self.json {
+                    anyhow::bail!("--ui dashboard and --json: the JSON summary needs stdout");
+                }
+                if !(stdout_tty && stdin_tty) {
+                    anyhow::bail!(
+                        "--ui dashboard needs a terminal on stdin and stdout; use --ui lines \
+                         in pipes and scripts"
+                    );
+                }
+                true
+            }
+        };
+        if self.keyboard && !on {
+            anyhow::bail!(
+                "--keyboard moves the hand with the dashboard's keys: it needs the dashboard \
+                 (a terminal, without --ui lines or --json)"
+            );
+        }
+        Ok(on)
     }
 
     /// Flags that make no sense, named.
@@ -137,5 +193,40 @@ impl Args {
             z.connect.push(DEFAULT_CONNECT.to_string());
         }
         z
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(extra: &[&str]) -> Args {
+        let mut v = vec!["teleop-client"];
+        v.extend_from_slice(extra);
+        Args::try_parse_from(v).unwrap()
+    }
+
+    #[test]
+    fn the_dashboard_runs_only_on_a_terminal_unless_lines_are_asked_for() {
+        assert!(args(&[]).dashboard(true, true).unwrap());
+        assert!(!args(&[]).dashboard(false, true).unwrap());
+        assert!(!args(&[]).dashboard(true, false).unwrap());
+        assert!(!args(&["--json"]).dashboard(true, true).unwrap());
+        assert!(!args(&["--ui", "lines"]).dashboard(true, true).unwrap());
+        assert!(args(&["--ui", "dashboard"]).dashboard(true, true).unwrap());
+        let e = args(&["--ui", "dashboard"])
+            .dashboard(false, true)
+            .unwrap_err();
+        assert!(e.to_string().contains("--ui lines"), "{e}");
+        let e = args(&["--keyboard"]).dashboard(false, false).unwrap_err();
+        assert!(e.to_string().contains("needs the dashboard"), "{e}");
+        assert!(args(&["--keyboard"]).dashboard(true, true).unwrap());
+    }
+
+    #[test]
+    fn keyboard_and_script_exclude_each_other() {
+        let r = Args::try_parse_from(["teleop-client", "--keyboard", "--script", "x.csv"]);
+        assert!(r.is_err());
+        assert!(Args::try_parse_from(["teleop-client", "--ui", "fancy"]).is_err());
     }
 }

@@ -1,12 +1,17 @@
 //! teleop-client: the master site. The binary (`main.rs`) is a thin wrapper
-//! around [`node::run`]; the pieces are here so that they are tested alone
-//! and reused (the terminal dashboard will build on them):
+//! around [`node::run`]; the pieces are here so that they are tested alone:
 //! - [`cli`]: the command line;
 //! - [`script`]: scripted trajectory files (`--script`);
+//! - [`hand`]: operator inputs (the simulated hand's task, or `--keyboard`);
 //! - [`master_loop`]: the loop body;
 //! - [`node`]: the Zenoh side around the loop thread, and the exit summary;
-//! - [`status_line`]: the periodic status line.
+//! - [`dashboard`]: the live terminal dashboard and its keys;
+//! - [`status_line`]: the periodic status line (when not on a terminal);
+//! - [`logs`]: log lines to stderr, or to the dashboard while it runs.
 pub mod cli;
+pub mod dashboard;
+pub mod hand;
+pub mod logs;
 pub mod master_loop;
 pub mod node;
 pub mod script;

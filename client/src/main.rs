@@ -1,13 +1,20 @@
 //! teleop-client binary: parse, set up, run, print the summary.
 
 use clap::Parser;
+use std::io::IsTerminal;
 use teleop_client::cli::Args;
+use teleop_client::hand::{Hand, KeyboardHand, KeyboardTarget};
+use teleop_client::logs::LogRouter;
 use teleop_client::node::{self, ClientSetup};
 use teleop_client::script::parse_script;
 use teleop_sim::world::{SimMaster, TaskKind, WorldParams};
 
-fn setup(args: Args) -> anyhow::Result<ClientSetup> {
+fn setup(args: Args, logs: LogRouter) -> anyhow::Result<ClientSetup> {
     args.validate()?;
+    let dashboard = args.dashboard(
+        std::io::stdout().is_terminal(),
+        std::io::stdin().is_terminal(),
+    )?;
     let (cfg, cfg_name) = args.load_config()?;
     let text = toml::to_string(&cfg.world)
         .map_err(|e| anyhow::anyhow!("cannot re-read the [world] table: {e}"))?;
@@ -20,27 +27,37 @@ fn setup(args: Args) -> anyhow::Result<ClientSetup> {
         world.operator.task = TaskKind::Scripted;
         world.operator.scripted.points = points;
     }
-    let device = SimMaster::new(&world.master, &world.operator, world.seed)
+    let sim = SimMaster::new(&world.master, &world.operator, world.seed)
         .map_err(|e| anyhow::anyhow!("world: {e}"))?;
+    let device = if args.keyboard {
+        let target = KeyboardTarget::new(world.master.initial_angle_rad);
+        Hand::Keyboard(Box::new(KeyboardHand::new(sim, target)))
+    } else {
+        Hand::Sim(Box::new(sim))
+    };
     Ok(ClientSetup {
         args,
         cfg,
         cfg_name,
         device,
+        dashboard,
+        logs,
     })
 }
 
 fn main() {
+    let logs = LogRouter::new();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
         )
-        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_writer(logs.clone())
         .init();
     let args = Args::parse();
     let json = args.json;
-    let setup = match setup(args) {
+    let setup = match setup(args, logs) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("teleop-client: error: {e:#}");
@@ -58,7 +75,10 @@ fn main() {
             std::process::exit(1);
         }
     };
-    match runtime.block_on(node::run(setup)) {
+    let result = runtime.block_on(node::run(setup));
+    // Whatever happened, the terminal is the user's again before we print.
+    teleop_client::dashboard::restore_terminal();
+    match result {
         Ok(summary) => {
             if let (Some(r), false) = (
                 &summary.refusal,

@@ -8,7 +8,7 @@
 //! what it feels, every link period hand a `MasterState` to the publisher,
 //! push a record row, publish a snapshot for the status line and summary.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use teleop_common::device::MasterDevice;
 use teleop_common::protocol::link::HeaderBuilder;
@@ -48,6 +48,8 @@ pub struct ClientSnapshot {
     /// Loop time [s since the first tick].
     pub t_s: f64,
     pub ticks: u64,
+    /// Token of the session the loop sends for (changes with a new handshake).
+    pub session_token: u64,
     pub theta_rad: f64,
     pub operator_force_n: f64,
     /// Force rendered at the handle, kf Ff(Fe received) [N].
@@ -93,14 +95,16 @@ pub struct MasterIo {
     pub snapshot_tx: LatestWriter<ClientSnapshot>,
     /// Set by the async side: end the loop after this tick.
     pub stop: Arc<AtomicBool>,
+    /// Session token from the newest Accept, set by the async side; a new
+    /// value starts a new session (headers from seq 0, no force of the old
+    /// session rendered).
+    pub token: Arc<AtomicU64>,
     pub record: Option<RowSink<Row>>,
 }
 
 /// Fixed parameters of the loop.
 #[derive(Debug, Clone, Copy)]
 pub struct MasterLoopParams {
-    /// Session token from the Accept.
-    pub token: u64,
     /// Ticks per MasterState message: master.rate_hz / link.rate_hz, rounded.
     pub link_every: u64,
     /// End after this many ticks (--duration), if set.
@@ -113,6 +117,7 @@ pub struct MasterLoop<D: ClientDevice> {
     device: D,
     io: MasterIo,
     headers: HeaderBuilder,
+    token: u64,
     fe_received_n: Option<f64>,
     t0_s: Option<f64>,
     snap: ClientSnapshot,
@@ -126,6 +131,7 @@ impl<D: ClientDevice> MasterLoop<D> {
             device,
             io,
             headers: HeaderBuilder::new(),
+            token: 0,
             fe_received_n: None,
             t0_s: None,
             snap: ClientSnapshot::default(),
@@ -145,9 +151,22 @@ impl<D: ClientDevice> MasterLoop<D> {
         // advance one period per tick.
         let dt = tick.period_s;
         let sensors = self.device.read(now);
+        let token = self.io.token.load(Ordering::Relaxed);
+        if token != self.token {
+            // A new session: its streams start afresh.
+            self.token = token;
+            self.headers.reset();
+            self.fe_received_n = None;
+            let s = &mut self.snap;
+            s.session_token = token;
+            s.slave_messages = 0;
+            s.first_slave_at_s = None;
+            s.last_slave_at_s = None;
+            s.rtt_s = None;
+        }
         if let Some(r) = self.io.slave_rx.take_new() {
             let m = &r.msg;
-            if m.session_token == self.p.token {
+            if m.session_token == self.token && token != 0 {
                 self.headers.on_peer_message(&m.header, r.received_at_s);
                 self.fe_received_n = Some(m.force_n);
                 let s = &mut self.snap;
@@ -169,11 +188,11 @@ impl<D: ClientDevice> MasterLoop<D> {
         let torque = self.device.write_torque(out.torque_nm, dt);
         self.device.reflected_force_hint(out.reflected_force_n);
 
-        if tick.index.is_multiple_of(self.p.link_every) && !out.refused {
+        if tick.index.is_multiple_of(self.p.link_every) && !out.refused && token != 0 {
             let header = self.headers.next(now);
             self.io.master_tx.write(MasterState {
                 header,
-                session_token: self.p.token,
+                session_token: token,
                 theta_rad: out.theta_rad,
                 theta_dot_rad_s: out.theta_dot_rad_s,
                 theta_ddot_desired_rad_s2: out.theta_ddot_desired_rad_s2,

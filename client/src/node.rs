@@ -8,34 +8,48 @@
 //! stream by the token, wait until the server's subscriber matches the
 //! master-state publisher (puts before that are dropped at the writer), then
 //! start the master loop and the pump.
+//!
+//! Then, until --duration, a signal, or the quit key: the dashboard (on a
+//! terminal, [`crate::dashboard`]) or the status line, and the status JSON.
+//! The dashboard's hold key sends an [`OperatorCommand`] to the server's
+//! command queryable; its engage key runs a new handshake (a new session,
+//! which engages a held server again); the loop thread learns the new
+//! token through an atomic. Requests run as tasks: the main loop never waits
+//! for the network, and the master loop never sees any of it.
 
 use crate::cli::Args;
+use crate::dashboard::view::{DashInfo, LiveFrame, SessionInfo};
+use crate::dashboard::{Dashboard, UiCommand, UiUpdate, FRAME_PERIOD};
+use crate::hand::Hand;
+use crate::logs::LogRouter;
 use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams};
 use crate::status_line::StatusLine;
 use anyhow::{anyhow, Context};
 use serde::Serialize;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
 use teleop_common::protocol::{
-    HandshakeAccept, HandshakeReply, HandshakeRequest, HoldCause, Keys, MasterImpedance, PeerState,
-    Side, SlaveState, Status, PROTOCOL_VERSION,
+    HandshakeAccept, HandshakeReply, HandshakeRequest, HoldCause, Keys, MasterImpedance,
+    OperatorAction, OperatorCommand, OperatorCommandReply, PeerState, Side, SlaveState, Status,
+    PROTOCOL_VERSION,
 };
 use teleop_common::site::master::MasterSite;
+use teleop_common::stability::check_stability;
 use teleop_net::handoff::latest;
 use teleop_net::pubsub::{
     declare_alive_token, declare_state_subscriber, declare_status_publisher, publish_status,
     wait_for_subscribers, watch_liveliness, Liveness, StatePublisher,
 };
-use teleop_net::query::{measure_rtt, request, serve_probes, wait_for_queryable};
+use teleop_net::query::{measure_rtt, request, serve_probes, wait_for_queryable, RttMeasurement};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{spawn_loop, LoopConfig};
 use teleop_net::{open_session, MonotonicClock};
 use teleop_sim::record::Row;
-use teleop_sim::world::SimMaster;
+use tokio::sync::mpsc::{unbounded_channel, UnboundedReceiver, UnboundedSender};
 use tracing::{info, warn};
 
 /// Key of this client's probe queryable; the server's `node::client_probe_key`
@@ -49,7 +63,11 @@ pub struct ClientSetup {
     pub args: Args,
     pub cfg: Config,
     pub cfg_name: String,
-    pub device: SimMaster,
+    pub device: Hand,
+    /// Run the dashboard (from --ui and whether stdout is a terminal).
+    pub dashboard: bool,
+    /// Where log lines go; the dashboard captures them while it runs.
+    pub logs: LogRouter,
 }
 
 /// How the handshake went.
@@ -82,6 +100,12 @@ pub struct ClientSummary {
     /// Round trip the client's probes measured before the handshake [s].
     pub probe_rtt_p50_s: Option<f64>,
     pub probe_rtt_p99_s: Option<f64>,
+    /// Sessions the server accepted: the first handshake and every new one
+    /// (engage key). `accept` is the last.
+    pub sessions_accepted: u64,
+    /// Hold commands sent (hold key), and those the server applied.
+    pub hold_commands: u64,
+    pub hold_commands_applied: u64,
     pub stop_reason: String,
     /// Achieved master loop rate: ticks / elapsed [Hz].
     pub master_rate_hz: Option<f64>,
@@ -124,6 +148,9 @@ impl ClientSummary {
             accept: None,
             probe_rtt_p50_s: None,
             probe_rtt_p99_s: None,
+            sessions_accepted: 0,
+            hold_commands: 0,
+            hold_commands_applied: 0,
             stop_reason: String::new(),
             master_rate_hz: None,
             master_loop: None,
@@ -185,6 +212,99 @@ async fn stop_signal() -> String {
     }
 }
 
+/// Probe the round trip to the server (after a short warm-up), then send
+/// the handshake; the reply and the probes' figures. Used for the first
+/// session and for every new handshake the operator asks for.
+pub async fn handshake(
+    session: &zenoh::Session,
+    keys: &Keys,
+    cfg: &Config,
+    client_id: &str,
+    probes: usize,
+    clock: MonotonicClock,
+) -> anyhow::Result<(HandshakeReply, RttMeasurement)> {
+    // Warm-up: the first queries on a fresh route are slower (ms) than the
+    // link is; they would inflate the p99 that enters the certificate.
+    measure_rtt(
+        session,
+        &keys.probe,
+        clock,
+        3,
+        Duration::from_millis(1),
+        Duration::from_secs(2),
+    )
+    .await
+    .context("probing the server")?;
+    let rtt = measure_rtt(
+        session,
+        &keys.probe,
+        clock,
+        probes,
+        Duration::from_millis(2),
+        Duration::from_secs(2),
+    )
+    .await
+    .context("measuring the round trip to the server")?;
+    info!(
+        "round trip to the server: {} of {} probes, p50 {:.1} us, p99 {:.1} us",
+        rtt.answered,
+        rtt.sent,
+        rtt.p50_s.unwrap_or(f64::NAN) * 1e6,
+        rtt.p99_s.unwrap_or(f64::NAN) * 1e6
+    );
+    let req = request_from_config(cfg, client_id, rtt.p99_s);
+    let reply: HandshakeReply = request(session, &keys.session, &req, Duration::from_secs(20))
+        .await
+        .context("handshake")?;
+    Ok((reply, rtt))
+}
+
+/// Largest round trip the accepted pair tolerates [s]: the client's master
+/// side with the Accept's slave impedance and position filter, checked as the
+/// server did (DESIGN §5). `None` if it fails even at T = 0 or cannot be checked.
+pub fn tolerated_delay_s(cfg: &Config, a: &HandshakeAccept) -> Option<f64> {
+    let mut c = cfg.clone();
+    c.slave.desired.mass = a.slave.mass_kg;
+    c.slave.desired.damping = a.slave.damping_n_s_per_m;
+    c.slave.desired.stiffness = a.slave.stiffness_n_per_m;
+    c.filters.position = a.position_filter;
+    check_stability(&c.two_port(), a.certified_delay_s)
+        .ok()?
+        .max_delay_s
+}
+
+/// Results of the work the main loop hands to tasks (it never waits on them).
+enum Background {
+    Handshake(anyhow::Result<(HandshakeReply, RttMeasurement)>),
+    Hold {
+        seq: u64,
+        reply: anyhow::Result<OperatorCommandReply>,
+    },
+    MaxDelay {
+        token: u64,
+        max_delay_s: Option<f64>,
+    },
+}
+
+fn spawn_tolerated_delay(cfg: &Config, a: &HandshakeAccept, tx: &UnboundedSender<Background>) {
+    let (cfg, a, tx) = (cfg.clone(), a.clone(), tx.clone());
+    tokio::task::spawn_blocking(move || {
+        let max_delay_s = tolerated_delay_s(&cfg, &a);
+        let _ = tx.send(Background::MaxDelay {
+            token: a.session_token,
+            max_delay_s,
+        });
+    });
+}
+
+/// The next command of the dashboard; never resolves without one.
+async fn next_command(rx: &mut Option<UnboundedReceiver<UiCommand>>) -> Option<UiCommand> {
+    match rx.as_mut() {
+        Some(r) => r.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
 /// Run the client: handshake, session, summary.
 pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let ClientSetup {
@@ -192,6 +312,8 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         cfg,
         cfg_name,
         device,
+        dashboard,
+        logs,
     } = setup;
     let mut summary = ClientSummary::empty(&args, &cfg_name);
     let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
@@ -235,41 +357,10 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         let _ = session.close().await;
         return Ok(summary);
     }
-    // Warm-up: the first queries on a fresh route are slower (ms) than the
-    // link is; they would inflate the p99 that enters the certificate.
-    measure_rtt(
-        &session,
-        &keys.probe,
-        clock,
-        3,
-        Duration::from_millis(1),
-        Duration::from_secs(2),
-    )
-    .await
-    .context("probing the server")?;
-    let rtt = measure_rtt(
-        &session,
-        &keys.probe,
-        clock,
-        args.probes,
-        Duration::from_millis(2),
-        Duration::from_secs(2),
-    )
-    .await
-    .context("measuring the round trip to the server")?;
+    let (reply, rtt) =
+        handshake(&session, &keys, &cfg, &args.client_id, args.probes, clock).await?;
     summary.probe_rtt_p50_s = rtt.p50_s;
     summary.probe_rtt_p99_s = rtt.p99_s;
-    info!(
-        "round trip to the server: {} of {} probes, p50 {:.1} us, p99 {:.1} us",
-        rtt.answered,
-        rtt.sent,
-        rtt.p50_s.unwrap_or(f64::NAN) * 1e6,
-        rtt.p99_s.unwrap_or(f64::NAN) * 1e6
-    );
-    let req = request_from_config(&cfg, &args.client_id, rtt.p99_s);
-    let reply: HandshakeReply = request(&session, &keys.session, &req, Duration::from_secs(20))
-        .await
-        .context("handshake")?;
     let accept = match reply {
         HandshakeReply::Refuse(r) => {
             summary.handshake = HandshakeOutcome::Refused;
@@ -283,6 +374,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     };
     summary.handshake = HandshakeOutcome::Accepted;
     summary.accept = Some(accept.clone());
+    summary.sessions_accepted = 1;
     info!(
         "handshake accepted: T = {:.3} ms certified, eta_min = {:.4}, slave at {} Hz, link at {} Hz",
         accept.certified_delay_s * 1e3,
@@ -299,6 +391,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let (master_tx, master_rx) = latest();
     let (snapshot_tx, mut snapshot_rx) = latest::<ClientSnapshot>();
     let stop = Arc::new(AtomicBool::new(false));
+    let token = Arc::new(AtomicU64::new(accept.session_token));
     let recorder = match &args.record {
         Some(p) => Some(Recorder::<Row>::create(p, 30_000)?),
         None => None,
@@ -307,15 +400,16 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         MasterSite::new(cfg.master_site_params()).map_err(|e| anyhow!("master controller: {e}"))?;
     let period_s = 1.0 / cfg.master.rate_hz;
     let params = MasterLoopParams {
-        token: accept.session_token,
         link_every: (cfg.master.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64,
         max_ticks: args.duration.map(|d| (d / period_s).round() as u64),
     };
+    let keyboard = device.keyboard_target();
     let io = MasterIo {
         slave_rx,
         master_tx,
         snapshot_tx,
         stop: stop.clone(),
+        token: token.clone(),
         record: recorder.as_ref().map(|r| r.sink()),
     };
     let mut body = MasterLoop::new(params, site, device, io);
@@ -331,17 +425,149 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let mut timing_rx = std::mem::replace(&mut handle.timing, latest().1);
     let pump = tokio::spawn(publisher.pump(master_rx));
 
-    // Status line and status JSON until the loop ends or a stop.
-    let mut line = StatusLine::new(args.json);
+    // The dashboard, or the status line; status JSON either way.
+    let (bg_tx, mut bg_rx) = unbounded_channel::<Background>();
+    let (mut dash, mut ui_commands) = if dashboard {
+        let info = DashInfo {
+            client_id: args.client_id.clone(),
+            rig: keys.rig().to_string(),
+            config: cfg_name.clone(),
+            kp_m_per_rad: cfg.scaling.position,
+            kf: cfg.scaling.force,
+            keyboard: keyboard.is_some(),
+        };
+        match Dashboard::start(info, keyboard, logs.clone()) {
+            Ok((d, rx)) => (Some(d), Some(rx)),
+            Err(e) => {
+                // Do not leave the loop running without a way to stop it.
+                stop.store(true, Ordering::Relaxed);
+                return Err(e.context("cannot start the dashboard (try --ui lines)"));
+            }
+        }
+    } else {
+        (None, None)
+    };
+    let mut current = accept.clone();
+    if let Some(d) = &dash {
+        d.send(UiUpdate::Session(Box::new(SessionInfo {
+            accept: current.clone(),
+            max_delay_s: None,
+        })));
+        spawn_tolerated_delay(&cfg, &current, &bg_tx);
+    }
+    let mut line = dash.is_none().then(|| StatusLine::new(args.json));
     let every = Duration::from_secs_f64(args.status_every);
     let mut snap = ClientSnapshot::default();
     let mut timing = LoopTimingSummary::default();
     let mut next_status = tokio::time::Instant::now() + every;
+    let mut next_frame = tokio::time::Instant::now();
+    let mut handshaking = false;
+    let mut hold_seq = 0u64;
     let signal = stop_signal();
     tokio::pin!(signal);
     let stop_reason = loop {
         tokio::select! {
             r = &mut signal => break r,
+            c = next_command(&mut ui_commands) => match c {
+                None => break "dashboard ended".to_string(),
+                Some(UiCommand::Quit) => break "quit".to_string(),
+                Some(UiCommand::Hold) => {
+                    hold_seq += 1;
+                    summary.hold_commands += 1;
+                    let cmd = OperatorCommand {
+                        protocol_version: PROTOCOL_VERSION,
+                        client_id: args.client_id.clone(),
+                        session_token: current.session_token,
+                        seq: hold_seq,
+                        action: OperatorAction::Hold,
+                    };
+                    info!("hold #{hold_seq}: asking the server to hold");
+                    let (s, k, tx) = (session.clone(), keys.command.clone(), bg_tx.clone());
+                    tokio::spawn(async move {
+                        let reply = request(&s, &k, &cmd, Duration::from_secs(3)).await;
+                        let _ = tx.send(Background::Hold { seq: cmd.seq, reply });
+                    });
+                }
+                Some(UiCommand::Engage) => {
+                    if handshaking {
+                        info!("a handshake is already under way");
+                    } else {
+                        handshaking = true;
+                        if let Some(d) = &dash {
+                            d.send(UiUpdate::Handshaking(true));
+                        }
+                        info!("new handshake (engage)");
+                        let (s, k, c, id, tx) = (
+                            session.clone(),
+                            keys.clone(),
+                            cfg.clone(),
+                            args.client_id.clone(),
+                            bg_tx.clone(),
+                        );
+                        let n = args.probes;
+                        tokio::spawn(async move {
+                            let r = handshake(&s, &k, &c, &id, n, clock).await;
+                            let _ = tx.send(Background::Handshake(r));
+                        });
+                    }
+                }
+            },
+            Some(b) = bg_rx.recv() => match b {
+                Background::Handshake(r) => {
+                    handshaking = false;
+                    if let Some(d) = &dash {
+                        d.send(UiUpdate::Handshaking(false));
+                    }
+                    match r {
+                        Ok((HandshakeReply::Accept(a), _)) => {
+                            info!(
+                                "new session accepted: T = {:.3} ms certified, eta_min = {:.4}",
+                                a.certified_delay_s * 1e3,
+                                a.eta_min
+                            );
+                            subscriber.set_session_token(Some(a.session_token));
+                            token.store(a.session_token, Ordering::Relaxed);
+                            summary.sessions_accepted += 1;
+                            summary.accept = Some(a.clone());
+                            current = a;
+                            if let Some(d) = &dash {
+                                d.send(UiUpdate::Session(Box::new(SessionInfo {
+                                    accept: current.clone(),
+                                    max_delay_s: None,
+                                })));
+                                spawn_tolerated_delay(&cfg, &current, &bg_tx);
+                            }
+                        }
+                        Ok((HandshakeReply::Refuse(r), _)) => {
+                            warn!("new handshake refused: {r}");
+                            if let Some(d) = &dash {
+                                d.send(UiUpdate::Refused(r.to_string()));
+                            }
+                        }
+                        Err(e) => {
+                            warn!("new handshake failed: {e:#}");
+                            if let Some(d) = &dash {
+                                d.send(UiUpdate::Refused(format!("{e:#}")));
+                            }
+                        }
+                    }
+                }
+                Background::Hold { seq, reply } => match reply {
+                    Ok(OperatorCommandReply::Applied { .. }) => {
+                        summary.hold_commands_applied += 1;
+                        info!("hold #{seq}: applied by the server");
+                    }
+                    Ok(OperatorCommandReply::Refused { reason, .. }) => {
+                        warn!("hold #{seq}: refused by the server: {reason}")
+                    }
+                    Err(e) => warn!("hold #{seq}: no answer: {e:#}"),
+                },
+                Background::MaxDelay { token, max_delay_s } => {
+                    if let Some(d) = &dash {
+                        d.send(UiUpdate::MaxDelay { token, max_delay_s });
+                    }
+                }
+            },
             _ = tokio::time::sleep(Duration::from_millis(10)) => {}
         }
         if let Some(s) = snapshot_rx.take_new() {
@@ -357,10 +583,21 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
             warn!("the server's liveliness token is gone");
             break "server lost".to_string();
         }
-        if tokio::time::Instant::now() >= next_status {
+        let now = tokio::time::Instant::now();
+        if let (Some(d), true) = (&dash, now >= next_frame) {
+            next_frame = now + FRAME_PERIOD;
+            d.send(UiUpdate::Frame(Box::new(LiveFrame {
+                snap,
+                timing: timing.clone(),
+                link: subscriber.summary(clock.now_s()),
+            })));
+        }
+        if now >= next_status {
             next_status += every;
             let link = subscriber.summary(clock.now_s());
-            line.show(&snap, &timing, &link);
+            if let Some(l) = &mut line {
+                l.show(&snap, &timing, &link);
+            }
             let status = Status {
                 side: Side::Client,
                 id: args.client_id.clone(),
@@ -371,11 +608,11 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
                     _ => PeerState::Connecting,
                 },
                 hold_cause: snap.hold_cause,
-                session_token: Some(accept.session_token),
+                session_token: Some(current.session_token),
                 peer: Some(keys.rig().to_string()),
                 loop_timing: timing.clone(),
                 link,
-                certified_delay_s: Some(accept.certified_delay_s),
+                certified_delay_s: Some(current.certified_delay_s),
                 message: None,
             };
             if let Err(e) = publish_status(&status_pub, &status).await {
@@ -383,7 +620,16 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
             }
         }
     };
-    line.finish();
+    // Give the terminal back first: what follows may print.
+    if let Some(d) = dash.take() {
+        if let Err(e) = d.finish() {
+            warn!("dashboard: {e:#}");
+        }
+    }
+    if let Some(l) = &mut line {
+        l.finish();
+    }
+    info!("stopping ({stop_reason})");
     stop.store(true, Ordering::Relaxed);
     let report = tokio::task::spawn_blocking(move || handle.join())
         .await
@@ -466,6 +712,10 @@ pub fn print_text(s: &ClientSummary) {
         s.server_state_final.as_deref().unwrap_or("-"),
         s.server_hold_cause_final
             .map_or(String::new(), |c| format!(" ({c})"))
+    );
+    println!(
+        "  sessions accepted: {}; hold commands: {} sent, {} applied",
+        s.sessions_accepted, s.hold_commands, s.hold_commands_applied
     );
     if let Some(t) = &s.master_loop {
         println!(

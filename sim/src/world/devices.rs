@@ -253,6 +253,13 @@ impl SimMaster {
         &self.operator
     }
 
+    /// The hand pulls toward `intent` instead of its task's (an input driver
+    /// such as a keyboard sets it); `None` gives the task back. See
+    /// [`Operator::set_external_intent`].
+    pub fn set_external_intent(&mut self, intent: Option<Intent>) {
+        self.operator.set_external_intent(intent);
+    }
+
     /// Encoder resolution [rad per count] (0 when ideal).
     pub fn encoder_resolution_rad(&self) -> f64 {
         self.sensors.resolution_rad()

@@ -287,6 +287,7 @@ pub struct Operator {
     cached_dt_s: f64,
     perception_gain: f64,
     script_cursor: usize,
+    external: Option<Intent>,
 }
 
 impl Operator {
@@ -307,6 +308,7 @@ impl Operator {
             cached_dt_s: f64::NAN,
             perception_gain: 1.0,
             script_cursor: 0,
+            external: None,
         };
         op.intent = op.analytic_intent(0.0).unwrap_or(op.intent);
         op
@@ -319,6 +321,16 @@ impl Operator {
     /// The current intent (at the end of the last step).
     pub fn intent(&self) -> Intent {
         self.intent
+    }
+
+    /// Let an input driver (a keyboard, a gamepad) set the intent instead of
+    /// the task: from the next step on the hand pulls toward `intent`;
+    /// `None` gives the task back. Non-finite values are ignored.
+    pub fn set_external_intent(&mut self, intent: Option<Intent>) {
+        match intent {
+            Some(i) if !(i.angle_rad.is_finite() && i.velocity_rad_s.is_finite()) => {}
+            other => self.external = other,
+        }
     }
 
     /// Injection phase (stays `Approach` for the other tasks).
@@ -451,6 +463,10 @@ impl Operator {
         if inputs.felt_force_n.is_finite() {
             self.felt_filtered_n +=
                 self.perception_gain * (inputs.felt_force_n - self.felt_filtered_n);
+        }
+        if let Some(intent) = self.external {
+            self.intent = intent;
+            return intent;
         }
         let t_end = inputs.t_s + dt_s;
         if let Some(intent) = self.analytic_intent(t_end) {
