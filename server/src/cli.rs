@@ -78,9 +78,15 @@ pub struct Args {
     /// Round-trip probes the server sends to a client at the handshake.
     #[arg(long, value_name = "N", default_value_t = 20)]
     pub probes: usize,
-    /// Publish the status on teleop/@v1/<rig>/status/server this often [s].
+    /// Publish the status on teleop/@v1/<rig>/status/server (and refresh
+    /// the status view) this often [s].
     #[arg(long, value_name = "SECONDS", default_value_t = 0.5)]
     pub status_every: f64,
+    /// Status view on stderr: auto = a few lines redrawn in place on a
+    /// terminal, one plain `status:` line per refresh otherwise; live,
+    /// lines or off to choose.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub view: crate::status_view::ViewMode,
 }
 
 impl Args {

@@ -6,10 +6,12 @@
 //! - [`handshake`]: the pure Accept/Refuse decision (version, scaling, Llewellyn);
 //! - [`slave_loop`]: the loop body (parking, sessions, Hold, shutdown ramp);
 //! - [`node`]: the Zenoh side around the loop thread, and the exit summary;
+//! - [`status_view`]: the compact status view on stderr (live or plain lines);
 //! - [`world`]: the simulated world's parameters from the config.
 pub mod cli;
 pub mod handshake;
 pub mod model;
 pub mod node;
 pub mod slave_loop;
+pub mod status_view;
 pub mod world;

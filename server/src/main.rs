@@ -1,12 +1,14 @@
 //! teleop-server binary: parse, set up, run, print the summary.
 
 use clap::Parser;
+use std::io::IsTerminal;
 use teleop_server::cli::Args;
 use teleop_server::node::{self, ServerSetup};
+use teleop_server::status_view::StatusView;
 use teleop_server::{model, world};
 use tracing::info;
 
-fn setup(args: Args) -> anyhow::Result<ServerSetup> {
+fn setup(args: Args, view: StatusView) -> anyhow::Result<ServerSetup> {
     args.validate()?;
     let (cfg, cfg_name) = args.load_config()?;
     let world = world::world_params(&cfg)?;
@@ -37,20 +39,25 @@ fn setup(args: Args) -> anyhow::Result<ServerSetup> {
         model,
         model_origin,
         stage,
+        view,
     })
 }
 
 fn main() {
+    // Parsed first: --view decides where the log lines go around the view.
+    let args = Args::parse();
+    let tty = std::io::stderr().is_terminal();
+    let view = StatusView::new(args.view.resolve(tty));
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
         )
-        .with_writer(std::io::stderr)
+        .with_ansi(tty)
+        .with_writer(view.clone())
         .init();
-    let args = Args::parse();
     let json = args.json;
-    let setup = match setup(args) {
+    let setup = match setup(args, view) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("teleop-server: error: {e:#}");

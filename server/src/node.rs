@@ -24,6 +24,7 @@ use crate::slave_loop::{
     EngageCommand, FinalReport, HoldEvent, LoopFlags, LoopIo, OperatorHold, SlaveLoop,
     SlaveLoopParams, Snapshot,
 };
+use crate::status_view::{format_view, StatusView, ViewInputs};
 use anyhow::{anyhow, Context};
 use serde::Serialize;
 use std::collections::HashSet;
@@ -67,6 +68,8 @@ pub struct ServerSetup {
     pub model: HysteresisModel,
     pub model_origin: ModelOrigin,
     pub stage: SimStage,
+    /// The status view on stderr (also the log writer).
+    pub view: StatusView,
 }
 
 /// One accepted session, for the summary.
@@ -233,6 +236,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         model,
         model_origin,
         stage,
+        view,
     } = setup;
     let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
     let clock = MonotonicClock::new();
@@ -380,6 +384,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let monitor = {
         let sh = shared.clone();
         let every = Duration::from_secs_f64(args.status_every);
+        let view = view.clone();
         async move {
             let mut last_state: Option<(ServerState, Option<HoldCause>, Option<u64>)> = None;
             let mut next_status = tokio::time::Instant::now();
@@ -399,6 +404,17 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
                 }
                 if tokio::time::Instant::now() >= next_status {
                     next_status += every;
+                    let link = sh.subscriber.summary(sh.clock.now_s());
+                    let snap = *lock(&sh.latest);
+                    let holder = lock(&sh.holder).client_id.clone();
+                    view.show(format_view(&ViewInputs {
+                        rig: sh.keys.rig(),
+                        snap: snap.as_ref(),
+                        timing: &timing,
+                        link: &link,
+                        holder: holder.as_deref(),
+                        certified_delay_s: *lock(&sh.certified_delay_s),
+                    }));
                     let status = build_status(&sh, &timing, None);
                     if let Err(e) = publish_status(&status_pub, &status).await {
                         warn!("status: {e:#}");
@@ -506,6 +522,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     if let Err(e) = session.close().await {
         warn!("closing the zenoh session: {e}");
     }
+    view.finish();
     Ok(summary)
 }
 
