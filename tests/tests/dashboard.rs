@@ -14,6 +14,11 @@ mod support;
 use std::process::Command;
 use std::time::{Duration, Instant};
 use support::*;
+use teleop_common::protocol::{
+    Keys, OperatorAction, OperatorCommand, OperatorCommandReply, PROTOCOL_VERSION,
+};
+use teleop_net::query::{request, wait_for_queryable};
+use teleop_net::{open_session, ZenohArgs};
 
 /// A tmux server of our own (unique socket), killed on drop.
 struct Tmux {
@@ -195,6 +200,37 @@ fn the_dashboard_shows_live_values_and_its_keys_act() {
     );
     // The dashboard is gone (main screen back).
     assert!(!end.contains("keys: e engage"), "{end}");
+
+    // A hold for the first (old) session is refused, not applied.
+    let old = u64::from_str_radix(&token0, 16).expect("hex token");
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let reply: OperatorCommandReply = rt
+        .block_on(async {
+            let z = open_session(&ZenohArgs::loopback(&[], &[&endpoint(port)])).await?;
+            let keys = Keys::new("t").unwrap();
+            assert!(wait_for_queryable(&z, &keys.command, secs(20.0)).await?);
+            let cmd = OperatorCommand {
+                protocol_version: PROTOCOL_VERSION,
+                client_id: "operator".into(),
+                session_token: old,
+                seq: 99,
+                action: OperatorAction::Hold,
+            };
+            let r = request(&z, &keys.command, &cmd, secs(10.0)).await;
+            let _ = z.close().await;
+            r
+        })
+        .expect("the server answers the command");
+    match &reply {
+        OperatorCommandReply::Refused { seq: 99, reason } => {
+            assert!(reason.contains("not the current session"), "{reason}")
+        }
+        other => panic!("a stale hold was not refused: {other:?}"),
+    }
 
     srv.terminate();
     let s = srv.wait(secs(30.0));
