@@ -93,7 +93,6 @@ fn master_tick_does_not_allocate_after_warm_up() {
     let token = 0x99;
     let link_every = (cfg.master.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64;
     let params = MasterLoopParams {
-        token,
         link_every,
         max_ticks: None,
     };
@@ -102,9 +101,11 @@ fn master_tick_does_not_allocate_after_warm_up() {
         master_tx,
         snapshot_tx,
         stop: stop.clone(),
+        token: Arc::new(AtomicU64::new(token)),
         record: Some(recorder.sink()),
     };
-    let mut lp = MasterLoop::new(params, site, device, io);
+    // With wall-clock stamps, as the live client runs it.
+    let mut lp = MasterLoop::new(params, site, device, io).with_unix_offset(Some(1.8e9));
     let period = 1.0 / cfg.master.rate_hz;
     let mut k = 0u64;
     let tick = |lp: &mut MasterLoop<_>, k: &mut u64| {

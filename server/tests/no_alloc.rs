@@ -20,7 +20,8 @@ use teleop_net::pubsub::Received;
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{Flow, Tick};
 use teleop_server::slave_loop::{
-    EngageCommand, FinalReport, LoopFlags, LoopIo, SlaveLoop, SlaveLoopParams, Snapshot,
+    EngageCommand, FinalReport, LoopFlags, LoopIo, OperatorHold, SlaveLoop, SlaveLoopParams,
+    Snapshot,
 };
 use teleop_sim::record::Row;
 use teleop_sim::world::WorldParams;
@@ -94,6 +95,8 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     .unwrap();
     let (mut master_tx, master_rx) = latest::<Received<MasterState>>();
     let (mut cmd_tx, commands) = latest::<EngageCommand>();
+    // Kept alive (no operator hold in this run).
+    let (_operator_tx, operator) = latest::<OperatorHold>();
     let (slave_tx, mut slave_rx) = latest::<SlaveState>();
     let (snapshot_tx, mut snap_rx) = latest::<Snapshot>();
     let (final_tx, mut final_rx) = latest::<FinalReport>();
@@ -103,6 +106,7 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     let io = LoopIo {
         master_rx,
         commands,
+        operator,
         slave_tx,
         snapshot_tx,
         final_tx,
@@ -111,7 +115,8 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     };
     let params = SlaveLoopParams::new(cfg.clone());
     let link_every = params.link_every;
-    let mut lp = SlaveLoop::new(params, site, stage, io);
+    // With wall-clock stamps, as the live server runs it.
+    let mut lp = SlaveLoop::new(params, site, stage, io).with_unix_offset(Some(1.8e9));
     let period = 1.0 / cfg.slave.rate_hz;
     let mut k = 0u64;
     let tick = |lp: &mut SlaveLoop<_>, k: &mut u64| {
