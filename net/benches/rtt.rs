@@ -109,7 +109,7 @@ fn slave_state(h: &mut HeaderBuilder, now_s: f64, m: &MasterState) -> SlaveState
 
 /// Encoded sizes [bytes] of typical state messages (what the raw variants send).
 fn payload_sizes() -> (usize, usize) {
-    let mut h = HeaderBuilder::new();
+    let mut h = HeaderBuilder::new().with_unix_offset(Some(1.8e9)); // wall stamps, as the live sites send them
     h.on_peer_message(&h.clone().next(1234.5), 1234.5);
     let m = master_state(&mut h, 1234.5678, 7);
     let s = slave_state(&mut h, 1234.5679, &m);
@@ -199,7 +199,7 @@ async fn ping(port: u16, n: usize, rounds: usize, warmup: usize) {
 
     let mut samples: Vec<(Variant, Vec<f64>, u64)> =
         Variant::ALL.iter().map(|v| (*v, Vec::new(), 0)).collect();
-    let mut header = HeaderBuilder::new();
+    let mut header = HeaderBuilder::new().with_unix_offset(Some(1.8e9)); // wall stamps, as the live sites send them
     let mut k: u64 = 0;
     for round in 0..rounds {
         for v in Variant::ALL {
@@ -359,7 +359,7 @@ async fn pong(port: u16) {
     // project: wake on the handoff, reply with StatePublisher::send.
     let t_direct = tokio::spawn(async move {
         let mut publisher = direct;
-        let mut h = HeaderBuilder::new();
+        let mut h = HeaderBuilder::new().with_unix_offset(Some(1.8e9)); // wall stamps, as the live sites send them
         while rx_direct.changed().await {
             let Some(r) = rx_direct.take_new().copied() else {
                 continue;
@@ -374,7 +374,7 @@ async fn pong(port: u16) {
     let (mut tx, pump_rx) = latest::<SlaveState>();
     let t_pump_sender = tokio::spawn(pumped.pump(pump_rx));
     let t_pump = tokio::spawn(async move {
-        let mut h = HeaderBuilder::new();
+        let mut h = HeaderBuilder::new().with_unix_offset(Some(1.8e9)); // wall stamps, as the live sites send them
         while rx_pump.changed().await {
             let Some(r) = rx_pump.take_new().copied() else {
                 continue;

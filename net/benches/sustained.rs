@@ -291,7 +291,7 @@ async fn side(
                 let (w, r) = latest::<$out>();
                 (Tx::Latest(w), tokio::spawn(publisher.pump(r)))
             };
-            let mut h = HeaderBuilder::new();
+            let mut h = HeaderBuilder::new().with_unix_offset(Some(1.8e9)); // wall stamps, as the live sites send them
             let mut end_s = None;
             let handle = spawn_loop(cfg, clock, move |t| {
                 let end = *end_s.get_or_insert(t.now_s + duration);

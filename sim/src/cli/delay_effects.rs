@@ -151,7 +151,7 @@ fn cell(v: Option<f64>, scale: f64, digits: usize) -> String {
 /// Table columns: header, unit, value.
 type Column = (&'static str, fn(&Outcome) -> String);
 
-const COLUMNS: [Column; 11] = [
+const COLUMNS: [Column; 12] = [
     ("case", |o| o.case.label()),
     ("RTT measured [ms]", |o| cell(o.f("rtt_measured_s"), 1e3, 1)),
     ("T1 / T2 measured [ms]", |o| {
@@ -174,13 +174,19 @@ const COLUMNS: [Column; 11] = [
         cell(o.tr("force_error_rms_pct"), 1.0, 1)
     }),
     ("felt puncture lag [ms]", |o| {
-        cell(o.tr("felt_peak_lag_s"), 1e3, 1)
+        cell(o.tr("felt_puncture_lag_s"), 1e3, 1)
     }),
     ("felt / true peak [%]", |o| {
         cell(o.tr("felt_peak_ratio"), 100.0, 0)
     }),
     ("needle travel after puncture [um]", |o| {
         cell(o.tr("overshoot_after_puncture_m"), 1e6, 2)
+    }),
+    ("states lost to slave / master", |o| {
+        format!(
+            "{} / {}",
+            o.summary["lost_to_slave"], o.summary["lost_to_master"]
+        )
     }),
     ("holds", |o| {
         let holds: Vec<String> = o.summary["server_holds"]
