@@ -14,7 +14,7 @@ use teleop_common::device::MasterDevice;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
 use teleop_common::site::master::MasterSite;
-use teleop_net::handoff::{LatestReader, LatestWriter};
+use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
@@ -91,7 +91,8 @@ impl ClientSnapshot {
 /// The loop's ends of the handoffs.
 pub struct MasterIo {
     pub slave_rx: LatestReader<Received<SlaveState>>,
-    pub master_tx: LatestWriter<MasterState>,
+    /// Outgoing master states, in order, to the publisher's pump.
+    pub master_tx: QueueWriter<MasterState>,
     pub snapshot_tx: LatestWriter<ClientSnapshot>,
     /// Set by the async side: end the loop after this tick.
     pub stop: Arc<AtomicBool>,
@@ -201,7 +202,8 @@ impl<D: ClientDevice> MasterLoop<D> {
 
         if tick.index.is_multiple_of(self.p.link_every) && !out.refused && token != 0 {
             let header = self.headers.next(now);
-            self.io.master_tx.write(MasterState {
+            // A full queue drops this state and counts it (PumpReport).
+            self.io.master_tx.push(MasterState {
                 header,
                 session_token: token,
                 theta_rad: out.theta_rad,

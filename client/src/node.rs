@@ -39,10 +39,10 @@ use teleop_common::protocol::{
 };
 use teleop_common::site::master::MasterSite;
 use teleop_common::stability::check_stability;
-use teleop_net::handoff::latest;
+use teleop_net::handoff::{latest, queue};
 use teleop_net::pubsub::{
     declare_alive_token, declare_state_subscriber, declare_status_publisher, publish_status,
-    wait_for_subscribers, watch_liveliness, Liveness, StatePublisher,
+    wait_for_subscribers, watch_liveliness, Liveness, StatePublisher, STATE_QUEUE_DEPTH,
 };
 use teleop_net::query::{measure_rtt, request, serve_probes, wait_for_queryable, RttMeasurement};
 use teleop_net::record::Recorder;
@@ -389,7 +389,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     }
 
     // The loop.
-    let (master_tx, master_rx) = latest();
+    let (master_tx, master_rx) = queue(STATE_QUEUE_DEPTH);
     let (snapshot_tx, mut snapshot_rx) = latest::<ClientSnapshot>();
     let stop = Arc::new(AtomicBool::new(false));
     let token = Arc::new(AtomicU64::new(accept.session_token));
@@ -425,7 +425,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     )
     .context("cannot start the master loop thread")?;
     let mut timing_rx = std::mem::replace(&mut handle.timing, latest().1);
-    let pump = tokio::spawn(publisher.pump(master_rx));
+    let pump = tokio::spawn(publisher.pump_queue(master_rx));
 
     // The dashboard, or the status line; status JSON either way.
     let (bg_tx, mut bg_rx) = unbounded_channel::<Background>();

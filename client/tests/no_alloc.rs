@@ -15,8 +15,8 @@ use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState};
 use teleop_common::site::master::MasterSite;
-use teleop_net::handoff::{latest, LatestWriter};
-use teleop_net::pubsub::Received;
+use teleop_net::handoff::{latest, queue, LatestWriter};
+use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{Flow, Tick};
 use teleop_sim::record::Row;
@@ -84,7 +84,7 @@ fn master_tick_does_not_allocate_after_warm_up() {
     let (_, device) = world.build().unwrap();
     let site = MasterSite::new(cfg.master_site_params()).unwrap();
     let (mut slave_tx, slave_rx) = latest::<Received<SlaveState>>();
-    let (master_tx, mut master_rx) = latest::<MasterState>();
+    let (master_tx, mut master_rx) = queue::<MasterState>(STATE_QUEUE_DEPTH);
     let (snapshot_tx, mut snap_rx) = latest::<ClientSnapshot>();
     let stop = Arc::new(AtomicBool::new(false));
     let path =
@@ -146,7 +146,7 @@ fn master_tick_does_not_allocate_after_warm_up() {
             slave(&mut slave_tx, k as f64 * period, i);
         }
         tick(&mut lp, &mut k);
-        master_rx.take_new();
+        while master_rx.pop().is_some() {}
         snap_rx.take_new();
     }
     // Measured: 3 s with slave states, then 2 s with the slave silent.
@@ -158,7 +158,7 @@ fn master_tick_does_not_allocate_after_warm_up() {
         with_slave += allocations_in(|| {
             tick(&mut lp, &mut k);
         });
-        master_rx.take_new();
+        while master_rx.pop().is_some() {}
         snap_rx.take_new();
     }
     let s = *lp.snapshot();

@@ -226,6 +226,15 @@ impl StatePublisher {
     }
 }
 
+/// Depth of the queue between a loop and its state publisher
+/// ([`StatePublisher::pump_queue`]): 64 states, 64 ms at the presets' 1 kHz
+/// link. A pump task that the machine stalls for up to that long sends the
+/// states written meanwhile instead of losing them (the latest-value
+/// handoff lost one per late wake-up: 0.6-2.6 % at 10 kHz, PERFORMANCE.md
+/// section 2); a longer stall is far beyond the watchdog, and the queue then
+/// drops new states (counted) rather than sending seconds-old ones.
+pub const STATE_QUEUE_DEPTH: usize = 64;
+
 impl StatePublisher {
     /// Send every value the loop pushes into `reader`, in order, until the
     /// loop's writer is dropped. Unlike [`StatePublisher::pump`], a wake-up

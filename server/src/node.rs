@@ -41,10 +41,10 @@ use teleop_common::protocol::{
     Side, Status, PROTOCOL_VERSION,
 };
 use teleop_common::site::slave::SlaveSite;
-use teleop_net::handoff::{latest, LatestWriter};
+use teleop_net::handoff::{latest, queue, LatestWriter};
 use teleop_net::pubsub::{
     declare_alive_token, declare_state_subscriber, declare_status_publisher, publish_status,
-    watch_liveliness, Liveness, StatePublisher, StateSubscriber,
+    watch_liveliness, Liveness, StatePublisher, StateSubscriber, STATE_QUEUE_DEPTH,
 };
 use teleop_net::query::{declare_typed_queryable, measure_rtt, Incoming};
 use teleop_net::record::Recorder;
@@ -297,7 +297,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     .await?;
 
     // The loop and its handoffs.
-    let (slave_tx, slave_rx) = latest();
+    let (slave_tx, slave_rx) = queue(STATE_QUEUE_DEPTH);
     let (cmd_tx, commands) = latest();
     let (hold_tx, operator) = latest();
     let (snapshot_tx, mut snapshot_rx) = latest();
@@ -336,7 +336,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     )
     .context("cannot start the slave loop thread")?;
     let mut timing_rx = std::mem::replace(&mut handle.timing, latest().1);
-    let pump = tokio::spawn(publisher.pump(slave_rx));
+    let pump = tokio::spawn(publisher.pump_queue(slave_rx));
     // Park first: no handshake is answered before the stage rests at the
     // safe position.
     let parking = tokio::time::Instant::now();

@@ -29,7 +29,7 @@ use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
 use teleop_common::safety::SupervisorParams;
 use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlaveSite};
-use teleop_net::handoff::{LatestReader, LatestWriter};
+use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
@@ -227,7 +227,8 @@ pub struct LoopIo {
     pub commands: LatestReader<EngageCommand>,
     /// Operator hold requests (from the command queryable).
     pub operator: LatestReader<OperatorHold>,
-    pub slave_tx: LatestWriter<SlaveState>,
+    /// Outgoing slave states, in order, to the publisher's pump.
+    pub slave_tx: QueueWriter<SlaveState>,
     pub snapshot_tx: LatestWriter<Snapshot>,
     pub final_tx: LatestWriter<FinalReport>,
     pub flags: Arc<LoopFlags>,
@@ -698,7 +699,8 @@ impl<D: ServerStage> SlaveLoop<D> {
             _ => 0,
         };
         let header = self.headers.next(now);
-        self.io.slave_tx.write(SlaveState {
+        // A full queue drops this state and counts it (PumpReport).
+        self.io.slave_tx.push(SlaveState {
             header,
             session_token: token,
             position_m: sensors.position_m,
@@ -774,7 +776,8 @@ fn state_code(s: ServerState) -> u8 {
 mod tests {
     use super::*;
     use teleop_common::protocol::Header;
-    use teleop_net::handoff::latest;
+    use teleop_net::handoff::{latest, queue, QueueReader};
+    use teleop_net::pubsub::STATE_QUEUE_DEPTH;
     use teleop_sim::world::WorldParams;
 
     struct Rig {
@@ -784,7 +787,7 @@ mod tests {
         hold_tx: LatestWriter<OperatorHold>,
         flags: Arc<LoopFlags>,
         final_rx: LatestReader<FinalReport>,
-        _slave_rx: LatestReader<SlaveState>,
+        _slave_rx: QueueReader<SlaveState>,
         _snap_rx: LatestReader<Snapshot>,
         cfg: Config,
         k: u64,
@@ -806,7 +809,7 @@ mod tests {
             let (master_tx, master_rx) = latest();
             let (cmd_tx, commands) = latest();
             let (hold_tx, operator) = latest();
-            let (slave_tx, _slave_rx) = latest();
+            let (slave_tx, _slave_rx) = queue(STATE_QUEUE_DEPTH);
             let (snapshot_tx, _snap_rx) = latest();
             let (final_tx, final_rx) = latest();
             let flags = Arc::new(LoopFlags::default());

@@ -15,8 +15,8 @@ use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState};
 use teleop_common::site::slave::SlaveSite;
-use teleop_net::handoff::latest;
-use teleop_net::pubsub::Received;
+use teleop_net::handoff::{latest, queue};
+use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{Flow, Tick};
 use teleop_server::slave_loop::{
@@ -97,7 +97,7 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     let (mut cmd_tx, commands) = latest::<EngageCommand>();
     // Kept alive (no operator hold in this run).
     let (_operator_tx, operator) = latest::<OperatorHold>();
-    let (slave_tx, mut slave_rx) = latest::<SlaveState>();
+    let (slave_tx, mut slave_rx) = queue::<SlaveState>(STATE_QUEUE_DEPTH);
     let (snapshot_tx, mut snap_rx) = latest::<Snapshot>();
     let (final_tx, mut final_rx) = latest::<FinalReport>();
     let flags = Arc::new(LoopFlags::default());
@@ -183,7 +183,7 @@ fn slave_tick_does_not_allocate_after_warm_up() {
         session_allocs += allocations_in(|| {
             tick(&mut lp, &mut k);
         });
-        slave_rx.take_new();
+        while slave_rx.pop().is_some() {}
         snap_rx.take_new();
     }
     let s = *lp.last_snapshot().unwrap();
