@@ -1,17 +1,19 @@
 //! teleop-net: the wire side shared by the server and the client.
 //!
 //! - [`zenoh_opts`]: command-line Zenoh options and session opening;
-//! - [`handoff`]: lock-free latest-value handoff between a loop thread and
-//!   the async side;
+//! - [`handoff`]: lock-free latest-value slot and queue between a loop
+//!   thread and the async side;
 //! - [`rt_loop`]: the periodic loop runner for the 10 kHz loop threads;
 //! - [`pubsub`]: state/status publishers and subscribers, liveliness;
 //! - [`query`]: typed request/reply (handshake, round-trip probes);
 //! - [`record`]: CSV recorder that never blocks the loop;
 //! - [`config_file`]: the control config from a file or a preset, with overrides;
-//! - [`clock`]: the monotonic clock the loop and the callbacks share.
+//! - [`clock`]: the monotonic clock the loop and the callbacks share;
+//! - [`alloc_count`]: the counting allocator of the no-allocation tests.
 //!
 //! Messages, keys and the codec are in `teleop_common::protocol`.
 
+pub mod alloc_count;
 pub mod clock;
 pub mod config_file;
 pub mod handoff;

@@ -182,9 +182,22 @@ pub struct RttMeasurement {
     pub max_s: Option<f64>,
 }
 
-/// Wait for the probe queryable on `key` (up to `timeout`), then send
-/// `count` probes, one every `interval`, each waiting at most `timeout`,
-/// and report the round trips (on `clock`).
+/// Probes always sent (when `count` asks for that many), whatever the time.
+pub const MIN_PROBES: usize = 20;
+/// Past [`MIN_PROBES`], probing stops once this long has passed: on a long
+/// link the handshake does not wait for `count` round trips one by one.
+pub const PROBE_BUDGET: Duration = Duration::from_secs(1);
+
+/// Wait for the probe queryable on `key` (up to `timeout`), then send up to
+/// `count` probes, one at a time, `interval` apart, each waiting at most
+/// `timeout`, and report the round trips (on `clock`). The first
+/// [`MIN_PROBES`] are always sent; the rest only within [`PROBE_BUDGET`].
+///
+/// One at a time, so that a stall of this machine delays one probe, not
+/// all those in flight; and many where the link is short, so that the p99
+/// (nearest rank) is not simply the largest: with 100 probes it is the
+/// second largest, and one scheduling stall of a few ms does not enter the
+/// certificate, while a link that is slow more often than once in 100 does.
 pub async fn measure_rtt(
     session: &Session,
     key: &str,
@@ -201,12 +214,18 @@ pub async fn measure_rtt(
     }
     let mut window = SampleWindow::new(count.max(1));
     let mut answered = 0;
+    let mut sent = 0;
     let mut last_err = None;
+    let start = std::time::Instant::now();
     for id in 0..count as u64 {
+        if id as usize >= MIN_PROBES && start.elapsed() >= PROBE_BUDGET {
+            break;
+        }
         let probe = Probe {
             id,
             sent_at_s: clock.now_s(),
         };
+        sent += 1;
         match request::<Probe, ProbeReply>(session, key, &probe, timeout).await {
             Ok(r) if r.id == id => {
                 window.record(clock.now_s() - r.echo_sent_at_s);
@@ -221,7 +240,7 @@ pub async fn measure_rtt(
         return Err(last_err.unwrap_or_else(|| anyhow!("no probes sent")));
     }
     Ok(RttMeasurement {
-        sent: count,
+        sent,
         answered,
         p50_s: window.quantile(0.5),
         p99_s: window.quantile(0.99),

@@ -76,7 +76,10 @@ pub struct Args {
     #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(i32).range(1..=99))]
     pub rt_priority: Option<i32>,
     /// Round-trip probes the server sends to a client at the handshake.
-    #[arg(long, value_name = "N", default_value_t = 20)]
+    /// Up to N, one at a time: the first 20 always, the rest within 1 s.
+    /// With 100 the p99 that enters the certificate is the second largest
+    /// round trip, so one stall of the machine does not refuse the session.
+    #[arg(long, value_name = "N", default_value_t = 100)]
     pub probes: usize,
     /// Publish the status on teleop/@v1/<rig>/status/server (and refresh
     /// the status view) this often [s].

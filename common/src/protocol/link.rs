@@ -897,6 +897,27 @@ mod tests {
     }
 
     #[test]
+    fn p99_of_100_round_trips_ignores_one_stall_but_not_two() {
+        // The handshake's certificate uses the p99 of its probes: one
+        // scheduling stall among 100 must not become the certified delay,
+        // a link slow twice in 100 must.
+        let mut w = SampleWindow::new(100);
+        (0..99).for_each(|_| w.record(0.5e-3));
+        w.record(10e-3);
+        assert_eq!(w.quantile(0.99), Some(0.5e-3));
+        let mut w2 = SampleWindow::new(100);
+        (0..98).for_each(|_| w2.record(0.5e-3));
+        w2.record(10e-3);
+        w2.record(9e-3);
+        assert_eq!(w2.quantile(0.99), Some(9e-3));
+        // With 20 probes the p99 is the largest.
+        let mut w3 = SampleWindow::new(20);
+        (0..19).for_each(|_| w3.record(0.5e-3));
+        w3.record(10e-3);
+        assert_eq!(w3.quantile(0.99), Some(10e-3));
+    }
+
+    #[test]
     fn sample_window_is_exact_over_the_last_samples() {
         let mut w = SampleWindow::new(100);
         assert_eq!(w.quantile(0.5), None);

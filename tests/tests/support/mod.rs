@@ -323,18 +323,12 @@ pub fn strings(a: &[&str]) -> Vec<String> {
 /// Start a server listening on `port` with `extra` flags; returns once it
 /// is ready (model identified, queryables declared, loop running).
 pub fn server(port: u16, extra: &[&str]) -> Proc {
-    let mut args = strings(&["--listen", &endpoint(port), "--rig", "t", "--json"]);
-    args.extend(strings(extra));
-    let mut p = Proc::spawn("teleop-server", "teleop-server", &args);
-    p.wait_for_line("ready:", Duration::from_secs(60));
-    p
+    server_on("tcp", port, extra)
 }
 
 /// Start a client connecting to `port` with `extra` flags.
 pub fn client(port: u16, extra: &[&str]) -> Proc {
-    let mut args = strings(&["--connect", &endpoint(port), "--rig", "t", "--json"]);
-    args.extend(strings(extra));
-    Proc::spawn("teleop-client", "teleop-client", &args)
+    client_on("tcp", port, extra)
 }
 
 /// Seconds, as the tests wait for processes.
@@ -475,30 +469,18 @@ impl Drop for Relay {
 
 /// Start a server listening on `<proto>/127.0.0.1:<port>`.
 pub fn server_on(proto: &str, port: u16, extra: &[&str]) -> Proc {
-    let mut args = strings(&[
-        "--listen",
-        &endpoint_proto(proto, port),
-        "--rig",
-        "t",
-        "--json",
-    ]);
-    args.extend(strings(extra));
-    let mut p = Proc::spawn("teleop-server", "teleop-server", &args);
-    p.wait_for_line("ready:", Duration::from_secs(60));
-    p
+    let listen = endpoint_proto(proto, port);
+    let mut args = vec!["--listen", listen.as_str()];
+    args.extend_from_slice(extra);
+    server_with(&args)
 }
 
 /// Start a client connecting to `<proto>/127.0.0.1:<port>`.
 pub fn client_on(proto: &str, port: u16, extra: &[&str]) -> Proc {
-    let mut args = strings(&[
-        "--connect",
-        &endpoint_proto(proto, port),
-        "--rig",
-        "t",
-        "--json",
-    ]);
-    args.extend(strings(extra));
-    Proc::spawn("teleop-client", "teleop-client", &args)
+    let connect = endpoint_proto(proto, port);
+    let mut args = vec!["--connect", connect.as_str()];
+    args.extend_from_slice(extra);
+    client_with(&args)
 }
 
 /// Start a `teleop-router` with these Zenoh flags; returns once it routes.
