@@ -9,7 +9,10 @@ use support::*;
 #[test]
 fn loss_and_jitter_on_udp_do_not_stall_the_loops() {
     let port = free_udp_port();
-    let srv = server_on("udp", port, &["--preset", "loopback"]);
+    // wan gains (certified for 0.5 s): the test is about the loops under loss,
+    // not about the certificate, which a lost or late probe on a loaded
+    // machine can push past what the loopback gains tolerate (12.3 ms).
+    let srv = server_on("udp", port, &["--preset", "wan"]);
     let relay = Relay::start(
         "udp",
         port,
@@ -17,12 +20,8 @@ fn loss_and_jitter_on_udp_do_not_stall_the_loops() {
             "--t1", "0.001", "--t2", "0.001", "--jitter", "0.0005", "--loss", "0.02", "--seed", "7",
         ],
     );
-    let cli = client_on(
-        "udp",
-        relay.port,
-        &["--preset", "loopback", "--duration", "3"],
-    )
-    .wait(secs(90.0));
+    let cli =
+        client_on("udp", relay.port, &["--preset", "wan", "--duration", "3"]).wait(secs(90.0));
     let c = cli.json();
     assert_eq!(c["handshake"], "accepted", "{c}\n{}", cli.stderr);
     assert!(cli.status.success(), "{}", cli.stderr);
