@@ -47,6 +47,7 @@ use teleop_net::pubsub::{
 use teleop_net::query::{measure_rtt, request, serve_probes, wait_for_queryable, RttMeasurement};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{spawn_loop, LoopConfig};
+use teleop_net::summary_text::{link_line, loop_line, opt};
 use teleop_net::{open_session, MonotonicClock};
 use teleop_sim::record::Row;
 use tokio::sync::mpsc::{unbounded_channel, UnboundedReceiver, UnboundedSender};
@@ -681,9 +682,6 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
 
 /// The summary as text, for a person.
 pub fn print_text(s: &ClientSummary) {
-    let opt = |v: Option<f64>, scale: f64, unit: &str| {
-        v.map_or("-".to_string(), |x| format!("{:.1} {unit}", x * scale))
-    };
     println!(
         "teleop-client summary (client {}, rig {}, {})",
         s.client_id, s.rig, s.config
@@ -720,29 +718,11 @@ pub fn print_text(s: &ClientSummary) {
         s.sessions_accepted, s.hold_commands, s.hold_commands_applied
     );
     if let Some(t) = &s.master_loop {
-        println!(
-            "  master loop: {} at {} ticks; period p50 {} p99 {} p99.9 {} max {}; overruns {} (missed {})",
-            opt(s.master_rate_hz, 1.0, "Hz"),
-            t.ticks,
-            opt(t.period_p50_s, 1e6, "us"),
-            opt(t.period_p99_s, 1e6, "us"),
-            opt(t.period_p999_s, 1e6, "us"),
-            opt(t.period_max_s, 1e6, "us"),
-            t.overruns,
-            t.missed_ticks
-        );
+        println!("{}", loop_line("master", s.master_rate_hz, t));
     }
-    let l = &s.link_to_master;
     println!(
-        "  link slave->master: {} received; rtt p50 {} p99 {}; one-way ~{}; lost {}, late {}, rejected {}, foreign {}",
-        opt(s.link_rate_to_master_hz, 1.0, "Hz"),
-        opt(s.rtt_p50_us, 1.0, "us"),
-        opt(s.rtt_p99_us, 1.0, "us"),
-        opt(l.one_way_estimate_s, 1e6, "us"),
-        l.lost,
-        l.late,
-        l.rejected,
-        l.foreign
+        "{}",
+        link_line("slave->master", s.link_rate_to_master_hz, &s.link_to_master)
     );
     println!(
         "  master states sent: {}; operator felt the puncture: {}",

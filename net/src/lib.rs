@@ -9,6 +9,7 @@
 //! - [`record`]: CSV recorder that never blocks the loop;
 //! - [`config_file`]: the control config from a file or a preset, with overrides;
 //! - [`clock`]: the monotonic clock the loop and the callbacks share;
+//! - [`summary_text`]: the loop and link lines of both sides' text summaries;
 //! - [`alloc_count`]: the counting allocator of the no-allocation tests.
 //!
 //! Messages, keys and the codec are in `teleop_common::protocol`.
@@ -21,6 +22,7 @@ pub mod pubsub;
 pub mod query;
 pub mod record;
 pub mod rt_loop;
+pub mod summary_text;
 pub mod zenoh_opts;
 
 pub use clock::MonotonicClock;

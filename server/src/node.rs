@@ -49,6 +49,7 @@ use teleop_net::pubsub::{
 use teleop_net::query::{declare_typed_queryable, measure_rtt, Incoming};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{spawn_loop, LoopConfig};
+use teleop_net::summary_text::{link_line, loop_line, opt};
 use teleop_net::{open_session, MonotonicClock};
 use teleop_sim::record::Row;
 use teleop_sim::world::SimStage;
@@ -874,9 +875,6 @@ async fn handle_handshake(
 
 /// The summary as text, for a person.
 pub fn print_text(s: &ServerSummary) {
-    let opt = |v: Option<f64>, scale: f64, unit: &str| {
-        v.map_or("-".to_string(), |x| format!("{:.1} {unit}", x * scale))
-    };
     println!("teleop-server summary (rig {}, {})", s.rig, s.config);
     println!(
         "  stopped by: {}; final state: {}{}",
@@ -903,29 +901,10 @@ pub fn print_text(s: &ServerSummary) {
             ))
         );
     }
-    let t = &s.slave_loop;
+    println!("{}", loop_line("slave", s.slave_rate_hz, &s.slave_loop));
     println!(
-        "  slave loop: {} at {} ticks; period p50 {} p99 {} p99.9 {} max {}; overruns {} (missed {})",
-        opt(s.slave_rate_hz, 1.0, "Hz"),
-        t.ticks,
-        opt(t.period_p50_s, 1e6, "us"),
-        opt(t.period_p99_s, 1e6, "us"),
-        opt(t.period_p999_s, 1e6, "us"),
-        opt(t.period_max_s, 1e6, "us"),
-        t.overruns,
-        t.missed_ticks
-    );
-    let l = &s.link_to_slave;
-    println!(
-        "  link master->slave: {} received; rtt p50 {} p99 {}; one-way ~{}; lost {}, late {}, rejected {}, foreign {}",
-        opt(s.link_rate_to_slave_hz, 1.0, "Hz"),
-        opt(l.rtt_p50_s, 1e6, "us"),
-        opt(l.rtt_p99_s, 1e6, "us"),
-        opt(l.one_way_estimate_s, 1e6, "us"),
-        l.lost,
-        l.late,
-        l.rejected,
-        l.foreign
+        "{}",
+        link_line("master->slave", s.link_rate_to_slave_hz, &s.link_to_slave)
     );
     println!(
         "  session: tracking rms {}, peak |Fe| {}, puncture {}",

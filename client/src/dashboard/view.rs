@@ -308,10 +308,15 @@ fn link_panel(f: &mut Frame, area: Rect, v: &ViewState) {
             opt(l.rtt_p50_s, 1e6, 0, "us"),
             opt(l.rtt_p99_s, 1e6, 0, "us")
         )),
-        Line::from(format!(
-            "one-way ~{} (estimate)",
-            opt(l.one_way_estimate_s, 1e6, 0, "us")
-        )),
+        // Measured from the slave's wall-clock stamps when they come (one
+        // host, or synchronised clocks); rtt/2 otherwise.
+        Line::from(match l.one_way_p50_s {
+            Some(d) => format!("one-way {} (measured p50)", opt(Some(d), 1e6, 0, "us")),
+            None => format!(
+                "one-way ~{} (estimate)",
+                opt(l.one_way_estimate_s, 1e6, 0, "us")
+            ),
+        }),
         Line::from(format!(
             "rate {}  lost {}",
             opt(l.rate_hz, 1.0, 0, "Hz"),
