@@ -3,6 +3,7 @@
 //! offline experiments on virtual time, and the tools (identification,
 //! stability check, plots, the loopback demo).
 
+pub mod cargo_env;
 pub mod plot;
 pub mod record;
 pub mod relay;

@@ -98,26 +98,7 @@ fn ensure_built() {
             "-p",
             "teleop-sim",
         ]);
-        // Cargo sets these for the running program; a build script that
-        // watches one (ring watches CARGO_MANIFEST_DIR) would see a change
-        // and rebuild half the tree (zenoh included) on every run.
-        for (k, _) in std::env::vars_os() {
-            let k = k.to_string_lossy().into_owned();
-            if k.starts_with("CARGO_PKG_")
-                || k.starts_with("CARGO_BIN_")
-                || matches!(
-                    k.as_str(),
-                    "CARGO_MANIFEST_DIR"
-                        | "CARGO_MANIFEST_PATH"
-                        | "CARGO_CRATE_NAME"
-                        | "CARGO_PRIMARY_PACKAGE"
-                        | "CARGO_TARGET_TMPDIR"
-                        | "OUT_DIR"
-                )
-            {
-                cmd.env_remove(&k);
-            }
-        }
+        teleop_sim::cargo_env::remove_inherited_cargo_env(&mut cmd);
         let status = cmd.status().expect("running cargo build");
         assert!(status.success(), "building the binaries failed: {status}");
     });
