@@ -17,7 +17,7 @@ use crate::master_loop::ClientDevice;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use teleop_common::device::{MasterDevice, MasterSensors};
-use teleop_sim::world::{Intent, SimMaster};
+use teleop_world::{Intent, SimMaster};
 
 /// Largest |target angle| the keys can set [rad]: pi rad of handle is the
 /// 100 um travel (kp = 1e-4/pi m/rad), so this is the whole travel.
@@ -192,7 +192,7 @@ impl ClientDevice for Hand {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use teleop_sim::world::WorldParams;
+    use teleop_world::WorldParams;
 
     fn sim() -> SimMaster {
         let w = WorldParams::default();

@@ -7,7 +7,7 @@ use teleop_client::hand::{Hand, KeyboardHand, KeyboardTarget};
 use teleop_client::logs::LogRouter;
 use teleop_client::node::{self, ClientSetup};
 use teleop_client::script::parse_script;
-use teleop_sim::world::{SimMaster, TaskKind, WorldParams};
+use teleop_world::{SimMaster, TaskKind, WorldParams};
 
 fn setup(args: Args, logs: LogRouter) -> anyhow::Result<ClientSetup> {
     args.validate()?;

@@ -18,8 +18,8 @@ use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
-use teleop_sim::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
-use teleop_sim::world::{InjectionPhase, SimMaster};
+use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
+use teleop_world::{InjectionPhase, SimMaster};
 
 /// A master device that may also know what the operator did (the simulated one does).
 pub trait ClientDevice: MasterDevice {

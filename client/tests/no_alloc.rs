@@ -18,8 +18,8 @@ use teleop_net::handoff::{latest, queue, LatestWriter};
 use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{Flow, Tick};
-use teleop_sim::record::Row;
-use teleop_sim::world::WorldParams;
+use teleop_common::record::Row;
+use teleop_world::WorldParams;
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
 

@@ -12,6 +12,7 @@ pub mod control;
 pub mod device;
 pub mod hysteresis;
 pub mod protocol;
+pub mod record;
 pub mod safety;
 pub mod site;
 pub mod stability;

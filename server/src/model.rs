@@ -11,7 +11,7 @@ use anyhow::{anyhow, Context};
 use std::path::Path;
 use teleop_common::device::StageDriver;
 use teleop_common::hysteresis::{evaluate, identify, FitReport, HysteresisModel, IdentifyOptions};
-use teleop_sim::world::{CellParams, SimStage, Sweep, WorldParams};
+use teleop_world::{CellParams, SimStage, Sweep, WorldParams};
 
 /// Where the model came from, for logs and the summary.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]

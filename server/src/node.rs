@@ -51,8 +51,8 @@ use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{spawn_loop, LoopConfig};
 use teleop_net::summary_text::{link_line, loop_line, opt};
 use teleop_net::{open_session, MonotonicClock};
-use teleop_sim::record::Row;
-use teleop_sim::world::SimStage;
+use teleop_common::record::Row;
+use teleop_world::SimStage;
 use tracing::{error, info, warn};
 
 /// Key of a client's probe queryable (the server measures the round trip

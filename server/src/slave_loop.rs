@@ -33,8 +33,8 @@ use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
-use teleop_sim::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
-use teleop_sim::world::SimStage;
+use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
+use teleop_world::SimStage;
 
 /// A stage driver that may also know the truth (the simulated one does).
 pub trait ServerStage: StageDriver {
@@ -778,7 +778,7 @@ mod tests {
     use teleop_common::protocol::Header;
     use teleop_net::handoff::{latest, queue, QueueReader};
     use teleop_net::pubsub::STATE_QUEUE_DEPTH;
-    use teleop_sim::world::WorldParams;
+    use teleop_world::WorldParams;
 
     struct Rig {
         lp: SlaveLoop<SimStage>,

@@ -2,7 +2,7 @@
 //! (missing keys take teleop-sim's defaults, unknown keys are refused).
 
 use teleop_common::config::Config;
-use teleop_sim::world::WorldParams;
+use teleop_world::WorldParams;
 
 pub fn world_params(cfg: &Config) -> anyhow::Result<WorldParams> {
     let text = toml::to_string(&cfg.world)

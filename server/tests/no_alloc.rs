@@ -22,8 +22,8 @@ use teleop_server::slave_loop::{
     EngageCommand, FinalReport, LoopFlags, LoopIo, OperatorHold, SlaveLoop, SlaveLoopParams,
     Snapshot,
 };
-use teleop_sim::record::Row;
-use teleop_sim::world::WorldParams;
+use teleop_common::record::Row;
+use teleop_world::WorldParams;
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;

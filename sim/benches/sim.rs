@@ -8,7 +8,7 @@ use std::hint::black_box;
 use teleop_common::config::Config;
 use teleop_common::device::{MasterDevice, StageDriver};
 use teleop_sim::runner::{RunRequest, Scenario, Teleop, TeleopSetup};
-use teleop_sim::world::{Sweep, WorldParams};
+use teleop_world::{Sweep, WorldParams};
 
 const DT: f64 = 1e-4;
 

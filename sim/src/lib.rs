@@ -1,7 +1,7 @@
-//! teleop-sim: the simulated world (piezo stage truth, cell, master motor,
-//! operator's hand) behind the same device interfaces as real hardware, the
-//! offline experiments on virtual time, and the tools (identification,
-//! stability check, plots, the loopback demo).
+//! teleop-sim: the offline experiments on virtual time (driving the
+//! simulated world of teleop-world through the same device traits and site
+//! code as the live processes), and the tools: identification, stability
+//! check, termination lab, plots, the delay relay and the loopback demo.
 
 pub mod cargo_env;
 pub mod plot;
@@ -9,4 +9,3 @@ pub mod record;
 pub mod relay;
 pub mod runner;
 pub mod transparency;
-pub mod world;

@@ -1,47 +1,9 @@
-//! The record format shared by the simulator, the server and the client: one
-//! CSV row per loop sample, SI units in every column name. A side that does not
-//! know a value (the client knows no voltage) writes it empty.
+//! Reading and writing whole records (offline runs, `plot`, the demo); the
+//! row itself is `teleop_common::record::Row`.
 
-use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// One row of `run.csv` (simulator), `server.csv` or `client.csv`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-pub struct Row {
-    /// Time since the start of the run [s].
-    pub t_s: f64,
-    /// Wall-clock (UNIX) time of the sample [s], on the live sides: aligns
-    /// the server's and the client's records (exactly on one host, to the
-    /// clock synchronisation between hosts). Empty in offline runs.
-    #[serde(default)]
-    pub unix_s: Option<f64>,
-    /// Master handle angle theta [rad].
-    pub master_angle_rad: Option<f64>,
-    /// Slave reference xr = kp * theta as used by the slave (delayed, filtered) [m].
-    pub slave_reference_m: Option<f64>,
-    /// Slave position as measured by the strain gauge [m].
-    pub slave_position_m: Option<f64>,
-    /// Amplifier input voltage applied [V].
-    pub voltage_v: Option<f64>,
-    /// Needle/cell force Fe as measured at the slave [N].
-    pub fe_n: Option<f64>,
-    /// Operator force on the handle Fh [N].
-    pub fh_n: Option<f64>,
-    /// Force reflected to the operator, kf * Fe as received and filtered [N].
-    pub kf_fe_received_n: Option<f64>,
-    /// Sliding variable S [m/s].
-    pub s_m_per_s: Option<f64>,
-    /// Perturbation estimate Pest [N].
-    pub pest_n: Option<f64>,
-    /// Server state code: 0 idle, 1 engaged, 2 hold.
-    pub state: Option<u8>,
-    /// True stage position (simulation only) [m].
-    pub true_position_m: Option<f64>,
-}
-
-pub const STATE_IDLE: u8 = 0;
-pub const STATE_ENGAGED: u8 = 1;
-pub const STATE_HOLD: u8 = 2;
+pub use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 
 /// Read a record back (for `teleop-sim plot`), with an error naming the line.
 pub fn read_csv(path: &Path) -> anyhow::Result<Vec<Row>> {

@@ -3,7 +3,7 @@
 //! parameters.
 
 use teleop_common::device::{MasterDevice, StageDriver};
-use teleop_sim::world::*;
+use teleop_world::*;
 
 const DT: f64 = 1e-4;
 
@@ -719,14 +719,14 @@ fn toml_round_trips_and_refuses_unknown_keys() {
 fn defaults_are_off_nominal_by_15_to_25_percent() {
     let p = StageParams::default();
     for (truth, nominal) in [
-        (p.mass_kg, teleop_sim::world::stage::NOMINAL_MASS_KG),
+        (p.mass_kg, teleop_world::stage::NOMINAL_MASS_KG),
         (
             p.damping_n_s_per_m,
-            teleop_sim::world::stage::NOMINAL_DAMPING_N_S_PER_M,
+            teleop_world::stage::NOMINAL_DAMPING_N_S_PER_M,
         ),
         (
             p.stiffness_n_per_m,
-            teleop_sim::world::stage::NOMINAL_STIFFNESS_N_PER_M,
+            teleop_world::stage::NOMINAL_STIFFNESS_N_PER_M,
         ),
     ] {
         let off = (truth / nominal - 1.0).abs();

@@ -5,7 +5,7 @@
 //! `teleop-sim identify` reads and `run --scenario sweep` writes.
 
 use super::RunError;
-use crate::world::{CellParams, SimStage, Sweep, WorldParams};
+use teleop_world::{CellParams, SimStage, Sweep, WorldParams};
 use std::path::Path;
 use teleop_common::device::StageDriver;
 use teleop_common::hysteresis::{evaluate, identify, FitReport, HysteresisModel, IdentifyOptions};

@@ -29,7 +29,7 @@ pub use summary::Summary;
 pub use teleop::{Teleop, TeleopSample, TeleopSetup};
 
 use crate::record::{write_csv, Row};
-use crate::world::{WorldError, WorldParams};
+use teleop_world::{WorldError, WorldParams};
 use figures::Scales;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
 use std::path::{Path, PathBuf};

@@ -16,7 +16,7 @@ use super::clock::Stopwatch;
 use super::metrics::loop_width;
 use super::RunError;
 use crate::record::Row;
-use crate::world::{SimStage, Sweep, WorldParams};
+use teleop_world::{SimStage, Sweep, WorldParams};
 use teleop_common::config::Config;
 use teleop_common::device::StageDriver;
 use teleop_common::hysteresis::{Compensator, HysteresisModel};

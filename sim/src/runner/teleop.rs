@@ -12,7 +12,7 @@ use super::link::DelayChannel;
 use super::open_loop as conditioning;
 use super::RunError;
 use crate::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
-use crate::world::{SimMaster, SimStage, WorldParams};
+use teleop_world::{SimMaster, SimStage, WorldParams};
 use teleop_common::config::Config;
 use teleop_common::device::{MasterDevice, MasterSensors, StageDriver, StageSensors};
 use teleop_common::hysteresis::{Compensator, HysteresisModel, PiCompensator};
