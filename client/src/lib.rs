@@ -4,15 +4,22 @@
 //! - [`script`]: scripted trajectory files (`--script`);
 //! - [`hand`]: operator inputs (the simulated hand's task, or `--keyboard`);
 //! - [`master_loop`]: the loop body;
-//! - [`node`]: the Zenoh side around the loop thread, and the exit summary;
+//! - [`node`]: the wiring of the process: the Zenoh side around the loop thread;
+//! - [`handshake`]: probes, the handshake request and the tolerated delay;
+//! - [`session`]: the running session (dashboard or status line, status
+//!   JSON, operator commands);
+//! - [`summary`]: the exit summary (types, exit status, text);
 //! - [`dashboard`]: the live terminal dashboard and its keys;
 //! - [`status_line`]: the periodic status line (when not on a terminal);
 //! - [`logs`]: log lines to stderr, or to the dashboard while it runs.
 pub mod cli;
 pub mod dashboard;
 pub mod hand;
+pub mod handshake;
 pub mod logs;
 pub mod master_loop;
 pub mod node;
 pub mod script;
+pub mod session;
 pub mod status_line;
+pub mod summary;

@@ -7,6 +7,7 @@ use teleop_client::hand::{Hand, KeyboardHand, KeyboardTarget};
 use teleop_client::logs::LogRouter;
 use teleop_client::node::{self, ClientSetup};
 use teleop_client::script::parse_script;
+use teleop_client::summary;
 use teleop_world::{SimMaster, TaskKind, WorldParams};
 
 fn setup(args: Args, logs: LogRouter) -> anyhow::Result<ClientSetup> {
@@ -82,7 +83,7 @@ fn main() {
         Ok(summary) => {
             if let (Some(r), false) = (
                 &summary.refusal,
-                summary.handshake == node::HandshakeOutcome::Accepted,
+                summary.handshake == summary::HandshakeOutcome::Accepted,
             ) {
                 eprintln!("teleop-client: {r}");
             }
@@ -92,7 +93,7 @@ fn main() {
                     Err(e) => eprintln!("teleop-client: cannot encode the summary: {e}"),
                 }
             } else {
-                node::print_text(&summary);
+                summary::print_text(&summary);
             }
             std::process::exit(summary.exit_code());
         }

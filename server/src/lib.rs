@@ -5,13 +5,22 @@
 //! - [`model`]: the hysteresis model (a file, or identified from the simulated stage);
 //! - [`handshake`]: the pure Accept/Refuse decision (version, scaling, Llewellyn);
 //! - [`slave_loop`]: the loop body (parking, sessions, Hold, shutdown ramp);
-//! - [`node`]: the Zenoh side around the loop thread, and the exit summary;
+//! - [`node`]: the wiring of the process: the Zenoh side around the loop thread;
+//! - [`shared`]: the state the server's tasks share;
+//! - [`handshake_task`]: the queryables (handshakes, probes, operator
+//!   commands) and the clients' liveliness;
+//! - [`monitor`]: parking, state logs, the status view and the status JSON;
+//! - [`summary`]: the exit summary (types, building, text);
 //! - [`status_view`]: the compact status view on stderr (live or plain lines);
 //! - [`world`]: the simulated world's parameters from the config.
 pub mod cli;
 pub mod handshake;
+pub mod handshake_task;
 pub mod model;
+pub mod monitor;
 pub mod node;
+pub mod shared;
 pub mod slave_loop;
 pub mod status_view;
+pub mod summary;
 pub mod world;

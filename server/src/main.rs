@@ -5,7 +5,7 @@ use std::io::IsTerminal;
 use teleop_server::cli::Args;
 use teleop_server::node::{self, ServerSetup};
 use teleop_server::status_view::StatusView;
-use teleop_server::{model, world};
+use teleop_server::{model, summary, world};
 use tracing::info;
 
 fn setup(args: Args, view: StatusView) -> anyhow::Result<ServerSetup> {
@@ -83,7 +83,7 @@ fn main() {
                     Err(e) => eprintln!("teleop-server: cannot encode the summary: {e}"),
                 }
             } else {
-                node::print_text(&summary);
+                summary::print_text(&summary);
             }
             std::process::exit(0);
         }
