@@ -13,12 +13,12 @@ use std::sync::Arc;
 use teleop_common::device::MasterDevice;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
+use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use teleop_common::site::master::MasterSite;
 use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
-use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use teleop_world::{InjectionPhase, SimMaster};
 
 /// A master device that may also know what the operator did (the simulated one does).

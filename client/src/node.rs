@@ -37,6 +37,7 @@ use teleop_common::protocol::{
     OperatorAction, OperatorCommand, OperatorCommandReply, PeerState, Side, SlaveState, Status,
     PROTOCOL_VERSION,
 };
+use teleop_common::record::Row;
 use teleop_common::site::master::MasterSite;
 use teleop_common::stability::check_stability;
 use teleop_net::handoff::{latest, queue};
@@ -49,7 +50,6 @@ use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{spawn_loop, LoopConfig};
 use teleop_net::summary_text::{link_line, loop_line, opt};
 use teleop_net::{open_session, MonotonicClock};
-use teleop_common::record::Row;
 use tokio::sync::mpsc::{unbounded_channel, UnboundedReceiver, UnboundedSender};
 use tracing::{info, warn};
 

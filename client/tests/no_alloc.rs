@@ -12,13 +12,13 @@ use teleop_client::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoo
 use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState};
+use teleop_common::record::Row;
 use teleop_common::site::master::MasterSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
 use teleop_net::handoff::{latest, queue, LatestWriter};
 use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{Flow, Tick};
-use teleop_common::record::Row;
 use teleop_world::WorldParams;
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;

@@ -40,6 +40,7 @@ use teleop_common::protocol::{
     OperatorCommand, OperatorCommandReply, PeerState, Probe, ProbeReply, Refusal, ServerState,
     Side, Status, PROTOCOL_VERSION,
 };
+use teleop_common::record::Row;
 use teleop_common::site::slave::SlaveSite;
 use teleop_net::handoff::{latest, queue, LatestWriter};
 use teleop_net::pubsub::{
@@ -51,7 +52,6 @@ use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{spawn_loop, LoopConfig};
 use teleop_net::summary_text::{link_line, loop_line, opt};
 use teleop_net::{open_session, MonotonicClock};
-use teleop_common::record::Row;
 use teleop_world::SimStage;
 use tracing::{error, info, warn};
 

@@ -27,13 +27,13 @@ use teleop_common::device::{StageDriver, StageSensors};
 use teleop_common::hysteresis::PiCompensator;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
+use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use teleop_common::safety::SupervisorParams;
 use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlaveSite};
 use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
-use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use teleop_world::SimStage;
 
 /// A stage driver that may also know the truth (the simulated one does).

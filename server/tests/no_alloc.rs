@@ -12,6 +12,7 @@ use std::sync::Arc;
 use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState};
+use teleop_common::record::Row;
 use teleop_common::site::slave::SlaveSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
 use teleop_net::handoff::{latest, queue};
@@ -22,7 +23,6 @@ use teleop_server::slave_loop::{
     EngageCommand, FinalReport, LoopFlags, LoopIo, OperatorHold, SlaveLoop, SlaveLoopParams,
     Snapshot,
 };
-use teleop_common::record::Row;
 use teleop_world::WorldParams;
 
 #[global_allocator]

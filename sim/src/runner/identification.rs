@@ -5,10 +5,10 @@
 //! `teleop-sim identify` reads and `run --scenario sweep` writes.
 
 use super::RunError;
-use teleop_world::{CellParams, SimStage, Sweep, WorldParams};
 use std::path::Path;
 use teleop_common::device::StageDriver;
 use teleop_common::hysteresis::{evaluate, identify, FitReport, HysteresisModel, IdentifyOptions};
+use teleop_world::{CellParams, SimStage, Sweep, WorldParams};
 
 /// An open-loop sweep as recorded: the voltage applied each sample and the
 /// strain gauge's reading after it.

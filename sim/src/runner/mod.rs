@@ -29,7 +29,6 @@ pub use summary::Summary;
 pub use teleop::{Teleop, TeleopSample, TeleopSetup};
 
 use crate::record::{write_csv, Row};
-use teleop_world::{WorldError, WorldParams};
 use figures::Scales;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
 use std::path::{Path, PathBuf};
@@ -38,6 +37,7 @@ use teleop_common::config::{Config, ConfigError};
 use teleop_common::control::ControlError;
 use teleop_common::hysteresis::{HysteresisError, HysteresisModel, IdentifyOptions};
 use teleop_common::stability::{check_stability, StabilityError};
+use teleop_world::{WorldError, WorldParams};
 
 /// Why a run could not be set up. Every message names the key or input.
 #[derive(Debug, thiserror::Error)]

@@ -16,10 +16,10 @@ use super::clock::Stopwatch;
 use super::metrics::loop_width;
 use super::RunError;
 use crate::record::Row;
-use teleop_world::{SimStage, Sweep, WorldParams};
 use teleop_common::config::Config;
 use teleop_common::device::StageDriver;
 use teleop_common::hysteresis::{Compensator, HysteresisModel};
+use teleop_world::{SimStage, Sweep, WorldParams};
 
 /// Sweep triangle: 0..10 V input, period [s].
 pub const SWEEP_PERIOD_S: f64 = 2.0;

@@ -12,13 +12,13 @@ use super::link::DelayChannel;
 use super::open_loop as conditioning;
 use super::RunError;
 use crate::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
-use teleop_world::{SimMaster, SimStage, WorldParams};
 use teleop_common::config::Config;
 use teleop_common::device::{MasterDevice, MasterSensors, StageDriver, StageSensors};
 use teleop_common::hysteresis::{Compensator, HysteresisModel, PiCompensator};
 use teleop_common::protocol::messages::{HoldCause, ServerState};
 use teleop_common::site::master::{MasterCycleOutputs, MasterSite};
 use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlaveSite};
+use teleop_world::{SimMaster, SimStage, WorldParams};
 
 /// What the loop is built from.
 #[derive(Debug, Clone, Copy)]
