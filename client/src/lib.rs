@@ -8,6 +8,9 @@
 //! - [`dashboard`]: the live terminal dashboard and its keys;
 //! - [`status_line`]: the periodic status line (when not on a terminal);
 //! - [`logs`]: log lines to stderr, or to the dashboard while it runs.
+//!
+//! "DESIGN §N" in these docs means section N of `docs/DESIGN.md` at the
+//! repository's root.
 pub mod cli;
 pub mod dashboard;
 pub mod hand;

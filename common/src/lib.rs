@@ -3,8 +3,11 @@
 //!
 //! No I/O and no threads live here: every controller is a plain struct with a
 //! pure `step`, every time is passed in, so all of it is testable alone.
-//! Equation numbers (eq. N) are those of Zareinejad et al. 2009; the corrected
-//! forms are in `shared/DESIGN.md`, whose section numbers appear as "DESIGN §N".
+//! Equation numbers (eq. N) are those of Zareinejad et al., "Development of a
+//! piezo-actuated micro-teleoperation system for cell manipulation", Int J
+//! Med Robotics Comput Assist Surg 2009; 5: 66-76. The forms the code runs,
+//! their units and the corrections to the paper are in `docs/DESIGN.md` at
+//! the repository's root: a comment "DESIGN §N" means section N of that file.
 
 pub mod clock;
 pub mod config;

@@ -13,6 +13,9 @@
 //! - [`alloc_count`]: the counting allocator of the no-allocation tests.
 //!
 //! Messages, keys and the codec are in `teleop_common::protocol`.
+//!
+//! "DESIGN §N" in these docs means section N of `docs/DESIGN.md` at the
+//! repository's root.
 
 pub mod alloc_count;
 pub mod clock;

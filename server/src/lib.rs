@@ -8,6 +8,9 @@
 //! - [`node`]: the Zenoh side around the loop thread, and the exit summary;
 //! - [`status_view`]: the compact status view on stderr (live or plain lines);
 //! - [`world`]: the simulated world's parameters from the config.
+//!
+//! "DESIGN §N" in these docs means section N of `docs/DESIGN.md` at the
+//! repository's root.
 pub mod cli;
 pub mod handshake;
 pub mod model;

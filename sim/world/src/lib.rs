@@ -17,6 +17,9 @@
 //!
 //! All parameters are SI (m, s, N, V, rad) and live in serde structs with
 //! `deny_unknown_fields` and defaults, collected in [`WorldParams`].
+//!
+//! "DESIGN §N" in these docs means section N of `docs/DESIGN.md` at the
+//! repository's root (§6 is this crate's).
 
 pub mod cell;
 pub mod devices;
