@@ -2,6 +2,12 @@
 //! routers connected to each other, the server and the client connected as
 //! Zenoh *clients* to their own site's router only. The handshake, the
 //! engagement and both state streams go through the two routers.
+//!
+//! The gains are `wan`'s: this test is about routing, not about how much
+//! delay the gains tolerate. Through two routers beside two 10 kHz loops on
+//! a 2-core machine the handshake's probes measured a p99 of up to 7.6 ms,
+//! which with the exchange's hold exceeds what `loopback` tolerates (12.3 ms)
+//! and would make the test fail on a slow run for a reason it does not test.
 
 mod support;
 use support::*;
@@ -22,7 +28,7 @@ fn handshake_and_session_through_two_routers() {
         "--connect",
         &endpoint(p_slave_site),
         "--preset",
-        "loopback",
+        "wan",
     ]);
     let cli = client_with(&[
         "--mode",
@@ -30,7 +36,7 @@ fn handshake_and_session_through_two_routers() {
         "--connect",
         &endpoint(p_master_site),
         "--preset",
-        "loopback",
+        "wan",
         "--duration",
         "2",
     ])

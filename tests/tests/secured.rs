@@ -3,6 +3,10 @@
 //! makes itself with deploy/make-certs.sh (openssl). A client with the
 //! master site's config engages; one without credentials, and one with a
 //! wrong password, reach no session: the server never sees a handshake.
+//!
+//! The gains are `wan`'s: the test is about security, and QUIC's handshake
+//! and encryption beside two 10 kHz loops must not be able to push the
+//! measured round trip past what the gains tolerate.
 
 mod support;
 use std::path::{Path, PathBuf};
@@ -60,7 +64,7 @@ fn client_in(dir: &Path, config: &str, port: u16, extra: &[&str]) -> Proc {
         "t",
         "--json",
         "--preset",
-        "loopback",
+        "wan",
     ]);
     args.extend(strings(extra));
     Proc::spawn_in(Some(dir), "teleop-client", "teleop-client", &args)
@@ -83,7 +87,7 @@ fn secured_link_engages_and_keeps_out_clients_without_credentials() {
             "t",
             "--json",
             "--preset",
-            "loopback",
+            "wan",
         ]),
     );
     srv.wait_for_line("ready:", secs(60.0));
