@@ -4,8 +4,10 @@
 //! wildcard subscriber of another protocol version can never pick up these
 //! streams by accident, and `teleop/@v1/**` names exactly this version.
 
-use super::messages::PROTOCOL_VERSION;
 use std::fmt;
+
+/// Version of this protocol; it is also the `@v<N>` chunk of every key.
+pub const PROTOCOL_VERSION: u16 = 1;
 
 /// Longest rig name or client id accepted [bytes].
 pub const MAX_NAME_LEN: usize = 64;
@@ -142,6 +144,13 @@ impl Keys {
         Ok(format!("{}/alive/client/{client_id}", self.prefix))
     }
 
+    /// Key of client `client_id`'s probe queryable: the server measures the
+    /// round trip to it at the handshake, the client declares it.
+    pub fn probe_client(&self, client_id: &str) -> Result<String, NameError> {
+        validate_name("client id", client_id)?;
+        Ok(format!("{}/probe/client/{client_id}", self.prefix))
+    }
+
     /// The client id in a liveliness key produced by [`Keys::alive_client`],
     /// or `None` if `key` is not one.
     pub fn client_id_of<'k>(&self, key: &'k str) -> Option<&'k str> {
@@ -171,6 +180,12 @@ mod tests {
         );
         assert_eq!(k.alive_client_any, "teleop/@v1/bench-1/alive/client/*");
         assert_eq!(k.command, "teleop/@v1/bench-1/command");
+        assert_eq!(k.probe, "teleop/@v1/bench-1/probe");
+        assert_eq!(
+            k.probe_client("op_a").unwrap(),
+            "teleop/@v1/bench-1/probe/client/op_a"
+        );
+        assert!(k.probe_client("a*").is_err());
     }
 
     #[test]

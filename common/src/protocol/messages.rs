@@ -17,61 +17,16 @@ use crate::control::filter::FilterSpec;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
-/// Version of this protocol; it is also the `@v<N>` chunk of every key.
-pub const PROTOCOL_VERSION: u16 = 1;
+pub use super::keys::PROTOCOL_VERSION;
+pub use super::link::header::Header;
+pub use super::validate::MAX_DELAY_S;
 
 /// Longest free-text field (failed condition, suggestion, status message) [bytes].
 pub const MAX_TEXT_LEN: usize = 512;
 /// Most suggestions a refusal may carry.
 pub const MAX_SUGGESTIONS: usize = 16;
-/// Longest delay any field may state [s]; more is not a teleoperation link.
-pub const MAX_DELAY_S: f64 = 60.0;
 /// Highest loop or link rate accepted [Hz].
 pub const MAX_RATE_HZ: f64 = 100_000.0;
-
-/// Sequence number, send time and echo of the peer's last message.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Header {
-    /// Per-stream counter, +1 per message, restarting at 0 with each session.
-    pub seq: u64,
-    /// Sender's own monotonic clock when this message was sent [s].
-    pub sent_at_s: f64,
-    /// Sender's wall clock (UNIX time) when this message was sent [s], if it
-    /// has one. The receiver's `received_unix - sent_at_unix_s` is the
-    /// one-way delay when both sites' clocks agree: exact on one host, off by
-    /// the clock difference between hosts (NTP: ~1 ms, PTP: ~1 us).
-    pub sent_at_unix_s: Option<f64>,
-    /// `sent_at_s` of the last peer message the sender received, copied
-    /// verbatim: it is on the *receiver's* clock. `None` before any.
-    pub echo_peer_sent_at_s: Option<f64>,
-    /// Time the sender held that peer message: from its arrival to the
-    /// sending of this message [s]. 0 when there is no echo.
-    pub echo_hold_s: f64,
-}
-
-impl Header {
-    /// Round trip seen by the receiver of this header, on its own clock:
-    /// `received_at_s - echo_peer_sent_at_s - echo_hold_s` [s]. `None` if the
-    /// header carries no echo or the result is negative (clock misuse).
-    pub fn rtt_s(&self, received_at_s: f64) -> Option<f64> {
-        let echo = self.echo_peer_sent_at_s?;
-        let rtt = received_at_s - echo - self.echo_hold_s;
-        (rtt.is_finite() && rtt >= 0.0).then_some(rtt)
-    }
-}
-
-impl Validate for Header {
-    fn validate(&self) -> Result<(), ValidationError> {
-        finite("header.sent_at_s", self.sent_at_s)?;
-        optional("header.sent_at_unix_s", self.sent_at_unix_s, finite)?;
-        optional(
-            "header.echo_peer_sent_at_s",
-            self.echo_peer_sent_at_s,
-            finite,
-        )?;
-        in_range("header.echo_hold_s", self.echo_hold_s, 0.0, MAX_DELAY_S)
-    }
-}
 
 /// Common access to the two state streams.
 pub trait StateMessage {
@@ -341,7 +296,9 @@ impl Validate for HandshakeRequest {
             self.position_scale_m_per_rad,
             1.0,
         )?;
-        in_range("force_scale", self.force_scale, 0.0, 1e6)?;
+        // kf's rule is the config's (ScalingConfig::check_force_scale); the
+        // handshake model applies it to the pair and names scaling.force.
+        finite("force_scale", self.force_scale)?;
         positive("master_rate_hz", self.master_rate_hz, MAX_RATE_HZ)?;
         positive("link_rate_hz", self.link_rate_hz, MAX_RATE_HZ)?;
         validate_filter("force_filter", &self.force_filter, self.master_rate_hz)?;
@@ -595,8 +552,8 @@ pub struct Status {
     pub session_token: Option<u64>,
     /// Client id of the session's peer (on the server) or the rig (on the client).
     pub peer: Option<String>,
-    pub loop_timing: super::link::LoopTimingSummary,
-    pub link: super::link::LinkSummary,
+    pub loop_timing: super::link::loop_timing::LoopTimingSummary,
+    pub link: super::link::link_stats::LinkSummary,
     /// Round-trip delay certified at the handshake [s].
     pub certified_delay_s: Option<f64>,
     pub message: Option<String>,

@@ -4,6 +4,9 @@
 
 use std::fmt;
 
+/// Longest delay any field may state [s]; more is not a teleoperation link.
+pub const MAX_DELAY_S: f64 = 60.0;
+
 /// A field that failed validation: its path in the message and what is wrong.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ValidationError {
