@@ -31,15 +31,14 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
+use teleop_common::protocol::handshake::tolerated_delay_s;
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
 use teleop_common::protocol::{
-    HandshakeAccept, HandshakeReply, HandshakeRequest, HoldCause, Keys, MasterImpedance,
-    OperatorAction, OperatorCommand, OperatorCommandReply, PeerState, Side, SlaveState, Status,
-    PROTOCOL_VERSION,
+    HandshakeAccept, HandshakeReply, HoldCause, Keys, OperatorAction, OperatorCommand,
+    OperatorCommandReply, PeerState, Side, SlaveState, Status, PROTOCOL_VERSION,
 };
 use teleop_common::record::Row;
 use teleop_common::site::master::MasterSite;
-use teleop_common::stability::check_stability;
 use teleop_net::handoff::{latest, queue};
 use teleop_net::pubsub::{
     declare_alive_token, declare_state_subscriber, declare_status_publisher, publish_status,
@@ -52,12 +51,6 @@ use teleop_net::summary_text::{link_line, loop_line, opt};
 use teleop_net::{open_session, MonotonicClock};
 use tokio::sync::mpsc::{unbounded_channel, UnboundedReceiver, UnboundedSender};
 use tracing::{info, warn};
-
-/// Key of this client's probe queryable; the server's `node::client_probe_key`
-/// builds the same.
-pub fn client_probe_key(keys: &Keys, client_id: &str) -> String {
-    format!("{}/probe/client/{client_id}", keys.prefix())
-}
 
 /// Everything the client was started with, resolved.
 pub struct ClientSetup {
@@ -170,32 +163,6 @@ impl ClientSummary {
     }
 }
 
-/// The handshake request for this config.
-pub fn request_from_config(
-    cfg: &Config,
-    client_id: &str,
-    measured_rtt_p99_s: Option<f64>,
-) -> HandshakeRequest {
-    HandshakeRequest {
-        protocol_version: PROTOCOL_VERSION,
-        client_id: client_id.to_string(),
-        master: MasterImpedance {
-            inertia_kg_m2: cfg.master.desired.inertia,
-            damping_n_m_s_per_rad: cfg.master.desired.damping,
-            stiffness_n_m_per_rad: cfg.master.desired.stiffness,
-            lever_arm_m: cfg.master.lever_arm,
-        },
-        position_scale_m_per_rad: cfg.scaling.position,
-        force_scale: cfg.scaling.force,
-        force_filter: cfg.filters.force,
-        link_rate_hz: cfg.link.rate_hz,
-        master_rate_hz: cfg.master.rate_hz,
-        declared_delay_bound_s: cfg.link.delay_bound_s,
-        measured_rtt_p99_s,
-        allow_unstable: false,
-    }
-}
-
 /// Waits for Ctrl-C or SIGTERM; returns which.
 async fn stop_signal() -> String {
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
@@ -253,25 +220,11 @@ pub async fn handshake(
         rtt.p50_s.unwrap_or(f64::NAN) * 1e6,
         rtt.p99_s.unwrap_or(f64::NAN) * 1e6
     );
-    let req = request_from_config(cfg, client_id, rtt.p99_s);
+    let req = cfg.master_side().request(client_id, rtt.p99_s);
     let reply: HandshakeReply = request(session, &keys.session, &req, Duration::from_secs(20))
         .await
         .context("handshake")?;
     Ok((reply, rtt))
-}
-
-/// Largest round trip the accepted pair tolerates [s]: the client's master
-/// side with the Accept's slave impedance and position filter, checked as the
-/// server did (DESIGN §5). `None` if it fails even at T = 0 or cannot be checked.
-pub fn tolerated_delay_s(cfg: &Config, a: &HandshakeAccept) -> Option<f64> {
-    let mut c = cfg.clone();
-    c.slave.desired.mass = a.slave.mass_kg;
-    c.slave.desired.damping = a.slave.damping_n_s_per_m;
-    c.slave.desired.stiffness = a.slave.stiffness_n_per_m;
-    c.filters.position = a.position_filter;
-    check_stability(&c.two_port(), a.certified_delay_s)
-        .ok()?
-        .max_delay_s
 }
 
 /// Results of the work the main loop hands to tasks (it never waits on them).
@@ -290,7 +243,9 @@ enum Background {
 fn spawn_tolerated_delay(cfg: &Config, a: &HandshakeAccept, tx: &UnboundedSender<Background>) {
     let (cfg, a, tx) = (cfg.clone(), a.clone(), tx.clone());
     tokio::task::spawn_blocking(move || {
-        let max_delay_s = tolerated_delay_s(&cfg, &a);
+        // The handshake model's figure for this pair: the server's largest
+        // tolerated T, computed from the client's own side (DESIGN §5).
+        let max_delay_s = tolerated_delay_s(&cfg.master_side(), &a);
         let _ = tx.send(Background::MaxDelay {
             token: a.session_token,
             max_delay_s,
@@ -331,7 +286,10 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         .alive_client(&args.client_id)
         .map_err(|e| anyhow!("--client-id: {e}"))?;
     let alive_token = declare_alive_token(&session, &alive_key).await?;
-    let probes = serve_probes(&session, &client_probe_key(&keys, &args.client_id)).await?;
+    let probe_key = keys
+        .probe_client(&args.client_id)
+        .map_err(|e| anyhow!("--client-id: {e}"))?;
+    let probes = serve_probes(&session, &probe_key).await?;
     let (subscriber, slave_rx) =
         declare_state_subscriber::<SlaveState, _>(&session, &keys.slave_state, clock).await?;
     let publisher = StatePublisher::declare(&session, &keys.master_state).await?;

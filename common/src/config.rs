@@ -12,6 +12,8 @@ use thiserror::Error;
 use crate::control::filter::FilterSpec;
 use crate::control::master::MasterParams;
 use crate::control::smcpe::SlaveParams;
+use crate::protocol::handshake::{Certificate, MasterSide, Pair, SlaveSide};
+use crate::protocol::messages::{MasterImpedance, SlaveImpedance};
 use crate::safety::SupervisorParams;
 use crate::site::master::MasterSiteParams;
 use crate::site::slave::SlaveSiteParams;
@@ -140,6 +142,19 @@ pub struct ScalingConfig {
     pub force: f64,
 }
 
+impl ScalingConfig {
+    /// The one rule for kf, wherever it is checked (config, handshake
+    /// request, master controller, two-port): a finite number > 0. kf = 0
+    /// would reflect no force, and the two-port check divides by it.
+    pub fn check_force_scale(kf: f64) -> Result<(), &'static str> {
+        if kf.is_finite() && kf > 0.0 {
+            Ok(())
+        } else {
+            Err("must be a finite number > 0")
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FiltersConfig {
@@ -197,8 +212,22 @@ pub fn preset_text(name: &str) -> Result<&'static str, ConfigError> {
 
 impl Config {
     /// Parse and validate a TOML document.
+    ///
+    /// A top-level `include = "NAME"` starts from built-in preset NAME and
+    /// lets the document restate only what differs (tables merge key by
+    /// key; a value replaces the included one). The presets use it so that
+    /// Table 1 of the paper is written once, in `paper`.
     pub fn from_toml_str(text: &str) -> Result<Config, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        let doc: toml::Table =
+            toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        let cfg: Config = if doc.contains_key(INCLUDE_KEY) {
+            toml::Value::Table(resolve_includes(doc, 0)?)
+                .try_into()
+                .map_err(|e: toml::de::Error| ConfigError::Parse(e.to_string()))?
+        } else {
+            // Straight from the text: serde's errors then carry the line.
+            toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?
+        };
         cfg.validate()?;
         Ok(cfg)
     }
@@ -304,7 +333,8 @@ impl Config {
             ));
         }
         positive("scaling.position", self.scaling.position)?;
-        positive("scaling.force", self.scaling.force)?;
+        ScalingConfig::check_force_scale(self.scaling.force)
+            .map_err(|why| range("scaling.force", self.scaling.force, why))?;
         filter("filters.force", &self.filters.force, m.rate_hz)?;
         filter("filters.position", &self.filters.position, s.rate_hz)?;
         let l = &self.link;
@@ -401,6 +431,16 @@ impl Config {
         }
     }
 
+    /// What the supervisor enforces in a session the handshake certified:
+    /// this (the server's) config's limits with the certificate's T and
+    /// watchdog (the pair's exchange rate, not only this side's).
+    pub fn session_supervisor_params(&self, cert: &Certificate) -> SupervisorParams {
+        SupervisorParams {
+            watchdog_s: cert.watchdog_s(),
+            ..self.supervisor_params(cert.certified_delay_s())
+        }
+    }
+
     /// The master site: controller and velocity estimate.
     pub fn master_site_params(&self) -> MasterSiteParams {
         MasterSiteParams {
@@ -409,47 +449,106 @@ impl Config {
         }
     }
 
-    /// The two-port the stability check sees (DESIGN §5): the desired
-    /// impedances, the scaling and the filters the loops really run.
-    pub fn two_port(&self) -> TwoPortParams {
-        TwoPortParams {
-            lever_arm_m: self.master.lever_arm,
-            master_inertia_kg_m2: self.master.desired.inertia,
-            master_damping_nms_per_rad: self.master.desired.damping,
-            master_stiffness_nm_per_rad: self.master.desired.stiffness,
-            slave_mass_kg: self.slave.desired.mass,
-            slave_damping_ns_per_m: self.slave.desired.damping,
-            slave_stiffness_n_per_m: self.slave.desired.stiffness,
+    /// The client's side of the handshake (DESIGN §9): what this config's
+    /// master runs. `master_side().request(..)` is the handshake request.
+    pub fn master_side(&self) -> MasterSide {
+        let m = &self.master;
+        MasterSide {
+            impedance: MasterImpedance {
+                inertia_kg_m2: m.desired.inertia,
+                damping_n_m_s_per_rad: m.desired.damping,
+                stiffness_n_m_per_rad: m.desired.stiffness,
+                lever_arm_m: m.lever_arm,
+            },
             position_scale_m_per_rad: self.scaling.position,
             force_scale: self.scaling.force,
             force_filter: self.filters.force,
-            position_filter: self.filters.position,
+            master_rate_hz: m.rate_hz,
+            link_rate_hz: self.link.rate_hz,
+            declared_delay_bound_s: self.link.delay_bound_s,
         }
     }
 
-    /// The round trip a session is certified for [s]: the larger of the
-    /// declared bound and the measured p99 times the margin, plus the
-    /// exchange's sample-and-hold (issue 4's handshake rule).
+    /// The server's side of the handshake: what this config's slave runs.
+    pub fn slave_side(&self) -> SlaveSide {
+        let s = &self.slave;
+        SlaveSide {
+            impedance: SlaveImpedance {
+                mass_kg: s.desired.mass,
+                damping_n_s_per_m: s.desired.damping,
+                stiffness_n_per_m: s.desired.stiffness,
+            },
+            position_scale_m_per_rad: self.scaling.position,
+            position_filter: self.filters.position,
+            slave_rate_hz: s.rate_hz,
+            link_rate_hz: self.link.rate_hz,
+            declared_delay_bound_s: self.link.delay_bound_s,
+            rtt_margin: self.link.rtt_margin,
+            watchdog_s: self.link.watchdog_s,
+        }
+    }
+
+    /// This config on both sides: the pair the offline runner runs and a
+    /// handshake between two sites loading it would certify.
+    pub fn pair(&self) -> Pair {
+        Pair::new(self.master_side(), self.slave_side())
+    }
+
+    /// The two-port the stability check sees (DESIGN §5) for this config on
+    /// both sides.
+    pub fn two_port(&self) -> TwoPortParams {
+        self.pair().two_port()
+    }
+
+    /// The round trip T a session of this config on both sides is certified
+    /// for [s] ([`crate::protocol::handshake::certified_delay_s`]).
     pub fn certified_delay_s(&self, measured_rtt_p99_s: Option<f64>) -> f64 {
-        let measured = measured_rtt_p99_s.map_or(0.0, |r| r * self.link.rtt_margin);
-        self.link.delay_bound_s.max(measured) + self.exchange_hold_delay_s()
+        self.pair().certified_delay_s(measured_rtt_p99_s)
     }
 
-    /// The sample-and-hold delay the exchange adds to the round trip [s]: a
-    /// value sent at `link.rate_hz` and read by a loop waits on average half a
-    /// link period in each direction, at worst a whole one. The worst case is
-    /// what the certificate must cover.
-    pub fn exchange_hold_delay_s(&self) -> f64 {
-        2.0 / self.link.rate_hz + 1.0 / self.master.rate_hz + 1.0 / self.slave.rate_hz
-    }
-
-    /// The master watchdog [s]: configured, or derived as ten link periods
-    /// plus the certified round trip.
+    /// The master watchdog [s] for this config on both sides
+    /// ([`crate::protocol::handshake::watchdog_s`]).
     pub fn watchdog_s(&self, certified_delay_s: f64) -> f64 {
-        if self.link.watchdog_s > 0.0 {
-            self.link.watchdog_s
-        } else {
-            10.0 / self.link.rate_hz + certified_delay_s
+        self.pair().watchdog_s(certified_delay_s)
+    }
+}
+
+/// The top-level key naming the preset a document starts from.
+const INCLUDE_KEY: &str = "include";
+/// Deepest chain of includes followed (a preset including one that includes...).
+const MAX_INCLUDE_DEPTH: usize = 4;
+
+/// `doc` over the preset its `include` names, recursively.
+fn resolve_includes(mut doc: toml::Table, depth: usize) -> Result<toml::Table, ConfigError> {
+    let Some(include) = doc.remove(INCLUDE_KEY) else {
+        return Ok(doc);
+    };
+    let name = include.as_str().ok_or_else(|| {
+        ConfigError::Parse(format!(
+            "`{INCLUDE_KEY}` must name a preset ({}), not {include}",
+            PRESET_NAMES.join(", ")
+        ))
+    })?;
+    if depth >= MAX_INCLUDE_DEPTH {
+        return Err(ConfigError::Parse(format!(
+            "`{INCLUDE_KEY} = \"{name}\"`: more than {MAX_INCLUDE_DEPTH} nested includes (a cycle?)"
+        )));
+    }
+    let base: toml::Table =
+        toml::from_str(preset_text(name)?).map_err(|e| ConfigError::Parse(e.to_string()))?;
+    let mut base = resolve_includes(base, depth + 1)?;
+    merge(&mut base, doc);
+    Ok(base)
+}
+
+/// Put `over` onto `base`: tables merge key by key, anything else replaces.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
         }
     }
 }
@@ -596,6 +695,51 @@ mod tests {
         assert!(lb.certified_delay_s(None) >= 0.005);
         let wan = Config::preset("wan").unwrap();
         assert!(wan.certified_delay_s(None) >= 0.5);
+    }
+
+    #[test]
+    fn table_1_is_written_once_and_the_other_presets_include_it() {
+        let paper = Config::preset("paper").unwrap();
+        for name in ["loopback", "wan"] {
+            let text = preset_text(name).unwrap();
+            assert!(text.contains("include = \"paper\""), "{name}");
+            assert!(
+                !text.contains("[master.plant]") && !text.contains("[slave.plant]"),
+                "{name} restates Table 1"
+            );
+            let cfg = Config::preset(name).unwrap();
+            assert_eq!(cfg.master.plant, paper.master.plant, "{name}");
+            assert_eq!(cfg.slave.plant, paper.slave.plant, "{name}");
+        }
+        // Table 1 (Zareinejad et al. 2009).
+        assert_eq!(paper.slave.plant.mass, 2.17);
+        assert_eq!(paper.slave.plant.damping, 1078.0);
+        assert_eq!(paper.slave.plant.stiffness, 3.0e5);
+        assert_eq!(paper.master.plant.inertia, 3.5e-5);
+        assert_eq!(paper.master.plant.damping, 0.0023);
+    }
+
+    #[test]
+    fn a_document_may_include_a_preset_and_restate_only_what_differs() {
+        let cfg =
+            Config::from_toml_str("include = \"loopback\"\n[smcpe]\ngamma = 300.0\n").unwrap();
+        let lb = Config::preset("loopback").unwrap();
+        assert_eq!(cfg.smcpe.gamma, 300.0);
+        assert_eq!(cfg.smcpe.phi, lb.smcpe.phi);
+        assert_eq!(cfg.slave.desired, lb.slave.desired);
+        let err = Config::from_toml_str("include = \"lan\"")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("unknown preset `lan`"), "{err}");
+        let err = Config::from_toml_str("include = 3")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("`include` must name a preset"), "{err}");
+        // Unknown keys are still named through an include.
+        let err = Config::from_toml_str("include = \"paper\"\n[smcpe]\ngama = 1.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("gama"), "{err}");
     }
 
     #[test]

@@ -3,7 +3,6 @@
 //! and reused:
 //! - [`cli`]: the command line;
 //! - [`model`]: the hysteresis model (a file, or identified from the simulated stage);
-//! - [`handshake`]: the pure Accept/Refuse decision (version, scaling, Llewellyn);
 //! - [`slave_loop`]: the loop body (parking, sessions, Hold, shutdown ramp);
 //! - [`node`]: the Zenoh side around the loop thread, and the exit summary;
 //! - [`status_view`]: the compact status view on stderr (live or plain lines);
@@ -12,7 +11,6 @@
 //! "DESIGN §N" in these docs means section N of `docs/DESIGN.md` at the
 //! repository's root.
 pub mod cli;
-pub mod handshake;
 pub mod model;
 pub mod node;
 pub mod slave_loop;

@@ -12,13 +12,12 @@
 //!
 //! Handshake: version; busy (another live client holds the rig); scaling;
 //! the client's liveliness token; `--probes` round-trip probes to the
-//! client's probe queryable; the Llewellyn check in
-//! [`crate::handshake::evaluate`] at T = certified_delay_s(max(client p99,
-//! server p99)); on Accept the subscriber switches to the new token, the
+//! client's probe queryable; the handshake model
+//! ([`teleop_common::protocol::handshake::evaluate`]: Llewellyn at
+//! T = certified_delay_s(max(client p99, server p99))); on Accept the subscriber switches to the new token, the
 //! loop gets an [`EngageCommand`], and only then is the Accept sent.
 
 use crate::cli::Args;
-use crate::handshake::{self, Decision};
 use crate::model::ModelOrigin;
 use crate::slave_loop::{
     EngageCommand, FinalReport, HoldEvent, LoopFlags, LoopIo, OperatorHold, SlaveLoop,
@@ -34,6 +33,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use teleop_common::config::Config;
 use teleop_common::hysteresis::HysteresisModel;
+use teleop_common::protocol::handshake::{self, Decision};
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
 use teleop_common::protocol::{
     HandshakeReply, HandshakeRequest, HoldCause, Keys, MasterState, OperatorAction,
@@ -54,12 +54,6 @@ use teleop_net::summary_text::{link_line, loop_line, opt};
 use teleop_net::{open_session, MonotonicClock};
 use teleop_world::SimStage;
 use tracing::{error, info, warn};
-
-/// Key of a client's probe queryable (the server measures the round trip
-/// to it at the handshake). The client declares the same key.
-pub fn client_probe_key(keys: &Keys, client_id: &str) -> String {
-    format!("{}/probe/client/{client_id}", keys.prefix())
-}
 
 /// Everything the server was started with, resolved.
 pub struct ServerSetup {
@@ -743,7 +737,8 @@ async fn handle_handshake(
         info!("handshake from {id} refused: the rig is held by {holder}");
         return refuse(Refusal::Busy { holder });
     }
-    if let Err(r) = handshake::check_scaling(&sh.cfg, req) {
+    let slave = sh.cfg.slave_side();
+    if let Err(r) = handshake::check_scaling(&slave, req) {
         return refuse(r);
     }
     // The client's liveliness token must be visible: losing it is how a
@@ -759,7 +754,10 @@ async fn handle_handshake(
         tokio::time::sleep(Duration::from_millis(10)).await;
         waited += 1;
     }
-    let probe_key = client_probe_key(&sh.keys, &id);
+    let probe_key = match sh.keys.probe_client(&id) {
+        Ok(k) => k,
+        Err(e) => return refuse(Refusal::BadRequest(format!("client id: {e}"))),
+    };
     // Warm-up, as on the client: a fresh route's first queries are slow.
     let _ = measure_rtt(
         &sh.session,
@@ -796,13 +794,10 @@ async fn handle_handshake(
             )))
         }
     };
-    let measured = match (server_p99, req.measured_rtt_p99_s) {
-        (Some(a), Some(b)) => Some(a.max(b)),
-        (a, b) => a.or(b),
-    };
-    let (cfg, r, allow) = (sh.cfg.clone(), req.clone(), sh.args.allow_unstable);
+    let measured = handshake::larger_p99(server_p99, req.measured_rtt_p99_s);
+    let (r, allow) = (req.clone(), sh.args.allow_unstable);
     let decision =
-        match tokio::task::spawn_blocking(move || handshake::evaluate(&cfg, &r, measured, allow))
+        match tokio::task::spawn_blocking(move || handshake::evaluate(&slave, &r, measured, allow))
             .await
         {
             Ok(d) => d,
@@ -832,10 +827,9 @@ async fn handle_handshake(
         warn!(
             "!!! ACCEPTING GAINS THAT ARE NOT ABSOLUTELY STABLE (--allow-unstable): eta_min = {:.4} \
              at T = {:.3} ms; they tolerate at most {} !!!",
-            cert.report.eta_min,
-            cert.certified_delay_s * 1e3,
-            cert.report
-                .max_delay_s
+            cert.eta_min(),
+            cert.certified_delay_s() * 1e3,
+            cert.max_delay_s()
                 .map_or("no delay at all".into(), |t| format!("{:.4} ms", t * 1e3))
         );
     }
@@ -847,10 +841,10 @@ async fn handle_handshake(
     }
     sh.flags.peer_alive.store(true, Ordering::Relaxed);
     sh.subscriber.set_session_token(Some(token));
-    let t = cert.certified_delay_s;
+    let t = cert.certified_delay_s();
     cmd_tx.write(EngageCommand {
         token,
-        limits: cert.combined.supervisor_params(t),
+        limits: sh.cfg.session_supervisor_params(&cert),
         accepted_at_s: sh.clock.now_s(),
     });
     *lock(&sh.certified_delay_s) = Some(t);
@@ -859,7 +853,7 @@ async fn handle_handshake(
         client_id: id.clone(),
         token,
         certified_delay_s: t,
-        eta_min: cert.report.eta_min,
+        eta_min: cert.eta_min(),
         client_rtt_p99_s: req.measured_rtt_p99_s,
         server_rtt_p99_s: server_p99,
         unstable_override: cert.unstable_override,
@@ -867,8 +861,8 @@ async fn handle_handshake(
     info!(
         "handshake from {id} accepted: T = {:.3} ms, eta_min = {:.4}, watchdog {:.1} ms",
         t * 1e3,
-        cert.report.eta_min,
-        cert.combined.watchdog_s(t) * 1e3
+        cert.eta_min(),
+        cert.watchdog_s() * 1e3
     );
     HandshakeReply::Accept(cert.accept(token))
 }

@@ -145,6 +145,13 @@ fn inject_delay_runs_with_the_papers_delays_and_wan_passes_the_check() {
     let st = s.stability.as_ref().unwrap();
     assert!(st.report.absolutely_stable, "{st:?}");
     assert!(out.stability_warning.is_none());
+    // T is the handshake's one formula, with T1 + T2 as the measured round
+    // trip: max(0.5 s declared, 0.4 s x 1.5) + the exchange hold = 0.6022 s.
+    let wan = Config::preset("wan").unwrap();
+    let t = wan.certified_delay_s(Some(s.t1_s + s.t2_s));
+    assert_eq!(st.certified_delay_s, t);
+    assert_eq!(st.report.delay_s, t);
+    assert!((t - 0.6022).abs() < 1e-9, "{t}");
     assert!(s.puncture_time_s.is_some());
     assert!(
         s.puncture_felt_s.unwrap() > s.puncture_time_s.unwrap() + 0.1,

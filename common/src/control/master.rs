@@ -34,23 +34,6 @@ pub struct MasterParams {
 }
 
 impl MasterParams {
-    /// Table 1 of the paper, kf = 400, no force filter, 1 N m limit, 10 kHz.
-    pub fn paper() -> MasterParams {
-        MasterParams {
-            plant_inertia_kg_m2: 0.35e-4,
-            plant_damping_n_m_s_per_rad: 0.0023,
-            plant_stiffness_n_m_per_rad: 0.0,
-            desired_inertia_kg_m2: 2e-5,
-            desired_damping_n_m_s_per_rad: 9e-5,
-            desired_stiffness_n_m_per_rad: 0.0,
-            lever_arm_m: 0.15,
-            force_scale: 400.0,
-            force_filter: FilterSpec::NONE,
-            torque_limit_nm: 1.0,
-            sample_rate_hz: 10_000.0,
-        }
-    }
-
     /// Range checks; the error names the field.
     pub fn validate(&self) -> Result<(), ControlError> {
         positive("plant_inertia_kg_m2", self.plant_inertia_kg_m2)?;
@@ -72,7 +55,8 @@ impl MasterParams {
             self.desired_stiffness_n_m_per_rad,
         )?;
         positive("lever_arm_m", self.lever_arm_m)?;
-        non_negative("force_scale", self.force_scale)?;
+        crate::config::ScalingConfig::check_force_scale(self.force_scale)
+            .map_err(|why| ControlError::bad("force_scale", self.force_scale, why))?;
         positive("torque_limit_nm", self.torque_limit_nm)?;
         positive("sample_rate_hz", self.sample_rate_hz)?;
         Ok(())

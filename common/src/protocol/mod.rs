@@ -1,8 +1,15 @@
-//! Wire protocol: versioned messages, key expressions, the one codec, and
-//! the pure link bookkeeping (sequence filter, round-trip and loop timing
-//! statistics). No I/O here; teleop-net moves the bytes.
+//! Wire protocol: versioned messages, key expressions, the one codec, the
+//! pure link bookkeeping (sequence filter, round-trip and loop timing
+//! statistics) and the handshake model. No I/O here; teleop-net moves the
+//! bytes.
+//!
+//! Who imports whom (no circle): `validate` and `keys` import nothing here;
+//! `link` imports `validate`; `messages` imports `keys`, `link`, `validate`;
+//! `codec` imports `validate`; `handshake` imports `messages` (and the
+//! stability check).
 
 pub mod codec;
+pub mod handshake;
 pub mod keys;
 pub mod link;
 pub mod messages;

@@ -508,9 +508,9 @@ pub fn design_gain_set(
             "handle_damping_ns_per_m must be finite and > 0",
         ));
     }
-    if !(goal.force_scale.is_finite() && goal.force_scale > 0.0) {
+    if crate::config::ScalingConfig::check_force_scale(goal.force_scale).is_err() {
         return Err(StabilityError::InvalidGoal(
-            "force_scale must be finite and > 0",
+            "force_scale (scaling.force) must be a finite number > 0",
         ));
     }
     let t_design = goal.delay_s * goal.delay_margin;

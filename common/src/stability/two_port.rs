@@ -149,23 +149,6 @@ pub fn validate_delay(delay_s: f64) -> Result<(), StabilityError> {
 }
 
 impl TwoPortParams {
-    /// Table 1 of the paper (desired column), no filters.
-    pub fn paper_table1() -> Self {
-        TwoPortParams {
-            lever_arm_m: 0.15,
-            master_inertia_kg_m2: 2e-5,
-            master_damping_nms_per_rad: 9e-5,
-            master_stiffness_nm_per_rad: 0.0,
-            slave_mass_kg: 0.8,
-            slave_damping_ns_per_m: 5.0,
-            slave_stiffness_n_per_m: 1e5,
-            position_scale_m_per_rad: 1e-4 / std::f64::consts::PI,
-            force_scale: 400.0,
-            force_filter: FilterSpec::NONE,
-            position_filter: FilterSpec::NONE,
-        }
-    }
-
     /// Rejects what the model is not defined for: non-finite values, a
     /// non-positive lever arm, inertia, mass or scale, a bad filter.
     /// Negative damping or stiffness is *not* an error: it is a well-defined
@@ -185,7 +168,8 @@ impl TwoPortParams {
         finite("slave_damping_ns_per_m", self.slave_damping_ns_per_m)?;
         finite("slave_stiffness_n_per_m", self.slave_stiffness_n_per_m)?;
         positive("position_scale_m_per_rad", self.position_scale_m_per_rad)?;
-        positive("force_scale", self.force_scale)?;
+        crate::config::ScalingConfig::check_force_scale(self.force_scale)
+            .map_err(|why| invalid("force_scale", self.force_scale, why))?;
         check_filter(
             "force_filter.order",
             "force_filter.cutoff_hz",

@@ -78,7 +78,7 @@ fn print_text(o: &Output, cfg: &teleop_common::config::Config) {
     }
     println!(
         "a handshake adds the exchange's sample-and-hold ({:.4} s): it would certify T = {:.6} s, {}",
-        cfg.exchange_hold_delay_s(),
+        cfg.pair().exchange_hold_delay_s(),
         o.handshake_delay_s,
         match r.max_delay_s {
             Some(t) if t >= o.handshake_delay_s => "which these gains cover",

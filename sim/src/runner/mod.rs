@@ -36,7 +36,7 @@ use summary::{pct_of_peak, Figures, HoldSummary, StabilitySummary};
 use teleop_common::config::{Config, ConfigError};
 use teleop_common::control::ControlError;
 use teleop_common::hysteresis::{HysteresisError, HysteresisModel, IdentifyOptions};
-use teleop_common::stability::{check_stability, StabilityError};
+use teleop_common::stability::StabilityError;
 use teleop_world::{WorldError, WorldParams};
 
 /// Why a run could not be set up. Every message names the key or input.
@@ -345,16 +345,23 @@ impl PreparedRun {
 
     fn execute_teleop(&self, fit: &ModelFit) -> Result<RunOutput, RunError> {
         let cfg = &self.config;
-        let hold_s = cfg.exchange_hold_delay_s();
+        // The handshake's own model, with T1 + T2 as the measured round trip:
+        // the T a live server would certify, and its check.
+        let pair = cfg.pair();
+        let hold_s = pair.exchange_hold_delay_s();
         let round_trip = self.t1_s + self.t2_s;
-        let report = check_stability(&cfg.two_port(), round_trip + hold_s)?;
+        let cert = pair.certify(Some(round_trip))?;
+        let report = cert.report;
+        let certified_delay_s = cert.certified_delay_s;
         let stability_warning = (!report.absolutely_stable).then(|| {
             format!(
-                "the gains of {} are NOT absolutely stable at T1 + T2 + exchange hold = {:.4} s \
-                 (eta_min = {:.3}; largest round trip they tolerate: {}); a live server would \
-                 refuse this session. Running anyway to show what happens.",
+                "the gains of {} are NOT absolutely stable at the T a handshake would certify \
+                 for T1 + T2 = {:.4} s: T = {:.4} s (eta_min = {:.3}; largest round trip they \
+                 tolerate: {}); a live server would refuse this session. Running anyway to show \
+                 what happens.",
                 self.config_label,
-                round_trip + hold_s,
+                round_trip,
+                certified_delay_s,
                 report.eta_min,
                 report
                     .max_delay_s
@@ -401,6 +408,7 @@ impl PreparedRun {
         s.refused_samples = lp.slave_site().refused() + lp.master_site().refused();
         s.stability = Some(StabilitySummary {
             round_trip_s: round_trip,
+            certified_delay_s,
             exchange_hold_s: hold_s,
             report,
         });

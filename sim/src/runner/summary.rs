@@ -31,12 +31,17 @@ use serde::Serialize;
 use teleop_common::protocol::messages::HoldCause;
 use teleop_common::stability::StabilityReport;
 
-/// The stability check of the run's delay.
+/// The stability check of the run's delay, as a handshake would make it
+/// (`teleop_common::protocol::handshake`, T1 + T2 taken as the measured
+/// round trip).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct StabilitySummary {
     /// T1 + T2 of the run [s].
     pub round_trip_s: f64,
-    /// The exchange's worst-case sample-and-hold added to it [s].
+    /// The round trip T the handshake would certify for it, and the check's
+    /// delay: max(declared bound, T1 + T2 x margin) + exchange hold [s].
+    pub certified_delay_s: f64,
+    /// The exchange's worst-case sample-and-hold included in T [s].
     pub exchange_hold_s: f64,
     #[serde(flatten)]
     pub report: StabilityReport,

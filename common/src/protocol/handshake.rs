@@ -1,0 +1,458 @@
+//! The one model of the handshake (DESIGN §9), pure (no I/O, no clock): what the client
+//! asks for, the two-port the pair forms, the round trip T it is certified
+//! for, and the decision. The server, the client (its tolerated delay), the
+//! offline runner and the tests all call it; the sites only add the I/O
+//! (busy check, liveliness, probes, replying, engaging).
+//!
+//! - [`MasterSide`]: what the client runs (its config, or its request).
+//! - [`SlaveSide`]: what the server runs (its config).
+//! - [`Pair`]: the two together: the combined two-port (DESIGN §5) and the
+//!   certified round trip [`Pair::certified_delay_s`], the one formula.
+//! - [`evaluate`]: version, scaling, then the absolute-stability check of
+//!   the pair at T: [`Decision::Accept`] with a [`Certificate`], or
+//!   [`Decision::Refuse`] with the reason and the suggested gain changes.
+//! - [`tolerated_delay_s`]: the client's side of the certificate, from its
+//!   own master side and the Accept.
+
+use super::messages::{
+    HandshakeAccept, HandshakeRequest, MasterImpedance, Refusal, SlaveImpedance, MAX_SUGGESTIONS,
+    MAX_TEXT_LEN, PROTOCOL_VERSION,
+};
+use crate::control::filter::FilterSpec;
+use crate::stability::{
+    check_stability, max_delay_s, suggest, FailedCondition, StabilityError, StabilityReport,
+    TwoPortParams,
+};
+
+/// Relative difference of two scales that still counts as equal (they are
+/// written in decimal in two config files).
+const SCALE_REL_TOL: f64 = 1e-9;
+
+/// The client's side of the two-port and of the exchange.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MasterSide {
+    /// j̄m, b̄m, k̄m and Lm (DESIGN §2).
+    pub impedance: MasterImpedance,
+    /// kp the client multiplies its angle with [m/rad] (DESIGN §1).
+    pub position_scale_m_per_rad: f64,
+    /// kf [-] (DESIGN §1).
+    pub force_scale: f64,
+    /// Ff, on the received force at the master.
+    pub force_filter: FilterSpec,
+    /// Master loop rate [Hz].
+    pub master_rate_hz: f64,
+    /// Rate the master sends its state at [Hz].
+    pub link_rate_hz: f64,
+    /// Round trip T1 + T2 the operator declares [s].
+    pub declared_delay_bound_s: f64,
+}
+
+impl MasterSide {
+    /// The master side a request states.
+    pub fn from_request(req: &HandshakeRequest) -> MasterSide {
+        MasterSide {
+            impedance: req.master,
+            position_scale_m_per_rad: req.position_scale_m_per_rad,
+            force_scale: req.force_scale,
+            force_filter: req.force_filter,
+            master_rate_hz: req.master_rate_hz,
+            link_rate_hz: req.link_rate_hz,
+            declared_delay_bound_s: req.declared_delay_bound_s,
+        }
+    }
+
+    /// The handshake request for this side, with the p99 of the round trip
+    /// the client's probes measured.
+    pub fn request(&self, client_id: &str, measured_rtt_p99_s: Option<f64>) -> HandshakeRequest {
+        HandshakeRequest {
+            protocol_version: PROTOCOL_VERSION,
+            client_id: client_id.to_string(),
+            master: self.impedance,
+            position_scale_m_per_rad: self.position_scale_m_per_rad,
+            force_scale: self.force_scale,
+            force_filter: self.force_filter,
+            link_rate_hz: self.link_rate_hz,
+            master_rate_hz: self.master_rate_hz,
+            declared_delay_bound_s: self.declared_delay_bound_s,
+            measured_rtt_p99_s,
+            allow_unstable: false,
+        }
+    }
+}
+
+/// The server's side of the two-port and of the exchange.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlaveSide {
+    /// m̄s, b̄s, k̄s (DESIGN §4).
+    pub impedance: SlaveImpedance,
+    /// kp the slave turns the received angle into its reference with [m/rad].
+    pub position_scale_m_per_rad: f64,
+    /// Fp, on the received reference at the slave.
+    pub position_filter: FilterSpec,
+    /// Slave loop rate [Hz].
+    pub slave_rate_hz: f64,
+    /// Rate the slave sends its state at [Hz].
+    pub link_rate_hz: f64,
+    /// Round trip T1 + T2 the server's config declares [s].
+    pub declared_delay_bound_s: f64,
+    /// Margin on the measured round-trip p99 [-] (>= 1).
+    pub rtt_margin: f64,
+    /// Configured master watchdog [s]; 0 = derived (see [`watchdog_s`]).
+    pub watchdog_s: f64,
+}
+
+/// A master side and a slave side together: what the two sites run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pair {
+    pub master: MasterSide,
+    pub slave: SlaveSide,
+}
+
+/// The two-port of a master side with a slave's impedance and position
+/// filter (DESIGN §5). kp is the master's: the pair is only checked once
+/// the scales agree ([`check_scaling`]).
+fn two_port_of(
+    m: &MasterSide,
+    slave: &SlaveImpedance,
+    position_filter: FilterSpec,
+) -> TwoPortParams {
+    TwoPortParams {
+        lever_arm_m: m.impedance.lever_arm_m,
+        master_inertia_kg_m2: m.impedance.inertia_kg_m2,
+        master_damping_nms_per_rad: m.impedance.damping_n_m_s_per_rad,
+        master_stiffness_nm_per_rad: m.impedance.stiffness_n_m_per_rad,
+        slave_mass_kg: slave.mass_kg,
+        slave_damping_ns_per_m: slave.damping_n_s_per_m,
+        slave_stiffness_n_per_m: slave.stiffness_n_per_m,
+        position_scale_m_per_rad: m.position_scale_m_per_rad,
+        force_scale: m.force_scale,
+        force_filter: m.force_filter,
+        position_filter,
+    }
+}
+
+/// The certified round trip T (DESIGN §9, eq. 9.2): the larger of the declared bound
+/// and the measured p99 times the margin, plus the exchange's worst-case
+/// sample-and-hold. The one formula: handshake, config and offline runner
+/// all come here.
+pub fn certified_delay_s(
+    declared_delay_bound_s: f64,
+    rtt_margin: f64,
+    measured_rtt_p99_s: Option<f64>,
+    exchange_hold_delay_s: f64,
+) -> f64 {
+    let measured = measured_rtt_p99_s.map_or(0.0, |r| r * rtt_margin);
+    declared_delay_bound_s.max(measured) + exchange_hold_delay_s
+}
+
+/// The sample-and-hold delay the exchange adds to the round trip [s] (DESIGN
+/// §9, eq. 9.3): a
+/// value sent every link period and read by a loop waits at worst a whole
+/// link period in each direction and a whole loop period at each reader.
+/// The slower exchange bounds both directions (conservative when the two
+/// sides' rates differ).
+pub fn exchange_hold_delay_s(link_rate_hz: f64, master_rate_hz: f64, slave_rate_hz: f64) -> f64 {
+    2.0 / link_rate_hz + 1.0 / master_rate_hz + 1.0 / slave_rate_hz
+}
+
+/// The master watchdog [s]: configured (> 0), or derived as ten link periods
+/// plus the certified round trip.
+pub fn watchdog_s(configured_s: f64, link_rate_hz: f64, certified_delay_s: f64) -> f64 {
+    if configured_s > 0.0 {
+        configured_s
+    } else {
+        10.0 / link_rate_hz + certified_delay_s
+    }
+}
+
+/// The round trip T a pair is certified for and the check at T.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Certification {
+    /// T [s] ([`Pair::certified_delay_s`]).
+    pub certified_delay_s: f64,
+    /// The measured round-trip p99 that entered T [s].
+    pub measured_rtt_p99_s: Option<f64>,
+    /// Llewellyn's check of the pair's two-port at T; its `max_delay_s` is
+    /// the largest T the pair tolerates.
+    pub report: StabilityReport,
+}
+
+impl Certification {
+    /// Largest tolerated T minus the certified T [s]; `None` if the gains
+    /// tolerate no delay at all.
+    pub fn margin_s(&self) -> Option<f64> {
+        self.report
+            .max_delay_s
+            .map(|max| max - self.certified_delay_s)
+    }
+}
+
+impl Pair {
+    pub fn new(master: MasterSide, slave: SlaveSide) -> Pair {
+        Pair { master, slave }
+    }
+
+    /// The combined two-port (DESIGN §5): the master's impedance, lever arm,
+    /// scales and force filter with the slave's impedance and position filter.
+    pub fn two_port(&self) -> TwoPortParams {
+        two_port_of(
+            &self.master,
+            &self.slave.impedance,
+            self.slave.position_filter,
+        )
+    }
+
+    /// The exchange's rate: the slower of the two sides' [Hz] (DESIGN §9, eq. 9.1).
+    pub fn link_rate_hz(&self) -> f64 {
+        self.master.link_rate_hz.min(self.slave.link_rate_hz)
+    }
+
+    /// The larger of the two declared round-trip bounds [s] (eq. 9.1).
+    pub fn declared_delay_bound_s(&self) -> f64 {
+        self.master
+            .declared_delay_bound_s
+            .max(self.slave.declared_delay_bound_s)
+    }
+
+    /// [`exchange_hold_delay_s`] of this pair [s].
+    pub fn exchange_hold_delay_s(&self) -> f64 {
+        exchange_hold_delay_s(
+            self.link_rate_hz(),
+            self.master.master_rate_hz,
+            self.slave.slave_rate_hz,
+        )
+    }
+
+    /// [`certified_delay_s`] of this pair [s].
+    pub fn certified_delay_s(&self, measured_rtt_p99_s: Option<f64>) -> f64 {
+        certified_delay_s(
+            self.declared_delay_bound_s(),
+            self.slave.rtt_margin,
+            measured_rtt_p99_s,
+            self.exchange_hold_delay_s(),
+        )
+    }
+
+    /// The master watchdog of a session certified at `certified_delay_s` [s].
+    pub fn watchdog_s(&self, certified_delay_s: f64) -> f64 {
+        watchdog_s(
+            self.slave.watchdog_s,
+            self.link_rate_hz(),
+            certified_delay_s,
+        )
+    }
+
+    /// T for `measured_rtt_p99_s` and the check of the two-port at T.
+    pub fn certify(
+        &self,
+        measured_rtt_p99_s: Option<f64>,
+    ) -> Result<Certification, StabilityError> {
+        let t = self.certified_delay_s(measured_rtt_p99_s);
+        Ok(Certification {
+            certified_delay_s: t,
+            measured_rtt_p99_s,
+            report: check_stability(&self.two_port(), t)?,
+        })
+    }
+
+    /// The stability part of the decision (DESIGN §9, eq. 9.4): Accept if the
+    /// pair is absolutely stable at T (or `allow_unstable`), else Refuse with the failed
+    /// condition and what to change.
+    pub fn decide(&self, measured_rtt_p99_s: Option<f64>, allow_unstable: bool) -> Decision {
+        let c = match self.certify(measured_rtt_p99_s) {
+            Ok(c) => c,
+            Err(e) => {
+                return Decision::Refuse(Refusal::BadRequest(clip(&format!(
+                    "the combined two-port cannot be checked: {e}"
+                ))))
+            }
+        };
+        if !c.report.absolutely_stable && !allow_unstable {
+            return Decision::Refuse(Refusal::Unstable {
+                eta_min: c.report.eta_min,
+                omega_at_min_rad_s: c.report.omega_at_min_rad_s,
+                max_delay_s: c.report.max_delay_s,
+                certified_delay_s: c.certified_delay_s,
+                failed_condition: describe(c.report.failed_condition),
+                suggestions: suggestions(&self.two_port(), c.certified_delay_s),
+            });
+        }
+        Decision::Accept(Box::new(Certificate {
+            pair: *self,
+            unstable_override: !c.report.absolutely_stable,
+            certification: c,
+        }))
+    }
+}
+
+/// The handshake's outcome, before a token is issued.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Decision {
+    Accept(Box<Certificate>),
+    Refuse(Refusal),
+}
+
+/// What an accepted handshake certified.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Certificate {
+    /// What the two sites run together.
+    pub pair: Pair,
+    /// T, the check at T, and the largest tolerated T.
+    pub certification: Certification,
+    /// The gains fail the check and were accepted only because the server
+    /// runs with --allow-unstable.
+    pub unstable_override: bool,
+}
+
+impl Certificate {
+    /// T [s].
+    pub fn certified_delay_s(&self) -> f64 {
+        self.certification.certified_delay_s
+    }
+    /// min over w > 0 of eta(w) at T (>= 1 is stable).
+    pub fn eta_min(&self) -> f64 {
+        self.certification.report.eta_min
+    }
+    /// Largest round trip the pair tolerates [s].
+    pub fn max_delay_s(&self) -> Option<f64> {
+        self.certification.report.max_delay_s
+    }
+    /// Largest tolerated T minus T [s].
+    pub fn margin_s(&self) -> Option<f64> {
+        self.certification.margin_s()
+    }
+    pub fn report(&self) -> &StabilityReport {
+        &self.certification.report
+    }
+    /// The master watchdog of this session [s].
+    pub fn watchdog_s(&self) -> f64 {
+        self.pair.watchdog_s(self.certified_delay_s())
+    }
+
+    /// The Accept message for `token`.
+    pub fn accept(&self, token: u64) -> HandshakeAccept {
+        let s = &self.pair.slave;
+        HandshakeAccept {
+            session_token: token,
+            slave: s.impedance,
+            position_filter: s.position_filter,
+            slave_rate_hz: s.slave_rate_hz,
+            link_rate_hz: s.link_rate_hz,
+            certified_delay_s: self.certified_delay_s(),
+            eta_min: self.eta_min(),
+            measured_rtt_p99_s: self.certification.measured_rtt_p99_s,
+        }
+    }
+}
+
+/// Refusal for the version, checked before anything else.
+pub fn check_version(client_version: u16) -> Result<(), Refusal> {
+    if client_version == PROTOCOL_VERSION {
+        Ok(())
+    } else {
+        Err(Refusal::VersionMismatch {
+            server: PROTOCOL_VERSION,
+            client: client_version,
+        })
+    }
+}
+
+/// The position scale the client multiplies its angle with must be the one
+/// the slave uses (the slave turns the received angle into its reference
+/// with its own kp); the refusal names the config key.
+pub fn check_scaling(slave: &SlaveSide, req: &HandshakeRequest) -> Result<(), Refusal> {
+    let ours = slave.position_scale_m_per_rad;
+    let theirs = req.position_scale_m_per_rad;
+    if ((theirs - ours) / ours).abs() > SCALE_REL_TOL {
+        return Err(Refusal::BadRequest(format!(
+            "scaling.position differs: the client uses kp = {theirs:e} m/rad, the server {ours:e} m/rad; \
+             load the same config (or preset) on both sides"
+        )));
+    }
+    Ok(())
+}
+
+/// The whole decision on a request: protocol version, scaling, then the
+/// absolute-stability check of the pair at T. `measured_rtt_p99_s` is the
+/// larger of the client's and the server's probe p99.
+pub fn evaluate(
+    slave: &SlaveSide,
+    req: &HandshakeRequest,
+    measured_rtt_p99_s: Option<f64>,
+    allow_unstable: bool,
+) -> Decision {
+    if let Err(r) = check_version(req.protocol_version) {
+        return Decision::Refuse(r);
+    }
+    if let Err(r) = check_scaling(slave, req) {
+        return Decision::Refuse(r);
+    }
+    Pair::new(MasterSide::from_request(req), *slave).decide(measured_rtt_p99_s, allow_unstable)
+}
+
+/// The larger of two optional p99s (the client's and the server's probes).
+pub fn larger_p99(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.max(b)),
+        (a, b) => a.or(b),
+    }
+}
+
+/// Largest round trip the accepted pair tolerates [s], on the client: its
+/// master side with the Accept's slave impedance and position filter, the
+/// two-port the server checked. `None` if it fails even at T = 0 or cannot
+/// be checked.
+pub fn tolerated_delay_s(master: &MasterSide, accept: &HandshakeAccept) -> Option<f64> {
+    max_delay_s(&two_port_of(master, &accept.slave, accept.position_filter)).ok()?
+}
+
+/// The suggested changes at T, one line each, fit for the wire.
+fn suggestions(tp: &TwoPortParams, t: f64) -> Vec<String> {
+    suggest(tp, t)
+        .map(|list| {
+            list.iter()
+                .take(MAX_SUGGESTIONS)
+                .map(|s| {
+                    let to = s.required.map_or_else(
+                        || "no value in the searched range passes".to_string(),
+                        |v| format!("{v:.4e}"),
+                    );
+                    let mut line =
+                        format!("{}: {:.4e} -> {to} ({})", s.parameter, s.current, s.note);
+                    for also in &s.requires_also {
+                        line.push_str(&format!(", with {} = {}", also.key, also.value));
+                    }
+                    clip(&line)
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// The failed Llewellyn condition in words.
+pub fn describe(c: Option<FailedCondition>) -> String {
+    match c {
+        None => "none".into(),
+        Some(FailedCondition::EtaBelowOne) => "eta(w) >= 1 for all w > 0 does not hold".into(),
+        Some(FailedCondition::H11Poles) => {
+            "h11 must have no right-half-plane poles (master stiffness < 0)".into()
+        }
+        Some(FailedCondition::H22Poles) => {
+            "h22 must have no right-half-plane poles (slave damping or stiffness < 0)".into()
+        }
+        Some(FailedCondition::ReH11Negative) => "Re h11 >= 0 does not hold".into(),
+        Some(FailedCondition::ReH22Negative) => "Re h22 >= 0 does not hold".into(),
+    }
+}
+
+/// Cut a text to the protocol's limit, on a character boundary.
+fn clip(s: &str) -> String {
+    if s.len() <= MAX_TEXT_LEN {
+        return s.to_string();
+    }
+    let mut end = MAX_TEXT_LEN - 3;
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}...", &s[..end])
+}

@@ -1,0 +1,286 @@
+//! The handshake model (teleop_common::protocol::handshake): the request
+//! from a config, the pair's two-port, the one formula for T, the decision,
+//! and the client's tolerated delay.
+
+use teleop_common::config::Config;
+use teleop_common::protocol::handshake::{
+    certified_delay_s, evaluate, exchange_hold_delay_s, tolerated_delay_s, Decision, MasterSide,
+    Pair,
+};
+use teleop_common::protocol::{encode_to_vec, HandshakeReply, Refusal, Validate, PROTOCOL_VERSION};
+use teleop_common::stability::check_stability;
+
+fn preset(name: &str) -> Config {
+    Config::preset(name).unwrap()
+}
+
+fn accepted(d: Decision) -> Box<teleop_common::protocol::handshake::Certificate> {
+    match d {
+        Decision::Accept(c) => c,
+        Decision::Refuse(r) => panic!("refused: {r}"),
+    }
+}
+
+#[test]
+fn the_request_states_the_configs_master_side_and_reads_back() {
+    let cfg = preset("loopback");
+    let req = cfg.master_side().request("op", Some(3e-4));
+    assert_eq!(req.protocol_version, PROTOCOL_VERSION);
+    assert_eq!(req.client_id, "op");
+    assert_eq!(req.master.inertia_kg_m2, cfg.master.desired.inertia);
+    assert_eq!(req.master.damping_n_m_s_per_rad, cfg.master.desired.damping);
+    assert_eq!(req.master.lever_arm_m, cfg.master.lever_arm);
+    assert_eq!(req.force_scale, cfg.scaling.force);
+    assert_eq!(req.force_filter, cfg.filters.force);
+    assert_eq!(req.declared_delay_bound_s, cfg.link.delay_bound_s);
+    assert_eq!(req.measured_rtt_p99_s, Some(3e-4));
+    assert!(!req.allow_unstable);
+    assert!(req.validate().is_ok());
+    assert_eq!(MasterSide::from_request(&req), cfg.master_side());
+}
+
+#[test]
+fn the_pair_of_a_config_with_itself_is_the_configs_two_port() {
+    for name in ["paper", "loopback", "wan"] {
+        let cfg = preset(name);
+        let tp = cfg.pair().two_port();
+        assert_eq!(tp.lever_arm_m, cfg.master.lever_arm);
+        assert_eq!(tp.master_damping_nms_per_rad, cfg.master.desired.damping);
+        assert_eq!(tp.slave_stiffness_n_per_m, cfg.slave.desired.stiffness);
+        assert_eq!(tp.position_scale_m_per_rad, cfg.scaling.position);
+        assert_eq!(tp.force_scale, cfg.scaling.force);
+        assert_eq!(tp.force_filter, cfg.filters.force);
+        assert_eq!(tp.position_filter, cfg.filters.position);
+        assert_eq!(tp, cfg.two_port());
+    }
+}
+
+#[test]
+fn loopback_is_accepted_with_the_hold_delays_added() {
+    let cfg = preset("loopback");
+    let req = cfg.master_side().request("op", Some(300e-6));
+    let c = accepted(evaluate(&cfg.slave_side(), &req, Some(300e-6), false));
+    // 8 ms declared (> 1.5 x 0.3 ms) + 2/1 kHz + 1/10 kHz + 1/10 kHz = 10.2 ms.
+    assert!(
+        (c.certified_delay_s() - 0.0102).abs() < 1e-12,
+        "{}",
+        c.certified_delay_s()
+    );
+    assert!(c.report().absolutely_stable && !c.unstable_override);
+    assert!(c.eta_min() >= 1.0 - 1e-9);
+    // The certificate: the largest tolerated T (12.3 ms, the preset says) and the margin.
+    let max = c.max_delay_s().unwrap();
+    assert!((0.0122..0.0125).contains(&max), "{max}");
+    assert!((c.margin_s().unwrap() - (max - 0.0102)).abs() < 1e-15);
+    // Watchdog: 10 link periods + T.
+    assert!((c.watchdog_s() - (0.010 + 0.0102)).abs() < 1e-12);
+    let a = c.accept(7);
+    assert!(a.validate().is_ok());
+    assert_eq!(a.session_token, 7);
+    assert_eq!(a.slave.stiffness_n_per_m, cfg.slave.desired.stiffness);
+    assert_eq!(a.position_filter, cfg.filters.position);
+    assert_eq!(a.certified_delay_s, c.certified_delay_s());
+    assert_eq!(a.measured_rtt_p99_s, Some(300e-6));
+}
+
+#[test]
+fn a_measured_round_trip_above_the_bound_raises_t() {
+    let cfg = preset("loopback");
+    let req = cfg.master_side().request("op", None);
+    // 7 ms x 1.5 = 10.5 ms > the 8 ms bound; + 2.2 ms = 12.7 ms: beyond
+    // the 12.3 ms these gains tolerate.
+    match evaluate(&cfg.slave_side(), &req, Some(7e-3), false) {
+        Decision::Refuse(Refusal::Unstable {
+            certified_delay_s,
+            max_delay_s,
+            ..
+        }) => {
+            assert!((certified_delay_s - 0.0127).abs() < 1e-12);
+            assert!(max_delay_s.unwrap() < certified_delay_s);
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn paper_gains_are_refused_with_the_reason_and_suggestions() {
+    let cfg = preset("paper");
+    let req = cfg.master_side().request("op", Some(200e-6));
+    let Decision::Refuse(r) = evaluate(&cfg.slave_side(), &req, Some(200e-6), false) else {
+        panic!("accepted")
+    };
+    let Refusal::Unstable {
+        eta_min,
+        max_delay_s,
+        certified_delay_s,
+        failed_condition,
+        suggestions,
+        ..
+    } = &r
+    else {
+        panic!("{r:?}")
+    };
+    assert!(*eta_min < 1.0);
+    assert!(max_delay_s.unwrap() < 1e-4, "{max_delay_s:?}");
+    // 0.4 s declared + 2/10 kHz + 2/10 kHz.
+    assert!((certified_delay_s - 0.4004).abs() < 1e-12);
+    assert!(
+        failed_condition.contains("eta(w) >= 1"),
+        "{failed_condition}"
+    );
+    assert!(!suggestions.is_empty());
+    assert!(
+        suggestions.iter().any(|s| s.starts_with("scaling.force")),
+        "{suggestions:?}"
+    );
+    // It fits the wire and reads well.
+    assert!(encode_to_vec(&HandshakeReply::Refuse(r.clone())).is_ok());
+    let text = r.to_string();
+    assert!(
+        text.contains("not absolutely stable") && text.contains("eta_min"),
+        "{text}"
+    );
+    // --allow-unstable accepts, flagged.
+    let c = accepted(evaluate(&cfg.slave_side(), &req, Some(200e-6), true));
+    assert!(c.unstable_override);
+    assert!(c.margin_s().unwrap() < 0.0);
+}
+
+#[test]
+fn a_different_position_scale_is_refused_naming_the_key() {
+    let cfg = preset("loopback");
+    let mut req = cfg.master_side().request("op", None);
+    req.position_scale_m_per_rad *= 2.0;
+    match evaluate(&cfg.slave_side(), &req, None, false) {
+        Decision::Refuse(Refusal::BadRequest(why)) => {
+            assert!(why.contains("scaling.position"), "{why}")
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn a_force_scale_outside_the_configs_rule_is_refused_naming_the_key() {
+    // The wire lets a finite kf through; the model applies the config's rule.
+    let cfg = preset("loopback");
+    for kf in [0.0, -100.0] {
+        let mut req = cfg.master_side().request("op", None);
+        req.force_scale = kf;
+        assert!(req.validate().is_ok());
+        match evaluate(&cfg.slave_side(), &req, None, false) {
+            Decision::Refuse(Refusal::BadRequest(why)) => {
+                assert!(
+                    why.contains("scaling.force") && why.contains("> 0"),
+                    "{why}"
+                )
+            }
+            other => panic!("kf = {kf}: {other:?}"),
+        }
+        let err = cfg
+            .with_overrides(&[format!("scaling.force={kf}")])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("scaling.force") && err.contains("> 0"),
+            "{err}"
+        );
+    }
+}
+
+#[test]
+fn another_protocol_version_is_refused() {
+    let cfg = preset("loopback");
+    let mut req = cfg.master_side().request("op", None);
+    req.protocol_version = PROTOCOL_VERSION + 1;
+    assert_eq!(
+        evaluate(&cfg.slave_side(), &req, None, false),
+        Decision::Refuse(Refusal::VersionMismatch {
+            server: PROTOCOL_VERSION,
+            client: PROTOCOL_VERSION + 1
+        })
+    );
+}
+
+#[test]
+fn the_clients_master_side_enters_the_check() {
+    // The server runs loopback; a client with the paper's master damping
+    // (and kf = 400) makes the pair unstable.
+    let cfg = preset("loopback");
+    let paper = preset("paper");
+    let mut req = cfg.master_side().request("op", None);
+    req.master.damping_n_m_s_per_rad = paper.master.desired.damping;
+    req.force_scale = paper.scaling.force;
+    assert!(matches!(
+        evaluate(&cfg.slave_side(), &req, None, false),
+        Decision::Refuse(Refusal::Unstable { .. })
+    ));
+}
+
+#[test]
+fn the_slower_exchange_and_the_larger_bound_set_t() {
+    // A client exchanging at 500 Hz and declaring 9 ms, against loopback.
+    let server = preset("loopback");
+    let client = server
+        .with_overrides(&["link.rate_hz=500".into(), "link.delay_bound_s=0.009".into()])
+        .unwrap();
+    let pair = Pair::new(client.master_side(), server.slave_side());
+    assert_eq!(pair.link_rate_hz(), 500.0);
+    let hold = 2.0 / 500.0 + 1.0 / 10_000.0 + 1.0 / 10_000.0;
+    assert!((pair.exchange_hold_delay_s() - hold).abs() < 1e-15);
+    assert!((pair.certified_delay_s(None) - (0.009 + hold)).abs() < 1e-15);
+    // The same pair the other way round certifies the same T.
+    let other = Pair::new(server.master_side(), client.slave_side());
+    assert_eq!(
+        other.certified_delay_s(Some(1e-3)),
+        pair.certified_delay_s(Some(1e-3))
+    );
+}
+
+#[test]
+fn the_clients_tolerated_delay_is_the_servers_largest_tolerated_t() {
+    // Server loopback; the client filters the force at 30 Hz instead of 40.
+    let server = preset("loopback");
+    let client = server
+        .with_overrides(&["filters.force.cutoff_hz=30".into()])
+        .unwrap();
+    let req = client.master_side().request("op", Some(200e-6));
+    let c = accepted(evaluate(&server.slave_side(), &req, Some(200e-6), false));
+    let a = c.accept(1);
+    let on_client = tolerated_delay_s(&client.master_side(), &a);
+    assert!(on_client.is_some());
+    assert_eq!(on_client, c.max_delay_s());
+    // And it is not the server's own config's figure: the client's side counts.
+    let own = check_stability(&server.two_port(), 0.0)
+        .unwrap()
+        .max_delay_s;
+    assert_ne!(on_client, own);
+}
+
+#[test]
+fn t_is_one_formula_for_the_config_the_pair_and_the_handshake() {
+    for name in ["paper", "loopback", "wan"] {
+        let cfg = preset(name);
+        let l = &cfg.link;
+        let hold = exchange_hold_delay_s(l.rate_hz, cfg.master.rate_hz, cfg.slave.rate_hz);
+        for measured in [None, Some(1e-4), Some(0.3), Some(0.45)] {
+            let t = certified_delay_s(l.delay_bound_s, l.rtt_margin, measured, hold);
+            assert_eq!(cfg.certified_delay_s(measured), t, "{name} {measured:?}");
+            assert_eq!(cfg.pair().certified_delay_s(measured), t);
+            let cert = cfg.pair().certify(measured).unwrap();
+            assert_eq!(cert.certified_delay_s, t);
+            assert_eq!(cert.report.delay_s, t);
+            // What the server certifies for a client of the same config.
+            let req = cfg.master_side().request("op", measured);
+            match evaluate(&cfg.slave_side(), &req, measured, true) {
+                Decision::Accept(c) => assert_eq!(c.certified_delay_s(), t),
+                Decision::Refuse(r) => panic!("{name}: {r}"),
+            }
+        }
+    }
+    // The formula itself: max(bound, p99 x margin) + hold.
+    assert_eq!(
+        certified_delay_s(0.008, 1.5, Some(0.01), 0.0022),
+        0.015 + 0.0022
+    );
+    assert_eq!(certified_delay_s(0.008, 1.5, None, 0.0022), 0.008 + 0.0022);
+}
