@@ -5,6 +5,7 @@
 use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion};
+use teleop_common::config::Config;
 use teleop_common::control::filter::{FilterSpec, LowPass, StateVariableFilter};
 use teleop_common::control::master::{MasterController, MasterInputs, MasterParams};
 use teleop_common::control::smcpe::{SlaveInputs, SlaveParams, Smcpe};
@@ -13,7 +14,8 @@ use teleop_common::hysteresis::{HysteresisModel, LinearCompensator};
 fn benches(c: &mut Criterion) {
     let p = SlaveParams {
         desired_damping_n_s_per_m: 283.0,
-        ..SlaveParams::paper()
+        slew_v_per_s: f64::INFINITY,
+        ..Config::preset("paper").unwrap().slave_params()
     };
     let mut slave = Smcpe::new(p, LinearCompensator { gain_m_per_v: 1e-5 }).unwrap();
     let kp = p.position_scale_m_per_rad;
@@ -70,7 +72,7 @@ fn benches(c: &mut Criterion) {
             order: 2,
             cutoff_hz: 50.0,
         },
-        ..MasterParams::paper()
+        ..Config::preset("paper").unwrap().master_params()
     })
     .unwrap();
     c.bench_function("master_step", |b| {

@@ -3,6 +3,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
+use teleop_common::config::Config;
 use teleop_common::control::filter::FilterSpec;
 use teleop_common::stability::{
     check_at_delay, check_stability, is_absolutely_stable, max_delay_s, TwoPortParams,
@@ -19,7 +20,7 @@ fn wan() -> TwoPortParams {
             order: 2,
             cutoff_hz: 30.0,
         },
-        ..TwoPortParams::paper_table1()
+        ..Config::preset("paper").unwrap().two_port()
     }
 }
 
@@ -40,7 +41,7 @@ fn band_failure() -> TwoPortParams {
 }
 
 fn benches(c: &mut Criterion) {
-    let paper = TwoPortParams::paper_table1();
+    let paper = Config::preset("paper").unwrap().two_port();
     let wan = wan();
     let band = band_failure();
     c.bench_function("check_at_delay paper T=0.4", |b| {

@@ -5,6 +5,7 @@
 
 use std::f64::consts::PI;
 
+use teleop_common::config::Config;
 use teleop_common::control::filter::{FilterSpec, StateVariableFilter};
 use teleop_common::control::master::*;
 use teleop_common::control::smcpe::*;
@@ -114,12 +115,27 @@ fn linear() -> LinearCompensator {
     }
 }
 
-/// Paper gains and Table 1, with a desired damping the sampled loop can
-/// realise (see `SlaveParams::paper` on b̄s = 5).
+/// The `paper` preset's master: Table 1, the paper's gains, kf = 400, no
+/// force filter, 1 N m limit, 10 kHz.
+fn paper_master() -> MasterParams {
+    Config::preset("paper").unwrap().master_params()
+}
+
+/// The `paper` preset's slave (Table 1, the paper's gains, kp = 1e-4/pi, no
+/// reference filter, 1 kHz estimator, 10 kHz) without a slew limit, with a
+/// desired damping the sampled loop can realise.
+///
+/// Beware the paper's b̄s = 5 N s/m: the desired impedance is then a 56 Hz
+/// mode with damping ratio 0.009, and the estimator's lag, through the
+/// finite sliding gain, shifts the realised damping by about -7 N s/m at
+/// 1 kHz (-18 at 300 Hz): with an exact linear plant that mode grows (pole
+/// +1.1 +- 353j rad/s at 1 kHz). b̄s = 100 N s/m is realised to within 4 %
+/// of the desired force-step response, 283 (damping ratio 0.5) to within 2 %.
 fn slave_params(desired_damping: f64) -> SlaveParams {
     SlaveParams {
         desired_damping_n_s_per_m: desired_damping,
-        ..SlaveParams::paper()
+        slew_v_per_s: f64::INFINITY,
+        ..Config::preset("paper").unwrap().slave_params()
     }
 }
 
@@ -866,7 +882,7 @@ fn master_vs_desired(
 /// Table 1: the handle feels j̄m, b̄m, k̄m under a known Fh and Fe (eq. 9).
 #[test]
 fn master_feels_the_desired_impedance() {
-    let p = MasterParams::paper();
+    let p = paper_master();
     // 2 uN of cell force from 0.3 s (0.8 mN at the handle, kf = 400).
     let fe = |t: f64| if t >= 0.3 { 2e-6 } else { 0.0 };
     let (dev, dev_a) = master_vs_desired(p, fe, fe, false);
@@ -876,7 +892,7 @@ fn master_feels_the_desired_impedance() {
     let p = MasterParams {
         plant_stiffness_n_m_per_rad: 2e-3,
         desired_stiffness_n_m_per_rad: 5e-4,
-        ..MasterParams::paper()
+        ..paper_master()
     };
     let (dev, _) = master_vs_desired(p, fe, fe, true);
     assert!(dev < 1e-2, "with k and estimated velocity: {dev}");
@@ -892,7 +908,7 @@ fn master_filters_the_received_force() {
             order: 1,
             cutoff_hz: fc,
         },
-        ..MasterParams::paper()
+        ..paper_master()
     };
     let tau = 1.0 / (2.0 * PI * fc);
     let t0 = 0.3;
@@ -928,7 +944,7 @@ fn master_filters_the_received_force() {
 
 #[test]
 fn master_torque_saturates_and_says_so() {
-    let p = MasterParams::paper();
+    let p = paper_master();
     let mut c = MasterController::new(p).unwrap();
     let i = MasterInputs {
         operator_force_n: 1e4,
@@ -954,7 +970,7 @@ fn master_torque_saturates_and_says_so() {
 
 #[test]
 fn master_refuses_non_finite_inputs_and_bad_parameters() {
-    let mut c = MasterController::new(MasterParams::paper()).unwrap();
+    let mut c = MasterController::new(paper_master()).unwrap();
     let good = MasterInputs {
         theta_rad: 0.1,
         theta_dot_rad_s: 0.2,
@@ -981,7 +997,7 @@ fn master_refuses_non_finite_inputs_and_bad_parameters() {
         }
     }
     assert!(c.step(&good, f64::NAN).is_err());
-    let ok = MasterParams::paper();
+    let ok = paper_master();
     let cases: Vec<(&str, MasterParams)> = vec![
         (
             "plant_inertia_kg_m2",
@@ -1094,7 +1110,7 @@ fn steps_do_not_allocate() {
             order: 2,
             cutoff_hz: 50.0,
         },
-        ..MasterParams::paper()
+        ..paper_master()
     })
     .unwrap();
     let mut lp = teleop_common::control::filter::LowPass::new(

@@ -4,11 +4,14 @@
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::f64::consts::PI;
+use teleop_common::config::Config;
 use teleop_common::control::filter::FilterSpec;
 use teleop_common::stability::*;
 
+/// The `paper` preset's two-port: Table 1's desired column, kp = 1e-4/pi,
+/// kf = 400, no filters.
 fn paper() -> TwoPortParams {
-    TwoPortParams::paper_table1()
+    Config::preset("paper").unwrap().two_port()
 }
 
 fn first_order(cutoff_hz: f64) -> FilterSpec {

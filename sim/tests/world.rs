@@ -718,16 +718,15 @@ fn toml_round_trips_and_refuses_unknown_keys() {
 #[test]
 fn defaults_are_off_nominal_by_15_to_25_percent() {
     let p = StageParams::default();
+    let n = teleop_common::config::Config::preset("paper")
+        .unwrap()
+        .slave
+        .plant;
+    assert_eq!(n, teleop_world::stage::nominal_plant());
     for (truth, nominal) in [
-        (p.mass_kg, teleop_world::stage::NOMINAL_MASS_KG),
-        (
-            p.damping_n_s_per_m,
-            teleop_world::stage::NOMINAL_DAMPING_N_S_PER_M,
-        ),
-        (
-            p.stiffness_n_per_m,
-            teleop_world::stage::NOMINAL_STIFFNESS_N_PER_M,
-        ),
+        (p.mass_kg, n.mass),
+        (p.damping_n_s_per_m, n.damping),
+        (p.stiffness_n_per_m, n.stiffness),
     ] {
         let off = (truth / nominal - 1.0).abs();
         assert!((0.149..=0.251).contains(&off), "{truth} vs {nominal}");

@@ -52,38 +52,6 @@ pub struct SlaveParams {
 }
 
 impl SlaveParams {
-    /// Table 1 and the paper's gains (gamma 250, phi 0.05, lambda 0.3),
-    /// kp = 1e-4/pi, no reference filter, 1 kHz estimator (the paper gives
-    /// none), E-500 input range -2..12 V, no slew limit, 10 kHz.
-    ///
-    /// Beware b̄s = 5 N s/m: the desired impedance is then a 56 Hz mode with
-    /// damping ratio 0.009, and the estimator's lag, through the finite
-    /// sliding gain, shifts the realised damping by about -7 N s/m at 1 kHz
-    /// (-18 at 300 Hz): with an exact linear plant that mode grows (pole
-    /// +1.1 +- 353j rad/s at 1 kHz). b̄s = 100 N s/m is realised to within
-    /// 4 % of the desired force-step response, 283 (damping ratio 0.5) to
-    /// within 2 % (tests/control.rs).
-    pub fn paper() -> SlaveParams {
-        SlaveParams {
-            plant_mass_kg: 2.17,
-            plant_damping_n_s_per_m: 1078.0,
-            plant_stiffness_n_per_m: 3e5,
-            desired_mass_kg: 0.8,
-            desired_damping_n_s_per_m: 5.0,
-            desired_stiffness_n_per_m: 1e5,
-            gamma_n: 250.0,
-            phi_m_per_s: 0.05,
-            lambda_n_s_per_m: 0.3,
-            position_scale_m_per_rad: 1e-4 / std::f64::consts::PI,
-            reference_filter: FilterSpec::NONE,
-            estimator_cutoff_hz: 1000.0,
-            v_min_v: -2.0,
-            v_max_v: 12.0,
-            slew_v_per_s: f64::INFINITY,
-            sample_rate_hz: 10_000.0,
-        }
-    }
-
     /// Range checks; the error names the field.
     pub fn validate(&self) -> Result<(), ControlError> {
         positive("plant_mass_kg", self.plant_mass_kg)?;

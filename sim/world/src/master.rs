@@ -17,11 +17,12 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MasterParams {
-    /// Rotor + handle inertia jm [kg m^2]. Default 0.35e-4 (Table 1).
+    /// Rotor + handle inertia jm [kg m^2]. Default: Table 1 (`paper`
+    /// preset, `master.plant`), 3.5e-5.
     pub inertia_kg_m2: f64,
-    /// Viscous damping bm [N m s/rad]. Default 0.0023 (Table 1).
+    /// Viscous damping bm [N m s/rad]. Default: Table 1, 0.0023.
     pub damping_n_m_s_per_rad: f64,
-    /// Stiffness km [N m/rad]. Default 0 (Table 1).
+    /// Stiffness km [N m/rad]. Default: Table 1, 0.
     pub stiffness_n_m_per_rad: f64,
     /// Lever arm Lm from the shaft to the operator's force [m]. Default 0.15.
     pub lever_arm_m: f64,
@@ -41,10 +42,15 @@ pub struct MasterParams {
 
 impl Default for MasterParams {
     fn default() -> Self {
+        // The simulated motor is the identified one: Table 1, as the
+        // `paper` preset states it (`master.plant`).
+        let table1 = teleop_common::config::Config::preset("paper")
+            .map(|c| c.master.plant)
+            .expect("the built-in `paper` preset loads (tested in teleop-common)");
         Self {
-            inertia_kg_m2: 0.35e-4,
-            damping_n_m_s_per_rad: 0.0023,
-            stiffness_n_m_per_rad: 0.0,
+            inertia_kg_m2: table1.inertia,
+            damping_n_m_s_per_rad: table1.damping,
+            stiffness_n_m_per_rad: table1.stiffness,
             lever_arm_m: 0.15,
             torque_limit_nm: 0.5,
             encoder_lines: 4096,

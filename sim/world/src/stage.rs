@@ -25,12 +25,14 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-/// Table 1 plant mass the controller assumes [kg].
-pub const NOMINAL_MASS_KG: f64 = 2.17;
-/// Table 1 plant damping the controller assumes [N s/m].
-pub const NOMINAL_DAMPING_N_S_PER_M: f64 = 1078.0;
-/// Table 1 plant stiffness the controller assumes [N/m].
-pub const NOMINAL_STIFFNESS_N_PER_M: f64 = 3e5;
+/// The stage the controller assumes: Table 1 of the paper, as the `paper`
+/// preset states it (`slave.plant`: ms [kg], bs [N s/m], ks [N/m]); the
+/// truth's defaults are set off it.
+pub fn nominal_plant() -> teleop_common::config::LinearImpedance {
+    teleop_common::config::Config::preset("paper")
+        .map(|c| c.slave.plant)
+        .expect("the built-in `paper` preset loads (tested in teleop-common)")
+}
 /// Most creep elements a stage has.
 pub const MAX_CREEP_ELEMENTS: usize = 4;
 
@@ -99,10 +101,11 @@ pub struct StageParams {
 
 impl Default for StageParams {
     fn default() -> Self {
+        let nominal = nominal_plant();
         Self {
-            mass_kg: NOMINAL_MASS_KG * 1.20,
-            damping_n_s_per_m: NOMINAL_DAMPING_N_S_PER_M * 0.82,
-            stiffness_n_per_m: NOMINAL_STIFFNESS_N_PER_M * 1.15,
+            mass_kg: nominal.mass * 1.20,
+            damping_n_s_per_m: nominal.damping * 0.82,
+            stiffness_n_per_m: nominal.stiffness * 1.15,
             travel_m: 100e-6,
             piezo_gain_m_per_v: 1.27e-6,
             bouc_wen_alpha: 0.30,
