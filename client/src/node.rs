@@ -14,7 +14,7 @@
 
 use crate::cli::Args;
 use crate::hand::Hand;
-use crate::handshake::{client_probe_key, handshake, no_server};
+use crate::handshake::{handshake, no_server};
 use crate::logs::LogRouter;
 use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams};
 use crate::session::{self, SessionEnd, SessionIo};
@@ -75,7 +75,10 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         .alive_client(&args.client_id)
         .map_err(|e| anyhow!("--client-id: {e}"))?;
     let alive_token = declare_alive_token(&session, &alive_key).await?;
-    let probes = serve_probes(&session, &client_probe_key(&keys, &args.client_id)).await?;
+    let probe_key = keys
+        .probe_client(&args.client_id)
+        .map_err(|e| anyhow!("--client-id: {e}"))?;
+    let probes = serve_probes(&session, &probe_key).await?;
     let (subscriber, slave_rx) =
         declare_state_subscriber::<SlaveState, _>(&session, &keys.slave_state, clock).await?;
     let publisher = StatePublisher::declare(&session, &keys.master_state).await?;

@@ -11,7 +11,7 @@ use crate::cli::Args;
 use crate::dashboard::view::{DashInfo, LiveFrame, SessionInfo};
 use crate::dashboard::{Dashboard, UiCommand, UiUpdate, FRAME_PERIOD};
 use crate::hand::KeyboardTarget;
-use crate::handshake::{handshake, tolerated_delay_s};
+use crate::handshake::handshake;
 use crate::logs::LogRouter;
 use crate::master_loop::ClientSnapshot;
 use crate::status_line::StatusLine;
@@ -20,6 +20,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
+use teleop_common::protocol::handshake::tolerated_delay_s;
 use teleop_common::protocol::link::LoopTimingSummary;
 use teleop_common::protocol::{
     HandshakeAccept, HandshakeReply, Keys, OperatorAction, OperatorCommand, OperatorCommandReply,
@@ -90,7 +91,9 @@ enum Wake {
 fn spawn_tolerated_delay(cfg: &Config, a: &HandshakeAccept, tx: &UnboundedSender<Background>) {
     let (cfg, a, tx) = (cfg.clone(), a.clone(), tx.clone());
     tokio::task::spawn_blocking(move || {
-        let max_delay_s = tolerated_delay_s(&cfg, &a);
+        // The handshake model's figure for this pair: the server's largest
+        // tolerated T, computed from the client's own side (DESIGN §5).
+        let max_delay_s = tolerated_delay_s(&cfg.master_side(), &a);
         let _ = tx.send(Background::MaxDelay {
             token: a.session_token,
             max_delay_s,

@@ -3,7 +3,6 @@
 //! and reused:
 //! - [`cli`]: the command line;
 //! - [`model`]: the hysteresis model (a file, or identified from the simulated stage);
-//! - [`handshake`]: the pure Accept/Refuse decision (version, scaling, Llewellyn);
 //! - [`slave_loop`]: the loop body (parking, sessions, Hold, shutdown ramp);
 //! - [`node`]: the wiring of the process: the Zenoh side around the loop thread;
 //! - [`shared`]: the state the server's tasks share;
@@ -17,7 +16,6 @@
 //! "DESIGN §N" in these docs means section N of `docs/DESIGN.md` at the
 //! repository's root.
 pub mod cli;
-pub mod handshake;
 pub mod handshake_task;
 pub mod model;
 pub mod monitor;
