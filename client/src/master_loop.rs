@@ -4,8 +4,9 @@
 //! Per tick: read the encoder and the handle's load cell, take the newest
 //! slave state (if any) and hold its force between arrivals, run the master
 //! site (impedance control with the velocity estimate,
-//! `teleop_common::site::master`), write the torque, tell a simulated hand
-//! what it feels, every link period hand a `MasterState` to the publisher,
+//! `teleop_common::site::master`), tell a simulated hand what it feels and
+//! write the torque (`site::master::master_sample`, the offline runner's
+//! order too), every link period hand a `MasterState` to the publisher,
 //! push a record row, publish a snapshot for the status line and summary.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -13,7 +14,8 @@ use std::sync::Arc;
 use teleop_common::device::MasterDevice;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
-use teleop_common::site::master::MasterSite;
+use teleop_common::site::figures::MessageRate;
+use teleop_common::site::master::{master_sample, MasterSite};
 use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
@@ -61,10 +63,8 @@ pub struct ClientSnapshot {
     pub slave_position_m: Option<f64>,
     pub slave_reference_m: Option<f64>,
     pub slave_force_n: Option<f64>,
-    /// Slave states the loop took (fresh values).
-    pub slave_messages: u64,
-    pub first_slave_at_s: Option<f64>,
-    pub last_slave_at_s: Option<f64>,
+    /// Slave states the loop took (fresh values), in loop time.
+    pub slave: MessageRate,
     /// Last round trip from a header echo [s].
     pub rtt_s: Option<f64>,
     /// Samples whose inputs the controller refused (torque 0).
@@ -79,12 +79,7 @@ pub struct ClientSnapshot {
 impl ClientSnapshot {
     /// Average rate of the slave states taken [Hz].
     pub fn slave_rate_hz(&self) -> Option<f64> {
-        match (self.first_slave_at_s, self.last_slave_at_s) {
-            (Some(a), Some(b)) if b > a && self.slave_messages > 1 => {
-                Some((self.slave_messages - 1) as f64 / (b - a))
-            }
-            _ => None,
-        }
+        self.slave.rate_hz()
     }
 }
 
@@ -162,7 +157,6 @@ impl<D: ClientDevice> MasterLoop<D> {
         // Nominal sample time, as on the slave: the simulated handle and hand
         // advance one period per tick.
         let dt = tick.period_s;
-        let sensors = self.device.read(now);
         let token = self.io.token.load(Ordering::Relaxed);
         if token != self.token {
             // A new session: its streams start afresh.
@@ -171,9 +165,7 @@ impl<D: ClientDevice> MasterLoop<D> {
             self.fe_received_n = None;
             let s = &mut self.snap;
             s.session_token = token;
-            s.slave_messages = 0;
-            s.first_slave_at_s = None;
-            s.last_slave_at_s = None;
+            s.slave = MessageRate::default();
             s.rtt_s = None;
         }
         if let Some(r) = self.io.slave_rx.take_new() {
@@ -187,18 +179,14 @@ impl<D: ClientDevice> MasterLoop<D> {
                 s.slave_position_m = Some(m.position_m);
                 s.slave_reference_m = Some(m.reference_m);
                 s.slave_force_n = Some(m.force_n);
-                s.slave_messages += 1;
-                let rx_t = r.received_at_s - t0;
-                s.first_slave_at_s.get_or_insert(rx_t);
-                s.last_slave_at_s = Some(rx_t);
+                s.slave.on_message(r.received_at_s - t0);
                 if r.rtt_s.is_some() {
                     s.rtt_s = r.rtt_s;
                 }
             }
         }
-        let out = self.site.step(&sensors, self.fe_received_n, dt);
-        let torque = self.device.write_torque(out.torque_nm, dt);
-        self.device.reflected_force_hint(out.reflected_force_n);
+        let (_, out, torque) =
+            master_sample(&mut self.site, &mut self.device, now, self.fe_received_n, dt);
 
         if tick.index.is_multiple_of(self.p.link_every) && !out.refused && token != 0 {
             let header = self.headers.next(now);

@@ -12,7 +12,7 @@ use thiserror::Error;
 use crate::control::filter::FilterSpec;
 use crate::control::master::MasterParams;
 use crate::control::smcpe::SlaveParams;
-use crate::safety::SupervisorParams;
+use crate::safety::{ParkedLimits, SupervisorParams};
 use crate::site::master::MasterSiteParams;
 use crate::site::slave::SlaveSiteParams;
 use crate::stability::TwoPortParams;
@@ -385,7 +385,26 @@ impl Config {
             hold_position_m: self.slave.safety.hold_position_m,
             hold_ramp_m_per_s: self.slave.safety.hold_ramp_m_per_s,
             supervisor: self.supervisor_params(certified_delay_s),
+            // No session, no link: no watchdog, no delay check; any
+            // position below the travel's upper limit (a fresh stage rests
+            // at 0 m, below the engaged travel).
+            parked: ParkedLimits {
+                force_limit_n: self.slave.safety.force_limit_n,
+                travel_min_m: -self.slave.travel_m,
+                travel_max_m: self.slave.safety.travel_max_m,
+            },
+            shutdown_timeout_s: self.shutdown_timeout_s(),
         }
+    }
+
+    /// Longest shutdown [s]: the slowest ramp to the safe position crosses
+    /// the whole travel, then the voltage crosses the amplifier's range at
+    /// the slew limit, plus a second.
+    pub fn shutdown_timeout_s(&self) -> f64 {
+        let amp = &self.slave.amplifier;
+        self.slave.travel_m / self.slave.safety.hold_ramp_m_per_s
+            + (amp.max_v - amp.min_v) / amp.slew_v_per_s
+            + 1.0
     }
 
     /// What the supervisor enforces for a session certified at `certified_delay_s`.

@@ -1,5 +1,9 @@
 //! The slave's safety supervisor: Idle -> Engaged -> Hold, with each cause
 //! recorded. Back to Engaged only through a new handshake ([`Supervisor::engage`]).
+//! While the site parks the stage on its own reference (no session, no
+//! link) the supervisor is Idle but armed with [`ParkedLimits`]: force,
+//! travel and non-finite input hold; there is no watchdog and no delay
+//! check, because there is no link to watch.
 //!
 //! Pure and clock-injected: every input carries its time, so the watchdog and
 //! the delay-excess timer are tested without sleeping. The supervisor only
@@ -20,6 +24,18 @@ pub struct SupervisorParams {
     /// |Fe| above this holds [N].
     pub force_limit_n: f64,
     /// Position or reference outside this range holds [m].
+    pub travel_min_m: f64,
+    pub travel_max_m: f64,
+}
+
+/// Limits the supervisor enforces while the site parks the stage (Idle,
+/// no link): the checks that do not need a session.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ParkedLimits {
+    /// |Fe| above this holds [N].
+    pub force_limit_n: f64,
+    /// Position or reference outside this range holds [m]. Below the
+    /// engaged travel: a fresh stage rests at 0 V, 0 m.
     pub travel_min_m: f64,
     pub travel_max_m: f64,
 }
@@ -49,6 +65,8 @@ pub struct Supervisor {
     cause: Option<HoldCause>,
     engaged_at_s: f64,
     delay_excess_since_s: Option<f64>,
+    /// Idle and parking: the limits that apply.
+    parked: Option<ParkedLimits>,
     /// Every transition: (time [s], new state, cause).
     transitions: Vec<(f64, ServerState, Option<HoldCause>)>,
 }
@@ -61,6 +79,7 @@ impl Supervisor {
             cause: None,
             engaged_at_s: 0.0,
             delay_excess_since_s: None,
+            parked: None,
             transitions: Vec::with_capacity(16),
         }
     }
@@ -77,26 +96,50 @@ impl Supervisor {
     pub fn transitions(&self) -> &[(f64, ServerState, Option<HoldCause>)] {
         &self.transitions
     }
+    /// Idle and armed with the parked limits.
+    pub fn is_parked(&self) -> bool {
+        self.state == ServerState::Idle && self.parked.is_some()
+    }
+    /// The travel the current checks allow [m]: the parked limits while
+    /// parked, the session's otherwise.
+    pub fn travel_m(&self) -> (f64, f64) {
+        match self.parked {
+            Some(p) if self.state == ServerState::Idle => (p.travel_min_m, p.travel_max_m),
+            _ => (self.params.travel_min_m, self.params.travel_max_m),
+        }
+    }
+
+    /// The site drives the stage on its own reference (no session): stay
+    /// Idle, checking `limits`. Ignored outside Idle (a Hold is left only
+    /// through a new handshake).
+    pub fn park(&mut self, limits: ParkedLimits) {
+        if self.state == ServerState::Idle {
+            self.parked = Some(limits);
+        }
+    }
 
     /// A handshake was accepted: engage with the limits it certified.
     pub fn engage(&mut self, now_s: f64, params: SupervisorParams) {
         self.params = params;
         self.engaged_at_s = now_s;
         self.delay_excess_since_s = None;
+        self.parked = None;
         self.set(now_s, ServerState::Engaged, None);
     }
 
     /// Hold now for an outside reason (operator request, shutdown, bad input,
-    /// a lost liveliness token seen by the async side). Idle stays Idle
-    /// except for shutdown-like causes, which have nothing to hold.
+    /// a lost liveliness token seen by the async side). Engaged or parked
+    /// holds; plain Idle (nothing drives the stage) has nothing to hold.
     pub fn hold(&mut self, now_s: f64, cause: HoldCause) {
-        if self.state == ServerState::Engaged {
+        if self.state == ServerState::Engaged || self.is_parked() {
+            self.parked = None;
             self.set(now_s, ServerState::Hold, Some(cause));
         }
     }
 
     /// Back to Idle (the session ended while holding).
     pub fn release(&mut self, now_s: f64) {
+        self.parked = None;
         if self.state != ServerState::Idle {
             self.set(now_s, ServerState::Idle, None);
         }
@@ -104,6 +147,13 @@ impl Supervisor {
 
     /// One sample: check every limit; the first that trips decides the cause.
     pub fn step(&mut self, i: &SupervisorInputs) -> ServerState {
+        if let (ServerState::Idle, Some(p)) = (self.state, self.parked) {
+            if let Some(c) = local_cause(i, p.force_limit_n, p.travel_min_m, p.travel_max_m) {
+                self.parked = None;
+                self.set(i.now_s, ServerState::Hold, Some(c));
+            }
+            return self.state;
+        }
         if self.state != ServerState::Engaged {
             return self.state;
         }
@@ -113,16 +163,11 @@ impl Supervisor {
             .last_master_rx_s
             .unwrap_or(self.engaged_at_s)
             .max(self.engaged_at_s);
-        let cause =
-            if !i.force_n.is_finite() || !i.position_m.is_finite() || !i.reference_m.is_finite() {
-                Some(HoldCause::BadInput)
-            } else if i.force_n.abs() > p.force_limit_n {
-                Some(HoldCause::ForceLimit)
-            } else if !(p.travel_min_m..=p.travel_max_m).contains(&i.position_m)
-                || !(p.travel_min_m..=p.travel_max_m).contains(&i.reference_m)
-            {
-                Some(HoldCause::PositionLimit)
-            } else if !i.peer_alive {
+        let cause = if let Some(c) =
+            local_cause(i, p.force_limit_n, p.travel_min_m, p.travel_max_m)
+        {
+            Some(c)
+        } else if !i.peer_alive {
                 Some(HoldCause::PeerLost)
             } else if i.now_s - last_rx > p.watchdog_s {
                 Some(HoldCause::Watchdog)
@@ -157,6 +202,27 @@ impl Supervisor {
         if self.transitions.len() < 1024 {
             self.transitions.push((now_s, state, cause));
         }
+    }
+}
+
+/// The checks on what the slave measures and follows, parked or engaged:
+/// non-finite input, force, travel.
+fn local_cause(
+    i: &SupervisorInputs,
+    force_limit_n: f64,
+    travel_min_m: f64,
+    travel_max_m: f64,
+) -> Option<HoldCause> {
+    if !i.force_n.is_finite() || !i.position_m.is_finite() || !i.reference_m.is_finite() {
+        Some(HoldCause::BadInput)
+    } else if i.force_n.abs() > force_limit_n {
+        Some(HoldCause::ForceLimit)
+    } else if !(travel_min_m..=travel_max_m).contains(&i.position_m)
+        || !(travel_min_m..=travel_max_m).contains(&i.reference_m)
+    {
+        Some(HoldCause::PositionLimit)
+    } else {
+        None
     }
 }
 
@@ -279,5 +345,54 @@ mod tests {
         s.engage(0.3, params());
         assert_eq!(s.state(), ServerState::Engaged);
         assert_eq!(s.transitions().len(), 3);
+    }
+
+    #[test]
+    fn parked_checks_force_travel_and_nan_but_no_watchdog_or_delay() {
+        let parked = ParkedLimits {
+            force_limit_n: 0.02,
+            travel_min_m: -100e-6,
+            travel_max_m: 99e-6,
+        };
+        let mut s = Supervisor::new(params());
+        // Unarmed Idle checks nothing.
+        let mut i = ok_inputs(0.0);
+        i.force_n = 1.0;
+        assert_eq!(s.step(&i), ServerState::Idle);
+        s.park(parked);
+        assert!(s.is_parked());
+        assert_eq!(s.travel_m(), (-100e-6, 99e-6));
+        // No master message for ever, no peer, a huge round trip, the stage
+        // below the engaged travel: still parked.
+        let quiet = SupervisorInputs {
+            now_s: 1e3,
+            last_master_rx_s: None,
+            peer_alive: false,
+            rtt_s: Some(10.0),
+            force_n: 0.0,
+            position_m: 0.0,
+            reference_m: 0.0,
+        };
+        assert_eq!(s.step(&quiet), ServerState::Idle);
+        type Mutation = fn(&mut SupervisorInputs);
+        let cases: [(Mutation, HoldCause); 4] = [
+            (|i| i.force_n = 0.03, HoldCause::ForceLimit),
+            (|i| i.position_m = 100e-6, HoldCause::PositionLimit),
+            (|i| i.reference_m = -101e-6, HoldCause::PositionLimit),
+            (|i| i.position_m = f64::NAN, HoldCause::BadInput),
+        ];
+        for (mutate, cause) in cases {
+            let mut s = Supervisor::new(params());
+            s.park(parked);
+            let mut i = quiet;
+            mutate(&mut i);
+            assert_eq!(s.step(&i), ServerState::Hold);
+            assert_eq!(s.cause(), Some(cause));
+            assert!(!s.is_parked());
+        }
+        // Engaging replaces the parked limits with the session's.
+        s.engage(1e3, params());
+        assert!(!s.is_parked());
+        assert_eq!(s.travel_m(), (1e-6, 99e-6));
     }
 }

@@ -512,11 +512,8 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         tracking_rms_nm: last
             .and_then(|s| s.session.tracking_rms_m())
             .map(|m| m * 1e9),
-        peak_force_n: last
-            .filter(|s| s.session.engaged_samples > 0)
-            .map(|s| s.session.peak_force_n),
-        puncture_time_s: last
-            .and_then(|s| Some(s.session.puncture_at_s? - s.session.engaged_at_s?)),
+        peak_force_n: last.and_then(|s| s.session.peak_force_n()),
+        puncture_time_s: last.and_then(|s| s.session.puncture_after_engagement_s()),
         ramped_down: fin.as_ref().is_some_and(|f| f.ramped_down),
         record,
     };

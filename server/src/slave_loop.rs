@@ -2,23 +2,20 @@
 //! the async side only through lock-free handoffs and atomics, never waiting
 //! on the network.
 //!
-//! Per tick: read the stage, take the newest master state (if any), run the
-//! slave site (SMCPE under the supervisor, `teleop_common::site::slave`),
-//! write the voltage, every link period hand a `SlaveState` to the publisher,
-//! push a record row, publish a snapshot for status and summary.
+//! Per tick: read the stage; take the handoffs (an accepted handshake, an
+//! operator hold, the shutdown flag, the newest master state); step the
+//! slave site (`teleop_common::site::slave`: its lifecycle, SMCPE under the
+//! supervisor); write the voltage; every link period hand a `SlaveState` to
+//! the publisher; push a record row; publish a snapshot for status and
+//! summary.
 //!
-//! What the loop is doing, as [`Mode`]:
-//! - `Parked` (reported Idle) until the first session: the server follows its
-//!   own reference, a ramp from where the stage rests to the safe position
-//!   at the Hold speed, then holds it there in closed loop. (A fresh stage
-//!   rests at 0 V, 0 m, below the engaged travel, so engaging a client from
-//!   there would trip the position limit at once.)
-//! - `Session`: a handshake was accepted and its first master message
-//!   arrived; the site is Engaged, or in Hold with its cause. Only a new
-//!   handshake engages again.
-//! - `Stopping` (Ctrl-C, SIGTERM, --duration): Hold with cause Shutdown, the
-//!   stage ramps to the safe position, then the voltage ramps to 0 V at the
-//!   slew limit, bounded in time; then the loop ends.
+//! The lifecycle is the site's ([`SlavePhase`]): parking at the safe
+//! position (reported Idle) until the first session, a session (Engaged,
+//! or Hold with its cause) that engages on the first master message of an
+//! accepted handshake once parked, and the shutdown ramp (Ctrl-C, SIGTERM,
+//! --duration: Hold with cause Shutdown, the safe position, then 0 V at the
+//! slew limit, bounded in time), after which the loop ends. Only a new
+//! handshake engages again.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -27,14 +24,19 @@ use teleop_common::device::{StageDriver, StageSensors};
 use teleop_common::hysteresis::PiCompensator;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
+use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use teleop_common::safety::SupervisorParams;
-use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlaveSite};
+use teleop_common::site::figures::HoldLog;
+use teleop_common::site::ramp::Conditioning;
+use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlavePhase, SlaveSite};
 use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
-use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use teleop_world::SimStage;
+
+pub use teleop_common::site::figures::{HoldEvent, SessionFigures, MAX_HOLD_EVENTS};
+pub use teleop_common::site::ramp::{SETTLE_TIME_S, SETTLE_TOLERANCE_M};
 
 /// A stage driver that may also know the truth (the simulated one does).
 pub trait ServerStage: StageDriver {
@@ -94,63 +96,6 @@ pub struct OperatorHold {
     pub token: u64,
 }
 
-/// A transition into Hold during a session.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct HoldEvent {
-    /// Loop time [s since the first tick].
-    pub at_s: f64,
-    pub cause: Option<HoldCause>,
-    /// Time since the last accepted master message when it happened [s]:
-    /// how long a lost client went unnoticed.
-    pub since_last_master_s: Option<f64>,
-}
-
-/// The stage is at the safe position when within this of it [m] ...
-pub const SETTLE_TOLERANCE_M: f64 = 100e-9;
-/// ... for this long [s] (parking before a session, and before the voltage
-/// ramps to 0 V at shutdown).
-pub const SETTLE_TIME_S: f64 = 0.05;
-
-/// Most hold events kept (preallocated; later ones are only counted).
-pub const MAX_HOLD_EVENTS: usize = 64;
-
-/// Figures of the current (or last) session, in loop time [s since the first tick].
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct SessionStats {
-    pub token: u64,
-    pub engaged_at_s: Option<f64>,
-    /// Samples spent Engaged.
-    pub engaged_samples: u64,
-    /// Sum of (xs - xr)^2 over the engaged samples [m^2].
-    pub error_sq_sum_m2: f64,
-    /// Largest |Fe| measured while engaged [N].
-    pub peak_force_n: f64,
-    /// Master messages the loop took (fresh values).
-    pub master_messages: u64,
-    pub first_master_at_s: Option<f64>,
-    pub last_master_at_s: Option<f64>,
-    /// When the simulated cell's membrane broke, if it did in this session.
-    pub puncture_at_s: Option<f64>,
-}
-
-impl SessionStats {
-    /// RMS of the position tracking error while engaged [m].
-    pub fn tracking_rms_m(&self) -> Option<f64> {
-        (self.engaged_samples > 0)
-            .then(|| (self.error_sq_sum_m2 / self.engaged_samples as f64).sqrt())
-    }
-
-    /// Average rate of the master messages the loop took [Hz].
-    pub fn master_rate_hz(&self) -> Option<f64> {
-        match (self.first_master_at_s, self.last_master_at_s) {
-            (Some(a), Some(b)) if b > a && self.master_messages > 1 => {
-                Some((self.master_messages - 1) as f64 / (b - a))
-            }
-            _ => None,
-        }
-    }
-}
-
 /// What the loop shows the async side (status, summary), every link period.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Snapshot {
@@ -167,7 +112,8 @@ pub struct Snapshot {
     pub reference_m: f64,
     pub force_n: f64,
     pub voltage_v: f64,
-    pub session: SessionStats,
+    /// Figures of the current (or last) session, in loop time.
+    pub session: SessionFigures,
     pub sessions: u64,
     pub hold_events: u64,
     /// Samples whose inputs the controller refused (NaN, inf).
@@ -201,22 +147,23 @@ pub struct SlaveLoopParams {
     /// An accepted handshake expires if no master message with its token
     /// arrives within this [s].
     pub first_message_timeout_s: f64,
-    /// Longest shutdown ramp [s] before the loop ends anyway.
-    pub shutdown_timeout_s: f64,
+    /// Where the stage parks before the first session [m]: the safe
+    /// position.
+    pub park_position_m: f64,
+    /// An open-loop conditioning cycle before parking, if any (none live:
+    /// the server does not know what is in front of the needle).
+    pub conditioning: Option<Conditioning>,
 }
 
 impl SlaveLoopParams {
     pub fn new(cfg: Config) -> Self {
         let link_every = (cfg.slave.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64;
-        // The slowest ramp to the safe position crosses the whole travel.
-        let ramp_s = cfg.slave.travel_m / cfg.slave.safety.hold_ramp_m_per_s;
-        let volts_s = (cfg.slave.amplifier.max_v - cfg.slave.amplifier.min_v)
-            / cfg.slave.amplifier.slew_v_per_s;
         Self {
-            cfg,
             link_every,
             first_message_timeout_s: 3.0,
-            shutdown_timeout_s: ramp_s + volts_s + 1.0,
+            park_position_m: cfg.slave.safety.hold_position_m,
+            conditioning: None,
+            cfg,
         }
     }
 }
@@ -235,40 +182,16 @@ pub struct LoopIo {
     pub record: Option<RowSink<Row>>,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Mode {
-    /// Not started: the first tick parks.
-    Start,
-    /// No session yet: following the server's own reference to the safe
-    /// position; settled once there (see [`SETTLE_TOLERANCE_M`]).
-    Parked {
-        ramp_ref_m: f64,
-        settled_since_s: Option<f64>,
-    },
-    Session {
-        token: u64,
-    },
-    Stopping {
-        since_s: f64,
-        phase: StopPhase,
-    },
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum StopPhase {
-    /// The site's Hold ramp takes the stage to the safe position.
-    ToSafePosition { settled_since_s: Option<f64> },
-    /// Open loop: the voltage ramps to 0 V at the slew limit.
-    VoltageToZero,
-}
-
 /// The loop body. Built on the async side, moved into the loop thread.
 pub struct SlaveLoop<D: ServerStage> {
     p: SlaveLoopParams,
     site: SlaveSite<PiCompensator>,
     stage: D,
     io: LoopIo,
-    mode: Mode,
+    started: bool,
+    /// Token of the current session (None before the first; kept through
+    /// its Hold until a new one engages).
+    session_token: Option<u64>,
     pending: Option<EngageCommand>,
     headers: HeaderBuilder,
     /// UNIX time minus the loop clock [s], for the records' `unix_s`.
@@ -282,11 +205,9 @@ pub struct SlaveLoop<D: ServerStage> {
     reference_m: f64,
     s_m_per_s: f64,
     pest_n: f64,
-    ramped_down: bool,
-    session: SessionStats,
+    session: SessionFigures,
     sessions: u64,
-    holds: Vec<HoldEvent>,
-    hold_events: u64,
+    holds: HoldLog,
     expired: u64,
     stale: u64,
     last_reported: ServerState,
@@ -302,7 +223,8 @@ impl<D: ServerStage> SlaveLoop<D> {
             site,
             stage,
             io,
-            mode: Mode::Start,
+            started: false,
+            session_token: None,
             pending: None,
             headers: HeaderBuilder::new(),
             unix_offset_s: None,
@@ -314,11 +236,9 @@ impl<D: ServerStage> SlaveLoop<D> {
             reference_m: 0.0,
             s_m_per_s: 0.0,
             pest_n: 0.0,
-            ramped_down: false,
-            session: SessionStats::default(),
+            session: SessionFigures::default(),
             sessions: 0,
-            holds: Vec::with_capacity(MAX_HOLD_EVENTS),
-            hold_events: 0,
+            holds: HoldLog::default(),
             expired: 0,
             stale: 0,
             last_reported: ServerState::Idle,
@@ -335,35 +255,8 @@ impl<D: ServerStage> SlaveLoop<D> {
         self
     }
 
-    /// Limits while parked: no watchdog, no delay check (there is no link),
-    /// the travel's upper limit and the force limit as configured, and any
-    /// position below it (the stage starts at 0 m).
-    fn park_limits(&self) -> SupervisorParams {
-        let cfg = &self.p.cfg;
-        SupervisorParams {
-            watchdog_s: 1e9,
-            delay_excess_hold_s: cfg.link.delay_excess_hold_s,
-            certified_delay_s: 1e9,
-            force_limit_n: cfg.slave.safety.force_limit_n,
-            travel_min_m: -cfg.slave.travel_m,
-            travel_max_m: cfg.slave.safety.travel_max_m,
-        }
-    }
-
-    fn kp(&self) -> f64 {
-        self.p.cfg.scaling.position
-    }
-
-    /// The server's own reference as a master sample (offset 0 at parking).
-    fn park_sample(&self, ref_m: f64, speed_m_per_s: f64) -> MasterSample {
-        MasterSample {
-            theta_rad: ref_m / self.kp(),
-            theta_dot_rad_s: speed_m_per_s / self.kp(),
-            theta_ddot_desired_rad_s2: 0.0,
-        }
-    }
-
-    /// One tick of the loop (the `spawn_loop` body).
+    /// One tick of the loop (the `spawn_loop` body): read, handoffs, site,
+    /// write, publish.
     pub fn tick(&mut self, tick: &Tick) -> Flow {
         let now = tick.now_s;
         let t0 = *self.t0_s.get_or_insert(now);
@@ -374,118 +267,43 @@ impl<D: ServerStage> SlaveLoop<D> {
         let dt = tick.period_s;
         self.ticks += 1;
         let sensors = self.stage.read(now);
-
-        if let Some(cmd) = self.io.commands.take_new() {
-            self.pending = Some(*cmd);
-        }
-        if self
-            .pending
-            .is_some_and(|c| now - c.accepted_at_s > self.p.first_message_timeout_s)
-        {
-            self.pending = None;
-            self.expired += 1;
-        }
-        if self.io.flags.shutdown.load(Ordering::Relaxed)
-            && !matches!(self.mode, Mode::Stopping { .. })
-        {
-            self.site.hold(now, HoldCause::Shutdown, &sensors);
-            self.pending = None;
-            self.mode = Mode::Stopping {
-                since_s: now,
-                phase: StopPhase::ToSafePosition {
-                    settled_since_s: None,
-                },
-            };
-        }
-
-        if let Some(h) = self.io.operator.take_new().copied() {
-            self.operator_hold(now, h, &sensors);
-        }
-        let fresh = self.take_master(now, &sensors);
-        let safety = &self.p.cfg.slave.safety;
-        let (hold_pos, ramp_speed) = (safety.hold_position_m, safety.hold_ramp_m_per_s);
-
-        let (master, last_rx, peer_alive, rtt) = match self.mode {
-            Mode::Start => {
-                let x0 = if sensors.position_m.is_finite() {
-                    sensors.position_m
-                } else {
-                    hold_pos
-                };
-                let limits = self.park_limits();
-                let sample = self.park_sample(x0, 0.0);
-                self.site.engage(now, limits, &sensors, sample);
-                self.mode = Mode::Parked {
-                    ramp_ref_m: x0,
-                    settled_since_s: None,
-                };
-                (Some(sample), Some(now), true, None)
+        if !self.started {
+            self.started = true;
+            // The park position is the config's safe position (validated
+            // with the config) unless a caller set another: one the site
+            // refuses leaves it Idle, holding its voltage and never ready,
+            // so every handshake expires; say so once.
+            if let Err(e) = self
+                .site
+                .start(self.p.park_position_m, self.p.conditioning, &sensors)
+            {
+                tracing::error!("the stage cannot park: {e}");
             }
-            Mode::Parked {
-                ramp_ref_m,
-                settled_since_s,
-            } => {
-                let to_go = hold_pos - ramp_ref_m;
-                let step = ramp_speed * dt;
-                let (r, v) = if to_go.abs() <= step {
-                    (hold_pos, 0.0)
-                } else {
-                    (
-                        ramp_ref_m + step.copysign(to_go),
-                        ramp_speed.copysign(to_go),
-                    )
-                };
-                let at_rest =
-                    r == hold_pos && (sensors.position_m - hold_pos).abs() < SETTLE_TOLERANCE_M;
-                self.mode = Mode::Parked {
-                    ramp_ref_m: r,
-                    settled_since_s: if at_rest {
-                        settled_since_s.or(Some(now))
-                    } else {
-                        None
-                    },
-                };
-                (Some(self.park_sample(r, v)), Some(now), true, None)
-            }
-            Mode::Session { .. } => (
-                fresh,
-                self.last_master_rx_s,
-                self.io.flags.peer_alive.load(Ordering::Relaxed),
-                self.last_rtt_s,
-            ),
-            Mode::Stopping { .. } => (None, Some(now), true, None),
-        };
-
-        let applied = if let Mode::Stopping {
-            phase: StopPhase::VoltageToZero,
-            ..
-        } = self.mode
-        {
-            let step = self.p.cfg.slave.amplifier.slew_v_per_s * dt;
-            let v = self.voltage_v - self.voltage_v.clamp(-step, step);
-            self.stage.write_voltage(v, dt)
-        } else {
-            let out = self.site.step(
-                &SlaveCycleInputs {
-                    now_s: now,
-                    sensors,
-                    master,
-                    last_master_rx_s: last_rx,
-                    peer_alive,
-                    rtt_s: rtt,
-                },
-                dt,
-            );
-            self.reference_m = out.reference_m;
-            self.s_m_per_s = out.s_m_per_s;
-            self.pest_n = out.pest_n;
-            self.stage.write_voltage(out.voltage_v, dt)
-        };
+        }
+        let master = self.take_handoffs(now, &sensors);
+        let out = self.site.step(
+            &SlaveCycleInputs {
+                now_s: now,
+                sensors,
+                master,
+                last_master_rx_s: self.last_master_rx_s,
+                peer_alive: self.io.flags.peer_alive.load(Ordering::Relaxed),
+                rtt_s: self.last_rtt_s,
+            },
+            dt,
+        );
+        let applied = self.stage.write_voltage(out.voltage_v, dt);
         self.voltage_v = applied;
-
-        let (state, cause) = self.reported_state();
+        self.reference_m = out.reference_m;
+        self.s_m_per_s = out.s_m_per_s;
+        self.pest_n = out.pest_n;
+        let (state, cause) = (out.state, out.cause);
         self.account(t, now, &sensors, state, cause);
-        let flow = self.advance_stop(now, &sensors, hold_pos);
+        let flow = if matches!(self.site.phase(), SlavePhase::Off { .. }) {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        };
 
         if tick.index.is_multiple_of(self.p.link_every) {
             self.publish(now, &sensors, state, cause);
@@ -515,13 +333,38 @@ impl<D: ServerStage> SlaveLoop<D> {
         if flow == Flow::Stop {
             self.io.final_tx.write(FinalReport {
                 last: snap,
-                holds: self.holds.clone(),
-                ramped_down: self.ramped_down,
+                holds: self.holds.events().to_vec(),
+                ramped_down: self.site.phase() == SlavePhase::Off { ramped_down: true },
                 ticks: self.ticks,
                 elapsed_s: t,
             });
         }
         flow
+    }
+
+    /// The handoffs, in this order: an accepted handshake (and the expiry
+    /// of one whose first message never came), the shutdown flag, an
+    /// operator hold, the newest master state. Returns the master sample to
+    /// hand the site when it belongs to the current session.
+    fn take_handoffs(&mut self, now: f64, sensors: &StageSensors) -> Option<MasterSample> {
+        if let Some(cmd) = self.io.commands.take_new() {
+            self.pending = Some(*cmd);
+        }
+        if self
+            .pending
+            .is_some_and(|c| now - c.accepted_at_s > self.p.first_message_timeout_s)
+        {
+            self.pending = None;
+            self.expired += 1;
+        }
+        if self.io.flags.shutdown.load(Ordering::Relaxed) && !self.site.is_stopping() {
+            self.site.shutdown(now, sensors);
+            self.pending = None;
+        }
+        if let Some(h) = self.io.operator.take_new().copied() {
+            self.operator_hold(now, h, sensors);
+        }
+        self.take_master(now, sensors)
     }
 
     /// An operator hold for session `h.token`: hold it now if it is the
@@ -532,9 +375,7 @@ impl<D: ServerStage> SlaveLoop<D> {
         if self.pending.is_some_and(|c| c.token == h.token) {
             self.pending = None;
         }
-        if matches!(self.mode, Mode::Session { token } if token == h.token)
-            && self.site.state() == ServerState::Engaged
-        {
+        if self.session_token == Some(h.token) && self.site.phase() == SlavePhase::Engaged {
             self.site.hold(now, HoldCause::OperatorRequest, sensors);
         }
     }
@@ -544,7 +385,7 @@ impl<D: ServerStage> SlaveLoop<D> {
     /// to hand the site when it belongs to the current session.
     fn take_master(&mut self, now: f64, sensors: &StageSensors) -> Option<MasterSample> {
         let r = *self.io.master_rx.take_new()?;
-        if matches!(self.mode, Mode::Stopping { .. }) {
+        if self.site.is_stopping() {
             return None;
         }
         let m = &r.msg;
@@ -556,25 +397,22 @@ impl<D: ServerStage> SlaveLoop<D> {
         let t = now - self.t0_s.unwrap_or(now);
         let rx_t = r.received_at_s - self.t0_s.unwrap_or(now);
         let pending = self.pending.filter(|c| c.token == m.session_token);
-        if pending.is_some()
-            && !self.parked(now)
-            && matches!(self.mode, Mode::Start | Mode::Parked { .. })
-        {
+        let parking = matches!(
+            self.site.phase(),
+            SlavePhase::Idle | SlavePhase::Conditioning { .. } | SlavePhase::Parking { .. }
+        );
+        if pending.is_some() && parking && !self.site.is_ready(now) {
             // Still on the way to the safe position: engage on a later message.
             return None;
         }
         if let Some(cmd) = pending {
             self.pending = None;
             self.site.engage(now, cmd.limits, sensors, sample);
-            self.mode = Mode::Session { token: cmd.token };
+            self.session_token = Some(cmd.token);
             self.headers.reset();
             self.sessions += 1;
-            self.session = SessionStats {
-                token: cmd.token,
-                engaged_at_s: Some(t),
-                ..SessionStats::default()
-            };
-        } else if !matches!(self.mode, Mode::Session { token } if token == m.session_token) {
+            self.session = SessionFigures::engaged(cmd.token, t);
+        } else if self.session_token != Some(m.session_token) {
             self.stale += 1;
             return None;
         }
@@ -585,23 +423,8 @@ impl<D: ServerStage> SlaveLoop<D> {
         }
         self.last_theta_rad = m.theta_rad;
         self.last_fh_n = m.operator_force_n;
-        let s = &mut self.session;
-        s.master_messages += 1;
-        s.first_master_at_s.get_or_insert(rx_t);
-        s.last_master_at_s = Some(rx_t);
+        self.session.master.on_message(rx_t);
         Some(sample)
-    }
-
-    /// The state the world sees: parking is Idle, stopping is Hold (Shutdown).
-    fn reported_state(&self) -> (ServerState, Option<HoldCause>) {
-        match self.mode {
-            Mode::Start | Mode::Parked { .. } => match self.site.state() {
-                ServerState::Hold => (ServerState::Hold, self.site.cause()),
-                _ => (ServerState::Idle, None),
-            },
-            Mode::Session { .. } => (self.site.state(), self.site.cause()),
-            Mode::Stopping { .. } => (ServerState::Hold, Some(HoldCause::Shutdown)),
-        }
     }
 
     /// Session figures and hold events.
@@ -613,77 +436,22 @@ impl<D: ServerStage> SlaveLoop<D> {
         state: ServerState,
         cause: Option<HoldCause>,
     ) {
-        let in_session = matches!(self.mode, Mode::Session { .. } | Mode::Stopping { .. })
-            && self.session.engaged_at_s.is_some();
+        let in_session = self.session.engaged_at_s.is_some();
         if in_session && state == ServerState::Engaged {
-            let s = &mut self.session;
-            s.engaged_samples += 1;
-            let e = sensors.position_m - self.reference_m;
-            if e.is_finite() {
-                s.error_sq_sum_m2 += e * e;
-            }
-            if sensors.force_n.is_finite() {
-                s.peak_force_n = s.peak_force_n.max(sensors.force_n.abs());
-            }
+            self.session
+                .on_engaged_sample(sensors.position_m, self.reference_m, sensors.force_n);
         }
-        if in_session
-            && self.session.puncture_at_s.is_none()
-            && self.stage.punctured() == Some(true)
-        {
-            self.session.puncture_at_s = Some(t);
+        if in_session && self.stage.punctured() == Some(true) {
+            self.session.on_punctured(t);
         }
         if in_session && state == ServerState::Hold && self.last_reported == ServerState::Engaged {
-            self.hold_events += 1;
-            if self.holds.len() < MAX_HOLD_EVENTS {
-                self.holds.push(HoldEvent {
-                    at_s: t,
-                    cause,
-                    since_last_master_s: self.last_master_rx_s.map(|r| (now - r).max(0.0)),
-                });
-            }
+            self.holds.push(HoldEvent {
+                at_s: t,
+                cause,
+                since_last_master_s: self.last_master_rx_s.map(|r| (now - r).max(0.0)),
+            });
         }
         self.last_reported = state;
-    }
-
-    /// Shutdown progress: safe position first (closed loop), then 0 V (open
-    /// loop, slew-limited), within the time bound.
-    fn advance_stop(&mut self, now: f64, sensors: &StageSensors, hold_pos: f64) -> Flow {
-        let Mode::Stopping { since_s, phase } = self.mode else {
-            return Flow::Continue;
-        };
-        if now - since_s > self.p.shutdown_timeout_s {
-            return Flow::Stop;
-        }
-        match phase {
-            StopPhase::ToSafePosition { settled_since_s } => {
-                // At the safe position when the ramp is done and the stage
-                // has settled there.
-                let there = (self.reference_m - hold_pos).abs() < 1e-12
-                    && (sensors.position_m - hold_pos).abs() < SETTLE_TOLERANCE_M;
-                let settled = match (there, settled_since_s) {
-                    (false, _) => None,
-                    (true, None) => Some(now),
-                    (true, s) => s,
-                };
-                let phase = if settled.is_some_and(|s| now - s >= SETTLE_TIME_S) {
-                    StopPhase::VoltageToZero
-                } else {
-                    StopPhase::ToSafePosition {
-                        settled_since_s: settled,
-                    }
-                };
-                self.mode = Mode::Stopping { since_s, phase };
-                Flow::Continue
-            }
-            StopPhase::VoltageToZero => {
-                if self.voltage_v == 0.0 {
-                    self.ramped_down = true;
-                    Flow::Stop
-                } else {
-                    Flow::Continue
-                }
-            }
-        }
     }
 
     fn publish(
@@ -693,10 +461,10 @@ impl<D: ServerStage> SlaveLoop<D> {
         state: ServerState,
         cause: Option<HoldCause>,
     ) {
-        let token = match self.mode {
-            Mode::Session { token } => token,
-            Mode::Stopping { .. } => self.session.token,
-            _ => 0,
+        let token = if self.site.is_stopping() {
+            self.session.token
+        } else {
+            self.session_token.unwrap_or(0)
         };
         let header = self.headers.next(now);
         // A full queue drops this state and counts it (PumpReport).
@@ -726,32 +494,25 @@ impl<D: ServerStage> SlaveLoop<D> {
         state: ServerState,
         cause: Option<HoldCause>,
     ) -> Snapshot {
+        let stopping = self.site.is_stopping();
         Snapshot {
             t_s: t,
             state,
             cause,
-            token: match self.mode {
-                Mode::Session { token } => Some(token),
-                _ => None,
-            },
-            stopping: matches!(self.mode, Mode::Stopping { .. }),
-            ready: !matches!(self.mode, Mode::Start | Mode::Parked { .. }) || self.parked(now),
+            token: self.session_token.filter(|_| !stopping),
+            stopping,
+            ready: self.session_token.is_some() || stopping || self.site.is_ready(now),
             position_m: sensors.position_m,
             reference_m: self.reference_m,
             force_n: sensors.force_n,
             voltage_v: self.voltage_v,
             session: self.session,
             sessions: self.sessions,
-            hold_events: self.hold_events,
+            hold_events: self.holds.count(),
             refused_samples: self.site.refused(),
             expired_engagements: self.expired,
             stale_messages: self.stale,
         }
-    }
-
-    /// Parked at the safe position and settled there: ready for a session.
-    fn parked(&self, now: f64) -> bool {
-        matches!(self.mode, Mode::Parked { settled_since_s: Some(s), .. } if now - s >= SETTLE_TIME_S)
     }
 
     /// The last snapshot taken (for tests).
@@ -761,6 +522,15 @@ impl<D: ServerStage> SlaveLoop<D> {
 
     pub fn stage(&self) -> &D {
         &self.stage
+    }
+
+    pub fn site(&self) -> &SlaveSite<PiCompensator> {
+        &self.site
+    }
+
+    /// The voltage applied at the last tick [V].
+    pub fn voltage_v(&self) -> f64 {
+        self.voltage_v
     }
 }
 
@@ -988,7 +758,7 @@ mod tests {
             assert!(rig.k < 60_000, "never held");
         }
         assert_eq!(rig.snap().cause, Some(HoldCause::Watchdog));
-        let ev = rig.lp.holds[0];
+        let ev = rig.lp.holds.events()[0];
         let late = ev.since_last_master_s.unwrap();
         assert!(
             late > watchdog && late <= watchdog + 2e-4,

@@ -255,7 +255,7 @@ impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for StatusView {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::slave_loop::SessionStats;
+    use crate::slave_loop::SessionFigures;
     use teleop_common::protocol::HoldCause;
 
     fn snap(state: ServerState, cause: Option<HoldCause>) -> Snapshot {
@@ -270,7 +270,7 @@ mod tests {
             reference_m: 28.4e-6,
             force_n: 0.45e-3,
             voltage_v: 61.25,
-            session: SessionStats::default(),
+            session: SessionFigures::default(),
             sessions: 1,
             hold_events: 0,
             refused_samples: 0,

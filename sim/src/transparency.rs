@@ -18,6 +18,7 @@
 //!   (the delay lets the operator push on: the risk to the cell).
 
 use crate::record::{Row, STATE_ENGAGED};
+use teleop_common::site::figures::ErrorStats;
 
 /// Metrics of one session; `None` where the records do not allow them.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
@@ -155,37 +156,29 @@ pub fn session_metrics(
         .collect();
 
     let mut m = SessionMetrics::default();
-    let (mut sum_e2, mut max_e, mut n_e) = (0.0, 0.0f64, 0usize);
-    let (mut sum_f2, mut n_f) = (0.0, 0usize);
+    let mut position = ErrorStats::default();
+    let mut force = ErrorStats::default();
     let (mut t_min, mut t_max) = (f64::INFINITY, f64::NEG_INFINITY);
     for r in &cli {
         let t = r.unix_s.unwrap_or(f64::NAN);
         if let (Some(theta), Some(x)) = (r.master_angle_rad, interp(&xs, t)) {
             let e = kp_m_per_rad * (theta + offset_rad) - x;
             if e.is_finite() {
-                sum_e2 += e * e;
-                max_e = max_e.max(e.abs());
-                n_e += 1;
+                position.push(e);
                 t_min = t_min.min(t);
                 t_max = t_max.max(t);
             }
         }
         if let (Some(rendered), Some(f)) = (r.kf_fe_received_n, interp(&fe, t)) {
-            let e = rendered - kf * f;
-            if e.is_finite() {
-                sum_f2 += e * e;
-                n_f += 1;
-            }
+            force.push(rendered - kf * f);
         }
     }
-    if n_e > 0 {
+    if position.count() > 0 {
         m.engaged_s = t_max - t_min;
-        m.position_error_rms_m = Some((sum_e2 / n_e as f64).sqrt());
-        m.position_error_max_m = Some(max_e);
     }
-    if n_f > 0 {
-        m.force_error_rms_n = Some((sum_f2 / n_f as f64).sqrt());
-    }
+    m.position_error_rms_m = position.rms_opt();
+    m.position_error_max_m = position.max_abs_opt();
+    m.force_error_rms_n = force.rms_opt();
     let rendered: Vec<(f64, f64)> = cli
         .iter()
         .filter_map(|r| Some((r.unix_s?, r.kf_fe_received_n?)))

@@ -4,7 +4,7 @@
 use crate::control::filter::StateVariableFilter;
 use crate::control::master::{MasterController, MasterInputs, MasterParams};
 use crate::control::ControlError;
-use crate::device::MasterSensors;
+use crate::device::{MasterDevice, MasterSensors};
 
 /// Master-site parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -103,6 +103,30 @@ impl MasterSite {
             }
         }
     }
+}
+
+/// One master sample on a device, the same live and offline: read the
+/// encoder and the load cell, step the site, then hand the device the force
+/// it renders *before* writing the torque. The torque write is where a
+/// simulated device advances its physics over the next `dt_s`, its hand
+/// included: the hand must react during that interval to the force
+/// rendered over it, as a real hand feels the motor while it pushes.
+/// Hinting after the write would make the simulated hand feel every force
+/// one sample late. Returns the site's outputs and the torque the device
+/// applied [N m].
+#[inline]
+pub fn master_sample<D: MasterDevice + ?Sized>(
+    site: &mut MasterSite,
+    device: &mut D,
+    now_s: f64,
+    fe_received_n: Option<f64>,
+    dt_s: f64,
+) -> (MasterSensors, MasterCycleOutputs, f64) {
+    let sensors = device.read(now_s);
+    let out = site.step(&sensors, fe_received_n, dt_s);
+    device.reflected_force_hint(out.reflected_force_n);
+    let torque = device.write_torque(out.torque_nm, dt_s);
+    (sensors, out, torque)
 }
 
 #[cfg(test)]

@@ -1,31 +1,53 @@
 //! The slave site's sample: stage sensors and the latest master state in,
-//! the amplifier voltage out, under the safety supervisor.
+//! the amplifier voltage out, under the safety supervisor. One lifecycle,
+//! the same for the live server and the offline runner ([`SlavePhase`]):
 //!
-//! - Idle: the voltage is held where it is; nothing follows the master.
+//! - Idle: nothing drives the stage; the voltage is held where it is.
+//! - Conditioning (optional, [`SlaveSite::start`]): an open-loop voltage
+//!   cycle 0 -> peak -> 0 V that puts a fresh stage on its major loop; the
+//!   compensator hears every voltage.
+//! - Parking: SMCPE follows the site's own [`Ramp`] from where the stage
+//!   rests to a park position, then holds it there in closed loop; the
+//!   supervisor checks force, travel and NaN ([`ParkedLimits`]: no link, so
+//!   no watchdog and no delay check). A fresh stage rests at 0 V, 0 m,
+//!   below the engaged travel: engaging from there would hold at once.
+//!   Ready for a session once settled ([`SlaveSite::is_ready`]).
 //! - Engaged: SMCPE (DESIGN §4) follows xr = kp (theta + offset), where the
 //!   offset, fixed at engagement, makes the reference start at the stage's
 //!   position (a bumpless start whatever the handle's angle).
-//! - Hold: SMCPE follows a ramp from where the stage is to the safe position
-//!   at `hold_ramp_m_per_s`. The voltage stays slew-limited, so no state
-//!   change is ever a voltage step.
+//! - Hold: SMCPE follows the ramp from where the stage is to the safe
+//!   position at `hold_ramp_m_per_s`.
+//! - ShuttingDown: Hold with cause Shutdown, the ramp to the safe position,
+//!   settle, then the voltage to 0 V at the slew limit (open loop), bounded
+//!   by `shutdown_timeout_s`; then Off.
+//!
+//! The voltage stays slew-limited in every phase, so no phase change is
+//! ever a voltage step.
 
+use super::ramp::{settled_since, Conditioning, Ramp};
 use crate::control::smcpe::{SlaveInputs, SlaveParams, Smcpe};
 use crate::control::ControlError;
 use crate::device::StageSensors;
 use crate::hysteresis::Compensator;
 use crate::protocol::messages::{HoldCause, ServerState};
-use crate::safety::{Supervisor, SupervisorInputs, SupervisorParams};
+use crate::safety::{ParkedLimits, Supervisor, SupervisorInputs, SupervisorParams};
+
+pub use super::ramp::{SETTLE_TIME_S, SETTLE_TOLERANCE_M};
 
 /// Slave-site parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SlaveSiteParams {
     pub controller: SlaveParams,
-    /// Where Hold takes the needle [m].
+    /// Where Hold and shutdown take the needle [m].
     pub hold_position_m: f64,
-    /// Speed of that ramp [m/s].
+    /// Speed of the ramp (parking, Hold, shutdown) [m/s].
     pub hold_ramp_m_per_s: f64,
     /// Limits before the first handshake certifies a delay.
     pub supervisor: SupervisorParams,
+    /// Limits while parking.
+    pub parked: ParkedLimits,
+    /// Longest shutdown before the site stops driving the stage anyway [s].
+    pub shutdown_timeout_s: f64,
 }
 
 /// The master's state as last received (held between arrivals).
@@ -64,42 +86,103 @@ pub struct SlaveCycleOutputs {
     pub pest_n: f64,
     pub uf_n: f64,
     pub saturated: bool,
+    /// What the world sees: Idle while parking, Hold (Shutdown) while
+    /// shutting down.
     pub state: ServerState,
     pub cause: Option<HoldCause>,
+}
+
+/// Where the shutdown is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ShutdownStage {
+    /// The ramp takes the stage to the safe position; settled there since.
+    ToSafePosition { settled_since_s: Option<f64> },
+    /// Open loop: the voltage ramps to 0 V at the slew limit.
+    VoltageToZero,
+}
+
+/// The slave's lifecycle (see the module documentation).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SlavePhase {
+    Idle,
+    Conditioning {
+        cycle: Conditioning,
+        /// Samples applied so far.
+        sample: u64,
+        /// Then park here [m].
+        park_at_m: f64,
+    },
+    Parking {
+        settled_since_s: Option<f64>,
+    },
+    Engaged,
+    Hold,
+    ShuttingDown {
+        since_s: f64,
+        stage: ShutdownStage,
+    },
+    /// Done: the voltage is held where the shutdown left it.
+    Off {
+        /// The stage reached the safe position and 0 V within the bound.
+        ramped_down: bool,
+    },
 }
 
 pub struct SlaveSite<C: Compensator> {
     p: SlaveSiteParams,
     smcpe: Smcpe<C>,
     supervisor: Supervisor,
+    phase: SlavePhase,
     /// theta offset that aligns the reference with the stage at engagement [rad].
     offset_rad: f64,
-    /// Current point of the Hold ramp [m].
-    hold_ref_m: f64,
+    /// The site's own reference (parking, Hold, shutdown).
+    ramp: Ramp,
     last_master: MasterSample,
+    /// The voltage of the last sample [V].
+    voltage_v: f64,
     refused: u64,
 }
 
 impl<C: Compensator> SlaveSite<C> {
     pub fn new(p: SlaveSiteParams, compensator: C) -> Result<SlaveSite<C>, ControlError> {
-        if !(p.hold_ramp_m_per_s.is_finite() && p.hold_ramp_m_per_s > 0.0) {
-            return Err(ControlError::BadParameter {
-                name: "hold_ramp_m_per_s",
-                value: p.hold_ramp_m_per_s,
-                why: "must be finite and > 0",
-            });
-        }
+        let positive = |name: &'static str, value: f64| {
+            if value.is_finite() && value > 0.0 {
+                Ok(())
+            } else {
+                Err(ControlError::BadParameter {
+                    name,
+                    value,
+                    why: "must be finite and > 0",
+                })
+            }
+        };
+        positive("hold_ramp_m_per_s", p.hold_ramp_m_per_s)?;
+        positive("shutdown_timeout_s", p.shutdown_timeout_s)?;
+        let smcpe = Smcpe::new(p.controller, compensator)?;
         Ok(SlaveSite {
-            smcpe: Smcpe::new(p.controller, compensator)?,
+            voltage_v: smcpe.last_voltage_v(),
+            smcpe,
             supervisor: Supervisor::new(p.supervisor),
+            phase: SlavePhase::Idle,
             p,
             offset_rad: 0.0,
-            hold_ref_m: p.hold_position_m,
+            ramp: Ramp {
+                at_m: p.hold_position_m,
+                target_m: p.hold_position_m,
+                speed_m_per_s: p.hold_ramp_m_per_s,
+            },
             last_master: MasterSample::default(),
             refused: 0,
         })
     }
 
+    pub fn params(&self) -> &SlaveSiteParams {
+        &self.p
+    }
+    pub fn phase(&self) -> SlavePhase {
+        self.phase
+    }
+    /// The supervisor's state (Idle while parking).
     pub fn state(&self) -> ServerState {
         self.supervisor.state()
     }
@@ -116,64 +199,181 @@ impl<C: Compensator> SlaveSite<C> {
     pub fn refused(&self) -> u64 {
         self.refused
     }
-    /// The applied voltage of the last sample [V].
+    /// The voltage of the last sample [V].
     pub fn voltage_v(&self) -> f64 {
-        self.smcpe.last_voltage_v()
+        self.voltage_v
+    }
+    /// Parked at the park position and settled there for
+    /// [`SETTLE_TIME_S`]: a session may engage.
+    pub fn is_ready(&self, now_s: f64) -> bool {
+        matches!(self.phase, SlavePhase::Parking { settled_since_s: Some(s) } if now_s - s >= SETTLE_TIME_S)
+    }
+    /// Shutting down or off.
+    pub fn is_stopping(&self) -> bool {
+        matches!(
+            self.phase,
+            SlavePhase::ShuttingDown { .. } | SlavePhase::Off { .. }
+        )
     }
 
     /// Idle only (ignored otherwise): the amplifier was driven to
-    /// `applied_voltage_v` by someone else, e.g. a startup ramp that parks
-    /// the needle inside the allowed travel (at 0 V the stage rests below
-    /// `travel_min_m`, so engaging there would hold at once). Idle then holds
-    /// this voltage, engagement slews from it (bumpless), and the
-    /// compensator hears it, so its history stays the stage's. Call it for
-    /// every sample of such a ramp; non-finite voltages are ignored.
+    /// `applied_voltage_v` by someone else. Idle then holds this voltage,
+    /// engagement slews from it (bumpless), and the compensator hears it,
+    /// so its history stays the stage's. Non-finite voltages are ignored.
     pub fn adopt_voltage(&mut self, sensors: &StageSensors, applied_voltage_v: f64) {
-        if self.supervisor.state() != ServerState::Idle || !applied_voltage_v.is_finite() {
+        if self.phase != SlavePhase::Idle || !applied_voltage_v.is_finite() {
             return;
         }
+        self.adopt(sensors, applied_voltage_v);
+    }
+
+    fn adopt(&mut self, sensors: &StageSensors, applied_voltage_v: f64) {
         self.smcpe.compensator_mut().applied(applied_voltage_v);
         let inputs = self.inputs(sensors, self.last_master, self.offset_rad);
         self.smcpe.reset(&inputs, applied_voltage_v);
+        self.voltage_v = self.smcpe.last_voltage_v();
+    }
+
+    /// Idle only: condition the stage (if `conditioning` is given), then
+    /// park it at `park_at_m` from where it rests. The first sample is the
+    /// next [`SlaveSite::step`]; `sensors` are the stage's now.
+    pub fn start(
+        &mut self,
+        park_at_m: f64,
+        conditioning: Option<Conditioning>,
+        sensors: &StageSensors,
+    ) -> Result<(), ControlError> {
+        let lim = self.p.parked;
+        if !(park_at_m.is_finite() && (lim.travel_min_m..=lim.travel_max_m).contains(&park_at_m)) {
+            return Err(ControlError::BadParameter {
+                name: "park position",
+                value: park_at_m,
+                why: "must be inside the parked travel",
+            });
+        }
+        if let Some(c) = conditioning {
+            if !(c.peak_v.is_finite()
+                && c.duration_s.is_finite()
+                && c.duration_s > 0.0
+                && (self.p.controller.v_min_v..=self.p.controller.v_max_v).contains(&c.peak_v))
+            {
+                return Err(ControlError::BadParameter {
+                    name: "conditioning",
+                    value: c.peak_v,
+                    why: "the peak must be inside the amplifier's range and the cycle > 0 s",
+                });
+            }
+        }
+        if self.phase != SlavePhase::Idle {
+            return Ok(());
+        }
+        match conditioning {
+            Some(cycle) => {
+                self.phase = SlavePhase::Conditioning {
+                    cycle,
+                    sample: 0,
+                    park_at_m,
+                }
+            }
+            None => self.begin_parking(park_at_m, sensors),
+        }
+        Ok(())
+    }
+
+    fn begin_parking(&mut self, park_at_m: f64, sensors: &StageSensors) {
+        self.supervisor.park(self.p.parked);
+        let from = if sensors.position_m.is_finite() {
+            let (lo, hi) = self.supervisor.travel_m();
+            sensors.position_m.clamp(lo, hi)
+        } else {
+            park_at_m
+        };
+        self.ramp = Ramp {
+            at_m: from,
+            target_m: park_at_m,
+            speed_m_per_s: self.p.hold_ramp_m_per_s,
+        };
+        // Not running: start every filter at rest at the stage, with the
+        // voltage on the amplifier.
+        self.offset_rad = 0.0;
+        let inputs = self.inputs(sensors, self.ramp_sample(from, 0.0), 0.0);
+        self.smcpe.reset(&inputs, self.voltage_v);
+        self.phase = SlavePhase::Parking {
+            settled_since_s: None,
+        };
     }
 
     /// A handshake was accepted: follow the master from here, with the
-    /// limits it certified.
+    /// limits it certified. Ignored (returns false) while shutting down.
     pub fn engage(
         &mut self,
         now_s: f64,
         limits: SupervisorParams,
         sensors: &StageSensors,
         master: MasterSample,
-    ) {
+    ) -> bool {
+        if self.is_stopping() {
+            return false;
+        }
         let kp = self.p.controller.position_scale_m_per_rad;
         let xs = if sensors.position_m.is_finite() {
             sensors.position_m
         } else {
-            self.hold_ref_m
+            self.ramp.at_m
         };
         self.offset_rad = xs / kp - master.theta_rad;
         self.last_master = master;
         let inputs = self.inputs(sensors, master, self.offset_rad);
-        if self.supervisor.state() == ServerState::Idle {
-            // Not running: start every filter at rest here.
-            let v = self.smcpe.last_voltage_v();
-            self.smcpe.reset(&inputs, v);
-        } else {
-            // Running (a new session after Hold, or a server's own parking
-            // reference): keep what Pest has learned, or the command would
-            // step toward the bare model inverse and the stage dip.
-            self.smcpe.retarget(&inputs);
+        match self.phase {
+            SlavePhase::Idle | SlavePhase::Conditioning { .. } => {
+                // Not running: start every filter at rest here.
+                self.smcpe.reset(&inputs, self.voltage_v);
+            }
+            _ => {
+                // Running (parking, or a new session after Hold): keep what
+                // Pest has learned, or the command would step toward the
+                // bare model inverse and the stage dip.
+                self.smcpe.retarget(&inputs);
+            }
         }
         self.supervisor.engage(now_s, limits);
+        self.phase = SlavePhase::Engaged;
+        true
     }
 
-    /// Hold for an outside reason (operator request, lost token, shutdown).
+    /// Hold for an outside reason (operator request, lost token, bad
+    /// input): from Engaged, or while parking.
     pub fn hold(&mut self, now_s: f64, cause: HoldCause, sensors: &StageSensors) {
-        if self.supervisor.state() == ServerState::Engaged {
+        if matches!(self.phase, SlavePhase::Engaged | SlavePhase::Parking { .. }) {
             self.start_hold_ramp(sensors);
+            self.supervisor.hold(now_s, cause);
+            self.phase = SlavePhase::Hold;
         }
-        self.supervisor.hold(now_s, cause);
+    }
+
+    /// Stop: Hold (Shutdown), the ramp to the safe position, then the
+    /// voltage to 0 V, within `shutdown_timeout_s` from now. A stage that
+    /// was never driven in closed loop (Idle, conditioning) goes straight
+    /// to the voltage ramp.
+    pub fn shutdown(&mut self, now_s: f64, sensors: &StageSensors) {
+        let stage = match self.phase {
+            SlavePhase::ShuttingDown { .. } | SlavePhase::Off { .. } => return,
+            SlavePhase::Idle | SlavePhase::Conditioning { .. } => ShutdownStage::VoltageToZero,
+            SlavePhase::Parking { .. } | SlavePhase::Engaged | SlavePhase::Hold => {
+                if self.phase != SlavePhase::Hold {
+                    self.start_hold_ramp(sensors);
+                }
+                self.supervisor.hold(now_s, HoldCause::Shutdown);
+                ShutdownStage::ToSafePosition {
+                    settled_since_s: None,
+                }
+            }
+        };
+        self.ramp.target_m = self.p.hold_position_m;
+        self.phase = SlavePhase::ShuttingDown {
+            since_s: now_s,
+            stage,
+        };
     }
 
     /// One sample.
@@ -181,49 +381,148 @@ impl<C: Compensator> SlaveSite<C> {
         if let Some(m) = i.master {
             self.last_master = m;
         }
-        match self.supervisor.state() {
-            ServerState::Idle => self.idle(i),
-            ServerState::Engaged => {
+        let out = match self.phase {
+            SlavePhase::Idle | SlavePhase::Off { .. } => self.resting(i),
+            SlavePhase::Conditioning {
+                cycle,
+                sample,
+                park_at_m,
+            } => {
+                let n = (cycle.duration_s / dt_s).round() as u64;
+                if sample > n {
+                    // The cycle is done: park from here, this sample.
+                    self.begin_parking(park_at_m, &i.sensors);
+                    self.park_step(i, dt_s)
+                } else {
+                    let v = cycle.voltage_v(sample as f64 * dt_s);
+                    self.adopt(&i.sensors, v);
+                    self.phase = SlavePhase::Conditioning {
+                        cycle,
+                        sample: sample + 1,
+                        park_at_m,
+                    };
+                    self.resting(i)
+                }
+            }
+            SlavePhase::Parking { .. } => self.park_step(i, dt_s),
+            SlavePhase::Engaged => {
                 let inputs = self.inputs(&i.sensors, self.last_master, self.offset_rad);
                 let out = self.control(&inputs, i, dt_s);
-                let sup = SupervisorInputs {
-                    now_s: i.now_s,
-                    last_master_rx_s: i.last_master_rx_s,
-                    peer_alive: i.peer_alive,
-                    rtt_s: i.rtt_s,
-                    force_n: i.sensors.force_n,
-                    position_m: i.sensors.position_m,
-                    reference_m: out.reference_m,
-                };
-                if self.supervisor.step(&sup) == ServerState::Hold {
+                if self.phase == SlavePhase::Engaged && self.supervise(i, &out) == ServerState::Hold
+                {
                     self.start_hold_ramp(&i.sensors);
+                    self.phase = SlavePhase::Hold;
                 }
+                out
+            }
+            SlavePhase::Hold => self.ramp_step(i, dt_s),
+            SlavePhase::ShuttingDown { since_s, stage } => self.shutdown_step(i, dt_s, since_s, stage),
+        };
+        let (state, cause) = self.reported();
+        SlaveCycleOutputs {
+            state,
+            cause,
+            ..out
+        }
+    }
+
+    /// The state and cause the world sees.
+    pub fn reported(&self) -> (ServerState, Option<HoldCause>) {
+        match self.phase {
+            SlavePhase::ShuttingDown { .. } | SlavePhase::Off { .. } => {
+                (ServerState::Hold, Some(HoldCause::Shutdown))
+            }
+            _ => (self.supervisor.state(), self.supervisor.cause()),
+        }
+    }
+
+    fn supervise(&mut self, i: &SlaveCycleInputs, out: &SlaveCycleOutputs) -> ServerState {
+        self.supervisor.step(&SupervisorInputs {
+            now_s: i.now_s,
+            last_master_rx_s: i.last_master_rx_s,
+            peer_alive: i.peer_alive,
+            rtt_s: i.rtt_s,
+            force_n: i.sensors.force_n,
+            position_m: i.sensors.position_m,
+            reference_m: out.reference_m,
+        })
+    }
+
+    fn park_step(&mut self, i: &SlaveCycleInputs, dt_s: f64) -> SlaveCycleOutputs {
+        let out = self.ramp_step(i, dt_s);
+        if !matches!(self.phase, SlavePhase::Parking { .. }) {
+            return out; // refused input: held
+        }
+        if self.supervise(i, &out) == ServerState::Hold {
+            self.start_hold_ramp(&i.sensors);
+            self.phase = SlavePhase::Hold;
+        } else if let SlavePhase::Parking { settled_since_s } = self.phase {
+            self.phase = SlavePhase::Parking {
+                settled_since_s: settled_since(
+                    &self.ramp,
+                    i.sensors.position_m,
+                    i.now_s,
+                    settled_since_s,
+                ),
+            };
+        }
+        out
+    }
+
+    fn shutdown_step(
+        &mut self,
+        i: &SlaveCycleInputs,
+        dt_s: f64,
+        since_s: f64,
+        stage: ShutdownStage,
+    ) -> SlaveCycleOutputs {
+        let out = match stage {
+            ShutdownStage::ToSafePosition { .. } => self.ramp_step(i, dt_s),
+            ShutdownStage::VoltageToZero => {
+                let step = self.p.controller.slew_v_per_s * dt_s;
+                self.voltage_v -= self.voltage_v.clamp(-step, step);
                 SlaveCycleOutputs {
-                    state: self.supervisor.state(),
-                    cause: self.supervisor.cause(),
-                    ..out
+                    voltage_v: self.voltage_v,
+                    ..self.resting(i)
                 }
             }
-            ServerState::Hold => {
-                // The ramp toward the safe position, at a bounded speed.
-                let kp = self.p.controller.position_scale_m_per_rad;
-                let to_go = self.p.hold_position_m - self.hold_ref_m;
-                let step = self.p.hold_ramp_m_per_s * dt_s;
-                let v_ref = if to_go.abs() <= step {
-                    self.hold_ref_m = self.p.hold_position_m;
-                    0.0
-                } else {
-                    self.hold_ref_m += step.copysign(to_go);
-                    self.p.hold_ramp_m_per_s.copysign(to_go)
-                };
-                let ramp = MasterSample {
-                    theta_rad: self.hold_ref_m / kp,
-                    theta_dot_rad_s: v_ref / kp,
-                    theta_ddot_desired_rad_s2: 0.0,
-                };
-                let inputs = self.inputs(&i.sensors, ramp, 0.0);
-                self.control(&inputs, i, dt_s)
+        };
+        self.phase = if i.now_s - since_s > self.p.shutdown_timeout_s {
+            SlavePhase::Off { ramped_down: false }
+        } else {
+            match stage {
+                ShutdownStage::ToSafePosition { settled_since_s } => {
+                    let s = settled_since(&self.ramp, i.sensors.position_m, i.now_s, settled_since_s);
+                    let stage = if s.is_some_and(|s| i.now_s - s >= SETTLE_TIME_S) {
+                        ShutdownStage::VoltageToZero
+                    } else {
+                        ShutdownStage::ToSafePosition { settled_since_s: s }
+                    };
+                    SlavePhase::ShuttingDown { since_s, stage }
+                }
+                ShutdownStage::VoltageToZero if self.voltage_v == 0.0 => {
+                    SlavePhase::Off { ramped_down: true }
+                }
+                ShutdownStage::VoltageToZero => SlavePhase::ShuttingDown { since_s, stage },
             }
+        };
+        out
+    }
+
+    /// SMCPE on the site's own ramp, at a bounded speed.
+    fn ramp_step(&mut self, i: &SlaveCycleInputs, dt_s: f64) -> SlaveCycleOutputs {
+        let (x, v) = self.ramp.step(dt_s);
+        let inputs = self.inputs(&i.sensors, self.ramp_sample(x, v), 0.0);
+        self.control(&inputs, i, dt_s)
+    }
+
+    /// A reference point of the ramp as a master sample (offset 0).
+    fn ramp_sample(&self, x_m: f64, v_m_per_s: f64) -> MasterSample {
+        let kp = self.p.controller.position_scale_m_per_rad;
+        MasterSample {
+            theta_rad: x_m / kp,
+            theta_dot_rad_s: v_m_per_s / kp,
+            theta_ddot_desired_rad_s2: 0.0,
         }
     }
 
@@ -240,17 +539,22 @@ impl<C: Compensator> SlaveSite<C> {
     fn start_hold_ramp(&mut self, s: &StageSensors) {
         // From where the stage is (clamped into the allowed travel), not from
         // the reference, which may be what tripped the limit.
-        let lim = self.supervisor.params();
-        self.hold_ref_m = if s.position_m.is_finite() {
-            s.position_m.clamp(lim.travel_min_m, lim.travel_max_m)
-        } else {
-            self.p.hold_position_m
+        let (lo, hi) = self.supervisor.travel_m();
+        self.ramp = Ramp {
+            at_m: if s.position_m.is_finite() {
+                s.position_m.clamp(lo, hi)
+            } else {
+                self.p.hold_position_m
+            },
+            target_m: self.p.hold_position_m,
+            speed_m_per_s: self.p.hold_ramp_m_per_s,
         };
     }
 
-    fn idle(&self, i: &SlaveCycleInputs) -> SlaveCycleOutputs {
+    /// Nothing follows anything: the voltage is held.
+    fn resting(&self, i: &SlaveCycleInputs) -> SlaveCycleOutputs {
         SlaveCycleOutputs {
-            voltage_v: self.smcpe.last_voltage_v(),
+            voltage_v: self.voltage_v,
             reference_m: i.sensors.position_m,
             error_m: 0.0,
             s_m_per_s: 0.0,
@@ -258,7 +562,7 @@ impl<C: Compensator> SlaveSite<C> {
             uf_n: 0.0,
             saturated: false,
             state: ServerState::Idle,
-            cause: self.supervisor.cause(),
+            cause: None,
         }
     }
 
@@ -269,35 +573,35 @@ impl<C: Compensator> SlaveSite<C> {
         dt_s: f64,
     ) -> SlaveCycleOutputs {
         match self.smcpe.step(inputs, dt_s) {
-            Ok(o) => SlaveCycleOutputs {
-                voltage_v: o.voltage_v,
-                reference_m: o.reference_m,
-                error_m: o.error_m,
-                s_m_per_s: o.s_m_per_s,
-                pest_n: o.pest_n,
-                uf_n: o.uf_n,
-                saturated: o.saturated,
-                state: self.supervisor.state(),
-                cause: self.supervisor.cause(),
-            },
+            Ok(o) => {
+                self.voltage_v = o.voltage_v;
+                SlaveCycleOutputs {
+                    voltage_v: o.voltage_v,
+                    reference_m: o.reference_m,
+                    error_m: o.error_m,
+                    s_m_per_s: o.s_m_per_s,
+                    pest_n: o.pest_n,
+                    uf_n: o.uf_n,
+                    saturated: o.saturated,
+                    state: ServerState::Idle,
+                    cause: None,
+                }
+            }
             Err(_) => {
                 // A NaN from a sensor or the wire: keep the last voltage, count
-                // it, and hold (the supervisor ignores this in Hold already).
+                // it, and hold (already holding or stopping: go on).
                 self.refused += 1;
-                if self.supervisor.state() == ServerState::Engaged {
-                    self.start_hold_ramp(&i.sensors);
-                    self.supervisor.hold(i.now_s, HoldCause::BadInput);
-                }
+                self.hold(i.now_s, HoldCause::BadInput, &i.sensors);
                 SlaveCycleOutputs {
-                    voltage_v: self.smcpe.last_voltage_v(),
-                    reference_m: self.hold_ref_m,
+                    voltage_v: self.voltage_v,
+                    reference_m: self.ramp.at_m,
                     error_m: 0.0,
                     s_m_per_s: 0.0,
                     pest_n: 0.0,
                     uf_n: 0.0,
                     saturated: false,
-                    state: self.supervisor.state(),
-                    cause: self.supervisor.cause(),
+                    state: ServerState::Idle,
+                    cause: None,
                 }
             }
         }
@@ -555,5 +859,187 @@ mod tests {
             assert_eq!(o.state, ServerState::Idle);
             assert_eq!(o.voltage_v, 0.0);
         }
+    }
+
+    /// No master, no peer, no round trip: what a server has before its
+    /// first session.
+    fn alone(now_s: f64, sensors: StageSensors) -> SlaveCycleInputs {
+        SlaveCycleInputs {
+            now_s,
+            sensors,
+            master: None,
+            last_master_rx_s: None,
+            peer_alive: false,
+            rtt_s: None,
+        }
+    }
+
+    /// A site on the test stage, with the largest voltage step seen.
+    struct Run {
+        s: SlaveSite<LinearCompensator>,
+        stage: Stage,
+        t: f64,
+        last_v: f64,
+        worst_step_v: f64,
+    }
+    impl Run {
+        fn step(&mut self, make: fn(f64, StageSensors) -> SlaveCycleInputs) -> SlaveCycleOutputs {
+            let o = self.s.step(&make(self.t, self.stage.sensors()), DT);
+            self.worst_step_v = self.worst_step_v.max((o.voltage_v - self.last_v).abs());
+            self.last_v = o.voltage_v;
+            self.stage.advance(o.voltage_v);
+            self.t += DT;
+            o
+        }
+    }
+
+    #[test]
+    fn parks_from_rest_engages_bumplessly_and_shuts_down_within_bounds() {
+        let c = cfg();
+        let sf = &c.slave.safety;
+        let slew_step = c.slave.amplifier.slew_v_per_s * DT;
+        let gain = 1e-5;
+        let mut r = Run {
+            s: site(LinearCompensator { gain_m_per_v: gain }),
+            stage: Stage::at_rest(0.0, gain),
+            t: 0.0,
+            last_v: 0.0,
+            worst_step_v: 0.0,
+        };
+        r.s.start(sf.hold_position_m, None, &r.stage.sensors())
+            .unwrap();
+        assert!(r.s.supervisor().is_parked());
+        // 2 um at 20 um/s, then the settling time; no link, yet no hold.
+        let mut ready_at = None;
+        for _ in 0..5000 {
+            let o = r.step(alone);
+            assert_eq!(o.state, ServerState::Idle, "{:?}", r.s.phase());
+            if ready_at.is_none() && r.s.is_ready(r.t) {
+                ready_at = Some(r.t);
+            }
+        }
+        let ready_at = ready_at.expect("never parked");
+        assert!(ready_at >= 0.1 + SETTLE_TIME_S - 1e-9, "ready at {ready_at}");
+        assert!((r.stage.x - sf.hold_position_m).abs() < SETTLE_TOLERANCE_M);
+
+        // A session from there: the stage does not move at engagement.
+        let with_master = |t, s| inputs(t, s, held(0.7));
+        let x_park = r.stage.x;
+        let sensors = r.stage.sensors();
+        assert!(r.s.engage(r.t, c.supervisor_params(0.01), &sensors, held(0.7)));
+        assert_eq!(r.s.phase(), SlavePhase::Engaged);
+        for _ in 0..500 {
+            assert_eq!(r.step(with_master).state, ServerState::Engaged);
+        }
+        let moved = r.stage.x - x_park;
+        assert!(moved.abs() < 20e-9, "moved {moved:e} m");
+
+        // Shutdown: Hold (Shutdown), the safe position, 0 V, Off.
+        let sensors = r.stage.sensors();
+        r.s.shutdown(r.t, &sensors);
+        assert!(r.s.is_stopping());
+        assert!(!r.s.engage(r.t, c.supervisor_params(0.01), &sensors, held(0.7)));
+        let since = r.t;
+        let mut saw_zero_ramp = false;
+        while !matches!(r.s.phase(), SlavePhase::Off { .. }) {
+            let o = r.step(with_master);
+            assert_eq!((o.state, o.cause), (ServerState::Hold, Some(HoldCause::Shutdown)));
+            saw_zero_ramp |= matches!(
+                r.s.phase(),
+                SlavePhase::ShuttingDown {
+                    stage: ShutdownStage::VoltageToZero,
+                    ..
+                }
+            );
+            assert!(r.t - since <= r.s.params().shutdown_timeout_s + 2.0 * DT);
+        }
+        assert!(saw_zero_ramp);
+        assert_eq!(r.s.phase(), SlavePhase::Off { ramped_down: true });
+        assert_eq!(r.s.voltage_v(), 0.0);
+        assert!(
+            r.worst_step_v <= slew_step * (1.0 + 1e-12),
+            "voltage step {} V",
+            r.worst_step_v
+        );
+        // Off stays off and holds 0 V.
+        assert_eq!(r.step(with_master).voltage_v, 0.0);
+    }
+
+    #[test]
+    fn a_shutdown_that_cannot_settle_ends_at_its_time_bound() {
+        let c = cfg();
+        let gain = 1e-5;
+        let mut s = site(LinearCompensator { gain_m_per_v: gain });
+        let stuck = StageSensors {
+            position_m: 50e-6,
+            force_n: 0.0,
+        };
+        s.start(50e-6, None, &stuck).unwrap();
+        s.shutdown(0.0, &stuck);
+        let mut t = 0.0;
+        // The stage never moves (a jammed stage, a dead amplifier).
+        while !matches!(s.phase(), SlavePhase::Off { .. }) {
+            s.step(&alone(t, stuck), DT);
+            t += DT;
+            assert!(t < c.shutdown_timeout_s() + 1.0, "never ended");
+        }
+        assert_eq!(s.phase(), SlavePhase::Off { ramped_down: false });
+        assert!(t >= c.shutdown_timeout_s());
+    }
+
+    #[test]
+    fn parking_holds_on_force_but_not_on_the_missing_link() {
+        let mut s = site(LinearCompensator { gain_m_per_v: 1e-5 });
+        let stage = Stage::at_rest(0.0, 1e-5);
+        s.start(2e-6, None, &stage.sensors()).unwrap();
+        // Seconds without any master message or peer: still parking.
+        for k in 0..100 {
+            let o = s.step(&alone(k as f64 * 0.1, stage.sensors()), DT);
+            assert_eq!(o.state, ServerState::Idle);
+        }
+        let pushed = StageSensors {
+            position_m: 0.0,
+            force_n: 1.0,
+        };
+        let o = s.step(&alone(10.0, pushed), DT);
+        assert_eq!((o.state, o.cause), (ServerState::Hold, Some(HoldCause::ForceLimit)));
+        assert_eq!(s.phase(), SlavePhase::Hold);
+    }
+
+    #[test]
+    fn conditioning_cycles_the_voltage_then_parks() {
+        let c = cfg();
+        let gain = 1e-5;
+        let mut s = site(LinearCompensator { gain_m_per_v: gain });
+        let mut stage = Stage::at_rest(0.0, gain);
+        let cycle = Conditioning {
+            peak_v: 5.0,
+            duration_s: 0.1,
+        };
+        s.start(2e-6, Some(cycle), &stage.sensors()).unwrap();
+        let mut peak = 0.0f64;
+        let mut t = 0.0;
+        // 1001 samples of the cycle (both ends), then parking.
+        for k in 0..=1001u64 {
+            let o = s.step(&alone(t, stage.sensors()), DT);
+            if k <= 1000 {
+                assert_eq!(o.voltage_v, cycle.voltage_v(k as f64 * DT));
+            }
+            peak = peak.max(o.voltage_v);
+            stage.advance(o.voltage_v);
+            t += DT;
+        }
+        assert_eq!(peak, 5.0);
+        assert!(matches!(s.phase(), SlavePhase::Parking { .. }), "{:?}", s.phase());
+        // A park position outside the parked travel, or a cycle beyond the
+        // amplifier, is refused by name.
+        let mut s = site(LinearCompensator { gain_m_per_v: gain });
+        assert!(s.start(1.0, None, &stage.sensors()).is_err());
+        let too_high = Conditioning {
+            peak_v: c.slave.amplifier.max_v + 1.0,
+            duration_s: 1.0,
+        };
+        assert!(s.start(2e-6, Some(too_high), &stage.sensors()).is_err());
+        assert_eq!(s.phase(), SlavePhase::Idle);
     }
 }

@@ -1,42 +1,9 @@
 //! The figures of a run: error statistics accumulated sample by sample
-//! (no storage, no allocation) and the hysteresis-loop width.
+//! (no storage, no allocation: `teleop_common::site::figures`) and the
+//! hysteresis-loop width.
 
-/// RMS and largest magnitude of a stream of errors.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct Stats {
-    n: u64,
-    sum_sq: f64,
-    max_abs: f64,
-}
-
-impl Stats {
-    #[inline]
-    pub fn push(&mut self, e: f64) {
-        if e.is_finite() {
-            self.n += 1;
-            self.sum_sq += e * e;
-            self.max_abs = self.max_abs.max(e.abs());
-        }
-    }
-    pub fn count(&self) -> u64 {
-        self.n
-    }
-    /// NaN when empty (serialised as null).
-    pub fn rms(&self) -> f64 {
-        if self.n == 0 {
-            f64::NAN
-        } else {
-            (self.sum_sq / self.n as f64).sqrt()
-        }
-    }
-    pub fn max_abs(&self) -> f64 {
-        if self.n == 0 {
-            f64::NAN
-        } else {
-            self.max_abs
-        }
-    }
-}
+/// RMS and largest magnitude of a stream of errors: the sites' own.
+pub use teleop_common::site::figures::ErrorStats;
 
 /// Largest vertical width of a hysteresis loop: `points` are (input,
 /// output) in time order over whole cycles; samples are binned by input
@@ -79,18 +46,6 @@ pub fn loop_width(points: &[(f64, f64)]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn stats_rms_and_max() {
-        let mut s = Stats::default();
-        assert!(s.rms().is_nan());
-        for e in [3.0, -4.0, f64::NAN] {
-            s.push(e);
-        }
-        assert_eq!(s.count(), 2);
-        assert!((s.rms() - (12.5f64).sqrt()).abs() < 1e-12);
-        assert_eq!(s.max_abs(), 4.0);
-    }
 
     #[test]
     fn loop_width_of_a_parallelogram_and_a_line() {

@@ -281,6 +281,7 @@ impl PreparedRun {
             engaged_pct: None,
             hold: None,
             refused_samples: 0,
+            shutdown_ramped_down: None,
             identification: fit.report.clone(),
             stability: None,
             realtime_factor: f64::NAN,
@@ -383,7 +384,9 @@ impl PreparedRun {
             rows.push(smp.row);
         }
         let (wall_s, cpu_s) = watch.elapsed();
+        let ramped_down = lp.shut_down();
         let mut s = self.base_summary(fit);
+        s.shutdown_ramped_down = Some(ramped_down);
         self.fill_tracking(&mut s, &f);
         s.tracking_vs_master_rms_nm = Some(f.vs_master.rms() * 1e9);
         // Force tracking only means something if the needle touched a cell

@@ -20,6 +20,7 @@ use teleop_world::{SimStage, Sweep, WorldParams};
 use teleop_common::config::Config;
 use teleop_common::device::StageDriver;
 use teleop_common::hysteresis::{Compensator, HysteresisModel};
+use teleop_common::site::ramp::Conditioning;
 
 /// Sweep triangle: 0..10 V input, period [s].
 pub const SWEEP_PERIOD_S: f64 = 2.0;
@@ -160,15 +161,19 @@ pub const CONDITIONING_S: f64 = 1.0;
 /// Its peak voltage [V]: the top of the identification sweep.
 pub const CONDITIONING_PEAK_V: f64 = 10.0;
 
+/// The conditioning cycle with `peak_v` (the site's, see
+/// [`Conditioning`]): applied to the stage and told to the compensator
+/// before feedforward and teleoperated runs.
+pub fn conditioning(peak_v: f64) -> Conditioning {
+    Conditioning {
+        peak_v,
+        duration_s: CONDITIONING_S,
+    }
+}
+
 /// The conditioning cycle at `t_s`: a raised cosine 0 -> `peak_v` -> 0 V.
-/// Applied to the stage and told to the compensator before feedforward and
-/// teleoperated runs, as one cycles a piezo before use: it puts the stage
-/// on the major loop the model was identified on, and wipes out the
-/// unknown initial state of both the stage and the model (the input covers
-/// more than twice the largest play threshold).
 pub fn conditioning_voltage_v(t_s: f64, peak_v: f64) -> f64 {
-    let ph = (t_s / CONDITIONING_S).clamp(0.0, 1.0);
-    peak_v * (0.5 - 0.5 * (2.0 * std::f64::consts::PI * ph).cos())
+    conditioning(peak_v).voltage_v(t_s)
 }
 
 /// The conditioning peak: [`CONDITIONING_PEAK_V`], or with a cell in

@@ -151,14 +151,15 @@ impl Scenario {
 pub struct RunSettings {
     /// Simulated time [s] (`run.duration_s`).
     pub duration_s: f64,
-    /// Where the needle is parked, open loop through the PI inverse, before
-    /// the slave engages at t = 0 [m] (`run.start_position_m`). At 0 V a
+    /// Where the slave site parks the needle (closed loop on its ramp, after
+    /// the conditioning cycle) before the session starts at t = 0 [m]
+    /// (`run.start_position_m`). At 0 V a
     /// fresh stage rests below the allowed travel, which would hold at once;
     /// after conditioning, 0 V is ~15 um, and the identification sweep
     /// (0..10 V) covered ~15..113 um: 20 um keeps the run inside it.
     pub start_position_m: f64,
-    /// Length of that parking ramp, half moving, half settling [s]
-    /// (`run.park_s`); not recorded.
+    /// Longest that parking may take, ramp and settling, before the run is
+    /// refused [s] (`run.park_s`); not recorded.
     pub park_s: f64,
     /// Play operators of the identified PI model (`run.operators`).
     pub operators: usize,

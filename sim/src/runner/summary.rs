@@ -26,7 +26,7 @@
 //!   else is, for a seed.
 
 use super::identification::IdentificationReport;
-use super::metrics::Stats;
+use super::metrics::ErrorStats;
 use serde::Serialize;
 use teleop_common::protocol::messages::HoldCause;
 use teleop_common::stability::StabilityReport;
@@ -88,6 +88,9 @@ pub struct Summary {
     pub hold: Option<HoldSummary>,
     /// Samples the sites refused for non-finite input (slave + master).
     pub refused_samples: u64,
+    /// After the run, the slave's shutdown (Hold, the safe position, 0 V)
+    /// finished within its bound (teleoperated).
+    pub shutdown_ramped_down: Option<bool>,
     pub identification: IdentificationReport,
     pub stability: Option<StabilitySummary>,
     pub realtime_factor: f64,
@@ -97,11 +100,11 @@ pub struct Summary {
 /// Error statistics of a run, before they become a [`Summary`].
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Figures {
-    pub tracking: Stats,
-    pub measured: Stats,
-    pub vs_master: Stats,
-    pub force: Stats,
-    pub reflection: Stats,
+    pub tracking: ErrorStats,
+    pub measured: ErrorStats,
+    pub vs_master: ErrorStats,
+    pub force: ErrorStats,
+    pub reflection: ErrorStats,
     pub peak_rendered_n: f64,
     pub peak_scaled_cell_n: f64,
     pub peak_force_n: f64,

@@ -3,22 +3,32 @@
 //! exchange at `link.rate_hz` in each direction through delay lines T1
 //! (master -> slave) and T2 (slave -> master). No sleeping, no threads:
 //! events are taken in time order (integer nanoseconds), at equal times
-//! link sends first, then the master, then the slave. Same seed, same run.
+//! the master first, then the link sends, then the slave: the order of the
+//! live loops, where the client publishes the state its tick just made and
+//! the server's link tick carries the force of its previous sample. Same
+//! seed, same run.
 //!
-//! The site code is the live server's and client's (`teleop_common::site`);
-//! only the devices (simulated) and the link (a delay line) differ.
+//! The site code is the live server's and client's (`teleop_common::site`),
+//! the lifecycle included: the slave site conditions the fresh stage, parks
+//! it at `run.start_position_m` in closed loop, and engages on the first
+//! master state that arrives, as the live server does after an accepted
+//! handshake; after the run it shuts down through the same ramp. Only the
+//! devices (simulated) and the link (a delay line) differ. Run time 0 is
+//! the moment the session starts (the handshake is accepted, the master
+//! starts sending); the sites' clock runs on from the stage's first sample.
 
 use super::link::DelayChannel;
 use super::open_loop as conditioning;
 use super::RunError;
 use crate::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
-use teleop_world::{SimMaster, SimStage, WorldParams};
 use teleop_common::config::Config;
-use teleop_common::device::{MasterDevice, MasterSensors, StageDriver, StageSensors};
-use teleop_common::hysteresis::{Compensator, HysteresisModel, PiCompensator};
+use teleop_common::device::{MasterSensors, StageDriver, StageSensors};
+use teleop_common::hysteresis::{HysteresisModel, PiCompensator};
 use teleop_common::protocol::messages::{HoldCause, ServerState};
-use teleop_common::site::master::{MasterCycleOutputs, MasterSite};
-use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlaveSite};
+use teleop_common::safety::SupervisorParams;
+use teleop_common::site::master::{master_sample, MasterCycleOutputs, MasterSite};
+use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlavePhase, SlaveSite};
+use teleop_world::{SimMaster, SimStage, WorldParams};
 
 /// What the loop is built from.
 #[derive(Debug, Clone, Copy)]
@@ -30,9 +40,9 @@ pub struct TeleopSetup<'a> {
     pub t1_s: f64,
     /// Slave -> master delay [s].
     pub t2_s: f64,
-    /// Needle position to park at before engaging [m].
+    /// Needle position to park at before the session [m].
     pub start_position_m: f64,
-    /// Parking ramp length [s].
+    /// Longest the parking may take after conditioning [s].
     pub park_s: f64,
 }
 
@@ -72,16 +82,26 @@ pub struct Teleop {
     link_period_ns: u64,
     dt_slave_s: f64,
     dt_master_s: f64,
+    /// Site clock of run time 0 [ns].
+    session_start_ns: u64,
     next_slave_ns: u64,
     next_master_ns: u64,
     next_link_ns: u64,
-    /// Latest master state, as the link would send it.
-    master_sample: MasterSample,
+    /// The limits the handshake certified for T1 + T2.
+    limits: SupervisorParams,
+    /// Latest master state, as the link would send it (None before the
+    /// master's first sample).
+    master_sample: Option<MasterSample>,
     master_sensors: MasterSensors,
     master_out: MasterCycleOutputs,
     master_true_angle_rad: f64,
     /// Latest measured Fe at the slave, as the link would send it [N].
     fe_latest_n: f64,
+    /// The slave has engaged the session: its states carry the session's
+    /// token, so the master takes their force.
+    in_session: bool,
+    /// Arrival of the last master state the slave took [ns].
+    seen_arrival_ns: Option<u64>,
     rtt_s: f64,
     kp_m_per_rad: f64,
     kf: f64,
@@ -91,9 +111,11 @@ pub struct Teleop {
 }
 
 impl Teleop {
-    /// Build both sites and the world, park the needle open loop at
-    /// `start_position_m`, and engage at t = 0 as an accepted handshake
-    /// would, with the supervisor limits certified for T1 + T2.
+    /// Build both sites and the world; condition the fresh stage and park
+    /// it at `start_position_m` through the slave site's lifecycle; then
+    /// start the session at run time 0 as an accepted handshake would, with
+    /// the supervisor limits certified for T1 + T2. The slave engages on
+    /// the first master state that arrives.
     pub fn new(s: &TeleopSetup) -> Result<Teleop, RunError> {
         let cfg = s.config;
         for (name, d) in [("--t1", s.t1_s), ("--t2", s.t2_s)] {
@@ -104,44 +126,31 @@ impl Teleop {
                 });
             }
         }
-        let (mut stage, mut master) = s.world.build().map_err(|e| RunError::World {
+        let safety = &cfg.slave.safety;
+        if !(safety.travel_min_m..=safety.travel_max_m).contains(&s.start_position_m) {
+            return Err(RunError::Setting {
+                key: "run.start_position_m".into(),
+                why: format!(
+                    "{} m is outside the allowed travel {}..{} m (slave.safety)",
+                    s.start_position_m, safety.travel_min_m, safety.travel_max_m
+                ),
+            });
+        }
+        let (stage, master) = s.world.build().map_err(|e| RunError::World {
             context: "world".into(),
             error: e,
         })?;
         let rtt_s = s.t1_s + s.t2_s;
         let certified = cfg.certified_delay_s(Some(rtt_s));
-        let mut slave_site =
+        let slave_site =
             SlaveSite::new(cfg.slave_site_params(certified), s.model.compensator(0.0)?)?;
         let master_site = MasterSite::new(cfg.master_site_params())?;
 
         let slave_period_ns = ns(1.0 / cfg.slave.rate_hz);
         let master_period_ns = ns(1.0 / cfg.master.rate_hz);
         let link_period_ns = ns(1.0 / cfg.link.rate_hz);
-        let dt_slave_s = slave_period_ns as f64 * 1e-9;
-        let dt_master_s = master_period_ns as f64 * 1e-9;
-
-        park(
-            s.world,
-            &mut stage,
-            &mut slave_site,
-            s.model,
-            cfg,
-            s.start_position_m,
-            s.park_s,
-            dt_slave_s,
-        )?;
-
-        // The handshake: the master at rest where it is.
-        let sensors = stage.read(0.0);
-        let m0 = master.read(0.0);
-        let sample0 = MasterSample {
-            theta_rad: m0.angle_rad,
-            theta_dot_rad_s: 0.0,
-            theta_ddot_desired_rad_s2: 0.0,
-        };
-        slave_site.engage(0.0, cfg.supervisor_params(certified), &sensors, sample0);
         let kp = cfg.scaling.position;
-        Ok(Teleop {
+        let mut lp = Teleop {
             master_true_angle_rad: master.truth().angle_rad,
             stage,
             master,
@@ -152,22 +161,104 @@ impl Teleop {
             slave_period_ns,
             master_period_ns,
             link_period_ns,
-            dt_slave_s,
-            dt_master_s,
+            dt_slave_s: slave_period_ns as f64 * 1e-9,
+            dt_master_s: master_period_ns as f64 * 1e-9,
+            session_start_ns: 0,
             next_slave_ns: 0,
             next_master_ns: 0,
             next_link_ns: 0,
-            master_sample: sample0,
-            master_sensors: m0,
+            limits: cfg.supervisor_params(certified),
+            master_sample: None,
+            master_sensors: MasterSensors::default(),
             master_out: MasterCycleOutputs::default(),
-            fe_latest_n: sensors.force_n,
+            fe_latest_n: 0.0,
+            in_session: false,
+            seen_arrival_ns: None,
             rtt_s,
             kp_m_per_rad: kp,
             kf: cfg.scaling.force,
-            offset_m: sensors.position_m - kp * m0.angle_rad,
+            offset_m: 0.0,
             punctured_at_s: None,
             hold: None,
-        })
+        };
+        let peak = conditioning::conditioning_peak_v(s.model, s.world)?;
+        lp.park(
+            s.start_position_m,
+            conditioning::conditioning(peak),
+            s.park_s,
+        )?;
+        Ok(lp)
+    }
+
+    /// The slave alone (no session, no link) from its first sample: the
+    /// conditioning cycle, then parking until the site is ready, within
+    /// `park_s` after the cycle.
+    fn park(
+        &mut self,
+        target_m: f64,
+        cycle: teleop_common::site::ramp::Conditioning,
+        park_s: f64,
+    ) -> Result<(), RunError> {
+        let sensors = self.stage.read(0.0);
+        self.slave_site
+            .start(target_m, Some(cycle), &sensors)?;
+        let limit_ns = ns(cycle.duration_s + park_s);
+        let mut t_ns = 0u64;
+        while !self.slave_site.is_ready(t_ns as f64 * 1e-9) {
+            if t_ns > limit_ns || self.slave_site.phase() == SlavePhase::Hold {
+                return Err(RunError::Setting {
+                    key: "run.park_s".into(),
+                    why: format!(
+                        "the stage did not park at {target_m} m within {park_s} s \
+                         (site {:?}, cause {:?})",
+                        self.slave_site.phase(),
+                        self.slave_site.cause()
+                    ),
+                });
+            }
+            self.slave_alone(t_ns);
+            t_ns += self.slave_period_ns;
+        }
+        self.session_start_ns = t_ns;
+        self.next_slave_ns = t_ns;
+        self.next_master_ns = t_ns;
+        self.next_link_ns = t_ns;
+        Ok(())
+    }
+
+    /// One slave sample without a session: nothing from the master.
+    fn slave_alone(&mut self, t_ns: u64) -> f64 {
+        let t = t_ns as f64 * 1e-9;
+        let sensors = self.stage.read(t);
+        let out = self.slave_site.step(
+            &SlaveCycleInputs {
+                now_s: t,
+                sensors,
+                master: None,
+                last_master_rx_s: None,
+                peer_alive: true,
+                rtt_s: None,
+            },
+            self.dt_slave_s,
+        );
+        self.stage.write_voltage(out.voltage_v, self.dt_slave_s)
+    }
+
+    /// After the run: shut the slave down through the site's ramp (Hold
+    /// Shutdown, the safe position, then 0 V), not recorded. Returns
+    /// whether it ramped down within the site's bound.
+    pub fn shut_down(&mut self) -> bool {
+        let t_ns = self.next_slave_ns;
+        let sensors = self.stage.read(t_ns as f64 * 1e-9);
+        self.slave_site.shutdown(t_ns as f64 * 1e-9, &sensors);
+        let mut t_ns = t_ns;
+        loop {
+            if let SlavePhase::Off { ramped_down } = self.slave_site.phase() {
+                return ramped_down;
+            }
+            self.slave_alone(t_ns);
+            t_ns += self.slave_period_ns;
+        }
     }
 
     /// kp [m/rad].
@@ -182,9 +273,18 @@ impl Teleop {
     pub fn offset_m(&self) -> f64 {
         self.offset_m
     }
-    /// Time of the next slave sample [s].
+    /// Run time of the next slave sample [s].
     pub fn time_s(&self) -> f64 {
-        self.next_slave_ns as f64 * 1e-9
+        (self.next_slave_ns - self.session_start_ns) as f64 * 1e-9
+    }
+    /// The sites' clock at run time 0 [s]: the stage's conditioning and
+    /// parking before it.
+    pub fn session_start_s(&self) -> f64 {
+        self.session_start_ns as f64 * 1e-9
+    }
+    /// Sample periods of the slave and the master [s].
+    pub fn periods_s(&self) -> (f64, f64) {
+        (self.dt_slave_s, self.dt_master_s)
     }
     /// When the membrane broke (run time) [s].
     pub fn punctured_at_s(&self) -> Option<f64> {
@@ -206,6 +306,10 @@ impl Teleop {
     pub fn master(&self) -> &SimMaster {
         &self.master
     }
+    /// The master's latest outputs.
+    pub fn master_out(&self) -> &MasterCycleOutputs {
+        &self.master_out
+    }
 
     /// Run every event up to and including the next slave sample.
     #[inline]
@@ -215,13 +319,17 @@ impl Teleop {
                 .next_slave_ns
                 .min(self.next_master_ns)
                 .min(self.next_link_ns);
-            if self.next_link_ns == t {
-                self.m2s.send(t, self.master_sample);
-                self.s2m.send(t, self.fe_latest_n);
-                self.next_link_ns += self.link_period_ns;
-            } else if self.next_master_ns == t {
+            if self.next_master_ns == t {
                 self.master_step(t);
                 self.next_master_ns += self.master_period_ns;
+            } else if self.next_link_ns == t {
+                if let Some(m) = self.master_sample {
+                    self.m2s.send(t, m);
+                }
+                if self.in_session {
+                    self.s2m.send(t, self.fe_latest_n);
+                }
+                self.next_link_ns += self.link_period_ns;
             } else {
                 let s = self.slave_step(t);
                 self.next_slave_ns += self.slave_period_ns;
@@ -233,19 +341,22 @@ impl Teleop {
     fn master_step(&mut self, t_ns: u64) {
         let t = t_ns as f64 * 1e-9;
         let fe_rx = self.s2m.receive(t_ns);
-        let sensors = self.master.read(t);
-        // Not truth(): it copies the whole state, on the 10 kHz path.
+        // The true angle at the sample (before the torque advances it). Not
+        // truth(): it copies the whole state, on the 10 kHz path.
         self.master_true_angle_rad = self.master.motor().state().angle_rad;
-        let out = self.master_site.step(&sensors, fe_rx, self.dt_master_s);
-        // The simulated hand may watch the rendered force (felt_force = hint).
-        self.master.reflected_force_hint(out.reflected_force_n);
-        self.master.write_torque(out.torque_nm, self.dt_master_s);
+        let (sensors, out, _) = master_sample(
+            &mut self.master_site,
+            &mut self.master,
+            t,
+            fe_rx,
+            self.dt_master_s,
+        );
         if !out.refused {
-            self.master_sample = MasterSample {
+            self.master_sample = Some(MasterSample {
                 theta_rad: out.theta_rad,
                 theta_dot_rad_s: out.theta_dot_rad_s,
                 theta_ddot_desired_rad_s2: out.theta_ddot_desired_rad_s2,
-            };
+            });
         }
         self.master_sensors = sensors;
         self.master_out = out;
@@ -253,26 +364,44 @@ impl Teleop {
 
     fn slave_step(&mut self, t_ns: u64) -> TeleopSample {
         let t = t_ns as f64 * 1e-9;
+        let run_t = (t_ns - self.session_start_ns) as f64 * 1e-9;
         let master = self.m2s.receive(t_ns);
+        let arrival = self.m2s.latest_arrival_ns();
         let sensors: StageSensors = self.stage.read(t);
+        if let (Some(m), true) = (master, arrival != self.seen_arrival_ns) {
+            self.seen_arrival_ns = arrival;
+            // The first master state of the session engages, once parked
+            // (as the live server's loop does).
+            let parking = matches!(
+                self.slave_site.phase(),
+                SlavePhase::Idle | SlavePhase::Conditioning { .. } | SlavePhase::Parking { .. }
+            );
+            if !self.in_session && (!parking || self.slave_site.is_ready(t)) {
+                self.slave_site.engage(t, self.limits, &sensors, m);
+                self.in_session = true;
+                self.offset_m = sensors.position_m - self.kp_m_per_rad * m.theta_rad;
+            }
+        }
         let true_position_m = self.stage.plant().state().position_m;
         let cell_force_n = self.stage.cell().state().force_n;
         let inputs = SlaveCycleInputs {
             now_s: t,
             sensors,
-            master,
-            last_master_rx_s: self.m2s.latest_arrival_ns().map(|a| a as f64 * 1e-9),
+            master: master.filter(|_| self.in_session),
+            last_master_rx_s: arrival
+                .filter(|_| self.in_session)
+                .map(|a| a as f64 * 1e-9),
             peer_alive: true,
-            rtt_s: Some(self.rtt_s),
+            rtt_s: arrival.filter(|_| self.in_session).map(|_| self.rtt_s),
         };
         let out = self.slave_site.step(&inputs, self.dt_slave_s);
         let applied = self.stage.write_voltage(out.voltage_v, self.dt_slave_s);
         self.fe_latest_n = sensors.force_n;
         if self.punctured_at_s.is_none() && self.stage.cell().state().punctured {
-            self.punctured_at_s = Some(t);
+            self.punctured_at_s = Some(run_t);
         }
         if self.hold.is_none() && out.state == ServerState::Hold {
-            self.hold = out.cause.map(|c| (t, c));
+            self.hold = out.cause.map(|c| (run_t, c));
         }
         let state = match out.state {
             ServerState::Idle => STATE_IDLE,
@@ -281,7 +410,7 @@ impl Teleop {
         };
         TeleopSample {
             row: Row {
-                t_s: t,
+                t_s: run_t,
                 unix_s: None,
                 master_angle_rad: Some(self.master_sensors.angle_rad),
                 slave_reference_m: Some(out.reference_m),
@@ -302,71 +431,4 @@ impl Teleop {
             cell_force_n,
         }
     }
-}
-
-/// Condition the idle stage (one 0 -> 10 V -> 0 V cycle, lower with a cell
-/// in the way, see [`conditioning::conditioning_voltage_v`]), then drive it open loop
-/// through the PI inverse to `target_m` (raised-cosine ramp over the first
-/// half of `park_s`, then settle with a slow correction on the sensor),
-/// telling the slave site every voltage so that engagement is bumpless and
-/// its compensator has the stage's history.
-#[allow(clippy::too_many_arguments)]
-fn park(
-    world: &WorldParams,
-    stage: &mut SimStage,
-    site: &mut SlaveSite<PiCompensator>,
-    model: &HysteresisModel,
-    cfg: &Config,
-    target_m: f64,
-    park_s: f64,
-    dt_s: f64,
-) -> Result<(), RunError> {
-    let amp = &cfg.slave.amplifier;
-    let safety = &cfg.slave.safety;
-    if !(safety.travel_min_m..=safety.travel_max_m).contains(&target_m) {
-        return Err(RunError::Setting {
-            key: "run.start_position_m".into(),
-            why: format!(
-                "{target_m} m is outside the allowed travel {}..{} m (slave.safety)",
-                safety.travel_min_m, safety.travel_max_m
-            ),
-        });
-    }
-    let mut comp = model.compensator(0.0)?;
-    let peak = conditioning::conditioning_peak_v(model, world)?;
-    let nc = (conditioning::CONDITIONING_S / dt_s).round() as usize;
-    for k in 0..=nc {
-        let sensors = stage.read(0.0);
-        let v = conditioning::conditioning_voltage_v(k as f64 * dt_s, peak);
-        let applied = stage.write_voltage(v, dt_s);
-        comp.applied(applied);
-        site.adopt_voltage(&sensors, applied);
-    }
-    let x0 = comp.predicted_displacement_m();
-    let n = ((park_s / dt_s).round() as usize).max(2);
-    let n_move = n / 2;
-    // Over the settling half, a slow integral on the strain gauge (20 /s,
-    // far below the stage's 60 Hz) takes out the model's error, so the
-    // needle really starts at `target_m`.
-    const PARK_GAIN_PER_S: f64 = 20.0;
-    let mut bias_m = 0.0;
-    let mut v_last = stage.truth().plant.input_voltage_v;
-    for k in 0..n {
-        let sensors = stage.read(0.0);
-        let frac = ((k + 1) as f64 / n_move as f64).min(1.0);
-        let w = 0.5 - 0.5 * (std::f64::consts::PI * frac).cos();
-        if k >= n_move && sensors.position_m.is_finite() {
-            bias_m += PARK_GAIN_PER_S * (target_m - sensors.position_m) * dt_s;
-        }
-        let v_raw = comp.invert(x0 + (target_m - x0) * w + bias_m);
-        let step = amp.slew_v_per_s * dt_s;
-        let v = v_raw
-            .clamp(v_last - step, v_last + step)
-            .clamp(amp.min_v, amp.max_v);
-        let applied = stage.write_voltage(v, dt_s);
-        comp.applied(applied);
-        site.adopt_voltage(&sensors, applied);
-        v_last = applied;
-    }
-    Ok(())
 }
