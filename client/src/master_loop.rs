@@ -185,8 +185,13 @@ impl<D: ClientDevice> MasterLoop<D> {
                 }
             }
         }
-        let (_, out, torque) =
-            master_sample(&mut self.site, &mut self.device, now, self.fe_received_n, dt);
+        let (_, out, torque) = master_sample(
+            &mut self.site,
+            &mut self.device,
+            now,
+            self.fe_received_n,
+            dt,
+        );
 
         if tick.index.is_multiple_of(self.p.link_every) && !out.refused && token != 0 {
             let header = self.headers.next(now);

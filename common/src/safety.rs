@@ -163,17 +163,16 @@ impl Supervisor {
             .last_master_rx_s
             .unwrap_or(self.engaged_at_s)
             .max(self.engaged_at_s);
-        let cause = if let Some(c) =
-            local_cause(i, p.force_limit_n, p.travel_min_m, p.travel_max_m)
+        let cause = if let Some(c) = local_cause(i, p.force_limit_n, p.travel_min_m, p.travel_max_m)
         {
             Some(c)
         } else if !i.peer_alive {
-                Some(HoldCause::PeerLost)
-            } else if i.now_s - last_rx > p.watchdog_s {
-                Some(HoldCause::Watchdog)
-            } else {
-                self.delay_excess(i)
-            };
+            Some(HoldCause::PeerLost)
+        } else if i.now_s - last_rx > p.watchdog_s {
+            Some(HoldCause::Watchdog)
+        } else {
+            self.delay_excess(i)
+        };
         if let Some(c) = cause {
             self.set(i.now_s, ServerState::Hold, Some(c));
         }

@@ -284,8 +284,18 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
         let srv = *live.server.last_snapshot().unwrap();
         let cli = *live.client.snapshot();
         assert_eq!(row.state, Some(code(srv.state)), "sample {k}: state");
-        check_same("voltage", k, row.voltage_v.unwrap(), live.server.voltage_v());
-        check_same("reference", k, row.slave_reference_m.unwrap(), srv.reference_m);
+        check_same(
+            "voltage",
+            k,
+            row.voltage_v.unwrap(),
+            live.server.voltage_v(),
+        );
+        check_same(
+            "reference",
+            k,
+            row.slave_reference_m.unwrap(),
+            srv.reference_m,
+        );
         check_same("position", k, row.slave_position_m.unwrap(), srv.position_m);
         check_same("Fe", k, row.fe_n.unwrap(), srv.force_n);
         check_same("theta", k, row.master_angle_rad.unwrap(), cli.theta_rad);

@@ -44,12 +44,7 @@ impl Ramp {
 /// while the ramp is done and the stage within [`SETTLE_TOLERANCE_M`],
 /// cleared otherwise.
 #[inline]
-pub fn settled_since(
-    ramp: &Ramp,
-    position_m: f64,
-    now_s: f64,
-    since: Option<f64>,
-) -> Option<f64> {
+pub fn settled_since(ramp: &Ramp, position_m: f64, now_s: f64, since: Option<f64>) -> Option<f64> {
     let there = ramp.done() && (position_m - ramp.target_m).abs() < SETTLE_TOLERANCE_M;
     if there {
         since.or(Some(now_s))

@@ -416,7 +416,9 @@ impl<C: Compensator> SlaveSite<C> {
                 out
             }
             SlavePhase::Hold => self.ramp_step(i, dt_s),
-            SlavePhase::ShuttingDown { since_s, stage } => self.shutdown_step(i, dt_s, since_s, stage),
+            SlavePhase::ShuttingDown { since_s, stage } => {
+                self.shutdown_step(i, dt_s, since_s, stage)
+            }
         };
         let (state, cause) = self.reported();
         SlaveCycleOutputs {
@@ -492,7 +494,8 @@ impl<C: Compensator> SlaveSite<C> {
         } else {
             match stage {
                 ShutdownStage::ToSafePosition { settled_since_s } => {
-                    let s = settled_since(&self.ramp, i.sensors.position_m, i.now_s, settled_since_s);
+                    let s =
+                        settled_since(&self.ramp, i.sensors.position_m, i.now_s, settled_since_s);
                     let stage = if s.is_some_and(|s| i.now_s - s >= SETTLE_TIME_S) {
                         ShutdownStage::VoltageToZero
                     } else {
@@ -919,14 +922,19 @@ mod tests {
             }
         }
         let ready_at = ready_at.expect("never parked");
-        assert!(ready_at >= 0.1 + SETTLE_TIME_S - 1e-9, "ready at {ready_at}");
+        assert!(
+            ready_at >= 0.1 + SETTLE_TIME_S - 1e-9,
+            "ready at {ready_at}"
+        );
         assert!((r.stage.x - sf.hold_position_m).abs() < SETTLE_TOLERANCE_M);
 
         // A session from there: the stage does not move at engagement.
         let with_master = |t, s| inputs(t, s, held(0.7));
         let x_park = r.stage.x;
         let sensors = r.stage.sensors();
-        assert!(r.s.engage(r.t, c.supervisor_params(0.01), &sensors, held(0.7)));
+        assert!(r
+            .s
+            .engage(r.t, c.supervisor_params(0.01), &sensors, held(0.7)));
         assert_eq!(r.s.phase(), SlavePhase::Engaged);
         for _ in 0..500 {
             assert_eq!(r.step(with_master).state, ServerState::Engaged);
@@ -938,12 +946,17 @@ mod tests {
         let sensors = r.stage.sensors();
         r.s.shutdown(r.t, &sensors);
         assert!(r.s.is_stopping());
-        assert!(!r.s.engage(r.t, c.supervisor_params(0.01), &sensors, held(0.7)));
+        assert!(!r
+            .s
+            .engage(r.t, c.supervisor_params(0.01), &sensors, held(0.7)));
         let since = r.t;
         let mut saw_zero_ramp = false;
         while !matches!(r.s.phase(), SlavePhase::Off { .. }) {
             let o = r.step(with_master);
-            assert_eq!((o.state, o.cause), (ServerState::Hold, Some(HoldCause::Shutdown)));
+            assert_eq!(
+                (o.state, o.cause),
+                (ServerState::Hold, Some(HoldCause::Shutdown))
+            );
             saw_zero_ramp |= matches!(
                 r.s.phase(),
                 SlavePhase::ShuttingDown {
@@ -1002,7 +1015,10 @@ mod tests {
             force_n: 1.0,
         };
         let o = s.step(&alone(10.0, pushed), DT);
-        assert_eq!((o.state, o.cause), (ServerState::Hold, Some(HoldCause::ForceLimit)));
+        assert_eq!(
+            (o.state, o.cause),
+            (ServerState::Hold, Some(HoldCause::ForceLimit))
+        );
         assert_eq!(s.phase(), SlavePhase::Hold);
     }
 
@@ -1030,7 +1046,11 @@ mod tests {
             t += DT;
         }
         assert_eq!(peak, 5.0);
-        assert!(matches!(s.phase(), SlavePhase::Parking { .. }), "{:?}", s.phase());
+        assert!(
+            matches!(s.phase(), SlavePhase::Parking { .. }),
+            "{:?}",
+            s.phase()
+        );
         // A park position outside the parked travel, or a cycle beyond the
         // amplifier, is refused by name.
         let mut s = site(LinearCompensator { gain_m_per_v: gain });

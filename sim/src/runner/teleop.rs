@@ -200,8 +200,7 @@ impl Teleop {
         park_s: f64,
     ) -> Result<(), RunError> {
         let sensors = self.stage.read(0.0);
-        self.slave_site
-            .start(target_m, Some(cycle), &sensors)?;
+        self.slave_site.start(target_m, Some(cycle), &sensors)?;
         let limit_ns = ns(cycle.duration_s + park_s);
         let mut t_ns = 0u64;
         while !self.slave_site.is_ready(t_ns as f64 * 1e-9) {
@@ -388,9 +387,7 @@ impl Teleop {
             now_s: t,
             sensors,
             master: master.filter(|_| self.in_session),
-            last_master_rx_s: arrival
-                .filter(|_| self.in_session)
-                .map(|a| a as f64 * 1e-9),
+            last_master_rx_s: arrival.filter(|_| self.in_session).map(|a| a as f64 * 1e-9),
             peer_alive: true,
             rtt_s: arrival.filter(|_| self.in_session).map(|_| self.rtt_s),
         };
