@@ -144,7 +144,7 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     }
     let s = *lp.last_snapshot().unwrap();
     assert_eq!(s.state, ServerState::Engaged);
-    assert!(s.session.master_messages > 3000, "{s:?}");
+    assert!(s.session.master.messages > 3000, "{s:?}");
 
     // The master goes silent: Hold on the watchdog (one hold event, pushed
     // into the preallocated list), then shutdown until the last tick.
