@@ -1,0 +1,71 @@
+//! The client's side of the handshake: the round-trip probes and the request
+//! (from the config, through the handshake model in
+//! `teleop_common::protocol::handshake`, which also gives the delay the
+//! accepted pair tolerates).
+
+use anyhow::Context;
+use std::time::Duration;
+use teleop_common::config::Config;
+use teleop_common::protocol::{HandshakeReply, Keys};
+use teleop_net::query::{measure_rtt, request, RttMeasurement};
+use teleop_net::MonotonicClock;
+use tracing::info;
+
+/// Probe the round trip to the server (after a short warm-up), then send
+/// the handshake; the reply and the probes' figures. Used for the first
+/// session and for every new handshake the operator asks for.
+pub async fn handshake(
+    session: &zenoh::Session,
+    keys: &Keys,
+    cfg: &Config,
+    client_id: &str,
+    probes: usize,
+    clock: MonotonicClock,
+) -> anyhow::Result<(HandshakeReply, RttMeasurement)> {
+    // Warm-up: the first queries on a fresh route are slower (ms) than the
+    // link is; they would inflate the p99 that enters the certificate.
+    measure_rtt(
+        session,
+        &keys.probe,
+        clock,
+        3,
+        Duration::from_millis(1),
+        Duration::from_secs(2),
+    )
+    .await
+    .context("probing the server")?;
+    let rtt = measure_rtt(
+        session,
+        &keys.probe,
+        clock,
+        probes,
+        Duration::from_millis(2),
+        Duration::from_secs(2),
+    )
+    .await
+    .context("measuring the round trip to the server")?;
+    info!(
+        "round trip to the server: {} of {} probes, p50 {:.1} us, p99 {:.1} us",
+        rtt.answered,
+        rtt.sent,
+        rtt.p50_s.unwrap_or(f64::NAN) * 1e6,
+        rtt.p99_s.unwrap_or(f64::NAN) * 1e6
+    );
+    let req = cfg.master_side().request(client_id, rtt.p99_s);
+    let reply: HandshakeReply = request(session, &keys.session, &req, Duration::from_secs(20))
+        .await
+        .context("handshake")?;
+    Ok((reply, rtt))
+}
+
+/// Why no handshake happened: nobody answered on the session key.
+pub fn no_server(keys: &Keys, waited: Duration) -> String {
+    format!(
+        "no server answered on {} within {:.1} s: is teleop-server running for rig {:?}, \
+         and does --connect reach it (with a secured Zenoh config: does the CA accept the \
+         server's certificate, and the server this user and password)?",
+        keys.session,
+        waited.as_secs_f64(),
+        keys.rig()
+    )
+}
