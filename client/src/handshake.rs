@@ -1,5 +1,7 @@
-//! The client's side of the handshake: the round-trip probes, then the
-//! request of the handshake model (`teleop_common::protocol::handshake`).
+//! The client's side of the handshake: the round-trip probes and the request
+//! (from the config, through the handshake model in
+//! `teleop_common::protocol::handshake`, which also gives the delay the
+//! accepted pair tolerates).
 
 use anyhow::Context;
 use std::time::Duration;

@@ -92,7 +92,7 @@ fn spawn_tolerated_delay(cfg: &Config, a: &HandshakeAccept, tx: &UnboundedSender
     let (cfg, a, tx) = (cfg.clone(), a.clone(), tx.clone());
     tokio::task::spawn_blocking(move || {
         // The handshake model's figure for this pair: the server's largest
-        // tolerated T, computed from the client's own side (DESIGN §5).
+        // tolerated T, from the client's own side (DESIGN §9).
         let max_delay_s = tolerated_delay_s(&cfg.master_side(), &a);
         let _ = tx.send(Background::MaxDelay {
             token: a.session_token,

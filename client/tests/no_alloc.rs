@@ -118,7 +118,7 @@ fn master_tick_does_not_allocate_after_warm_up() {
         snap_rx.take_new();
     }
     let s = *lp.snapshot();
-    assert!(s.slave_messages > 3000, "{s:?}");
+    assert!(s.slave.messages > 3000, "{s:?}");
     assert_eq!(s.server_state, Some(ServerState::Engaged));
     let mut silent = 0;
     for _ in 0..20_000u64 {

@@ -4,7 +4,7 @@
 //! Handshake: version; busy (another live client holds the rig); scaling;
 //! the client's liveliness token; `--probes` round-trip probes to the
 //! client's probe queryable; the handshake model
-//! ([`teleop_common::protocol::handshake::evaluate`]: Llewellyn at
+//! ([`teleop_common::protocol::handshake::evaluate`], DESIGN §9: Llewellyn at
 //! T = certified_delay_s(max(client p99, server p99))); on Accept the subscriber switches to the new token, the
 //! loop gets an [`EngageCommand`], and only then is the Accept sent.
 
