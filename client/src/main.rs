@@ -87,13 +87,16 @@ fn main() {
             ) {
                 eprintln!("teleop-client: {r}");
             }
+            // With --json stdout holds the JSON document alone; the text
+            // goes to stderr.
             if json {
+                let _ = summary::print_text(&summary, &mut std::io::stderr());
                 match serde_json::to_string(&summary) {
                     Ok(s) => println!("{s}"),
                     Err(e) => eprintln!("teleop-client: cannot encode the summary: {e}"),
                 }
             } else {
-                summary::print_text(&summary);
+                let _ = summary::print_text(&summary, &mut std::io::stdout());
             }
             std::process::exit(summary.exit_code());
         }

@@ -60,7 +60,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         dashboard,
         logs,
     } = setup;
-    let mut summary = ClientSummary::empty(&args, &cfg_name);
+    let mut summary = ClientSummary::new(&args.client_id, &args.rig, &cfg_name);
     let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
     let clock = MonotonicClock::new();
     let zargs = args.zenoh_args();
@@ -198,7 +198,8 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     summary.record = summary::finish_record(recorder)?;
     let link = subscriber.summary(clock.now_s());
     drop(subscriber);
-    summary.ended(
+    summary::ended(
+        &mut summary,
         stop_reason,
         &snap,
         report.timing,

@@ -16,6 +16,7 @@ pub mod device;
 pub mod hysteresis;
 pub mod protocol;
 pub mod record;
+pub mod report;
 pub mod safety;
 pub mod site;
 pub mod stability;

@@ -11,7 +11,6 @@
 use crate::handshake::{self, Decision};
 use crate::shared::{lock, Shared};
 use crate::slave_loop::{EngageCommand, OperatorHold};
-use crate::summary::SessionRecord;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
@@ -19,6 +18,7 @@ use teleop_common::protocol::{
     HandshakeReply, HandshakeRequest, Keys, OperatorAction, OperatorCommand, OperatorCommandReply,
     Probe, ProbeReply, Refusal, PROTOCOL_VERSION,
 };
+use teleop_common::report::SessionRecord;
 use teleop_net::handoff::LatestWriter;
 use teleop_net::pubsub::{watch_liveliness, Liveness};
 use teleop_net::query::{declare_typed_queryable, measure_rtt, Incoming};

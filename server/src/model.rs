@@ -10,23 +10,11 @@
 use anyhow::{anyhow, Context};
 use std::path::Path;
 use teleop_common::device::StageDriver;
-use teleop_common::hysteresis::{evaluate, identify, FitReport, HysteresisModel, IdentifyOptions};
+use teleop_common::hysteresis::{evaluate, identify, HysteresisModel, IdentifyOptions};
 use teleop_world::{CellParams, SimStage, Sweep, WorldParams};
 
 /// Where the model came from, for logs and the summary.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-#[serde(rename_all = "snake_case", tag = "source")]
-pub enum ModelOrigin {
-    /// Read from a model file.
-    File { path: String },
-    /// Identified at start from the simulated stage.
-    Identified {
-        /// Fit on the training sweep [% of range].
-        training: FitReport,
-        /// Fit on the held-out sweep [% of range].
-        held_out: FitReport,
-    },
-}
+pub use teleop_common::report::ModelOrigin;
 
 /// Read and validate a model file.
 pub fn load_model_file(path: &Path) -> anyhow::Result<HysteresisModel> {

@@ -4,12 +4,12 @@
 
 use crate::cli::Args;
 use crate::slave_loop::{LoopFlags, Snapshot};
-use crate::summary::{HandshakeCounts, SessionRecord};
 use std::collections::HashSet;
 use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex, MutexGuard};
 use teleop_common::config::Config;
 use teleop_common::protocol::{Keys, MasterState};
+use teleop_common::report::{HandshakeCounts, SessionRecord};
 use teleop_net::pubsub::StateSubscriber;
 use teleop_net::MonotonicClock;
 

@@ -94,16 +94,8 @@ pub struct OperatorHold {
     pub token: u64,
 }
 
-/// A transition into Hold during a session.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct HoldEvent {
-    /// Loop time [s since the first tick].
-    pub at_s: f64,
-    pub cause: Option<HoldCause>,
-    /// Time since the last accepted master message when it happened [s]:
-    /// how long a lost client went unnoticed.
-    pub since_last_master_s: Option<f64>,
-}
+/// A transition into Hold during a session (data of the exit summary).
+pub use teleop_common::report::HoldEvent;
 
 /// The stage is at the safe position when within this of it [m] ...
 pub const SETTLE_TOLERANCE_M: f64 = 100e-9;

@@ -20,7 +20,7 @@
 use crate::record::{Row, STATE_ENGAGED};
 
 /// Metrics of one session; `None` where the records do not allow them.
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct SessionMetrics {
     /// Engaged time covered by both records [s].
     pub engaged_s: f64,

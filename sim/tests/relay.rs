@@ -498,7 +498,7 @@ fn link_command_changes_the_delay_at_run_time_and_reports_at_exit() {
         "0.002",
         "--seed",
         "9",
-        "--json",
+        "--jsonl",
         "--duration",
         "20",
     ]);
@@ -549,7 +549,7 @@ fn link_command_stops_by_itself_after_its_duration() {
         &target,
         "--duration",
         "0.3",
-        "--json",
+        "--jsonl",
     ]);
     let last = link.next();
     assert!(link.child.wait().unwrap().success());

@@ -6,14 +6,18 @@
 //!
 //! Writes, in `--out`: `case-<n>/` (each session's records, logs, plots),
 //! `delay-effects.csv`, `delay-effects.md` (the table), `delay-effects.json`
-//! (every session's summary) and `delay-effects.png`.
+//! (every session's summary) and `delay-effects.png`. Prints the table on
+//! stdout; with `--json`, stdout holds `delay-effects.json` instead and the
+//! text goes to stderr.
 
-use super::demo;
+use super::demo::{self, DemoSummary, Transparency};
 use super::ConfigSource;
 use anyhow::{bail, Context};
-use serde_json::{json, Value};
+use serde::Serialize;
 use std::fmt::Write as _;
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
+use teleop_common::protocol::HoldCause;
 use teleop_sim::plot::{plot_panels, Panel, Series};
 use teleop_sim::record::read_csv;
 use teleop_sim::relay::Proto;
@@ -124,23 +128,40 @@ pub struct Args {
     /// Directory with teleop-server and teleop-client [default: next to this executable].
     #[arg(long, value_name = "DIR")]
     pub bin_dir: Option<PathBuf>,
+    /// Print delay-effects.json (every session's summary) as one JSON
+    /// document on stdout; the table and the sessions' text go to stderr.
+    #[arg(long)]
+    pub json: bool,
 }
 
-/// The figures of one case for the table, from the demo summary.
+/// One case and the demo's summary of its session (`delay-effects.json`
+/// holds a list of these).
+#[derive(Serialize)]
 struct Outcome {
+    #[serde(skip)]
     case: Case,
-    summary: Value,
+    t1_s: f64,
+    t2_s: f64,
+    jitter_s: f64,
+    summary: DemoSummary,
 }
 
 impl Outcome {
-    fn f(&self, k: &str) -> Option<f64> {
-        self.summary[k].as_f64()
+    fn new(case: Case, summary: DemoSummary) -> Self {
+        Outcome {
+            case,
+            t1_s: case.t1_s,
+            t2_s: case.t2_s,
+            jitter_s: case.jitter_s,
+            summary,
+        }
     }
-    fn tr(&self, k: &str) -> Option<f64> {
-        self.summary["transparency"][k].as_f64()
+    /// A transparency figure, if the session had them.
+    fn tr(&self, f: fn(&Transparency) -> Option<f64>) -> Option<f64> {
+        self.summary.transparency.as_ref().and_then(f)
     }
     fn accepted(&self) -> bool {
-        self.summary["handshake"] == "accepted"
+        self.summary.accepted()
     }
 }
 
@@ -153,53 +174,58 @@ type Column = (&'static str, fn(&Outcome) -> String);
 
 const COLUMNS: [Column; 12] = [
     ("case", |o| o.case.label()),
-    ("RTT measured [ms]", |o| cell(o.f("rtt_measured_s"), 1e3, 1)),
+    ("RTT measured [ms]", |o| {
+        cell(o.summary.delays.rtt_measured_s, 1e3, 1)
+    }),
     ("T1 / T2 measured [ms]", |o| {
         format!(
             "{} / {}",
-            cell(o.f("t1_measured_s"), 1e3, 1),
-            cell(o.f("t2_measured_s"), 1e3, 1)
+            cell(o.summary.delays.t1_measured_s, 1e3, 1),
+            cell(o.summary.delays.t2_measured_s, 1e3, 1)
         )
     }),
     ("certified T [ms]", |o| {
-        cell(o.f("certified_delay_s"), 1e3, 1)
+        cell(o.summary.certified_delay_s, 1e3, 1)
     }),
     ("master-slave position error rms [um]", |o| {
-        cell(o.tr("position_error_rms_m"), 1e6, 2)
+        cell(o.tr(|t| t.metrics.position_error_rms_m), 1e6, 2)
     }),
     ("slave tracking rms [nm]", |o| {
-        cell(o.f("tracking_rms_nm"), 1.0, 0)
+        cell(o.summary.tracking_rms_nm, 1.0, 0)
     }),
     ("handle force error rms [% of peak]", |o| {
-        cell(o.tr("force_error_rms_pct"), 1.0, 1)
+        cell(o.tr(|t| t.force_error_rms_pct), 1.0, 1)
     }),
     ("felt puncture lag [ms]", |o| {
-        cell(o.tr("felt_puncture_lag_s"), 1e3, 1)
+        cell(o.tr(|t| t.metrics.felt_puncture_lag_s), 1e3, 1)
     }),
     ("felt / true peak [%]", |o| {
-        cell(o.tr("felt_peak_ratio"), 100.0, 0)
+        cell(o.tr(|t| t.metrics.felt_peak_ratio), 100.0, 0)
     }),
     ("needle travel after puncture [um]", |o| {
-        cell(o.tr("overshoot_after_puncture_m"), 1e6, 2)
+        cell(o.tr(|t| t.metrics.overshoot_after_puncture_m), 1e6, 2)
     }),
     ("states lost to slave / master", |o| {
         format!(
             "{} / {}",
-            o.summary["lost_to_slave"], o.summary["lost_to_master"]
+            o.summary
+                .delays
+                .lost_to_slave
+                .map_or("-".to_string(), |n| n.to_string()),
+            o.summary.delays.lost_to_master
         )
     }),
     ("holds", |o| {
-        let holds: Vec<String> = o.summary["server_holds"]
-            .as_array()
-            .map(|h| {
-                h.iter()
-                    .filter_map(|e| e["cause"].as_str())
-                    // The PeerLost after the client's exit is every run's end.
-                    .filter(|c| *c != "PeerLost")
-                    .map(str::to_string)
-                    .collect()
-            })
-            .unwrap_or_default();
+        let holds: Vec<String> = o
+            .summary
+            .server_holds
+            .iter()
+            .flatten()
+            .filter_map(|e| e.cause)
+            // The PeerLost after the client's exit is every run's end.
+            .filter(|c| *c != HoldCause::PeerLost)
+            .map(|c| format!("{c:?}"))
+            .collect();
         if !o.accepted() {
             "refused".into()
         } else if holds.is_empty() {
@@ -263,20 +289,20 @@ fn csv(outcomes: &[Outcome]) -> anyhow::Result<String> {
             o.case.t1_s.to_string(),
             o.case.t2_s.to_string(),
             o.case.jitter_s.to_string(),
-            o.summary["handshake"].as_str().unwrap_or("").to_string(),
-            o2s(o.f("rtt_measured_s")),
-            o2s(o.f("t1_measured_s")),
-            o2s(o.f("t2_measured_s")),
-            o2s(o.f("certified_delay_s")),
-            o2s(o.tr("position_error_rms_m")),
-            o2s(o.tr("position_error_max_m")),
-            o2s(o.f("tracking_rms_nm").map(|x| x * 1e-9)),
-            o2s(o.tr("force_error_rms_n")),
-            o2s(o.tr("force_error_rms_pct")),
-            o2s(o.tr("felt_puncture_lag_s")),
-            o2s(o.tr("felt_peak_ratio")),
-            o2s(o.tr("overshoot_after_puncture_m")),
-            o2s(o.tr("operator_force_peak_n")),
+            if o.accepted() { "accepted" } else { "refused" }.to_string(),
+            o2s(o.summary.delays.rtt_measured_s),
+            o2s(o.summary.delays.t1_measured_s),
+            o2s(o.summary.delays.t2_measured_s),
+            o2s(o.summary.certified_delay_s),
+            o2s(o.tr(|t| t.metrics.position_error_rms_m)),
+            o2s(o.tr(|t| t.metrics.position_error_max_m)),
+            o2s(o.summary.tracking_rms_nm.map(|x| x * 1e-9)),
+            o2s(o.tr(|t| t.metrics.force_error_rms_n)),
+            o2s(o.tr(|t| t.force_error_rms_pct)),
+            o2s(o.tr(|t| t.metrics.felt_puncture_lag_s)),
+            o2s(o.tr(|t| t.metrics.felt_peak_ratio)),
+            o2s(o.tr(|t| t.metrics.overshoot_after_puncture_m)),
+            o2s(o.tr(|t| t.metrics.operator_force_peak_n)),
         ])?;
     }
     Ok(String::from_utf8(w.into_inner()?)?)
@@ -288,10 +314,10 @@ fn plot(path: &Path, outcomes: &[Outcome], preset: &str) -> anyhow::Result<()> {
     let mut position = Vec::new();
     let mut force = Vec::new();
     for o in outcomes.iter().filter(|o| o.accepted()) {
-        let dir = PathBuf::from(o.summary["out_dir"].as_str().unwrap_or(""));
+        let dir = PathBuf::from(&o.summary.out_dir);
         let srv = read_csv(&dir.join("server.csv"))?;
         let cli = read_csv(&dir.join("client.csv"))?;
-        let t0 = o.summary["server_engaged_at_s"].as_f64().unwrap_or(0.0);
+        let t0 = o.summary.server_engaged_at_s.unwrap_or(0.0);
         // Every 10th sample: 1 kHz is plenty for a 1600 px wide figure.
         position.push(Series::new(
             o.case.label(),
@@ -309,11 +335,11 @@ fn plot(path: &Path, outcomes: &[Outcome], preset: &str) -> anyhow::Result<()> {
                 .collect(),
         ));
     }
-    let versus = |k: &'static str, scale: f64| -> Vec<(f64, f64)> {
+    let versus = |k: fn(&Transparency) -> Option<f64>, scale: f64| -> Vec<(f64, f64)> {
         outcomes
             .iter()
             .filter(|o| o.case.jitter_s == 0.0)
-            .filter_map(|o| Some((o.f("rtt_measured_s")? * 1e3, o.tr(k)? * scale)))
+            .filter_map(|o| Some((o.summary.delays.rtt_measured_s? * 1e3, o.tr(k)? * scale)))
             .collect()
     };
     plot_panels(
@@ -339,11 +365,11 @@ fn plot(path: &Path, outcomes: &[Outcome], preset: &str) -> anyhow::Result<()> {
                 series: vec![
                     Series::new(
                         "master-slave position error rms",
-                        versus("position_error_rms_m", 1e6),
+                        versus(|t| t.metrics.position_error_rms_m, 1e6),
                     ),
                     Series::new(
                         "needle travel after the puncture",
-                        versus("overshoot_after_puncture_m", 1e6),
+                        versus(|t| t.metrics.overshoot_after_puncture_m, 1e6),
                     ),
                 ],
             },
@@ -352,10 +378,13 @@ fn plot(path: &Path, outcomes: &[Outcome], preset: &str) -> anyhow::Result<()> {
                 x_label: "measured round trip [ms]".into(),
                 y_label: "[ms] / [% of peak]".into(),
                 series: vec![
-                    Series::new("felt puncture lag [ms]", versus("felt_puncture_lag_s", 1e3)),
+                    Series::new(
+                        "felt puncture lag [ms]",
+                        versus(|t| t.metrics.felt_puncture_lag_s, 1e3),
+                    ),
                     Series::new(
                         "handle force error rms [% of peak]",
-                        versus("force_error_rms_pct", 1.0),
+                        versus(|t| t.force_error_rms_pct, 1.0),
                     ),
                 ],
             },
@@ -382,6 +411,12 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     source.load(None)?;
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
+    // The text for a person: stdout, or stderr when stdout carries the JSON.
+    let mut text: Box<dyn std::io::Write> = if a.json {
+        Box::new(std::io::stderr())
+    } else {
+        Box::new(std::io::stdout())
+    };
     let mut outcomes = Vec::new();
     for (i, case) in cases.iter().enumerate() {
         eprintln!(
@@ -413,11 +448,8 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
             link_seed: 1 + i as u64,
         };
         let (_, summary) = demo::session(&d)?;
-        demo::print_text(&summary);
-        outcomes.push(Outcome {
-            case: *case,
-            summary,
-        });
+        demo::print_text(&summary, &mut text)?;
+        outcomes.push(Outcome::new(*case, summary));
     }
     if outcomes.is_empty() {
         bail!("no case to run");
@@ -425,28 +457,26 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     let table = markdown(&outcomes, &preset, a.duration);
     std::fs::write(a.out.join("delay-effects.md"), &table)?;
     std::fs::write(a.out.join("delay-effects.csv"), csv(&outcomes)?)?;
-    let all: Vec<Value> = outcomes
-        .iter()
-        .map(|o| {
-            json!({"t1_s": o.case.t1_s, "t2_s": o.case.t2_s, "jitter_s": o.case.jitter_s, "summary": o.summary})
-        })
-        .collect();
     std::fs::write(
         a.out.join("delay-effects.json"),
-        serde_json::to_string_pretty(&all)?,
+        serde_json::to_string_pretty(&outcomes)?,
     )?;
     let png = a.out.join("delay-effects.png");
     if let Err(e) = plot(&png, &outcomes, &preset) {
         eprintln!("delay-effects: plot not written: {e:#}");
     }
-    println!("{table}");
-    println!(
+    writeln!(text, "{table}")?;
+    writeln!(
+        text,
         "written: {}, {}, {}, {}",
         a.out.join("delay-effects.md").display(),
         a.out.join("delay-effects.csv").display(),
         a.out.join("delay-effects.json").display(),
         png.display()
-    );
+    )?;
+    if a.json {
+        println!("{}", serde_json::to_string(&outcomes)?);
+    }
     Ok(0)
 }
 

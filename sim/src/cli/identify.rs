@@ -3,6 +3,7 @@
 //! and write the model file the server loads.
 
 use serde::Serialize;
+use std::io::Write;
 use std::path::PathBuf;
 use teleop_common::hysteresis::{evaluate, identify, IdentifyOptions};
 use teleop_sim::runner::identification::read_sweep_csv;
@@ -24,7 +25,7 @@ pub struct Args {
     /// Model file to write (TOML).
     #[arg(long, value_name = "MODEL")]
     pub out: PathBuf,
-    /// Print one JSON object instead of text.
+    /// Print one JSON document on stdout (the text goes to stderr).
     #[arg(long)]
     pub json: bool,
 }
@@ -73,19 +74,27 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
         model: a.out.display().to_string(),
     };
     if a.json {
+        print_text(&out, &mut std::io::stderr())?;
         println!("{}", serde_json::to_string(&out)?);
     } else {
-        println!(
-            "{} model, {} operators, written to {}",
-            out.kind, out.operators, out.model
-        );
-        println!(
-            "train: RMS {:.3}%, max {:.3}% of range ({} samples after warm-up)",
-            out.train_rms_pct, out.train_max_pct, out.train_samples
-        );
-        if let (Some(r), Some(m)) = (out.test_rms_pct, out.test_max_pct) {
-            println!("test:  RMS {r:.3}%, max {m:.3}% of range");
-        }
+        print_text(&out, &mut std::io::stdout())?;
     }
     Ok(0)
+}
+
+fn print_text(o: &Output, out: &mut dyn Write) -> std::io::Result<()> {
+    writeln!(
+        out,
+        "{} model, {} operators, written to {}",
+        o.kind, o.operators, o.model
+    )?;
+    writeln!(
+        out,
+        "train: RMS {:.3}%, max {:.3}% of range ({} samples after warm-up)",
+        o.train_rms_pct, o.train_max_pct, o.train_samples
+    )?;
+    if let (Some(r), Some(m)) = (o.test_rms_pct, o.test_max_pct) {
+        writeln!(out, "test:  RMS {r:.3}%, max {m:.3}% of range")?;
+    }
+    Ok(())
 }

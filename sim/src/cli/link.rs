@@ -1,10 +1,12 @@
 //! `teleop-sim link`: the network impairment relay (see `teleop_sim::relay`).
 //!
-//! Output on stdout, one line per event; with `--json` each line is one JSON
-//! object with an `"event"` key: `listening` (first line: the bound address,
-//! useful with port 0), `set` (a control command took effect), `error` (a
-//! control line was refused; the relay goes on), `stats` (periodic or on
-//! request) and `final` (at exit). Control commands are read from stdin, one
+//! Output on stdout, one line per event: `listening` (first line: the bound
+//! address, useful with port 0), `set` (a control command took effect),
+//! `error` (a control line was refused; the relay goes on), `stats`
+//! (periodic or on request) and `final` (at exit). With `--jsonl` each line
+//! is one JSON object with an `"event"` key (a stream, for programs that
+//! talk to the relay); with `--json` stdout holds one JSON document, the
+//! `final` event, and the lines of text go to stderr. Control commands are read from stdin, one
 //! per line (`t1 0.2`, `t2 0.05 jitter 0.001`, `loss 0.1`, `stats`, `quit`);
 //! end of stdin is not a stop. The relay stops on `quit`, SIGINT, SIGTERM or
 //! after `--duration`, then prints the final counters and exits 0.
@@ -91,9 +93,13 @@ pub struct Args {
         allow_negative_numbers = true
     )]
     pub duration: f64,
-    /// Each line on stdout is one JSON object.
-    #[arg(long)]
+    /// Print the final counters as one JSON document on stdout (the event
+    /// lines go to stderr as text).
+    #[arg(long, conflicts_with = "jsonl")]
     pub json: bool,
+    /// Each event is one line of JSON on stdout (JSON Lines), as it happens.
+    #[arg(long)]
+    pub jsonl: bool,
     /// Sleep until this long before each release, then spin [us]. More: more
     /// precise under load, more CPU.
     #[arg(long, value_name = "US", default_value_t = relay::DEFAULT_SPIN_S * 1e6, allow_negative_numbers = true)]
@@ -165,26 +171,50 @@ enum Event<'a> {
     Final(&'a RelayStats),
 }
 
+/// How the events are printed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Output {
+    /// Text lines on stdout.
+    Text,
+    /// Text lines on stderr; the final event as one JSON document on stdout.
+    Json,
+    /// One JSON line per event on stdout.
+    JsonLines,
+}
+
 struct Printer {
-    json: bool,
+    output: Output,
 }
 
 impl Printer {
     /// A reader that went away (closed pipe) must not stop the relay, so
     /// write errors are ignored rather than panicking as `println!` would.
     fn emit(&self, e: &Event) {
-        let text = if self.json {
-            match serde_json::to_string(e) {
-                Ok(s) => s,
-                Err(err) => {
-                    serde_json::json!({"event": "error", "message": err.to_string()}).to_string()
+        let json = || match serde_json::to_string(e) {
+            Ok(s) => s,
+            Err(err) => {
+                serde_json::json!({"event": "error", "message": err.to_string()}).to_string()
+            }
+        };
+        let line = |to_stderr: bool, text: String| {
+            if to_stderr {
+                let mut out = std::io::stderr().lock();
+                let _ = writeln!(out, "{text}").and_then(|_| out.flush());
+            } else {
+                let mut out = std::io::stdout().lock();
+                let _ = writeln!(out, "{text}").and_then(|_| out.flush());
+            }
+        };
+        match self.output {
+            Output::Text => line(false, text_of(e)),
+            Output::JsonLines => line(false, json()),
+            Output::Json => {
+                line(true, text_of(e));
+                if matches!(e, Event::Final(_)) {
+                    line(false, json());
                 }
             }
-        } else {
-            text_of(e)
-        };
-        let mut out = std::io::stdout().lock();
-        let _ = writeln!(out, "{text}").and_then(|_| out.flush());
+        }
     }
 }
 
@@ -248,7 +278,13 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     let interval = seconds("--stats-interval", a.stats_interval)?;
     let duration = seconds("--duration", a.duration)?;
     let relay = relay::start(&cfg)?;
-    let out = Printer { json: a.json };
+    let out = Printer {
+        output: match (a.json, a.jsonl) {
+            (true, _) => Output::Json,
+            (false, true) => Output::JsonLines,
+            (false, false) => Output::Text,
+        },
+    };
     out.emit(&Event::Listening {
         proto: cfg.proto,
         listen: relay.local_addr(),

@@ -3,9 +3,10 @@
 //! model.toml, PNG figures (and train.csv/test.csv for `sweep`).
 
 use super::ConfigSource;
+use std::io::Write;
 use std::path::PathBuf;
 use teleop_common::hysteresis::HysteresisModel;
-use teleop_sim::runner::{RunRequest, Scenario, SCENARIO_NAMES};
+use teleop_sim::runner::{RunRequest, Scenario, Summary, SCENARIO_NAMES};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -35,7 +36,7 @@ pub struct Args {
     /// Output directory (created).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Print summary.json to stdout too.
+    /// Print summary.json on stdout as one JSON document (the text goes to stderr).
     #[arg(long)]
     pub json: bool,
 }
@@ -79,45 +80,62 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     let files = out.write(&a.out)?;
     let s = &out.summary;
     if a.json {
+        print_text(s, &files, &mut std::io::stderr())?;
         println!("{}", serde_json::to_string(s)?);
     } else {
-        println!(
-            "{} ({}), seed {}, T1 = {} s, T2 = {} s: {} steps, {:.0}x real time ({:.0}x in CPU time)",
-            s.scenario, s.config, s.seed, s.t1_s, s.t2_s, s.steps, s.realtime_factor, s.realtime_factor_cpu
-        );
-        println!(
-            "tracking: RMS {:.1} nm ({:.3}% of travel), max {:.1} nm ({:.3}%)",
-            s.tracking_rms_nm,
-            s.tracking_rms_pct_travel,
-            s.tracking_max_nm,
-            s.tracking_max_pct_travel
-        );
-        if let Some(w) = s.hysteresis_width_pct_travel {
-            println!("loop width: {w:.2}% of travel");
-        }
-        if let (Some(p), Some(r)) = (s.force_tracking_rms_pct, s.force_reflection_rms_pct) {
-            println!("force tracking (Fh - rendered kf Fe): RMS {p:.1}% of peak; reflection (rendered - kf Fe at the cell): RMS {r:.1}%");
-        }
-        match s.puncture_time_s {
-            Some(t) => println!(
-                "puncture at {t:.3} s, peak force {:.3} mN",
-                1e3 * s.peak_force_n
-            ),
-            None if s.peak_force_n > 0.0 => {
-                println!("no puncture; peak force {:.3} mN", 1e3 * s.peak_force_n)
-            }
-            None => {}
-        }
-        if let Some(h) = &s.hold {
-            println!("slave held at {:.3} s: {}", h.t_s, h.cause);
-        }
-        println!(
-            "PI model ({}): held-out RMS {:.2}%, max {:.2}% of range",
-            s.identification.source, s.identification.test_rms_pct, s.identification.test_max_pct
-        );
-        for f in &files {
-            println!("wrote {}", f.display());
-        }
+        print_text(s, &files, &mut std::io::stdout())?;
     }
     Ok(0)
+}
+
+/// The run's summary and files, for a person.
+fn print_text(s: &Summary, files: &[PathBuf], out: &mut dyn Write) -> std::io::Result<()> {
+    writeln!(
+        out,
+        "{} ({}), seed {}, T1 = {} s, T2 = {} s: {} steps, {:.0}x real time ({:.0}x in CPU time)",
+        s.scenario,
+        s.config,
+        s.seed,
+        s.t1_s,
+        s.t2_s,
+        s.steps,
+        s.realtime_factor,
+        s.realtime_factor_cpu
+    )?;
+    writeln!(
+        out,
+        "tracking: RMS {:.1} nm ({:.3}% of travel), max {:.1} nm ({:.3}%)",
+        s.tracking_rms_nm, s.tracking_rms_pct_travel, s.tracking_max_nm, s.tracking_max_pct_travel
+    )?;
+    if let Some(w) = s.hysteresis_width_pct_travel {
+        writeln!(out, "loop width: {w:.2}% of travel")?;
+    }
+    if let (Some(p), Some(r)) = (s.force_tracking_rms_pct, s.force_reflection_rms_pct) {
+        writeln!(out, "force tracking (Fh - rendered kf Fe): RMS {p:.1}% of peak; reflection (rendered - kf Fe at the cell): RMS {r:.1}%")?;
+    }
+    match s.puncture_time_s {
+        Some(t) => writeln!(
+            out,
+            "puncture at {t:.3} s, peak force {:.3} mN",
+            1e3 * s.peak_force_n
+        )?,
+        None if s.peak_force_n > 0.0 => writeln!(
+            out,
+            "no puncture; peak force {:.3} mN",
+            1e3 * s.peak_force_n
+        )?,
+        None => {}
+    }
+    if let Some(h) = &s.hold {
+        writeln!(out, "slave held at {:.3} s: {}", h.t_s, h.cause)?;
+    }
+    writeln!(
+        out,
+        "PI model ({}): held-out RMS {:.2}%, max {:.2}% of range",
+        s.identification.source, s.identification.test_rms_pct, s.identification.test_max_pct
+    )?;
+    for f in files {
+        writeln!(out, "wrote {}", f.display())?;
+    }
+    Ok(())
 }

@@ -3,6 +3,7 @@
 
 use super::ConfigSource;
 use serde::Serialize;
+use std::io::Write;
 use teleop_common::stability::{check_stability, suggest, StabilityReport, Suggestion};
 
 #[derive(clap::Args, Debug)]
@@ -13,7 +14,7 @@ pub struct Args {
     /// link.delay_bound_s.
     #[arg(long, value_name = "SECONDS")]
     pub delay: Option<f64>,
-    /// Print one JSON object instead of text.
+    /// Print one JSON document on stdout (the text goes to stderr).
     #[arg(long)]
     pub json: bool,
 }
@@ -43,20 +44,26 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
         suggestions,
     };
     if a.json {
+        print_text(&out, &cfg, &mut std::io::stderr())?;
         println!("{}", serde_json::to_string(&out)?);
     } else {
-        print_text(&out, &cfg);
+        print_text(&out, &cfg, &mut std::io::stdout())?;
     }
     Ok(0)
 }
 
-fn print_text(o: &Output, cfg: &teleop_common::config::Config) {
+fn print_text(
+    o: &Output,
+    cfg: &teleop_common::config::Config,
+    out: &mut dyn Write,
+) -> std::io::Result<()> {
     let r = o.report;
-    println!("round-trip delay T = {} s", r.delay_s);
-    println!(
+    writeln!(out, "round-trip delay T = {} s", r.delay_s)?;
+    writeln!(
+        out,
         "absolutely stable: {}",
         if r.absolutely_stable { "yes" } else { "NO" }
-    );
+    )?;
     let at = match r.omega_at_min_rad_s {
         Some(0.0) => "in the limit omega -> 0".to_string(),
         Some(w) => format!(
@@ -65,18 +72,25 @@ fn print_text(o: &Output, cfg: &teleop_common::config::Config) {
         ),
         None => "approached as omega -> infinity".to_string(),
     };
-    println!("eta_min = {:.6} {at}", r.eta_min);
+    writeln!(out, "eta_min = {:.6} {at}", r.eta_min)?;
     if let Some(c) = &r.failed_condition {
-        println!("failed condition: {c}");
+        writeln!(out, "failed condition: {c}")?;
     }
     match r.max_delay_s {
-        Some(t) => println!("largest round trip these gains tolerate: {t:.6e} s"),
-        None => println!("largest round trip these gains tolerate: none (unstable even at T = 0)"),
+        Some(t) => writeln!(out, "largest round trip these gains tolerate: {t:.6e} s")?,
+        None => writeln!(
+            out,
+            "largest round trip these gains tolerate: none (unstable even at T = 0)"
+        )?,
     }
     if let Some(b) = r.low_frequency_delay_bound_s {
-        println!("low-frequency bound sqrt(4 bm bs / (Lm kp kf ks^2)) - filter lag: {b:.6} s");
+        writeln!(
+            out,
+            "low-frequency bound sqrt(4 bm bs / (Lm kp kf ks^2)) - filter lag: {b:.6} s"
+        )?;
     }
-    println!(
+    writeln!(
+        out,
         "a handshake adds the exchange's sample-and-hold ({:.4} s): it would certify T = {:.6} s, {}",
         cfg.exchange_hold_delay_s(),
         o.handshake_delay_s,
@@ -84,22 +98,24 @@ fn print_text(o: &Output, cfg: &teleop_common::config::Config) {
             Some(t) if t >= o.handshake_delay_s => "which these gains cover",
             _ => "which these gains do NOT cover",
         }
-    );
+    )?;
     if !o.suggestions.is_empty() {
-        println!("each alone, the rest fixed, at T = {} s:", r.delay_s);
+        writeln!(out, "each alone, the rest fixed, at T = {} s:", r.delay_s)?;
         for s in &o.suggestions {
             let req = s
                 .required
                 .map_or("no value in the searched range passes".to_string(), |v| {
                     format!("{v:.6e}")
                 });
-            println!(
+            writeln!(
+                out,
                 "  {:<28} now {:.6e} -> {req}  ({})",
                 s.parameter, s.current, s.note
-            );
+            )?;
             for also in &s.requires_also {
-                println!("  {:<28} with {} = {}", "", also.key, also.value);
+                writeln!(out, "  {:<28} with {} = {}", "", also.key, also.value)?;
             }
         }
     }
+    Ok(())
 }

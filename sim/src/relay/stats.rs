@@ -122,7 +122,7 @@ impl DirCounters {
 }
 
 /// One direction's counters at one instant.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DirStatsSnapshot {
     pub items: u64,
     pub bytes: u64,
@@ -156,7 +156,7 @@ pub struct RelayCounters {
 }
 
 /// Everything the relay reports (the `--json` output of `teleop-sim link`).
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RelayStats {
     pub proto: Proto,
     pub listen: SocketAddr,

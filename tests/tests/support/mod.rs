@@ -353,7 +353,7 @@ impl Relay {
             "127.0.0.1:0",
             "--target",
             &format!("127.0.0.1:{target_port}"),
-            "--json",
+            "--jsonl",
         ]);
         args.extend(strings(extra));
         let mut child = Command::new(bin("teleop-sim"))

@@ -1,10 +1,10 @@
 //! Statistics of one incoming state stream: sequence, round trip from the
 //! header echo, one-way variation and wall-clock delay, message rate, age.
 
+use super::super::validate::{finite, optional, Validate, ValidationError};
 use super::header::Header;
 use super::percentiles::LogHistogram;
 use super::seq::{SeqFilter, SeqVerdict};
-use super::super::validate::{finite, optional, Validate, ValidationError};
 use serde::{Deserialize, Serialize};
 
 /// Messages per second, over consecutive windows of `window_s`.

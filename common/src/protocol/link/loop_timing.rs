@@ -1,7 +1,7 @@
 //! Timing of a periodic loop: period, work, lateness, overruns.
 
-use super::percentiles::LogHistogram;
 use super::super::validate::{finite, optional, Validate, ValidationError};
+use super::percentiles::LogHistogram;
 use serde::{Deserialize, Serialize};
 
 /// Timing of a periodic loop: start-to-start period, work time per tick,

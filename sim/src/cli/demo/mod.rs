@@ -2,8 +2,10 @@
 //! and teleop-client as two OS processes talking Zenoh over loopback TCP (a
 //! free port), runs the injection scenario with the simulated operator for
 //! `--duration`, relays the client's status line, stops the server
-//! (SIGTERM: Hold, ramp down, records flushed), then prints a summary (also
-//! as one JSON object with --json) and writes the plots.
+//! (SIGTERM: Hold, ramp down, records flushed), reads both sites' JSON
+//! summaries (typed: `teleop_common::report`), then writes the plots and
+//! prints a summary: text on stdout, or with --json one JSON document on
+//! stdout and the text on stderr.
 //!
 //! teleop-sim does not link the server or the client: it runs their
 //! binaries, found next to its own executable. Under `cargo run` (the
@@ -21,18 +23,24 @@
 //! Exit status: 0 when the handshake was accepted and the session ran, 3
 //! when it was refused (after the summary), 1 when a process failed.
 
+mod plots;
+mod procs;
+mod report;
+
+pub use report::{print_text, DemoSummary, Transparency};
+
 use super::ConfigSource;
 use anyhow::{anyhow, bail, Context};
-use serde_json::{json, Value};
-use std::io::{BufRead, BufReader, IsTerminal, Read, Write};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use procs::{Binaries, Site, Watch};
+use report::{AppliedStep, LinkReport, Parts};
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::Command;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
-use teleop_sim::plot::{plot_panels, Panel, Series};
-use teleop_sim::record::{read_csv, Row};
+use teleop_common::config::Config;
+use teleop_common::report::{ClientSummary, HandshakeOutcome, ServerSummary};
 use teleop_sim::relay::{self, LinkParams, Proto, RelayConfig, RelayHandle};
-use teleop_sim::transparency::session_metrics;
 
 /// How far a measured one-way delay may be from the configured one and
 /// still agree: 5 % of the configured delay or 1 ms, whichever is larger.
@@ -92,7 +100,7 @@ pub struct Args {
     /// Directory for the records (server.csv, client.csv), the logs and the plots.
     #[arg(long, default_value = "demo-out", value_name = "DIR")]
     pub out: PathBuf,
-    /// Print the summary as one JSON object on stdout as well.
+    /// Print the summary as one JSON document on stdout (the text goes to stderr).
     #[arg(long)]
     pub json: bool,
     /// Loopback TCP port for the server [default: a free one].
@@ -161,148 +169,99 @@ impl Args {
     }
 }
 
-fn exe_name(name: &str) -> String {
-    format!("{name}{}", std::env::consts::EXE_SUFFIX)
-}
-
-/// Build the two binaries with this executable's profile when run by cargo.
-fn build_binaries(bin_dir: &Path) -> anyhow::Result<()> {
-    let Ok(cargo) = std::env::var("CARGO") else {
-        return Ok(());
-    };
-    let manifest = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .map(|ws| ws.join("Cargo.toml"))
-        .filter(|p| p.is_file());
-    let release = bin_dir.file_name().is_some_and(|n| n == "release");
-    let mut cmd = Command::new(&cargo);
-    cmd.arg("build");
-    if release {
-        cmd.arg("--release");
-    }
-    if let Some(m) = &manifest {
-        cmd.arg("--manifest-path").arg(m);
-    }
-    cmd.args(["-p", "teleop-server", "-p", "teleop-client"]);
-    teleop_sim::cargo_env::remove_inherited_cargo_env(&mut cmd);
-    eprintln!(
-        "demo: building teleop-server and teleop-client first ({} build{} -p teleop-server -p teleop-client)",
-        cargo,
-        if release { " --release" } else { "" }
-    );
-    let status = cmd
-        .stdout(Stdio::null())
-        .status()
-        .with_context(|| format!("cannot run {cargo}"))?;
-    if !status.success() {
-        bail!("building teleop-server and teleop-client failed ({status})");
-    }
-    Ok(())
-}
-
-fn free_port(proto: Proto) -> anyhow::Result<u16> {
-    Ok(match proto {
-        Proto::Tcp => std::net::TcpListener::bind("127.0.0.1:0")
-            .context("no free loopback TCP port")?
-            .local_addr()?
-            .port(),
-        Proto::Udp => std::net::UdpSocket::bind("127.0.0.1:0")
-            .context("no free loopback UDP port")?
-            .local_addr()?
-            .port(),
-    })
-}
-
-/// Copy a child's stderr to `log`; report when a line contains `marker`,
-/// and hand lines starting with `[` (status lines) to `status`.
-fn pump_stderr(
-    from: impl Read + Send + 'static,
-    log: PathBuf,
-    marker: Option<&'static str>,
-    ready: Option<mpsc::Sender<()>>,
-    status: Option<mpsc::Sender<String>>,
-) -> anyhow::Result<std::thread::JoinHandle<()>> {
-    let mut file =
-        std::fs::File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
-    Ok(std::thread::spawn(move || {
-        for line in BufReader::new(from).lines().map_while(Result::ok) {
-            let _ = writeln!(file, "{line}");
-            if let (Some(m), Some(tx)) = (marker, &ready) {
-                if line.contains(m) {
-                    let _ = tx.send(());
-                }
-            }
-            if let Some(tx) = &status {
-                if line.starts_with('[') {
-                    let _ = tx.send(line);
-                }
-            }
-        }
-    }))
-}
-
-fn read_stdout(child: &mut Child) -> std::thread::JoinHandle<String> {
-    let mut out = child.stdout.take();
-    std::thread::spawn(move || {
-        let mut s = String::new();
-        if let Some(o) = out.as_mut() {
-            let _ = o.read_to_string(&mut s);
-        }
-        s
-    })
-}
-
-/// Wait for `child` up to `timeout`; kill it after that.
-fn wait_bounded(child: &mut Child, timeout: Duration) -> anyhow::Result<std::process::ExitStatus> {
-    let start = Instant::now();
-    loop {
-        if let Some(s) = child.try_wait()? {
-            return Ok(s);
-        }
-        if start.elapsed() > timeout {
-            let _ = child.kill();
-            return Ok(child.wait()?);
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-fn terminate(child: &Child) {
-    // SAFETY: kill(2) on a child we started and have not reaped.
-    unsafe {
-        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
-    }
-}
-
-/// The last JSON object printed on a child's stdout.
-fn last_json(stdout: &str) -> Option<Value> {
-    stdout
-        .lines()
-        .rev()
-        .find_map(|l| serde_json::from_str::<Value>(l.trim()).ok())
-}
-
-fn tail(path: &Path, n: usize) -> String {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let lines: Vec<&str> = text.lines().collect();
-    lines[lines.len().saturating_sub(n)..].join("\n")
-}
-
 pub fn run(a: Args) -> anyhow::Result<i32> {
     let (code, summary) = session(&a)?;
-    print_text(&summary);
     if a.json {
-        println!("{summary}");
+        print_text(&summary, &mut std::io::stderr())?;
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print_text(&summary, &mut std::io::stdout())?;
     }
     Ok(code)
 }
 
-/// Run one demo session; returns the exit status and the summary object.
-pub fn session(a: &Args) -> anyhow::Result<(i32, Value)> {
+/// Run one demo session; returns the exit status and the summary.
+pub fn session(a: &Args) -> anyhow::Result<(i32, DemoSummary)> {
+    let (cfg, link) = check(a)?;
+    let bins = procs::binaries(a.bin_dir.as_deref())?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let plan = Plan::new(a)?;
+    let mut server = start_server(a, &bins, &plan)?;
+    let relay = match &link {
+        None => None,
+        Some(p) => match start_relay(a, *p, plan.port, &plan.endpoint) {
+            Ok(h) => Some(h),
+            Err(e) => {
+                let _ = server.child.kill();
+                return Err(e);
+            }
+        },
+    };
+    let client_endpoint = match &relay {
+        Some(h) => format!("{}/{}", a.link_proto, h.local_addr()),
+        None => plan.endpoint.clone(),
+    };
+    let (mut client, status_rx) = start_client(a, &bins, &plan, &client_endpoint)?;
+    let (client_status, steps) = follow_client(a, &mut client, relay.as_ref(), &status_rx)?;
+    server.terminate();
+    let server_status = server.wait_bounded(Duration::from_secs(30))?;
+    let relay_stats = relay.map(|h| h.stop());
+
+    // The sites' summaries.
+    let c: ClientSummary = procs::read_summary(&client.output()).map_err(|e| {
+        anyhow!(
+            "teleop-client ended ({client_status}) without a summary: {e}\n{}",
+            client.tail(20)
+        )
+    })?;
+    let s: Option<ServerSummary> = match procs::read_summary(&server.output()) {
+        Ok(s) => Some(s),
+        Err(e) => {
+            eprintln!(
+                "demo: teleop-server ended ({server_status}) without a summary: {e}\n{}",
+                server.tail(20)
+            );
+            None
+        }
+    };
+
+    // The figures.
+    let accepted = c.handshake == HandshakeOutcome::Accepted;
+    let (plots, transparency) = if accepted {
+        figures(a, &cfg, &plan, s.as_ref())
+    } else {
+        (Vec::new(), None)
+    };
+    let summary = report::summarise(Parts {
+        config: plan.preset_label.clone(),
+        duration_s: a.duration,
+        out_dir: &a.out,
+        client: &c,
+        server: s.as_ref(),
+        link: LinkReport {
+            configured: link.unwrap_or_default(),
+            proto: a.link_proto,
+            steps,
+            relay: relay_stats,
+        },
+        plots: plots.iter().map(|p| p.display().to_string()).collect(),
+        transparency,
+    });
+    let code = match (accepted, client_status.success()) {
+        (true, true) => 0,
+        (true, false) => 1,
+        (false, _) => 3,
+    };
+    Ok((code, summary))
+}
+
+/// Check the arguments before anything starts: the config (loaded once
+/// here, so a bad one is reported first), the relay's settings, the steps.
+fn check(a: &Args) -> anyhow::Result<(Config, Option<LinkParams>)> {
     if !(a.duration.is_finite() && a.duration > 0.0 && a.duration <= 3600.0) {
         bail!("--duration {}: must be between 0 and 3600 s", a.duration);
     }
-    // Load once here, so a bad config is reported before anything starts.
     let cfg = a.source.load(Some("loopback"))?.with_overrides(&a.set)?;
     let link = a.link_params();
     if let Some(p) = &link {
@@ -323,195 +282,193 @@ pub fn session(a: &Args) -> anyhow::Result<(i32, Value)> {
             }
         }
     }
-    let bin_dir = match &a.bin_dir {
-        Some(d) => d.clone(),
-        None => std::env::current_exe()?
-            .parent()
-            .ok_or_else(|| anyhow!("the executable has no directory"))?
-            .to_path_buf(),
-    };
-    if a.bin_dir.is_none() {
-        build_binaries(&bin_dir)?;
-    }
-    let server_bin = bin_dir.join(exe_name("teleop-server"));
-    let client_bin = bin_dir.join(exe_name("teleop-client"));
-    for b in [&server_bin, &client_bin] {
-        if !b.is_file() {
-            bail!(
-                "{} not found: build it with `cargo build --release -p teleop-server -p teleop-client` \
-                 (or run the demo through cargo, which does that)",
-                b.display()
-            );
-        }
-    }
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
-    let port = match a.port {
-        Some(p) => p,
-        None => free_port(a.link_proto)?,
-    };
-    let endpoint = format!("{}/127.0.0.1:{port}", a.link_proto);
-    let mut common: Vec<String> = vec!["--rig".into(), "demo".into()];
-    match (&a.source.config, &a.source.preset) {
-        (Some(p), _) => {
-            common.push("--config".into());
-            common.push(p.display().to_string());
-        }
-        (None, p) => {
-            common.push("--preset".into());
-            common.push(p.clone().unwrap_or_else(|| "loopback".into()));
-        }
-    }
-    for s in &a.set {
-        common.push("--set".into());
-        common.push(s.clone());
-    }
-    if let Some(s) = a.spin_us {
-        common.push("--spin-us".into());
-        common.push(s.to_string());
-    }
-    if a.rt_priority > 0 {
-        common.push("--rt-priority".into());
-        common.push(a.rt_priority.to_string());
-    }
-    let preset_label = common[3].clone();
+    Ok((cfg, link))
+}
 
-    // Server.
-    let server_csv = a.out.join("server.csv");
-    let client_csv = a.out.join("client.csv");
-    let mut cmd = Command::new(&server_bin);
-    cmd.args(["--listen", &endpoint])
-        .args(&common)
+/// Where the sites meet and the flags both get.
+struct Plan {
+    port: u16,
+    /// The server's listen endpoint.
+    endpoint: String,
+    /// Flags for both sites: rig, config, overrides, loop scheduling.
+    common: Vec<String>,
+    /// The config's name for the summary: the file or the preset.
+    preset_label: String,
+    server_csv: PathBuf,
+    client_csv: PathBuf,
+}
+
+impl Plan {
+    fn new(a: &Args) -> anyhow::Result<Plan> {
+        let port = match a.port {
+            Some(p) => p,
+            None => procs::free_port(a.link_proto)?,
+        };
+        let mut common: Vec<String> = vec!["--rig".into(), "demo".into()];
+        match (&a.source.config, &a.source.preset) {
+            (Some(p), _) => {
+                common.push("--config".into());
+                common.push(p.display().to_string());
+            }
+            (None, p) => {
+                common.push("--preset".into());
+                common.push(p.clone().unwrap_or_else(|| "loopback".into()));
+            }
+        }
+        let preset_label = common[3].clone();
+        for s in &a.set {
+            common.push("--set".into());
+            common.push(s.clone());
+        }
+        if let Some(s) = a.spin_us {
+            common.push("--spin-us".into());
+            common.push(s.to_string());
+        }
+        if a.rt_priority > 0 {
+            common.push("--rt-priority".into());
+            common.push(a.rt_priority.to_string());
+        }
+        Ok(Plan {
+            port,
+            endpoint: format!("{}/127.0.0.1:{port}", a.link_proto),
+            common,
+            preset_label,
+            server_csv: a.out.join("server.csv"),
+            client_csv: a.out.join("client.csv"),
+        })
+    }
+}
+
+/// Start teleop-server and wait until it is ready (model identified,
+/// stage parked, queryables declared).
+fn start_server(a: &Args, bins: &Binaries, plan: &Plan) -> anyhow::Result<Site> {
+    let mut cmd = Command::new(&bins.server);
+    cmd.args(["--listen", &plan.endpoint])
+        .args(&plan.common)
         .arg("--record")
-        .arg(&server_csv)
+        .arg(&plan.server_csv)
         .arg("--json");
     if a.allow_unstable {
         cmd.arg("--allow-unstable");
     }
-    let mut server = cmd
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .with_context(|| format!("cannot start {}", server_bin.display()))?;
-    let server_out = read_stdout(&mut server);
     let (ready_tx, ready_rx) = mpsc::channel();
-    let server_log = a.out.join("server.log");
-    let server_err = pump_stderr(
-        server
-            .stderr
-            .take()
-            .ok_or_else(|| anyhow!("no server stderr"))?,
-        server_log.clone(),
-        Some("ready:"),
-        Some(ready_tx),
-        None,
+    let mut server = Site::spawn(
+        "teleop-server",
+        &mut cmd,
+        a.out.join("server.log"),
+        Watch {
+            ready: Some(("ready:", ready_tx)),
+            status: None,
+        },
     )?;
     eprintln!(
-        "demo: teleop-server listening on {endpoint} ({preset_label}); log in {}",
-        server_log.display()
+        "demo: teleop-server listening on {} ({}); log in {}",
+        plan.endpoint,
+        plan.preset_label,
+        server.log.display()
     );
     let start = Instant::now();
     loop {
         if ready_rx.recv_timeout(Duration::from_millis(50)).is_ok() {
-            break;
+            return Ok(server);
         }
-        if let Some(st) = server.try_wait()? {
+        if let Some(st) = server.child.try_wait()? {
             bail!(
                 "teleop-server exited before it was ready ({st}):\n{}",
-                tail(&server_log, 20)
+                server.tail(20)
             );
         }
         if start.elapsed() > Duration::from_secs(60) {
-            let _ = server.kill();
+            let _ = server.child.kill();
             bail!(
                 "teleop-server was not ready within 60 s:\n{}",
-                tail(&server_log, 20)
+                server.tail(20)
             );
         }
     }
+}
 
-    // The relay, when asked for: the client connects to it, it to the server.
-    let relay: Option<RelayHandle> = match &link {
-        None => None,
-        Some(p) => {
-            let mut c = RelayConfig::new(
-                a.link_proto,
-                ([127, 0, 0, 1], 0).into(),
-                ([127, 0, 0, 1], port).into(),
-            );
-            c.params = *p;
-            c.seed = a.link_seed;
-            let h = relay::start(&c).map_err(|e| {
-                let _ = server.kill();
-                anyhow!("cannot start the delay relay: {e}")
-            })?;
-            eprintln!(
-                "demo: relay on {} -> {endpoint}: t1 {} s, t2 {} s, jitter {} s, loss {}",
-                h.local_addr(),
-                p.t1_s,
-                p.t2_s,
-                p.jitter_s,
-                p.loss
-            );
-            Some(h)
-        }
-    };
-    let client_endpoint = match &relay {
-        Some(h) => format!("{}/{}", a.link_proto, h.local_addr()),
-        None => endpoint.clone(),
-    };
+/// The delay relay in this process: the client connects to it, it to the
+/// server.
+fn start_relay(a: &Args, p: LinkParams, port: u16, endpoint: &str) -> anyhow::Result<RelayHandle> {
+    let mut c = RelayConfig::new(
+        a.link_proto,
+        ([127, 0, 0, 1], 0).into(),
+        ([127, 0, 0, 1], port).into(),
+    );
+    c.params = p;
+    c.seed = a.link_seed;
+    let h = relay::start(&c).map_err(|e| anyhow!("cannot start the delay relay: {e}"))?;
+    eprintln!(
+        "demo: relay on {} -> {endpoint}: t1 {} s, t2 {} s, jitter {} s, loss {}",
+        h.local_addr(),
+        p.t1_s,
+        p.t2_s,
+        p.jitter_s,
+        p.loss
+    );
+    Ok(h)
+}
 
-    // Client.
-    let client_started = Instant::now();
-    let mut client = Command::new(&client_bin)
-        .args(["--connect", &client_endpoint])
-        .args(&common)
+/// Start teleop-client for the session; its status lines come on the
+/// receiver.
+fn start_client(
+    a: &Args,
+    bins: &Binaries,
+    plan: &Plan,
+    endpoint: &str,
+) -> anyhow::Result<(Site, mpsc::Receiver<String>)> {
+    let mut cmd = Command::new(&bins.client);
+    cmd.args(["--connect", endpoint])
+        .args(&plan.common)
         .args(["--client-id", "demo-operator", "--json"])
         .arg("--record")
-        .arg(&client_csv)
+        .arg(&plan.client_csv)
         .arg("--duration")
-        .arg(a.duration.to_string())
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .with_context(|| format!("cannot start {}", client_bin.display()))?;
-    let client_out = read_stdout(&mut client);
+        .arg(a.duration.to_string());
     let (status_tx, status_rx) = mpsc::channel::<String>();
-    let client_log = a.out.join("client.log");
-    let client_err = pump_stderr(
-        client
-            .stderr
-            .take()
-            .ok_or_else(|| anyhow!("no client stderr"))?,
-        client_log.clone(),
-        None,
-        None,
-        Some(status_tx),
+    let client = Site::spawn(
+        "teleop-client",
+        &mut cmd,
+        a.out.join("client.log"),
+        Watch {
+            ready: None,
+            status: Some(status_tx),
+        },
     )?;
     eprintln!(
         "demo: teleop-client connecting, {} s of the injection task; log in {}",
         a.duration,
-        client_log.display()
+        client.log.display()
     );
+    Ok((client, status_rx))
+}
+
+/// Until the client ends (bounded): relay its status lines to stderr and
+/// apply the delay steps when due. Returns its exit status and the steps
+/// applied.
+fn follow_client(
+    a: &Args,
+    client: &mut Site,
+    relay: Option<&RelayHandle>,
+    status_rx: &mpsc::Receiver<String>,
+) -> anyhow::Result<(std::process::ExitStatus, Vec<AppliedStep>)> {
+    let started = Instant::now();
     let tty = std::io::stderr().is_terminal();
     let deadline = Instant::now() + Duration::from_secs_f64(a.duration + 60.0);
     let mut steps = a.delay_steps.clone();
     steps.sort_by(|x, y| x.at_s.total_cmp(&y.at_s));
     let mut steps = steps.into_iter().peekable();
-    let mut applied_steps = Vec::new();
-    let client_status = loop {
-        if let Some(h) = &relay {
-            while let Some(st) =
-                steps.next_if(|st| client_started.elapsed().as_secs_f64() >= st.at_s)
-            {
+    let mut applied = Vec::new();
+    let status = loop {
+        if let Some(h) = relay {
+            while let Some(st) = steps.next_if(|st| started.elapsed().as_secs_f64() >= st.at_s) {
                 let p = LinkParams {
                     t1_s: st.t1_s,
                     t2_s: st.t2_s,
                     ..h.params()
                 };
-                let at = client_started.elapsed().as_secs_f64();
+                let at = started.elapsed().as_secs_f64();
                 match h.set_params(p) {
                     Ok(()) => {
                         if tty {
@@ -521,7 +478,11 @@ pub fn session(a: &Args) -> anyhow::Result<(i32, Value)> {
                             "demo: at {at:.2} s the relay's delays are now t1 {} s, t2 {} s",
                             st.t1_s, st.t2_s
                         );
-                        applied_steps.push(json!({"at_s": at, "t1_s": st.t1_s, "t2_s": st.t2_s}));
+                        applied.push(AppliedStep {
+                            at_s: at,
+                            t1_s: st.t1_s,
+                            t2_s: st.t2_s,
+                        });
                     }
                     Err(e) => eprintln!("demo: delay step at {} s refused: {e}", st.at_s),
                 }
@@ -534,12 +495,12 @@ pub fn session(a: &Args) -> anyhow::Result<(i32, Value)> {
                 eprintln!("{line}");
             }
         }
-        if let Some(st) = client.try_wait()? {
+        if let Some(st) = client.child.try_wait()? {
             break st;
         }
         if Instant::now() > deadline {
-            let _ = client.kill();
-            break client.wait()?;
+            let _ = client.child.kill();
+            break client.child.wait()?;
         }
         std::thread::sleep(Duration::from_millis(50));
     };
@@ -551,400 +512,34 @@ pub fn session(a: &Args) -> anyhow::Result<(i32, Value)> {
     if tty {
         eprintln!();
     }
-    terminate(&server);
-    let server_status = wait_bounded(&mut server, Duration::from_secs(30))?;
-    let relay_stats = relay.map(|h| h.stop());
-    let _ = server_err.join();
-    let _ = client_err.join();
-    let server_json = last_json(&server_out.join().unwrap_or_default());
-    let client_json = last_json(&client_out.join().unwrap_or_default());
-    let Some(cj) = client_json else {
-        bail!(
-            "teleop-client ended ({client_status}) without a summary:\n{}",
-            tail(&client_log, 20)
-        );
-    };
-    let sj = server_json.unwrap_or(Value::Null);
-    if sj.is_null() {
-        eprintln!(
-            "demo: teleop-server ended ({server_status}) without a summary:\n{}",
-            tail(&server_log, 20)
-        );
-    }
-
-    let accepted = cj["handshake"] == "accepted";
-    let mut plots = Vec::new();
-    let mut metrics = Value::Null;
-    if accepted {
-        match write_plots(&a.out, &server_csv, &client_csv, &sj) {
-            Ok(p) => plots = p,
-            Err(e) => eprintln!("demo: plots not written: {e:#}"),
-        }
-        match transparency_of(
-            &server_csv,
-            &client_csv,
-            cfg.scaling.position,
-            cfg.scaling.force,
-        ) {
-            Ok(m) => metrics = m,
-            Err(e) => eprintln!("demo: transparency not computed: {e:#}"),
-        }
-    }
-    let link_report = LinkReport {
-        configured: link.unwrap_or_default(),
-        proto: a.link_proto,
-        steps: applied_steps,
-        relay: relay_stats
-            .map(|r| serde_json::to_value(r).unwrap_or(Value::Null))
-            .unwrap_or(Value::Null),
-    };
-    let mut summary = summarise(a, &preset_label, &cj, &sj, &link_report, &plots);
-    summary["transparency"] = metrics;
-    let code = if accepted {
-        if client_status.success() {
-            0
-        } else {
-            1
-        }
-    } else {
-        3
-    };
-    Ok((code, summary))
+    Ok((status, applied))
 }
 
-/// Position and force tracking and the operator's feel, from the records
-/// (`teleop_sim::transparency`).
-fn transparency_of(
-    server_csv: &Path,
-    client_csv: &Path,
-    kp: f64,
-    kf: f64,
-) -> anyhow::Result<Value> {
-    let m = session_metrics(&read_csv(server_csv)?, &read_csv(client_csv)?, kp, kf)?;
-    let mut v = serde_json::to_value(m)?;
-    v["force_error_rms_pct"] = json!(m.force_error_rms_pct());
-    Ok(v)
-}
-
-/// What the demo knows about the link it made.
-struct LinkReport {
-    /// The relay's starting settings (all zero without a relay).
-    configured: LinkParams,
-    proto: Proto,
-    /// Delay steps applied: `{at_s, t1_s, t2_s}`.
-    steps: Vec<Value>,
-    /// The relay's final counters (null without a relay).
-    relay: Value,
-}
-
-/// The configured and measured delays. The one-way figures are the medians
-/// of what each receiver measured from the wall-clock stamps; the round
-/// trip is the client's median from the header echoes (DESIGN §8).
-fn delay_fields(l: &LinkReport, c: &Value, s: &Value) -> serde_json::Map<String, Value> {
-    let p = &l.configured;
-    let t1_measured = s["link_to_slave"]["one_way_p50_s"].as_f64();
-    let t2_measured = c["link_to_master"]["one_way_p50_s"].as_f64();
-    let rtt_measured = c["link_to_master"]["rtt_p50_s"].as_f64();
-    // With delay steps the medians mix several settings: no verdict. With
-    // jitter neither: order is kept, so a message waits for the one before
-    // it and the median delay lies above the configured one.
-    let agree = if l.steps.is_empty() && p.jitter_s == 0.0 {
-        match (t1_measured, t2_measured) {
-            (Some(m1), Some(m2)) => {
-                Value::Bool(delay_agrees(p.t1_s, m1) && delay_agrees(p.t2_s, m2))
-            }
-            _ => Value::Null,
-        }
-    } else {
-        Value::Null
-    };
-    let mut m = serde_json::Map::new();
-    m.insert("link_proto".into(), json!(l.proto.to_string()));
-    m.insert("t1_configured_s".into(), json!(p.t1_s));
-    m.insert("t2_configured_s".into(), json!(p.t2_s));
-    m.insert("jitter_configured_s".into(), json!(p.jitter_s));
-    m.insert("loss_configured".into(), json!(p.loss));
-    m.insert("t1_measured_s".into(), json!(t1_measured));
-    m.insert("t2_measured_s".into(), json!(t2_measured));
-    m.insert(
-        "t1_measured_p99_s".into(),
-        s["link_to_slave"]["one_way_p99_s"].clone(),
-    );
-    m.insert(
-        "t2_measured_p99_s".into(),
-        c["link_to_master"]["one_way_p99_s"].clone(),
-    );
-    m.insert("rtt_measured_s".into(), json!(rtt_measured));
-    m.insert(
-        "rtt_measured_p99_s".into(),
-        c["link_to_master"]["rtt_p99_s"].clone(),
-    );
-    m.insert("delays_agree".into(), agree);
-    m.insert("lost_to_slave".into(), s["link_to_slave"]["lost"].clone());
-    m.insert("lost_to_master".into(), c["link_to_master"]["lost"].clone());
-    m.insert("delay_steps".into(), Value::Array(l.steps.clone()));
-    m.insert("relay".into(), l.relay.clone());
-    m
-}
-
-/// The demo's summary object.
-fn summarise(
+/// The plots and the transparency figures of an accepted session; what
+/// cannot be made is said on stderr and left out.
+fn figures(
     a: &Args,
-    preset: &str,
-    c: &Value,
-    s: &Value,
-    l: &LinkReport,
-    plots: &[PathBuf],
-) -> Value {
-    let accepted = c["handshake"] == "accepted";
-    let mut v = json!({
-        "handshake": if accepted { "accepted" } else { "refused" },
-        "refusal": if accepted { Value::Null } else { c["refusal"].clone() },
-        "config": preset,
-        "duration_s": a.duration,
-        "certified_delay_s": c["accept"]["certified_delay_s"],
-        "eta_min": c["accept"]["eta_min"],
-        "slave_rate_hz": s["slave_rate_hz"],
-        "master_rate_hz": c["master_rate_hz"],
-        "link_rate_to_slave_hz": s["link_rate_to_slave_hz"],
-        "link_rate_to_master_hz": c["link_rate_to_master_hz"],
-        "rtt_p50_us": c["rtt_p50_us"],
-        "rtt_p99_us": c["rtt_p99_us"],
-        "slave_period_p99_us": s["slave_loop"]["period_p99_s"].as_f64().map(|p| p * 1e6),
-        "master_period_p99_us": c["master_loop"]["period_p99_s"].as_f64().map(|p| p * 1e6),
-        "slave_period_p999_us": s["slave_loop"]["period_p999_s"].as_f64().map(|p| p * 1e6),
-        "master_period_p999_us": c["master_loop"]["period_p999_s"].as_f64().map(|p| p * 1e6),
-        "slave_period_max_us": s["slave_loop"]["period_max_s"].as_f64().map(|p| p * 1e6),
-        "master_period_max_us": c["master_loop"]["period_max_s"].as_f64().map(|p| p * 1e6),
-        "slave_overruns": s["slave_loop"]["overruns"],
-        "master_overruns": c["master_loop"]["overruns"],
-        "slave_missed_ticks": s["slave_loop"]["missed_ticks"],
-        "master_missed_ticks": c["master_loop"]["missed_ticks"],
-        "tracking_rms_nm": s["tracking_rms_nm"],
-        "server_engaged_at_s": s["engaged_at_s"],
-        "peak_force_n": s["peak_force_n"],
-        "puncture_time_s": s["puncture_time_s"],
-        "puncture_felt_s": c["puncture_felt_s"],
-        // The server's state as the client last saw it, at the end of the
-        // session (the server then holds, and stops when the demo ends it).
-        "server_state_final": c["server_state_final"],
-        "server_holds": s["holds"],
-        "server_ramped_down": s["ramped_down"],
-        "out_dir": a.out.display().to_string(),
-        "plots": plots.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+    cfg: &Config,
+    plan: &Plan,
+    s: Option<&ServerSummary>,
+) -> (Vec<PathBuf>, Option<Transparency>) {
+    let plots = plots::write_plots(
+        &a.out,
+        &plan.server_csv,
+        &plan.client_csv,
+        s.and_then(|s| s.engaged_at_s),
+    )
+    .unwrap_or_else(|e| {
+        eprintln!("demo: plots not written: {e:#}");
+        Vec::new()
     });
-    if let Value::Object(m) = &mut v {
-        m.extend(delay_fields(l, c, s));
-    }
-    v
-}
-
-pub fn print_text(v: &Value) {
-    let num = |k: &str, scale: f64, unit: &str, digits: usize| {
-        v[k].as_f64().map_or("-".to_string(), |x| {
-            format!("{:.*} {unit}", digits, x * scale)
-                .trim_end()
-                .to_string()
-        })
-    };
-    println!(
-        "demo summary ({}, {} s)",
-        v["config"].as_str().unwrap_or("?"),
-        v["duration_s"]
-    );
-    if v["handshake"] == "accepted" {
-        println!(
-            "  handshake: accepted, certified round trip T = {}, eta_min = {}",
-            num("certified_delay_s", 1e3, "ms", 3),
-            num("eta_min", 1.0, "", 4)
-        );
-    } else {
-        println!(
-            "  handshake: REFUSED: {}",
-            v["refusal"].as_str().unwrap_or("(no reason given)")
-        );
-        return;
-    }
-    println!(
-        "  loops: slave {} (period p99 {}, {} overruns), master {} (period p99 {}, {} overruns)",
-        num("slave_rate_hz", 1.0, "Hz", 1),
-        num("slave_period_p99_us", 1.0, "us", 1),
-        v["slave_overruns"],
-        num("master_rate_hz", 1.0, "Hz", 1),
-        num("master_period_p99_us", 1.0, "us", 1),
-        v["master_overruns"]
-    );
-    println!(
-        "  fresh states taken by the loops: master->slave {}, slave->master {}; round trip p50 {} p99 {}",
-        num("link_rate_to_slave_hz", 1.0, "Hz", 1),
-        num("link_rate_to_master_hz", 1.0, "Hz", 1),
-        num("rtt_p50_us", 1.0, "us", 0),
-        num("rtt_p99_us", 1.0, "us", 0)
-    );
-    println!(
-        "  delays ({}): configured t1 {} t2 {} (jitter {}, loss {}); measured t1 {} t2 {}, round trip {}{}",
-        v["link_proto"].as_str().unwrap_or("?"),
-        num("t1_configured_s", 1e3, "ms", 3),
-        num("t2_configured_s", 1e3, "ms", 3),
-        num("jitter_configured_s", 1e3, "ms", 3),
-        v["loss_configured"],
-        num("t1_measured_s", 1e3, "ms", 3),
-        num("t2_measured_s", 1e3, "ms", 3),
-        num("rtt_measured_s", 1e3, "ms", 3),
-        match v["delays_agree"].as_bool() {
-            Some(true) => "; they agree (within 5 % or 1 ms)",
-            Some(false) => "; they DO NOT agree within 5 % or 1 ms",
-            None => "",
-        }
-    );
-    if let Some(steps) = v["delay_steps"].as_array().filter(|s| !s.is_empty()) {
-        for st in steps {
-            println!(
-                "  delay step at {:.2} s: t1 {} s, t2 {} s",
-                st["at_s"].as_f64().unwrap_or(f64::NAN),
-                st["t1_s"],
-                st["t2_s"]
-            );
-        }
-    }
-    if let Some(holds) = v["server_holds"].as_array().filter(|h| !h.is_empty()) {
-        for h in holds {
-            println!("  server hold: {h}");
-        }
-    }
-    let tr = &v["transparency"];
-    if tr.is_object() {
-        let f = |k: &str, scale: f64, unit: &str, d: usize| {
-            tr[k]
-                .as_f64()
-                .map_or("-".into(), |x| format!("{:.*} {unit}", d, x * scale))
-        };
-        println!(
-            "  transparency: master-slave position error rms {} (max {}), force at the handle off by {} rms ({} % of peak), felt the puncture {} late, at {} of the peak force, needle went on {} after it",
-            f("position_error_rms_m", 1e6, "um", 3),
-            f("position_error_max_m", 1e6, "um", 3),
-            f("force_error_rms_n", 1e3, "mN", 2),
-            tr["force_error_rms_pct"].as_f64().map_or("-".into(), |x| format!("{x:.1}")),
-            f("felt_puncture_lag_s", 1e3, "ms", 1),
-            tr["felt_peak_ratio"].as_f64().map_or("-".into(), |x| format!("{:.0} %", 100.0 * x)),
-            f("overshoot_after_puncture_m", 1e6, "um", 3),
-        );
-    }
-    println!(
-        "  tracking error rms {}, peak cell force {}",
-        num("tracking_rms_nm", 1.0, "nm", 1),
-        num("peak_force_n", 1e3, "mN", 3)
-    );
-    println!(
-        "  puncture: {} after engagement (the operator felt it at {})",
-        num("puncture_time_s", 1.0, "s", 3),
-        num("puncture_felt_s", 1.0, "s", 3)
-    );
-    println!(
-        "  server state at the end of the session: {}",
-        v["server_state_final"].as_str().unwrap_or("-")
-    );
-    if let Some(p) = v["plots"].as_array() {
-        for p in p {
-            println!("  plot: {}", p.as_str().unwrap_or(""));
-        }
-    }
-}
-
-fn series(rows: &[Row], t0: f64, f: impl Fn(&Row) -> Option<f64>) -> Vec<(f64, f64)> {
-    rows.iter()
-        .filter_map(|r| f(r).map(|y| (r.t_s - t0, y)))
-        .collect()
-}
-
-/// Position tracking and forces, on session time (server rows shifted by
-/// its engagement time; the client's loop starts at engagement).
-fn write_plots(
-    out: &Path,
-    server_csv: &Path,
-    client_csv: &Path,
-    s: &Value,
-) -> anyhow::Result<Vec<PathBuf>> {
-    let srv = read_csv(server_csv)?;
-    let cli = read_csv(client_csv)?;
-    let t0 = s["engaged_at_s"].as_f64().unwrap_or(0.0);
-    let um = |v: Option<f64>| v.map(|x| x * 1e6);
-    let tracking = out.join("tracking.png");
-    plot_panels(
-        &tracking,
-        "Loopback demo: position tracking at the slave",
-        &[
-            Panel {
-                title: "stage position".into(),
-                x_label: "session time [s]".into(),
-                y_label: "position [um]".into(),
-                series: vec![
-                    Series::new(
-                        "reference xr (from the master)",
-                        series(&srv, t0, |r| um(r.slave_reference_m)),
-                    ),
-                    Series::new(
-                        "position xs (strain gauge)",
-                        series(&srv, t0, |r| um(r.slave_position_m)),
-                    ),
-                ],
-            },
-            Panel {
-                title: "tracking error".into(),
-                x_label: "session time [s]".into(),
-                y_label: "xs - xr [nm]".into(),
-                series: vec![Series::new(
-                    "error",
-                    series(&srv, t0, |r| {
-                        Some((r.slave_position_m? - r.slave_reference_m?) * 1e9)
-                            .filter(|_| r.state == Some(teleop_sim::record::STATE_ENGAGED))
-                    }),
-                )],
-            },
-            Panel {
-                title: "amplifier input".into(),
-                x_label: "session time [s]".into(),
-                y_label: "voltage [V]".into(),
-                series: vec![Series::new("v", series(&srv, t0, |r| r.voltage_v))],
-            },
-        ],
-    )?;
-    let forces = out.join("forces.png");
-    plot_panels(
-        &forces,
-        "Loopback demo: forces",
-        &[
-            Panel {
-                title: "needle force at the slave".into(),
-                x_label: "session time [s]".into(),
-                y_label: "Fe [mN]".into(),
-                series: vec![Series::new(
-                    "Fe (load cell)",
-                    series(&srv, t0, |r| r.fe_n.map(|f| f * 1e3)),
-                )],
-            },
-            Panel {
-                title: "forces at the master handle".into(),
-                x_label: "session time [s]".into(),
-                y_label: "force [N]".into(),
-                series: vec![
-                    Series::new("operator Fh", series(&cli, 0.0, |r| r.fh_n)),
-                    Series::new(
-                        "reflected kf Fe (received, filtered)",
-                        series(&cli, 0.0, |r| r.kf_fe_received_n),
-                    ),
-                ],
-            },
-            Panel {
-                title: "handle angle".into(),
-                x_label: "session time [s]".into(),
-                y_label: "theta [rad]".into(),
-                series: vec![Series::new(
-                    "theta",
-                    series(&cli, 0.0, |r| r.master_angle_rad),
-                )],
-            },
-        ],
-    )?;
-    Ok(vec![tracking, forces])
+    let transparency = report::transparency_of(
+        &plan.server_csv,
+        &plan.client_csv,
+        cfg.scaling.position,
+        cfg.scaling.force,
+    )
+    .map_err(|e| eprintln!("demo: transparency not computed: {e:#}"))
+    .ok();
+    (plots, transparency)
 }

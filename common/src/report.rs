@@ -1,0 +1,258 @@
+//! What the two sites report when they end: the exit summaries that
+//! `teleop-server --json` and `teleop-client --json` print, as plain data
+//! (Serialize + Deserialize). Defined once here, so that the sites write
+//! them and the demo and the tests read them typed, without linking the
+//! sites. Building them and printing them as text stay with each site.
+//!
+//! Times are loop time: seconds since the site's loop's first tick.
+
+use crate::hysteresis::FitReport;
+use crate::protocol::link::{LinkSummary, LoopTimingSummary};
+use crate::protocol::{HandshakeAccept, HoldCause};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// The record file's fate (`--record`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordInfo {
+    pub path: PathBuf,
+    pub rows_written: u64,
+    pub rows_dropped: u64,
+}
+
+/// Where the server's hysteresis model came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "source")]
+pub enum ModelOrigin {
+    /// Read from a model file.
+    File { path: String },
+    /// Identified at start from the simulated stage.
+    Identified {
+        /// Fit on the training sweep [% of range].
+        training: FitReport,
+        /// Fit on the held-out sweep [% of range].
+        held_out: FitReport,
+    },
+}
+
+/// A transition of the slave into Hold during a session.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HoldEvent {
+    /// Loop time [s since the first tick].
+    pub at_s: f64,
+    pub cause: Option<HoldCause>,
+    /// Time since the last accepted master message when it happened [s]:
+    /// how long a lost client went unnoticed.
+    pub since_last_master_s: Option<f64>,
+}
+
+/// One session the server accepted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SessionRecord {
+    pub client_id: String,
+    pub token: u64,
+    pub certified_delay_s: f64,
+    pub eta_min: f64,
+    pub client_rtt_p99_s: Option<f64>,
+    pub server_rtt_p99_s: Option<f64>,
+    pub unstable_override: bool,
+}
+
+/// The server's handshake counters.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct HandshakeCounts {
+    pub accepted: u64,
+    pub refused: u64,
+    /// Requests that did not decode or validate (also counted as refused).
+    pub bad_requests: u64,
+    /// The last refusal, in words.
+    pub last_refusal: Option<String>,
+}
+
+/// Payloads the server counted and ignored.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Rejected {
+    /// Master-state payloads that did not decode or validate.
+    pub master_state: u64,
+    /// Valid master states of another session.
+    pub master_state_foreign: u64,
+    /// Handshake queries that did not decode or validate.
+    pub session_queries: u64,
+    /// Probe queries that did not decode.
+    pub probe_queries: u64,
+    /// Loop samples whose inputs the controller refused (NaN, inf).
+    pub refused_samples: u64,
+}
+
+/// The server's exit summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServerSummary {
+    pub rig: String,
+    pub config: String,
+    pub driver: String,
+    pub model: ModelOrigin,
+    /// Why the server stopped: "SIGINT", "SIGTERM", "duration", "loop ended".
+    pub stop_reason: String,
+    pub state_final: String,
+    pub hold_cause_final: Option<HoldCause>,
+    pub handshakes: HandshakeCounts,
+    pub sessions: Vec<SessionRecord>,
+    pub holds: Vec<HoldEvent>,
+    /// Achieved loop rate: ticks / elapsed [Hz].
+    pub slave_rate_hz: Option<f64>,
+    pub slave_loop: LoopTimingSummary,
+    /// Master states the loop took per second over the last session [Hz].
+    pub link_rate_to_slave_hz: Option<f64>,
+    /// The master-state stream, as the subscriber saw it.
+    pub link_to_slave: LinkSummary,
+    pub slave_states_sent: u64,
+    pub rejected: Rejected,
+    /// Last session: when it engaged [s, loop time].
+    pub engaged_at_s: Option<f64>,
+    /// Last session: RMS of xs - xr while engaged [nm].
+    pub tracking_rms_nm: Option<f64>,
+    /// Last session: largest |Fe| while engaged [N].
+    pub peak_force_n: Option<f64>,
+    /// Last session: the simulated membrane broke this long after engagement [s].
+    pub puncture_time_s: Option<f64>,
+    /// The stage reached the safe position and 0 V before the loop ended.
+    pub ramped_down: bool,
+    pub record: Option<RecordInfo>,
+}
+
+/// How the client's handshake went.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HandshakeOutcome {
+    Accepted,
+    Refused,
+    /// No server answered.
+    NoServer,
+}
+
+/// The client's exit summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClientSummary {
+    pub client_id: String,
+    pub rig: String,
+    pub config: String,
+    pub handshake: HandshakeOutcome,
+    /// The refusal (or why no server answered), in words.
+    pub refusal: Option<String>,
+    pub accept: Option<HandshakeAccept>,
+    /// Round trip the client's probes measured before the handshake [s].
+    pub probe_rtt_p50_s: Option<f64>,
+    pub probe_rtt_p99_s: Option<f64>,
+    /// Sessions the server accepted: the first handshake and every new one
+    /// (engage key). `accept` is the last.
+    pub sessions_accepted: u64,
+    /// Hold commands sent (hold key), and those the server applied.
+    pub hold_commands: u64,
+    pub hold_commands_applied: u64,
+    pub stop_reason: String,
+    /// Achieved master loop rate: ticks / elapsed [Hz].
+    pub master_rate_hz: Option<f64>,
+    pub master_loop: Option<LoopTimingSummary>,
+    /// Slave states the loop took per second [Hz].
+    pub link_rate_to_master_hz: Option<f64>,
+    /// The slave-state stream, as the subscriber saw it.
+    pub link_to_master: LinkSummary,
+    pub master_states_sent: u64,
+    /// Round trip from the state headers' echoes [us].
+    pub rtt_p50_us: Option<f64>,
+    pub rtt_p99_us: Option<f64>,
+    pub server_state_final: Option<String>,
+    pub server_hold_cause_final: Option<HoldCause>,
+    /// When the simulated operator felt the puncture [s after engagement].
+    pub puncture_felt_s: Option<f64>,
+    pub task_done: bool,
+    pub refused_samples: u64,
+    pub record: Option<RecordInfo>,
+}
+
+impl ClientSummary {
+    /// Nothing happened yet: no server, no session.
+    pub fn new(client_id: &str, rig: &str, config: &str) -> Self {
+        ClientSummary {
+            client_id: client_id.to_string(),
+            rig: rig.to_string(),
+            config: config.to_string(),
+            handshake: HandshakeOutcome::NoServer,
+            refusal: None,
+            accept: None,
+            probe_rtt_p50_s: None,
+            probe_rtt_p99_s: None,
+            sessions_accepted: 0,
+            hold_commands: 0,
+            hold_commands_applied: 0,
+            stop_reason: String::new(),
+            master_rate_hz: None,
+            master_loop: None,
+            link_rate_to_master_hz: None,
+            link_to_master: LinkSummary::default(),
+            master_states_sent: 0,
+            rtt_p50_us: None,
+            rtt_p99_us: None,
+            server_state_final: None,
+            server_hold_cause_final: None,
+            puncture_felt_s: None,
+            task_done: false,
+            refused_samples: 0,
+            record: None,
+        }
+    }
+
+    /// The process exit status this summary calls for: 0 a session ran,
+    /// 3 refused, 4 no server (or the server was lost).
+    pub fn exit_code(&self) -> i32 {
+        match self.handshake {
+            HandshakeOutcome::Accepted if self.stop_reason == "server lost" => 4,
+            HandshakeOutcome::Accepted => 0,
+            HandshakeOutcome::Refused => 3,
+            HandshakeOutcome::NoServer => 4,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_client_summary_reads_back_as_written() {
+        let mut s = ClientSummary::new("op", "rig", "preset loopback");
+        s.refusal = Some("no server".into());
+        s.record = Some(RecordInfo {
+            path: "c.csv".into(),
+            rows_written: 3,
+            rows_dropped: 0,
+        });
+        let text = serde_json::to_string(&s).unwrap();
+        assert!(text.contains("\"handshake\":\"no_server\""), "{text}");
+        let back: ClientSummary = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, s);
+        assert_eq!(back.exit_code(), 4);
+    }
+
+    #[test]
+    fn the_exit_code_follows_the_outcome() {
+        let mut s = ClientSummary::new("op", "rig", "c");
+        s.handshake = HandshakeOutcome::Accepted;
+        s.stop_reason = "duration".into();
+        assert_eq!(s.exit_code(), 0);
+        s.stop_reason = "server lost".into();
+        assert_eq!(s.exit_code(), 4);
+        s.handshake = HandshakeOutcome::Refused;
+        assert_eq!(s.exit_code(), 3);
+    }
+
+    #[test]
+    fn a_model_origin_is_tagged_by_its_source() {
+        let m = ModelOrigin::File {
+            path: "m.toml".into(),
+        };
+        let text = serde_json::to_string(&m).unwrap();
+        assert_eq!(text, r#"{"source":"file","path":"m.toml"}"#);
+        assert_eq!(serde_json::from_str::<ModelOrigin>(&text).unwrap(), m);
+    }
+}
