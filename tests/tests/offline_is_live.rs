@@ -190,7 +190,7 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
     // The server's link ticks fall one sample before each link instant.
     let before_link = (session_start_ns / period_ns + link_every - 1) % link_every;
     let server_index_offset = (link_every - before_link) % link_every;
-    let mut server_tick = |live: &mut Live, t_ns: u64| {
+    let server_tick = |live: &mut Live, t_ns: u64| {
         let k = t_ns / period_ns;
         let t = t_ns as f64 * 1e-9;
         live.server.tick(&Tick {

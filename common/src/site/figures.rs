@@ -99,8 +99,9 @@ impl MessageRate {
     }
 }
 
-/// A transition into Hold during a session.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+/// A transition into Hold during a session (also a datum of the server's
+/// exit summary, `crate::report`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct HoldEvent {
     /// Loop (or run) time [s].
     pub at_s: f64,
