@@ -20,15 +20,6 @@ pub enum Ui {
     Lines,
 }
 
-/// Master devices this build knows.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Device {
-    /// The simulated motorised handle and the operator's hand of teleop-sim
-    /// (`[world]` table; the hand's task is `world.operator.task`, injection
-    /// by default).
-    Sim,
-}
-
 /// teleop-client: the master site. Handshakes with the server (which checks
 /// that the pair is absolutely stable at the measured delay), then runs the
 /// handle's impedance loop, sends its state and renders the force it gets.
@@ -61,9 +52,12 @@ pub struct Args {
     /// handle and hand, e.g. --set world.operator.task=free_motion).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Master device.
-    #[arg(long, value_enum, default_value = "sim")]
-    pub device: Device,
+    /// Master device driver, by name (`sim`: the simulated handle and
+    /// operator's hand, whose task is `world.operator.task`, injection by
+    /// default; an unknown name is refused with the list of known ones).
+    /// See docs/DRIVERS.md.
+    #[arg(long, value_name = "NAME", default_value = "sim")]
+    pub driver: String,
     /// The simulated hand follows this scripted trajectory instead of its
     /// task. CSV, one `time_s,angle_rad` point per line: seconds since the
     /// session started (strictly increasing) and the handle angle the hand

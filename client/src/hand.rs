@@ -13,7 +13,7 @@
 //!   moves with the keys of the dashboard. No force is felt by the user: the
 //!   reflected force is shown on the dashboard only.
 
-use crate::master_loop::ClientDevice;
+use crate::drivers::ClientDevice;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use teleop_common::device::{MasterDevice, MasterSensors};
@@ -119,22 +119,12 @@ impl KeyboardHand {
     }
 }
 
-/// The master device of a session: the simulated hand on its task, or on
-/// the keyboard target.
+/// The `sim` driver's master device (`crate::drivers::sim`): the simulated
+/// hand on its task, or on the keyboard target.
 #[derive(Debug)]
 pub enum Hand {
     Sim(Box<SimMaster>),
     Keyboard(Box<KeyboardHand>),
-}
-
-impl Hand {
-    /// The keyboard target, if the keyboard drives the hand.
-    pub fn keyboard_target(&self) -> Option<KeyboardTarget> {
-        match self {
-            Hand::Sim(_) => None,
-            Hand::Keyboard(k) => Some(k.target.clone()),
-        }
-    }
 }
 
 impl MasterDevice for Hand {
@@ -185,6 +175,12 @@ impl ClientDevice for Hand {
         match self {
             Hand::Sim(m) => m.task_done(),
             Hand::Keyboard(_) => false,
+        }
+    }
+    fn keyboard_target(&self) -> Option<KeyboardTarget> {
+        match self {
+            Hand::Sim(_) => None,
+            Hand::Keyboard(k) => Some(k.target.clone()),
         }
     }
 }

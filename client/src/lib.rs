@@ -1,6 +1,8 @@
 //! teleop-client: the master site. The binary (`main.rs`) is a thin wrapper
 //! around [`node::run`]; the pieces are here so that they are tested alone:
 //! - [`cli`]: the command line;
+//! - [`drivers`]: the master devices, chosen at start with `--driver NAME`
+//!   (`sim`: the simulated handle and hand of teleop-world);
 //! - [`script`]: scripted trajectory files (`--script`);
 //! - [`hand`]: operator inputs (the simulated hand's task, or `--keyboard`);
 //! - [`master_loop`]: the loop body;
@@ -10,6 +12,7 @@
 //! - [`logs`]: log lines to stderr, or to the dashboard while it runs.
 pub mod cli;
 pub mod dashboard;
+pub mod drivers;
 pub mod hand;
 pub mod logs;
 pub mod master_loop;

@@ -3,38 +3,33 @@
 use clap::Parser;
 use std::io::IsTerminal;
 use teleop_client::cli::Args;
-use teleop_client::hand::{Hand, KeyboardHand, KeyboardTarget};
+use teleop_client::drivers::{self, DriverContext};
 use teleop_client::logs::LogRouter;
 use teleop_client::node::{self, ClientSetup};
 use teleop_client::script::parse_script;
-use teleop_world::{SimMaster, TaskKind, WorldParams};
 
 fn setup(args: Args, logs: LogRouter) -> anyhow::Result<ClientSetup> {
     args.validate()?;
+    // Before anything slow: an unknown device is refused at once.
+    let driver = drivers::find(&args.driver)?;
     let dashboard = args.dashboard(
         std::io::stdout().is_terminal(),
         std::io::stdin().is_terminal(),
     )?;
     let (cfg, cfg_name) = args.load_config()?;
-    let text = toml::to_string(&cfg.world)
-        .map_err(|e| anyhow::anyhow!("cannot re-read the [world] table: {e}"))?;
-    let mut world =
-        WorldParams::from_toml_str(&text).map_err(|e| anyhow::anyhow!("[world] {e}"))?;
-    if let Some(path) = &args.script {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| anyhow::anyhow!("cannot read the script {}: {e}", path.display()))?;
-        let points = parse_script(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        world.operator.task = TaskKind::Scripted;
-        world.operator.scripted.points = points;
-    }
-    let sim = SimMaster::new(&world.master, &world.operator, world.seed)
-        .map_err(|e| anyhow::anyhow!("world: {e}"))?;
-    let device = if args.keyboard {
-        let target = KeyboardTarget::new(world.master.initial_angle_rad);
-        Hand::Keyboard(Box::new(KeyboardHand::new(sim, target)))
-    } else {
-        Hand::Sim(Box::new(sim))
+    let script = match &args.script {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| anyhow::anyhow!("cannot read the script {}: {e}", path.display()))?;
+            Some(parse_script(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?)
+        }
+        None => None,
     };
+    let device = driver.open(&DriverContext {
+        cfg: &cfg,
+        script: script.as_deref(),
+        keyboard: args.keyboard,
+    })?;
     Ok(ClientSetup {
         args,
         cfg,

@@ -10,7 +10,6 @@
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
-use teleop_common::device::MasterDevice;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
 use teleop_common::site::master::MasterSite;
@@ -19,28 +18,9 @@ use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
 use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
-use teleop_world::{InjectionPhase, SimMaster};
 
-/// A master device that may also know what the operator did (the simulated one does).
-pub trait ClientDevice: MasterDevice {
-    /// When the (simulated) operator felt the puncture [s of device time].
-    fn puncture_felt_s(&self) -> Option<f64> {
-        None
-    }
-    /// The operator's task is finished.
-    fn task_done(&self) -> bool {
-        false
-    }
-}
-
-impl ClientDevice for SimMaster {
-    fn puncture_felt_s(&self) -> Option<f64> {
-        self.truth().puncture_felt_s
-    }
-    fn task_done(&self) -> bool {
-        self.truth().phase == InjectionPhase::Done
-    }
-}
+/// The master device trait the loop runs on (it lives with the registry).
+pub use crate::drivers::ClientDevice;
 
 /// What the loop shows the async side, every link period and at its end.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]

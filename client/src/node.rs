@@ -20,7 +20,8 @@
 use crate::cli::Args;
 use crate::dashboard::view::{DashInfo, LiveFrame, SessionInfo};
 use crate::dashboard::{Dashboard, UiCommand, UiUpdate, FRAME_PERIOD};
-use crate::hand::Hand;
+use crate::drivers::ClientDevice;
+use teleop_common::device::MasterDevice;
 use crate::logs::LogRouter;
 use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams};
 use crate::status_line::StatusLine;
@@ -64,7 +65,8 @@ pub struct ClientSetup {
     pub args: Args,
     pub cfg: Config,
     pub cfg_name: String,
-    pub device: Hand,
+    /// The master device `--driver` opened.
+    pub device: Box<dyn ClientDevice>,
     /// Run the dashboard (from --ui and whether stdout is a terminal).
     pub dashboard: bool,
     /// Where log lines go; the dashboard captures them while it runs.
@@ -94,6 +96,8 @@ pub struct ClientSummary {
     pub client_id: String,
     pub rig: String,
     pub config: String,
+    /// The master device's name (`MasterDevice::name`).
+    pub driver: String,
     pub handshake: HandshakeOutcome,
     /// The refusal (or why no server answered), in words.
     pub refusal: Option<String>,
@@ -139,11 +143,12 @@ impl ClientSummary {
         }
     }
 
-    fn empty(args: &Args, cfg_name: &str) -> Self {
+    fn empty(args: &Args, cfg_name: &str, driver: &str) -> Self {
         ClientSummary {
             client_id: args.client_id.clone(),
             rig: args.rig.clone(),
             config: cfg_name.to_string(),
+            driver: driver.to_string(),
             handshake: HandshakeOutcome::NoServer,
             refusal: None,
             accept: None,
@@ -316,7 +321,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         dashboard,
         logs,
     } = setup;
-    let mut summary = ClientSummary::empty(&args, &cfg_name);
+    let mut summary = ClientSummary::empty(&args, &cfg_name, device.name());
     let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
     let clock = MonotonicClock::new();
     let zargs = args.zenoh_args();
@@ -616,6 +621,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
                 loop_timing: timing.clone(),
                 link,
                 certified_delay_s: Some(current.certified_delay_s),
+                driver: Some(summary.driver.clone()),
                 message: None,
             };
             if let Err(e) = publish_status(&status_pub, &status).await {
@@ -683,8 +689,8 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
 /// The summary as text, for a person.
 pub fn print_text(s: &ClientSummary) {
     println!(
-        "teleop-client summary (client {}, rig {}, {})",
-        s.client_id, s.rig, s.config
+        "teleop-client summary (client {}, rig {}, {}, driver {})",
+        s.client_id, s.rig, s.config, s.driver
     );
     match (&s.handshake, &s.accept) {
         (HandshakeOutcome::Accepted, Some(a)) => println!(

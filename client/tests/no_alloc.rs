@@ -1,7 +1,8 @@
 //! The master loop's tick does not allocate once warmed up: a counting
 //! global allocator counts the allocations made *on the loop's thread*
 //! while many ticks of the real `MasterLoop::tick` run on the simulated
-//! handle and hand, with slave states arriving at the link rate and
+//! handle and hand, opened through the driver registry as the client opens
+//! them (a `Box<dyn ClientDevice>`), with slave states arriving at the link rate and
 //! records pushed, then with the slave silent, and the last tick.
 //!
 //!   cargo test -p teleop-client --release --test no_alloc
@@ -19,7 +20,7 @@ use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{Flow, Tick};
 use teleop_common::record::Row;
-use teleop_world::WorldParams;
+use teleop_client::drivers::{self, DriverContext};
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
 
@@ -36,8 +37,14 @@ fn the_counter_sees_allocations() {
 #[test]
 fn master_tick_does_not_allocate_after_warm_up() {
     let cfg = Config::preset("loopback").unwrap();
-    let world = WorldParams::default();
-    let (_, device) = world.build().unwrap();
+    let device = drivers::find("sim")
+        .unwrap()
+        .open(&DriverContext {
+            cfg: &cfg,
+            script: None,
+            keyboard: false,
+        })
+        .unwrap();
     let site = MasterSite::new(cfg.master_site_params()).unwrap();
     let (mut slave_tx, slave_rx) = latest::<Received<SlaveState>>();
     let (master_tx, mut master_rx) = queue::<MasterState>(STATE_QUEUE_DEPTH);

@@ -1,11 +1,28 @@
 //! Hardware interfaces, kept apart from the controllers (as ros2_control keeps
 //! hardware interfaces apart from controllers). A simulated device is just
-//! another implementation; the server and the client only see these traits.
+//! another implementation; the server and the client only see these traits,
+//! and pick an implementation by name at start (`--driver NAME`, from the
+//! registries in `server/src/drivers/` and `client/src/drivers/`).
 //!
 //! A loop cycle is: `read` the sensors, run the controller's `step`, `write`
 //! the command. `write` also tells the device how long the command will be
 //! held (`dt_s`), which a simulated device uses to integrate its physics and a
 //! real one may ignore.
+//!
+//! The contract every implementation keeps (in full, with the reasons, in
+//! `docs/DRIVERS.md`):
+//! - SI units, as the field names say (`_m`, `_n`, `_v`, `_rad`, `_nm`);
+//! - `read` then one `write` per loop tick, at `slave.rate_hz` /
+//!   `master.rate_hz`; `dt_s` is the nominal period, even after a late tick;
+//! - both return within a bounded time well inside one period, never block
+//!   and never allocate: they run on the loop thread (SCHED_FIFO with
+//!   `--rt-priority`), which waits on nothing;
+//! - a reading that failed is reported as NaN in the affected field (the
+//!   site refuses the sample, counts it, and holds); there is no other fault
+//!   path;
+//! - dropping the driver leaves its outputs in a safe state (0 V, 0 N m);
+//!   since Drop does not run on `kill -9`, hardware also needs a watchdog or
+//!   enable line that does the same when the process dies.
 
 /// What the slave site measures each sample.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -19,9 +36,11 @@ pub struct StageSensors {
 
 /// The piezo nano-stage with its amplifier and load cell.
 pub trait StageDriver: Send {
-    /// Human-readable name for logs ("sim", "pi-e501", ...).
+    /// The driver's name, as reported in status and summaries ("sim",
+    /// "pi-e501", ...).
     fn name(&self) -> &str;
-    /// Sample the sensors at time `t_s`.
+    /// Sample the sensors at loop time `t_s` [s, monotonic]. A sensor that
+    /// could not be read is NaN: never a stale or made-up value.
     fn read(&mut self, t_s: f64) -> StageSensors;
     /// Apply the amplifier input voltage for the next `dt_s` seconds. The
     /// caller has already bounded it; a driver clamps again to its own
@@ -43,7 +62,10 @@ pub struct MasterSensors {
 
 /// The motorised handle (1-DOF DC servo with encoder and load cell).
 pub trait MasterDevice: Send {
+    /// The device's name, as reported in status and summaries.
     fn name(&self) -> &str;
+    /// Sample the sensors at loop time `t_s` [s, monotonic]. A sensor that
+    /// could not be read is NaN: never a stale or made-up value.
     fn read(&mut self, t_s: f64) -> MasterSensors;
     /// Apply the motor torque for the next `dt_s` seconds; returns the torque
     /// actually applied after the device's own limit [N m].
@@ -52,4 +74,105 @@ pub trait MasterDevice: Send {
     /// simulated operator, so the hand can react to it. Real devices ignore
     /// it: a real hand feels the motor.
     fn reflected_force_hint(&mut self, _force_n: f64) {}
+}
+
+// A boxed driver is a driver: the loops stay generic (`SlaveLoop<D>`,
+// `MasterLoop<D>`) and the binaries run them on the `Box<dyn ..>` their
+// registry opened. Every method is forwarded, the defaulted one included.
+impl<T: StageDriver + ?Sized> StageDriver for Box<T> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+    fn read(&mut self, t_s: f64) -> StageSensors {
+        (**self).read(t_s)
+    }
+    fn write_voltage(&mut self, voltage_v: f64, dt_s: f64) -> f64 {
+        (**self).write_voltage(voltage_v, dt_s)
+    }
+    fn travel_m(&self) -> f64 {
+        (**self).travel_m()
+    }
+}
+
+impl<T: MasterDevice + ?Sized> MasterDevice for Box<T> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+    fn read(&mut self, t_s: f64) -> MasterSensors {
+        (**self).read(t_s)
+    }
+    fn write_torque(&mut self, torque_nm: f64, dt_s: f64) -> f64 {
+        (**self).write_torque(torque_nm, dt_s)
+    }
+    fn reflected_force_hint(&mut self, force_n: f64) {
+        (**self).reflected_force_hint(force_n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Remembers what it was given.
+    #[derive(Default)]
+    struct Probe {
+        hint_n: f64,
+        dt_s: f64,
+    }
+
+    impl MasterDevice for Probe {
+        fn name(&self) -> &str {
+            "probe"
+        }
+        fn read(&mut self, t_s: f64) -> MasterSensors {
+            MasterSensors {
+                angle_rad: t_s,
+                operator_force_n: self.hint_n,
+            }
+        }
+        fn write_torque(&mut self, torque_nm: f64, dt_s: f64) -> f64 {
+            self.dt_s = dt_s;
+            torque_nm.clamp(-1.0, 1.0)
+        }
+        fn reflected_force_hint(&mut self, force_n: f64) {
+            self.hint_n = force_n;
+        }
+    }
+
+    impl StageDriver for Probe {
+        fn name(&self) -> &str {
+            "probe"
+        }
+        fn read(&mut self, t_s: f64) -> StageSensors {
+            StageSensors {
+                position_m: t_s,
+                force_n: self.dt_s,
+            }
+        }
+        fn write_voltage(&mut self, voltage_v: f64, dt_s: f64) -> f64 {
+            self.dt_s = dt_s;
+            voltage_v.clamp(0.0, 10.0)
+        }
+        fn travel_m(&self) -> f64 {
+            1e-4
+        }
+    }
+
+    #[test]
+    fn a_boxed_device_forwards_every_call_the_hint_included() {
+        let mut m: Box<dyn MasterDevice> = Box::new(Probe::default());
+        assert_eq!(m.name(), "probe");
+        assert_eq!(m.write_torque(5.0, 1e-4), 1.0);
+        // The defaulted method reaches the device, not the default.
+        m.reflected_force_hint(0.25);
+        let s = m.read(2.0);
+        assert_eq!((s.angle_rad, s.operator_force_n), (2.0, 0.25));
+
+        let mut d: Box<dyn StageDriver> = Box::new(Probe::default());
+        assert_eq!(StageDriver::name(&d), "probe");
+        assert_eq!(d.write_voltage(12.0, 5e-5), 10.0);
+        assert_eq!(d.travel_m(), 1e-4);
+        let s = StageDriver::read(&mut d, 3.0);
+        assert_eq!((s.position_m, s.force_n), (3.0, 5e-5));
+    }
 }

@@ -449,6 +449,7 @@ async fn matching_times_out_without_subscriber_and_status_travels_as_json() {
         loop_timing: Default::default(),
         link: Default::default(),
         certified_delay_s: None,
+        driver: Some("sim".into()),
         message: None,
     };
     publish_status(&publisher, &status).await.unwrap();

@@ -10,13 +10,6 @@ use teleop_net::ZenohArgs;
 /// cannot report the port it picked for `:0`).
 pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 
-/// Stage drivers this build knows.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Driver {
-    /// The simulated piezo stage, needle and cell of teleop-sim (`[world]` table).
-    Sim,
-}
-
 /// teleop-server: the slave site. Runs the piezo stage loop, answers the
 /// handshake (Llewellyn's absolute stability on the combined two-port at the
 /// measured delay), follows one client's master state and reflects force.
@@ -46,12 +39,14 @@ pub struct Args {
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
     /// PI hysteresis model file (from `teleop-sim identify`). Without it the
-    /// model is identified from the simulated stage at start.
+    /// driver identifies the model at start (the sim driver does; a driver
+    /// that cannot needs this file).
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
-    /// Stage driver.
-    #[arg(long, value_enum, default_value = "sim")]
-    pub driver: Driver,
+    /// Stage driver, by name (`sim`: the simulated stage; an unknown name
+    /// is refused with the list of known ones). See docs/DRIVERS.md.
+    #[arg(long, value_name = "NAME", default_value = "sim")]
+    pub driver: String,
     /// Accept gains that fail the stability check (logged loudly): for
     /// research on the paper's gains only.
     #[arg(long)]

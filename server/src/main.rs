@@ -4,34 +4,42 @@ use clap::Parser;
 use std::io::IsTerminal;
 use teleop_server::cli::Args;
 use teleop_server::node::{self, ServerSetup};
+use teleop_server::drivers::{self, DriverContext};
+use teleop_server::model;
 use teleop_server::status_view::StatusView;
-use teleop_server::{model, world};
 use tracing::info;
 
 fn setup(args: Args, view: StatusView) -> anyhow::Result<ServerSetup> {
     args.validate()?;
+    // Before anything slow: an unknown driver is refused at once.
+    let driver = drivers::find(&args.driver)?;
     let (cfg, cfg_name) = args.load_config()?;
-    let world = world::world_params(&cfg)?;
-    let (model, model_origin) = match &args.model {
-        Some(path) => (
+    let ctx = DriverContext { cfg: &cfg };
+    let (model, model_origin) = match (&args.model, driver.identify) {
+        (Some(path), _) => (
             model::load_model_file(path)?,
             model::ModelOrigin::File {
                 path: path.display().to_string(),
             },
         ),
-        None => {
-            let (m, origin) = model::identify_sim_stage(&world, 1.0 / cfg.slave.rate_hz)?;
+        (None, Some(identify)) => {
+            let (m, origin) = identify(&ctx)?;
             if let model::ModelOrigin::Identified { training, held_out } = &origin {
                 info!(
-                    "no --model given: identified a PI model from the simulated stage \
+                    "no --model given: identified a PI model from the {} stage \
                      (training sweep rms {:.2} %, held-out sweep rms {:.2} % of range)",
-                    training.rms_pct, held_out.rms_pct
+                    driver.name, training.rms_pct, held_out.rms_pct
                 );
             }
             (m, origin)
         }
+        (None, None) => anyhow::bail!(
+            "--driver {}: this driver cannot identify its stage at start; give --model FILE \
+             (`teleop-sim identify` on a recorded sweep writes one)",
+            driver.name
+        ),
     };
-    let (stage, _) = world.build().map_err(|e| anyhow::anyhow!("world: {e}"))?;
+    let stage = (driver.open)(&ctx)?;
     Ok(ServerSetup {
         args,
         cfg,

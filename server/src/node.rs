@@ -52,7 +52,8 @@ use teleop_net::rt_loop::{spawn_loop, LoopConfig};
 use teleop_net::summary_text::{link_line, loop_line, opt};
 use teleop_net::{open_session, MonotonicClock};
 use teleop_common::record::Row;
-use teleop_world::SimStage;
+use crate::drivers::ServerStage;
+use teleop_common::device::StageDriver;
 use tracing::{error, info, warn};
 
 /// Key of a client's probe queryable (the server measures the round trip
@@ -68,7 +69,8 @@ pub struct ServerSetup {
     pub cfg_name: String,
     pub model: HysteresisModel,
     pub model_origin: ModelOrigin,
-    pub stage: SimStage,
+    /// The stage driver `--driver` opened.
+    pub stage: Box<dyn ServerStage>,
     /// The status view on stderr (also the log writer).
     pub view: StatusView,
 }
@@ -125,6 +127,7 @@ pub struct RecordInfo {
 pub struct ServerSummary {
     pub rig: String,
     pub config: String,
+    /// The stage driver's name (`StageDriver::name`).
     pub driver: String,
     pub model: ModelOrigin,
     /// Why the server stopped: "SIGINT", "SIGTERM", "duration", "loop ended".
@@ -166,6 +169,8 @@ struct Holder {
 /// State shared by the tasks of the server.
 struct Shared {
     keys: Keys,
+    /// The stage driver's name, for status and summary.
+    driver: String,
     cfg: Config,
     args: Args,
     clock: MonotonicClock,
@@ -240,6 +245,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         view,
     } = setup;
     let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
+    let driver = stage.name().to_string();
     let clock = MonotonicClock::new();
     let zargs = args.zenoh_args();
     let session = open_session(&zargs).await?;
@@ -258,6 +264,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let flags = Arc::new(LoopFlags::default());
     let shared = Arc::new(Shared {
         keys: keys.clone(),
+        driver: driver.clone(),
         cfg: cfg.clone(),
         args: args.clone(),
         clock,
@@ -371,13 +378,13 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let hs_task = serve_handshakes(shared.clone(), cmd_tx).await?;
     let command_task = serve_operator_commands(shared.clone(), hold_tx).await?;
     info!(
-        "ready: rig {}, slave loop at {} Hz, link at {} Hz, model {}",
+        "ready: rig {}, driver {driver}, slave loop at {} Hz, link at {} Hz, model {}",
         keys.rig(),
         cfg.slave.rate_hz,
         cfg.link.rate_hz,
         match &model_origin {
             ModelOrigin::File { path } => format!("from {path}"),
-            ModelOrigin::Identified { .. } => "identified from the simulated stage".into(),
+            ModelOrigin::Identified { .. } => format!("identified from the {driver} stage"),
         }
     );
 
@@ -485,7 +492,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let summary = ServerSummary {
         rig: keys.rig().to_string(),
         config: cfg_name,
-        driver: "sim".into(),
+        driver,
         model: model_origin,
         stop_reason,
         state_final: last.map_or("idle".into(), |s| s.state.to_string()),
@@ -577,6 +584,7 @@ fn build_status(sh: &Shared, timing: &LoopTimingSummary, over: Option<PeerState>
         loop_timing: timing.clone(),
         link: sh.subscriber.summary(sh.clock.now_s()),
         certified_delay_s: *lock(&sh.certified_delay_s),
+        driver: Some(sh.driver.clone()),
         message: Some(message),
     }
 }
@@ -875,7 +883,10 @@ async fn handle_handshake(
 
 /// The summary as text, for a person.
 pub fn print_text(s: &ServerSummary) {
-    println!("teleop-server summary (rig {}, {})", s.rig, s.config);
+    println!(
+        "teleop-server summary (rig {}, {}, driver {})",
+        s.rig, s.config, s.driver
+    );
     println!(
         "  stopped by: {}; final state: {}{}",
         s.stop_reason,

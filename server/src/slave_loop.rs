@@ -23,7 +23,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use teleop_common::config::Config;
-use teleop_common::device::{StageDriver, StageSensors};
+use teleop_common::device::StageSensors;
 use teleop_common::hysteresis::PiCompensator;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
@@ -34,28 +34,9 @@ use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
 use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
-use teleop_world::SimStage;
 
-/// A stage driver that may also know the truth (the simulated one does).
-pub trait ServerStage: StageDriver {
-    /// True needle position [m], when known.
-    fn true_position_m(&self) -> Option<f64> {
-        None
-    }
-    /// Whether the cell's membrane has broken, when known.
-    fn punctured(&self) -> Option<bool> {
-        None
-    }
-}
-
-impl ServerStage for SimStage {
-    fn true_position_m(&self) -> Option<f64> {
-        Some(self.truth().position_m)
-    }
-    fn punctured(&self) -> Option<bool> {
-        Some(self.truth().punctured)
-    }
-}
+/// The stage driver trait the loop runs on (it lives with the registry).
+pub use crate::drivers::ServerStage;
 
 /// Set by the async side, read by the loop every tick.
 #[derive(Debug)]
@@ -778,7 +759,7 @@ mod tests {
     use teleop_common::protocol::Header;
     use teleop_net::handoff::{latest, queue, QueueReader};
     use teleop_net::pubsub::STATE_QUEUE_DEPTH;
-    use teleop_world::WorldParams;
+    use teleop_world::{SimStage, WorldParams};
 
     struct Rig {
         lp: SlaveLoop<SimStage>,

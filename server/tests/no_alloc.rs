@@ -1,7 +1,8 @@
 //! The slave loop's tick does not allocate once warmed up: a counting
 //! global allocator counts the allocations made *on the loop's thread*
 //! while many ticks of the real `SlaveLoop::tick` run on the simulated
-//! stage — parking, a session with master messages at the link rate,
+//! stage, opened through the driver registry as the server opens it (a
+//! `Box<dyn ServerStage>`) — parking, a session with master messages at the link rate,
 //! records pushed, a Hold on the watchdog, and the shutdown ramp (the final
 //! tick excepted: it hands over the report, a `Vec` clone, once).
 //!
@@ -23,7 +24,7 @@ use teleop_server::slave_loop::{
     Snapshot,
 };
 use teleop_common::record::Row;
-use teleop_world::WorldParams;
+use teleop_server::drivers::{self, DriverContext};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -41,9 +42,10 @@ fn the_counter_sees_allocations() {
 #[test]
 fn slave_tick_does_not_allocate_after_warm_up() {
     let cfg = Config::preset("loopback").unwrap();
-    let world = WorldParams::default();
-    let (model, _) = teleop_server::model::identify_sim_stage(&world, 1e-4).unwrap();
-    let (stage, _) = world.build().unwrap();
+    let driver = drivers::find("sim").unwrap();
+    let ctx = DriverContext { cfg: &cfg };
+    let (model, _) = (driver.identify.unwrap())(&ctx).unwrap();
+    let stage = (driver.open)(&ctx).unwrap();
     let site = SlaveSite::new(
         cfg.slave_site_params(cfg.certified_delay_s(None)),
         model.compensator(0.0).unwrap(),

@@ -1,6 +1,8 @@
 //! Garbage, truncated and out-of-range payloads published on every key of
 //! the rig (and sent to every queryable) while a session is engaged are
 //! counted and ignored: no panic, no hold, both sides report the counts.
+//! And bad input on the command line: an unknown `--driver` is refused at
+//! start, naming the known drivers.
 
 mod support;
 use std::time::Duration;
@@ -169,6 +171,9 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
         );
         assert!(server.certified_delay_s.is_some());
         assert!(client.link.rtt_p50_s.is_some(), "{client:?}");
+        // Each side names the driver it runs.
+        assert_eq!(server.driver.as_deref(), Some("sim"), "{server:?}");
+        assert_eq!(client.driver.as_deref(), Some("sim"), "{client:?}");
     }
     z.close().await.unwrap();
     let queries = 3 * m_payloads.iter().step_by(5).count();
@@ -187,6 +192,8 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
     let sj = s.json();
     // The session went on undisturbed.
     assert_eq!(cj["server_state_final"], "engaged", "{cj}");
+    assert_eq!(sj["driver"], "sim", "{sj}");
+    assert_eq!(cj["driver"], "sim", "{cj}");
     let holds = sj["holds"].as_array().unwrap();
     assert_eq!(holds.len(), 1, "{sj}");
     assert_eq!(
@@ -206,4 +213,36 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
     assert_eq!(bad_hs as usize, queries / 3, "{sj}");
     assert_eq!(bad_probes as usize, queries / 3, "{sj}");
     assert_eq!(sj["handshakes"]["accepted"], 1, "{sj}");
+}
+
+/// `--driver nosuch`: exit 2 (bad input) before doing anything, the error
+/// naming every driver the registry knows, with its description.
+#[test]
+fn an_unknown_driver_is_refused_with_the_known_ones() {
+    let stage: Vec<(&str, &str)> = teleop_server::drivers::STAGE_DRIVERS
+        .iter()
+        .map(|e| (e.name, e.description))
+        .collect();
+    let master: Vec<(&str, &str)> = teleop_client::drivers::MASTER_DRIVERS
+        .iter()
+        .map(|e| (e.name, e.description))
+        .collect();
+    for (bin_name, known) in [("teleop-server", &stage), ("teleop-client", &master)] {
+        let p = Proc::spawn(
+            bin_name,
+            bin_name,
+            &strings(&["--rig", "t", "--json", "--driver", "nosuch"]),
+        );
+        let end = p.wait(secs(30.0));
+        assert_eq!(end.status.code(), Some(2), "{bin_name}: {}", end.stderr);
+        assert!(end.stdout.is_empty(), "{bin_name}: {}", end.stdout);
+        assert!(end.stderr.contains("--driver nosuch"), "{}", end.stderr);
+        for (name, description) in known {
+            assert!(
+                end.stderr.contains(name) && end.stderr.contains(description),
+                "{bin_name} does not name {name}: {}",
+                end.stderr
+            );
+        }
+    }
 }

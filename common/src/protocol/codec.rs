@@ -243,6 +243,7 @@ mod tests {
                 ..Default::default()
             },
             certified_delay_s: Some(0.01),
+            driver: Some("sim".into()),
             message: Some("ok".into()),
         }
     }
@@ -256,6 +257,26 @@ mod tests {
         let back: T = decode(&bytes).unwrap();
         assert_eq!(&back, msg);
         bytes
+    }
+
+    #[test]
+    fn a_status_without_the_driver_field_still_reads_as_json() {
+        // The status travels as JSON: one from a sender that predates the
+        // `driver` field reads as `None`; one with it keeps it.
+        let mut v = serde_json::to_value(status()).unwrap();
+        assert_eq!(v["driver"], "sim");
+        v.as_object_mut().unwrap().remove("driver");
+        let old: Status = serde_json::from_value(v).unwrap();
+        assert_eq!(old.driver, None);
+        assert_eq!(old.id, status().id);
+        let new: Status = serde_json::from_str(&serde_json::to_string(&status()).unwrap()).unwrap();
+        assert_eq!(new, status());
+        // A driver name is text like any other: no control characters.
+        let bad = Status {
+            driver: Some("sim\n".into()),
+            ..status()
+        };
+        assert!(bad.validate().is_err());
     }
 
     #[test]

@@ -599,6 +599,12 @@ pub struct Status {
     pub link: super::link::LinkSummary,
     /// Round-trip delay certified at the handshake [s].
     pub certified_delay_s: Option<f64>,
+    /// Name of the device driver the sender runs (`StageDriver::name` on
+    /// the server, `MasterDevice::name` on the client). Added within
+    /// protocol version 1: the status travels as JSON, so a status without
+    /// it reads as `None` and a reader that does not know it ignores it.
+    #[serde(default)]
+    pub driver: Option<String>,
     pub message: Option<String>,
 }
 
@@ -614,6 +620,9 @@ impl Validate for Status {
             .map_err(|e| e.within("loop_timing"))?;
         self.link.validate().map_err(|e| e.within("link"))?;
         optional("certified_delay_s", self.certified_delay_s, finite)?;
+        if let Some(d) = &self.driver {
+            text("driver", d, MAX_TEXT_LEN)?;
+        }
         if let Some(m) = &self.message {
             text("message", m, MAX_TEXT_LEN)?;
         }

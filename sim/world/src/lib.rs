@@ -152,6 +152,16 @@ impl WorldParams {
         Ok(params)
     }
 
+    /// Read the `[world]` table of a config (`teleop_common::config::Config::world`)
+    /// the way [`from_toml_str`](Self::from_toml_str) reads a document.
+    pub fn from_table(table: &toml::Table) -> Result<Self, WorldError> {
+        let params: Self = toml::Value::Table(table.clone())
+            .try_into()
+            .map_err(|e: toml::de::Error| WorldError::Parse(e.to_string()))?;
+        params.validate()?;
+        Ok(params)
+    }
+
     /// The parameters as a TOML document (for records and `--dump-config`).
     pub fn to_toml_string(&self) -> Result<String, WorldError> {
         toml::to_string_pretty(self).map_err(|e| WorldError::Parse(e.to_string()))
