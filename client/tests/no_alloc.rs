@@ -9,18 +9,18 @@
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
+use teleop_client::drivers::{self, DriverContext};
 use teleop_client::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams};
 use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState};
+use teleop_common::record::Row;
 use teleop_common::site::master::MasterSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
 use teleop_net::handoff::{latest, queue, LatestWriter};
 use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{Flow, Tick};
-use teleop_common::record::Row;
-use teleop_client::drivers::{self, DriverContext};
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
 

@@ -3,10 +3,11 @@
 use clap::Parser;
 use std::io::IsTerminal;
 use teleop_server::cli::Args;
-use teleop_server::node::{self, ServerSetup};
 use teleop_server::drivers::{self, DriverContext};
 use teleop_server::model;
+use teleop_server::node::{self, ServerSetup};
 use teleop_server::status_view::StatusView;
+use teleop_server::summary;
 use tracing::info;
 
 fn setup(args: Args, view: StatusView) -> anyhow::Result<ServerSetup> {
@@ -91,7 +92,7 @@ fn main() {
                     Err(e) => eprintln!("teleop-server: cannot encode the summary: {e}"),
                 }
             } else {
-                node::print_text(&summary);
+                summary::print_text(&summary);
             }
             std::process::exit(0);
         }

@@ -13,18 +13,18 @@ use std::sync::Arc;
 use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState};
+use teleop_common::record::Row;
 use teleop_common::site::slave::SlaveSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
 use teleop_net::handoff::{latest, queue};
 use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{Flow, Tick};
+use teleop_server::drivers::{self, DriverContext};
 use teleop_server::slave_loop::{
     EngageCommand, FinalReport, LoopFlags, LoopIo, OperatorHold, SlaveLoop, SlaveLoopParams,
     Snapshot,
 };
-use teleop_common::record::Row;
-use teleop_server::drivers::{self, DriverContext};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;

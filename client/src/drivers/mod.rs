@@ -65,9 +65,7 @@ pub struct DriverContext<'a> {
 pub enum DriverError {
     #[error("--driver {name}: unknown master device; this build knows:\n{known}")]
     Unknown { name: String, known: String },
-    #[error(
-        "--driver {driver}: {flag} moves a simulated hand, and this device has a real one"
-    )]
+    #[error("--driver {driver}: {flag} moves a simulated hand, and this device has a real one")]
     NoSimulatedHand {
         driver: &'static str,
         flag: &'static str,

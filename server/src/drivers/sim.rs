@@ -31,7 +31,9 @@ fn open_error(e: impl std::fmt::Display) -> DriverError {
 fn open(ctx: &DriverContext) -> Result<Box<dyn ServerStage>, DriverError> {
     let world = world_params(ctx.cfg)?;
     // The stage of the world the offline runner builds, from the same seed.
-    let (stage, _) = world.build().map_err(|e| open_error(format!("world: {e}")))?;
+    let (stage, _) = world
+        .build()
+        .map_err(|e| open_error(format!("world: {e}")))?;
     Ok(Box::new(stage))
 }
 
