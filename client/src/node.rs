@@ -13,7 +13,7 @@
 //! operator commands) until it ends; then [`crate::summary`].
 
 use crate::cli::Args;
-use crate::hand::Hand;
+use crate::drivers::ClientDevice;
 use crate::handshake::{handshake, no_server};
 use crate::logs::LogRouter;
 use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams};
@@ -24,6 +24,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
+use teleop_common::device::MasterDevice;
 use teleop_common::protocol::{HandshakeReply, Keys, SlaveState};
 use teleop_common::record::Row;
 use teleop_common::site::master::MasterSite;
@@ -43,7 +44,8 @@ pub struct ClientSetup {
     pub args: Args,
     pub cfg: Config,
     pub cfg_name: String,
-    pub device: Hand,
+    /// The master device `--driver` opened.
+    pub device: Box<dyn ClientDevice>,
     /// Run the dashboard (from --ui and whether stdout is a terminal).
     pub dashboard: bool,
     /// Where log lines go; the dashboard captures them while it runs.
@@ -60,7 +62,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         dashboard,
         logs,
     } = setup;
-    let mut summary = ClientSummary::new(&args.client_id, &args.rig, &cfg_name);
+    let mut summary = ClientSummary::new(&args.client_id, &args.rig, &cfg_name, device.name());
     let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
     let clock = MonotonicClock::new();
     let zargs = args.zenoh_args();
@@ -220,7 +222,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
 fn spawn_master_loop(
     args: &Args,
     cfg: &Config,
-    device: Hand,
+    device: Box<dyn ClientDevice>,
     io: MasterIo,
     clock: MonotonicClock,
 ) -> anyhow::Result<LoopHandle> {

@@ -396,6 +396,7 @@ impl Session<'_> {
                 loop_timing: self.timing.clone(),
                 link,
                 certified_delay_s: Some(self.current.certified_delay_s),
+                driver: Some(self.summary.driver.clone()),
                 message: None,
             };
             if let Err(e) = publish_status(&self.io.status_pub, &status).await {

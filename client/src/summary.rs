@@ -53,8 +53,8 @@ pub fn finish_record(recorder: Option<Recorder<Row>>) -> anyhow::Result<Option<R
 pub fn print_text(s: &ClientSummary, out: &mut dyn Write) -> io::Result<()> {
     writeln!(
         out,
-        "teleop-client summary (client {}, rig {}, {})",
-        s.client_id, s.rig, s.config
+        "teleop-client summary (client {}, rig {}, {}, driver {})",
+        s.client_id, s.rig, s.config, s.driver
     )?;
     match (&s.handshake, &s.accept) {
         (HandshakeOutcome::Accepted, Some(a)) => writeln!(

@@ -80,6 +80,7 @@ pub struct Rejected {
 pub struct ServerSummary {
     pub rig: String,
     pub config: String,
+    /// The stage driver `--driver` opened (`StageDriver::name`).
     pub driver: String,
     pub model: ModelOrigin,
     /// Why the server stopped: "SIGINT", "SIGTERM", "duration", "loop ended".
@@ -127,6 +128,8 @@ pub struct ClientSummary {
     pub client_id: String,
     pub rig: String,
     pub config: String,
+    /// The master device `--driver` opened (`MasterDevice::name`).
+    pub driver: String,
     pub handshake: HandshakeOutcome,
     /// The refusal (or why no server answered), in words.
     pub refusal: Option<String>,
@@ -163,11 +166,12 @@ pub struct ClientSummary {
 
 impl ClientSummary {
     /// Nothing happened yet: no server, no session.
-    pub fn new(client_id: &str, rig: &str, config: &str) -> Self {
+    pub fn new(client_id: &str, rig: &str, config: &str, driver: &str) -> Self {
         ClientSummary {
             client_id: client_id.to_string(),
             rig: rig.to_string(),
             config: config.to_string(),
+            driver: driver.to_string(),
             handshake: HandshakeOutcome::NoServer,
             refusal: None,
             accept: None,
@@ -211,7 +215,7 @@ mod tests {
 
     #[test]
     fn a_client_summary_reads_back_as_written() {
-        let mut s = ClientSummary::new("op", "rig", "preset loopback");
+        let mut s = ClientSummary::new("op", "rig", "preset loopback", "sim");
         s.refusal = Some("no server".into());
         s.record = Some(RecordInfo {
             path: "c.csv".into(),
@@ -227,7 +231,7 @@ mod tests {
 
     #[test]
     fn the_exit_code_follows_the_outcome() {
-        let mut s = ClientSummary::new("op", "rig", "c");
+        let mut s = ClientSummary::new("op", "rig", "c", "sim");
         s.handshake = HandshakeOutcome::Accepted;
         s.stop_reason = "duration".into();
         assert_eq!(s.exit_code(), 0);

@@ -2,7 +2,9 @@
 //! around [`node::run`]; the pieces are here so that they are tested alone
 //! and reused:
 //! - [`cli`]: the command line;
-//! - [`model`]: the hysteresis model (a file, or identified from the simulated stage);
+//! - [`drivers`]: the stage drivers, chosen at start with `--driver NAME`
+//!   (`sim`: the simulated stage of teleop-world);
+//! - [`model`]: the hysteresis model (a file, or identified by the driver at start);
 //! - [`slave_loop`]: the loop body (parking, sessions, Hold, shutdown ramp);
 //! - [`node`]: the wiring of the process: the Zenoh side around the loop thread;
 //! - [`shared`]: the state the server's tasks share;
@@ -10,12 +12,12 @@
 //!   commands) and the clients' liveliness;
 //! - [`monitor`]: parking, state logs, the status view and the status JSON;
 //! - [`summary`]: the exit summary (types, building, text);
-//! - [`status_view`]: the compact status view on stderr (live or plain lines);
-//! - [`world`]: the simulated world's parameters from the config.
+//! - [`status_view`]: the compact status view on stderr (live or plain lines).
 //!
 //! "DESIGN §N" in these docs means section N of `docs/DESIGN.md` at the
 //! repository's root.
 pub mod cli;
+pub mod drivers;
 pub mod handshake_task;
 pub mod model;
 pub mod monitor;
@@ -24,4 +26,3 @@ pub mod shared;
 pub mod slave_loop;
 pub mod status_view;
 pub mod summary;
-pub mod world;

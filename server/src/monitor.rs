@@ -156,6 +156,7 @@ pub fn build_status(sh: &Shared, timing: &LoopTimingSummary, over: Option<PeerSt
         loop_timing: timing.clone(),
         link: sh.subscriber.summary(sh.clock.now_s()),
         certified_delay_s: *lock(&sh.certified_delay_s),
+        driver: Some(sh.driver.clone()),
         message: Some(message),
     }
 }

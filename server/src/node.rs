@@ -16,6 +16,7 @@
 //! the exit summary.
 
 use crate::cli::Args;
+use crate::drivers::ServerStage;
 use crate::handshake_task::{
     serve_counted_probes, serve_handshakes, serve_operator_commands, watch_clients,
 };
@@ -30,6 +31,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
+use teleop_common::device::StageDriver;
 use teleop_common::hysteresis::HysteresisModel;
 use teleop_common::protocol::{Keys, MasterState, PeerState};
 use teleop_common::record::Row;
@@ -42,7 +44,6 @@ use teleop_net::pubsub::{
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{spawn_loop, LoopConfig, LoopHandle};
 use teleop_net::{open_session, MonotonicClock};
-use teleop_world::SimStage;
 use tracing::{info, warn};
 
 /// Everything the server was started with, resolved.
@@ -52,7 +53,8 @@ pub struct ServerSetup {
     pub cfg_name: String,
     pub model: HysteresisModel,
     pub model_origin: ModelOrigin,
-    pub stage: SimStage,
+    /// The stage driver `--driver` opened.
+    pub stage: Box<dyn ServerStage>,
     /// The status view on stderr (also the log writer).
     pub view: StatusView,
 }
@@ -99,6 +101,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         view,
     } = setup;
     let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
+    let driver = stage.name().to_string();
     let clock = MonotonicClock::new();
     let zargs = args.zenoh_args();
     let session = open_session(&zargs).await?;
@@ -117,6 +120,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let flags = Arc::new(LoopFlags::default());
     let shared = Arc::new(Shared::new(
         keys.clone(),
+        driver.clone(),
         cfg.clone(),
         args.clone(),
         clock,
@@ -156,13 +160,13 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let hs_task = serve_handshakes(shared.clone(), cmd_tx).await?;
     let command_task = serve_operator_commands(shared.clone(), hold_tx).await?;
     info!(
-        "ready: rig {}, slave loop at {} Hz, link at {} Hz, model {}",
+        "ready: rig {}, driver {driver}, slave loop at {} Hz, link at {} Hz, model {}",
         keys.rig(),
         cfg.slave.rate_hz,
         cfg.link.rate_hz,
         match &model_origin {
             ModelOrigin::File { path } => format!("from {path}"),
-            ModelOrigin::Identified { .. } => "identified from the simulated stage".into(),
+            ModelOrigin::Identified { .. } => format!("identified from the {driver} stage"),
         }
     );
 
@@ -243,7 +247,7 @@ fn spawn_slave_loop(
     args: &Args,
     cfg: &Config,
     model: &HysteresisModel,
-    stage: SimStage,
+    stage: Box<dyn ServerStage>,
     io: LoopIo,
     clock: MonotonicClock,
 ) -> anyhow::Result<LoopHandle> {

@@ -23,6 +23,8 @@ pub struct Holder {
 /// State shared by the tasks of the server.
 pub struct Shared {
     pub keys: Keys,
+    /// The stage driver's name (`StageDriver::name`), for status and summary.
+    pub driver: String,
     pub cfg: Config,
     pub args: Args,
     pub clock: MonotonicClock,
@@ -41,8 +43,10 @@ pub struct Shared {
 
 impl Shared {
     /// Nobody holds the rig yet; no client is known.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         keys: Keys,
+        driver: String,
         cfg: Config,
         args: Args,
         clock: MonotonicClock,
@@ -52,6 +56,7 @@ impl Shared {
     ) -> Self {
         Shared {
             keys,
+            driver,
             cfg,
             args,
             clock,

@@ -60,7 +60,7 @@ pub fn build(sh: &Shared, end: Ending) -> ServerSummary {
     ServerSummary {
         rig: sh.keys.rig().to_string(),
         config: cfg_name,
-        driver: "sim".into(),
+        driver: sh.driver.clone(),
         model: model_origin,
         stop_reason,
         state_final: last.map_or("idle".into(), |s| s.state.to_string()),
@@ -96,7 +96,11 @@ pub fn build(sh: &Shared, end: Ending) -> ServerSummary {
 
 /// The summary as text, for a person.
 pub fn print_text(s: &ServerSummary, out: &mut dyn Write) -> io::Result<()> {
-    writeln!(out, "teleop-server summary (rig {}, {})", s.rig, s.config)?;
+    writeln!(
+        out,
+        "teleop-server summary (rig {}, {}, driver {})",
+        s.rig, s.config, s.driver
+    )?;
     writeln!(
         out,
         "  stopped by: {}; final state: {}{}",
