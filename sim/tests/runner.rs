@@ -210,7 +210,14 @@ fn the_papers_gains_are_flagged_and_do_not_latch_the_amplifier_in_hold() {
         rows_hold.len()
     );
     assert!(out.rows.iter().all(|r| r.voltage_v.unwrap().is_finite()));
-    assert!(out.rows[..100]
+    // The slave engages on the first master state, which arrives after T1:
+    // the hundred samples after that are engaged (no hold at engagement).
+    let first = out
+        .rows
+        .iter()
+        .position(|r| r.state == Some(STATE_ENGAGED))
+        .expect("the session engages");
+    assert!(out.rows[first..first + 100]
         .iter()
         .all(|r| r.state == Some(STATE_ENGAGED)));
 }

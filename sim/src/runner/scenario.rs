@@ -158,7 +158,8 @@ pub struct RunSettings {
     /// after conditioning, 0 V is ~15 um, and the identification sweep
     /// (0..10 V) covered ~15..113 um: 20 um keeps the run inside it.
     pub start_position_m: f64,
-    /// Longest that parking may take, ramp and settling, before the run is
+    /// Longest that parking may take beyond the ramp's own travel time
+    /// (distance / Hold speed), settling included, before the run is
     /// refused [s] (`run.park_s`); not recorded.
     pub park_s: f64,
     /// Play operators of the identified PI model (`run.operators`).

@@ -108,6 +108,10 @@ pub struct Teleop {
     offset_m: f64,
     punctured_at_s: Option<f64>,
     hold: Option<(f64, HoldCause)>,
+    /// Parking reached its time bound without settling (gains whose slave
+    /// rings, like the paper's): the session engages from where the stage
+    /// is, so that the run still shows what those gains do.
+    park_unsettled: bool,
 }
 
 impl Teleop {
@@ -180,6 +184,7 @@ impl Teleop {
             offset_m: 0.0,
             punctured_at_s: None,
             hold: None,
+            park_unsettled: false,
         };
         let peak = conditioning::conditioning_peak_v(s.model, s.world)?;
         lp.park(
@@ -192,7 +197,8 @@ impl Teleop {
 
     /// The slave alone (no session, no link) from its first sample: the
     /// conditioning cycle, then parking until the site is ready, within
-    /// `park_s` after the cycle.
+    /// `park_s` beyond the cycle and the ramp's own travel time (the ramp
+    /// runs at the Hold speed, so a far target takes longer by design).
     fn park(
         &mut self,
         target_m: f64,
@@ -201,15 +207,28 @@ impl Teleop {
     ) -> Result<(), RunError> {
         let sensors = self.stage.read(0.0);
         self.slave_site.start(target_m, Some(cycle), &sensors)?;
-        let limit_ns = ns(cycle.duration_s + park_s);
+        let ramp_s =
+            (target_m - sensors.position_m).abs() / self.slave_site.params().hold_ramp_m_per_s;
+        let limit_ns = ns(cycle.duration_s + ramp_s + park_s);
         let mut t_ns = 0u64;
         while !self.slave_site.is_ready(t_ns as f64 * 1e-9) {
+            if t_ns > limit_ns && matches!(self.slave_site.phase(), SlavePhase::Parking { .. }) {
+                // Moving but never settled: the controller rings. A live
+                // server refuses every handshake then; offline, the run goes
+                // on (flagged) so that it shows what these gains do.
+                eprintln!(
+                    "warning: the stage did not settle at {target_m} m within {park_s} s after \
+                     its {ramp_s:.3} s ramp; the session engages from where it is"
+                );
+                self.park_unsettled = true;
+                break;
+            }
             if t_ns > limit_ns || self.slave_site.phase() == SlavePhase::Hold {
                 return Err(RunError::Setting {
                     key: "run.park_s".into(),
                     why: format!(
-                        "the stage did not park at {target_m} m within {park_s} s \
-                         (site {:?}, cause {:?})",
+                        "the stage did not park at {target_m} m within {park_s} s after its \
+                         {ramp_s:.3} s ramp (site {:?}, cause {:?})",
                         self.slave_site.phase(),
                         self.slave_site.cause()
                     ),
@@ -375,7 +394,8 @@ impl Teleop {
                 self.slave_site.phase(),
                 SlavePhase::Idle | SlavePhase::Conditioning { .. } | SlavePhase::Parking { .. }
             );
-            if !self.in_session && (!parking || self.slave_site.is_ready(t)) {
+            if !self.in_session && (!parking || self.park_unsettled || self.slave_site.is_ready(t))
+            {
                 self.slave_site.engage(t, self.limits, &sensors, m);
                 self.in_session = true;
                 self.offset_m = sensors.position_m - self.kp_m_per_rad * m.theta_rad;
