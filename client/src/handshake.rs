@@ -7,9 +7,14 @@ use anyhow::Context;
 use std::time::Duration;
 use teleop_common::config::Config;
 use teleop_common::protocol::{HandshakeReply, Keys};
-use teleop_net::query::{measure_rtt, request, RttMeasurement};
+use teleop_net::query::{measure_rtt, request_retrying, RttMeasurement};
 use teleop_net::MonotonicClock;
 use tracing::info;
+
+/// How long one handshake query waits for its reply.
+pub const HANDSHAKE_ATTEMPT_TIMEOUT: Duration = Duration::from_secs(8);
+/// Handshake queries sent before the client gives up.
+pub const HANDSHAKE_ATTEMPTS: usize = 3;
 
 /// Probe the round trip to the server (after a short warm-up), then send
 /// the handshake; the reply and the probes' figures. Used for the first
@@ -52,9 +57,19 @@ pub async fn handshake(
         rtt.p99_s.unwrap_or(f64::NAN) * 1e6
     );
     let req = cfg.master_side().request(client_id, rtt.p99_s);
-    let reply: HandshakeReply = request(session, &keys.session, &req, Duration::from_secs(20))
-        .await
-        .context("handshake")?;
+    // The server probes back (up to ~1 s, plus 2 s for each lost probe)
+    // and checks the pair before it answers: 8 s covers that with margin,
+    // and three attempts keep a lost query or reply on UDP from ending
+    // the session before it starts.
+    let reply: HandshakeReply = request_retrying(
+        session,
+        &keys.session,
+        &req,
+        HANDSHAKE_ATTEMPT_TIMEOUT,
+        HANDSHAKE_ATTEMPTS,
+    )
+    .await
+    .context("handshake")?;
     Ok((reply, rtt))
 }
 

@@ -27,6 +27,63 @@ where
     Req: Serialize + Validate,
     Rep: DeserializeOwned + Validate,
 {
+    match request_once(session, key, req, timeout).await? {
+        Some(rep) => Ok(rep),
+        None => bail!("{}", no_reply(key, timeout)),
+    }
+}
+
+/// [`request`] for a request the server may safely see more than once (the
+/// handshake: a repeat from the same client replaces its pending session):
+/// on a lossy transport (Zenoh over UDP) the query or its reply can be
+/// lost, and a lost datagram must not cost the whole wait. Up to `attempts`
+/// queries, each given `attempt_timeout`; only silence is retried, an
+/// error reply or an undecodable one is returned at once.
+pub async fn request_retrying<Req, Rep>(
+    session: &Session,
+    key: &str,
+    req: &Req,
+    attempt_timeout: Duration,
+    attempts: usize,
+) -> anyhow::Result<Rep>
+where
+    Req: Serialize + Validate,
+    Rep: DeserializeOwned + Validate,
+{
+    let attempts = attempts.max(1);
+    for attempt in 1..=attempts {
+        if let Some(rep) = request_once(session, key, req, attempt_timeout).await? {
+            return Ok(rep);
+        }
+        if attempt < attempts {
+            tracing::warn!(
+                "no reply on {key} within {:.1} s (attempt {attempt} of {attempts}): asking again",
+                attempt_timeout.as_secs_f64()
+            );
+        }
+    }
+    bail!("{} ({attempts} attempts)", no_reply(key, attempt_timeout))
+}
+
+fn no_reply(key: &str, timeout: Duration) -> String {
+    format!(
+        "no reply on {key} within {:.1} s: is the server running and reachable \
+         (same rig name, connected endpoints)?",
+        timeout.as_secs_f64()
+    )
+}
+
+/// One query: `Ok(None)` when nobody answered within `timeout`.
+async fn request_once<Req, Rep>(
+    session: &Session,
+    key: &str,
+    req: &Req,
+    timeout: Duration,
+) -> anyhow::Result<Option<Rep>>
+where
+    Req: Serialize + Validate,
+    Rep: DeserializeOwned + Validate,
+{
     let payload = encode_to_vec(req).map_err(|e| anyhow!("cannot encode the request: {e}"))?;
     let replies = session
         .get(key.to_string())
@@ -37,6 +94,7 @@ where
     match replies.recv_async().await {
         Ok(reply) => match reply.result() {
             Ok(sample) => decode::<Rep>(&sample.payload().to_bytes())
+                .map(Some)
                 .map_err(|e| anyhow!("the reply from {key} is unusable: {e}")),
             Err(err) => {
                 let text = err.payload().try_to_string().map(|s| s.into_owned());
@@ -46,11 +104,7 @@ where
                 )
             }
         },
-        Err(_) => bail!(
-            "no reply on {key} within {:.1} s: is the server running and reachable \
-             (same rig name, connected endpoints)?",
-            timeout.as_secs_f64()
-        ),
+        Err(_) => Ok(None),
     }
 }
 

@@ -499,3 +499,77 @@ async fn open_errors_name_the_problem() {
     assert!(format!("{err:#}").contains(&nobody), "{err:#}");
     println!("client mode without router failed after {:?}", t0.elapsed());
 }
+
+/// A lost query or reply (a UDP datagram) is asked again, silence only:
+/// a server that lets its first two queries go unanswered is reached on
+/// the third attempt; one that never answers gives a clear error after the
+/// attempts; an error reply is returned at once, not repeated.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn silence_is_retried_and_errors_are_not() {
+    let (server, client) = pair().await;
+    let keys = Keys::new("loopback-retry").unwrap();
+    let q = declare_typed_queryable::<Probe>(&server, &keys.probe)
+        .await
+        .unwrap();
+    let seen = Arc::new(Mutex::new(0u32));
+    let seen_srv = seen.clone();
+    tokio::spawn(async move {
+        while let Some(incoming) = q.recv().await {
+            let n = {
+                let mut s = seen_srv.lock().unwrap();
+                *s += 1;
+                *s
+            };
+            let Ok(p) = &incoming.request else { continue };
+            match p.id {
+                // Silent for its first two queries (dropped unanswered, as
+                // a lost datagram looks to the asker), then answers.
+                7 if n <= 2 => {}
+                7 => {
+                    let reply = ProbeReply {
+                        id: 7,
+                        echo_sent_at_s: p.sent_at_s,
+                    };
+                    incoming.reply(&reply).await.unwrap();
+                }
+                // Never answers.
+                8 => {}
+                // Always an error.
+                _ => incoming.reply_error("no such probe").await.unwrap(),
+            }
+        }
+    });
+    assert!(
+        wait_for_queryable(&client, &keys.probe, Duration::from_secs(5))
+            .await
+            .unwrap()
+    );
+    let t = Duration::from_secs(2);
+    let probe = |id| Probe { id, sent_at_s: 1.5 };
+    let r: ProbeReply = request_retrying(&client, &keys.probe, &probe(7), t, 3)
+        .await
+        .unwrap();
+    assert_eq!((r.id, *seen.lock().unwrap()), (7, 3));
+
+    *seen.lock().unwrap() = 10;
+    let err = request_retrying::<_, ProbeReply>(&client, &keys.probe, &probe(8), t, 3)
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("no reply") && err.contains("3 attempts"),
+        "{err}"
+    );
+    assert_eq!(*seen.lock().unwrap(), 13);
+
+    let err = request_retrying::<_, ProbeReply>(&client, &keys.probe, &probe(9), t, 3)
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("no such probe"), "{err}");
+    assert_eq!(
+        *seen.lock().unwrap(),
+        14,
+        "an error reply is not asked again"
+    );
+}

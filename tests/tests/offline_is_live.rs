@@ -276,6 +276,9 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
                 });
             }
         }
+        // The record's true position is the stage's at the sample, before
+        // the tick's voltage advances it.
+        let true_position_live_m = live.server.stage().truth().position_m;
         server_tick(&mut live, t_ns);
 
         // The offline step of the same instant.
@@ -310,7 +313,7 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
             "true position",
             k,
             row.true_position_m.unwrap(),
-            live.server.stage().truth().position_m,
+            true_position_live_m,
         );
         rendered_peak_n = rendered_peak_n.max(cli.reflected_force_n.abs());
         if engaged_at.is_none() && srv.state == ServerState::Engaged {
@@ -333,13 +336,11 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
 }
 
 #[test]
-#[ignore = "not yet passing: the live and offline harnesses start from stage states 6 nm apart at sample 0 (issue #11 item 7 is open)"]
 fn offline_step_and_live_ticks_agree_without_delay() {
     offline_and_live_agree(0.0, 0.0, 20_000);
 }
 
 #[test]
-#[ignore = "not yet passing: the live and offline harnesses start from stage states 6 nm apart at sample 0 (issue #11 item 7 is open)"]
 fn offline_step_and_live_ticks_agree_with_delays() {
     offline_and_live_agree(0.7e-3, 0.4e-3, 20_000);
 }
