@@ -200,7 +200,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         warn!("the master-state publisher did not finish within 2 s");
     }
     probes.abort();
-    summary.record = summary::finish_record(recorder)?;
+    summary.record = teleop_net::record::finish_optional(recorder)?;
     let link = subscriber.summary(clock.now_s());
     drop(subscriber);
     summary::ended(

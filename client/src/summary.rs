@@ -6,9 +6,7 @@
 use crate::master_loop::ClientSnapshot;
 use std::io::{self, Write};
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
-use teleop_common::record::Row;
 pub use teleop_common::report::{ClientSummary, HandshakeOutcome, RecordInfo};
-use teleop_net::record::Recorder;
 use teleop_net::summary_text::{link_line, loop_line, opt};
 
 /// The session's end into the summary: the loop's last snapshot and
@@ -34,19 +32,6 @@ pub fn ended(
     s.puncture_felt_s = snap.puncture_felt_s;
     s.task_done = snap.task_done;
     s.refused_samples = snap.refused_samples;
-}
-
-/// Flush and close the record file, if there is one.
-pub fn finish_record(recorder: Option<Recorder<Row>>) -> anyhow::Result<Option<RecordInfo>> {
-    let Some(r) = recorder else {
-        return Ok(None);
-    };
-    let s = r.finish()?;
-    Ok(Some(RecordInfo {
-        path: s.path,
-        rows_written: s.rows_written,
-        rows_dropped: s.rows_dropped,
-    }))
 }
 
 /// The summary as text, for a person.

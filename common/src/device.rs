@@ -109,6 +109,44 @@ impl<T: MasterDevice + ?Sized> MasterDevice for Box<T> {
     }
 }
 
+/// A line of a driver registry (`server/src/drivers/`, `client/src/drivers/`):
+/// the name `--driver` selects and one line for the list of known drivers.
+pub trait RegistryEntry {
+    fn name(&self) -> &'static str;
+    fn description(&self) -> &'static str;
+}
+
+/// `--driver NAME` named no entry of the registry; `known` lists them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct UnknownDriver {
+    pub name: String,
+    pub known: String,
+}
+
+/// The entry called `name` in `table`, or which names the table knows.
+pub fn find_driver<'t, E: RegistryEntry>(
+    table: &'t [E],
+    name: &str,
+) -> Result<&'t E, UnknownDriver> {
+    table
+        .iter()
+        .find(|e| e.name() == name)
+        .ok_or_else(|| UnknownDriver {
+            name: name.to_string(),
+            known: known_drivers(table),
+        })
+}
+
+/// One line per entry: `  NAME  DESCRIPTION`, names aligned.
+pub fn known_drivers<E: RegistryEntry>(table: &[E]) -> String {
+    let width = table.iter().map(|e| e.name().len()).max().unwrap_or(0);
+    table
+        .iter()
+        .map(|e| format!("  {:width$}  {}", e.name(), e.description()))
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -174,5 +212,29 @@ mod tests {
         assert_eq!(d.travel_m(), 1e-4);
         let s = StageDriver::read(&mut d, 3.0);
         assert_eq!((s.position_m, s.force_n), (3.0, 5e-5));
+    }
+
+    #[derive(Debug)]
+    struct Entry(&'static str, &'static str);
+    impl RegistryEntry for Entry {
+        fn name(&self) -> &'static str {
+            self.0
+        }
+        fn description(&self) -> &'static str {
+            self.1
+        }
+    }
+
+    #[test]
+    fn a_registry_finds_by_name_and_lists_what_it_knows() {
+        let table = [Entry("sim", "simulated"), Entry("pi-e517", "a real stage")];
+        assert_eq!(find_driver(&table, "pi-e517").unwrap().1, "a real stage");
+        let e = find_driver(&table, "nosuch").unwrap_err();
+        assert_eq!(e.name, "nosuch");
+        assert_eq!(e.known, "  sim      simulated\n  pi-e517  a real stage");
+        assert!(find_driver::<Entry>(&[], "sim")
+            .unwrap_err()
+            .known
+            .is_empty());
     }
 }

@@ -57,12 +57,13 @@ impl<R: Send> RowSink<R> {
     }
 }
 
-/// What a finished recording holds.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct RecordSummary {
-    pub path: PathBuf,
-    pub rows_written: u64,
-    pub rows_dropped: u64,
+/// What a finished recording holds: the summaries' record entry.
+pub use teleop_common::report::RecordInfo;
+
+/// Close `recorder`, if there is one: what it wrote and dropped, for the
+/// summary of the process that recorded.
+pub fn finish_optional<R>(recorder: Option<Recorder<R>>) -> anyhow::Result<Option<RecordInfo>> {
+    recorder.map(Recorder::finish).transpose()
 }
 
 /// Owner of the writer thread.
@@ -110,9 +111,9 @@ impl<R> Recorder<R> {
     }
 
     /// Write what is queued, flush, close. Rows pushed after this are dropped.
-    pub fn finish(mut self) -> anyhow::Result<RecordSummary> {
+    pub fn finish(mut self) -> anyhow::Result<RecordInfo> {
         self.stop_and_join()?;
-        Ok(RecordSummary {
+        Ok(RecordInfo {
             path: self.path.clone(),
             rows_written: self.sink.counters.written.load(Ordering::Relaxed),
             rows_dropped: self.sink.counters.dropped.load(Ordering::Relaxed),

@@ -213,7 +213,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     {
         warn!("the slave-state publisher did not finish within 2 s");
     }
-    let record = summary::finish_record(recorder)?;
+    let record = teleop_net::record::finish_optional(recorder)?;
     let fin = final_rx.latest().cloned();
     if let Some(f) = &fin {
         *lock(&shared.latest) = Some(f.last);

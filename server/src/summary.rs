@@ -7,11 +7,9 @@ use crate::slave_loop::FinalReport;
 use std::io::{self, Write};
 use std::sync::atomic::Ordering;
 use teleop_common::protocol::link::LoopTimingSummary;
-use teleop_common::record::Row;
 pub use teleop_common::report::{
     HandshakeCounts, ModelOrigin, RecordInfo, Rejected, ServerSummary, SessionRecord,
 };
-use teleop_net::record::Recorder;
 use teleop_net::summary_text::{link_line, loop_line, opt};
 
 /// What the wiring hands over at the end, beside the shared state (whose
@@ -27,19 +25,6 @@ pub struct Ending {
     pub timing: LoopTimingSummary,
     pub slave_states_sent: u64,
     pub record: Option<RecordInfo>,
-}
-
-/// Flush and close the record file, if there is one.
-pub fn finish_record(recorder: Option<Recorder<Row>>) -> anyhow::Result<Option<RecordInfo>> {
-    let Some(r) = recorder else {
-        return Ok(None);
-    };
-    let s = r.finish()?;
-    Ok(Some(RecordInfo {
-        path: s.path,
-        rows_written: s.rows_written,
-        rows_dropped: s.rows_dropped,
-    }))
 }
 
 /// The summary from the shared state and the loop's ending.

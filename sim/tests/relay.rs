@@ -52,11 +52,16 @@ fn median(v: &[f64]) -> f64 {
     v[v.len() / 2]
 }
 
+/// The median within 1 ms below (the relay is never early; the `never
+/// early` checks hold that exactly) and 5 ms or 25 % above: lateness on a
+/// loaded 2-core machine is the scheduler's, which these tests do not test
+/// (a concurrent build once made a median 3 ms late), while t1 and t2
+/// swapped or not applied still fail.
 fn assert_delay(what: &str, measured_s: f64, want_s: f64) {
-    let tol = (0.05 * want_s).max(1e-3);
+    let late_tol = (0.25 * want_s).max(5e-3);
     assert!(
-        (measured_s - want_s).abs() <= tol,
-        "{what}: measured {measured_s} s, configured {want_s} s (tolerance {tol} s)"
+        measured_s >= want_s - 1e-3 && measured_s <= want_s + late_tol,
+        "{what}: measured {measured_s} s, configured {want_s} s (tolerance -1 ms, +{late_tol} s)"
     );
 }
 

@@ -12,7 +12,7 @@ pub mod sim;
 
 use crate::hand::KeyboardTarget;
 use teleop_common::config::Config;
-use teleop_common::device::MasterDevice;
+use teleop_common::device::{find_driver, MasterDevice, RegistryEntry, UnknownDriver};
 
 /// A master device as the master loop uses it. The extras have defaults, so
 /// a hardware driver implements none of them: they are what only a
@@ -119,33 +119,29 @@ impl MasterDriverEntry {
 /// one line here.
 pub const MASTER_DRIVERS: &[MasterDriverEntry] = &[sim::ENTRY];
 
-/// The entry called `name` in `table`, or an error listing the known ones.
-pub fn find_in(
-    table: &'static [MasterDriverEntry],
-    name: &str,
-) -> Result<&'static MasterDriverEntry, DriverError> {
-    table
-        .iter()
-        .find(|e| e.name == name)
-        .ok_or_else(|| DriverError::Unknown {
-            name: name.to_string(),
-            known: known_list(table),
-        })
+/// The registry's lines are found and listed by the one lookup of
+/// `teleop_common::device`.
+impl RegistryEntry for MasterDriverEntry {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn description(&self) -> &'static str {
+        self.description
+    }
 }
 
-/// The entry called `name` in [`MASTER_DRIVERS`].
+impl From<UnknownDriver> for DriverError {
+    fn from(e: UnknownDriver) -> Self {
+        DriverError::Unknown {
+            name: e.name,
+            known: e.known,
+        }
+    }
+}
+
+/// The entry called `name` in [`MASTER_DRIVERS`], or an error listing the known ones.
 pub fn find(name: &str) -> Result<&'static MasterDriverEntry, DriverError> {
-    find_in(MASTER_DRIVERS, name)
-}
-
-/// One line per device: `  NAME  DESCRIPTION`.
-pub fn known_list(table: &[MasterDriverEntry]) -> String {
-    let width = table.iter().map(|e| e.name.len()).max().unwrap_or(0);
-    table
-        .iter()
-        .map(|e| format!("  {:width$}  {}", e.name, e.description))
-        .collect::<Vec<_>>()
-        .join("\n")
+    Ok(find_driver(MASTER_DRIVERS, name)?)
 }
 
 #[cfg(test)]

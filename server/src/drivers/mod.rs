@@ -12,7 +12,7 @@ pub mod sim;
 
 use crate::model::ModelOrigin;
 use teleop_common::config::Config;
-use teleop_common::device::StageDriver;
+use teleop_common::device::{find_driver, RegistryEntry, StageDriver, UnknownDriver};
 use teleop_common::hysteresis::HysteresisModel;
 
 /// A stage driver as the slave loop uses it. The extras have defaults, so a
@@ -84,33 +84,29 @@ pub struct StageDriverEntry {
 /// one line here.
 pub const STAGE_DRIVERS: &[StageDriverEntry] = &[sim::ENTRY];
 
-/// The entry called `name` in `table`, or an error listing the known ones.
-pub fn find_in(
-    table: &'static [StageDriverEntry],
-    name: &str,
-) -> Result<&'static StageDriverEntry, DriverError> {
-    table
-        .iter()
-        .find(|e| e.name == name)
-        .ok_or_else(|| DriverError::Unknown {
-            name: name.to_string(),
-            known: known_list(table),
-        })
+/// The registry's lines are found and listed by the one lookup of
+/// `teleop_common::device`.
+impl RegistryEntry for StageDriverEntry {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn description(&self) -> &'static str {
+        self.description
+    }
 }
 
-/// The entry called `name` in [`STAGE_DRIVERS`].
+impl From<UnknownDriver> for DriverError {
+    fn from(e: UnknownDriver) -> Self {
+        DriverError::Unknown {
+            name: e.name,
+            known: e.known,
+        }
+    }
+}
+
+/// The entry called `name` in [`STAGE_DRIVERS`], or an error listing the known ones.
 pub fn find(name: &str) -> Result<&'static StageDriverEntry, DriverError> {
-    find_in(STAGE_DRIVERS, name)
-}
-
-/// One line per driver: `  NAME  DESCRIPTION`.
-pub fn known_list(table: &[StageDriverEntry]) -> String {
-    let width = table.iter().map(|e| e.name.len()).max().unwrap_or(0);
-    table
-        .iter()
-        .map(|e| format!("  {:width$}  {}", e.name, e.description))
-        .collect::<Vec<_>>()
-        .join("\n")
+    Ok(find_driver(STAGE_DRIVERS, name)?)
 }
 
 #[cfg(test)]
