@@ -109,42 +109,43 @@ impl<T: MasterDevice + ?Sized> MasterDevice for Box<T> {
     }
 }
 
-/// A line of a driver registry (`server/src/drivers/`, `client/src/drivers/`):
-/// the name `--driver` selects and one line for the list of known drivers.
-pub trait RegistryEntry {
-    fn name(&self) -> &'static str;
-    fn description(&self) -> &'static str;
-}
-
-/// `--driver NAME` named no entry of the registry; `known` lists them.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// `--driver NAME` named no line of a driver registry (`server/src/drivers/`,
+/// `client/src/drivers/`); `known` lists the lines, one a driver.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("--driver {name}: unknown {kind}; this build knows:\n{known}")]
 pub struct UnknownDriver {
+    /// What the registry holds: "stage driver", "master device".
+    pub kind: &'static str,
     pub name: String,
     pub known: String,
 }
 
-/// The entry called `name` in `table`, or which names the table knows.
-pub fn find_driver<'t, E: RegistryEntry>(
+/// The line called `name` in a registry of `kind`s, found by the
+/// `(name, description)` that `label` reads from a line; or the error that
+/// lists every line as `  NAME  DESCRIPTION`, names aligned.
+pub fn find_driver<'t, E>(
     table: &'t [E],
+    kind: &'static str,
     name: &str,
+    label: impl Fn(&E) -> (&'static str, &'static str),
 ) -> Result<&'t E, UnknownDriver> {
-    table
+    if let Some(e) = table.iter().find(|e| label(e).0 == name) {
+        return Ok(e);
+    }
+    let width = table.iter().map(|e| label(e).0.len()).max().unwrap_or(0);
+    let known = table
         .iter()
-        .find(|e| e.name() == name)
-        .ok_or_else(|| UnknownDriver {
-            name: name.to_string(),
-            known: known_drivers(table),
+        .map(|e| {
+            let (n, d) = label(e);
+            format!("  {n:width$}  {d}")
         })
-}
-
-/// One line per entry: `  NAME  DESCRIPTION`, names aligned.
-pub fn known_drivers<E: RegistryEntry>(table: &[E]) -> String {
-    let width = table.iter().map(|e| e.name().len()).max().unwrap_or(0);
-    table
-        .iter()
-        .map(|e| format!("  {:width$}  {}", e.name(), e.description()))
         .collect::<Vec<_>>()
-        .join("\n")
+        .join("\n");
+    Err(UnknownDriver {
+        kind,
+        name: name.to_string(),
+        known,
+    })
 }
 
 #[cfg(test)]
@@ -214,25 +215,23 @@ mod tests {
         assert_eq!((s.position_m, s.force_n), (3.0, 5e-5));
     }
 
-    #[derive(Debug)]
-    struct Entry(&'static str, &'static str);
-    impl RegistryEntry for Entry {
-        fn name(&self) -> &'static str {
-            self.0
-        }
-        fn description(&self) -> &'static str {
-            self.1
-        }
-    }
-
     #[test]
     fn a_registry_finds_by_name_and_lists_what_it_knows() {
-        let table = [Entry("sim", "simulated"), Entry("pi-e517", "a real stage")];
-        assert_eq!(find_driver(&table, "pi-e517").unwrap().1, "a real stage");
-        let e = find_driver(&table, "nosuch").unwrap_err();
-        assert_eq!(e.name, "nosuch");
+        let table = [("sim", "simulated"), ("pi-e517", "a real stage")];
+        let label = |e: &(&'static str, &'static str)| *e;
+        let found = find_driver(&table, "stage driver", "pi-e517", label).unwrap();
+        assert_eq!(found.1, "a real stage");
+        let e = find_driver(&table, "stage driver", "nosuch", label).unwrap_err();
         assert_eq!(e.known, "  sim      simulated\n  pi-e517  a real stage");
-        assert!(find_driver::<Entry>(&[], "sim")
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "--driver nosuch: unknown stage driver; this build knows:\n{}",
+                e.known
+            )
+        );
+        let none: [(&'static str, &'static str); 0] = [];
+        assert!(find_driver(&none, "x", "sim", label)
             .unwrap_err()
             .known
             .is_empty());

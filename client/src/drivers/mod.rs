@@ -12,7 +12,7 @@ pub mod sim;
 
 use crate::hand::KeyboardTarget;
 use teleop_common::config::Config;
-use teleop_common::device::{find_driver, MasterDevice, RegistryEntry, UnknownDriver};
+use teleop_common::device::{find_driver, MasterDevice, UnknownDriver};
 
 /// A master device as the master loop uses it. The extras have defaults, so
 /// a hardware driver implements none of them: they are what only a
@@ -63,8 +63,8 @@ pub struct DriverContext<'a> {
 /// Why no device was opened. All are bad input (exit status 2).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DriverError {
-    #[error("--driver {name}: unknown master device; this build knows:\n{known}")]
-    Unknown { name: String, known: String },
+    #[error(transparent)]
+    Unknown(#[from] UnknownDriver),
     #[error("--driver {driver}: {flag} moves a simulated hand, and this device has a real one")]
     NoSimulatedHand {
         driver: &'static str,
@@ -119,29 +119,11 @@ impl MasterDriverEntry {
 /// one line here.
 pub const MASTER_DRIVERS: &[MasterDriverEntry] = &[sim::ENTRY];
 
-/// The registry's lines are found and listed by the one lookup of
-/// `teleop_common::device`.
-impl RegistryEntry for MasterDriverEntry {
-    fn name(&self) -> &'static str {
-        self.name
-    }
-    fn description(&self) -> &'static str {
-        self.description
-    }
-}
-
-impl From<UnknownDriver> for DriverError {
-    fn from(e: UnknownDriver) -> Self {
-        DriverError::Unknown {
-            name: e.name,
-            known: e.known,
-        }
-    }
-}
-
 /// The entry called `name` in [`MASTER_DRIVERS`], or an error listing the known ones.
 pub fn find(name: &str) -> Result<&'static MasterDriverEntry, DriverError> {
-    Ok(find_driver(MASTER_DRIVERS, name)?)
+    Ok(find_driver(MASTER_DRIVERS, "master device", name, |e| {
+        (e.name, e.description)
+    })?)
 }
 
 #[cfg(test)]
@@ -166,7 +148,7 @@ mod tests {
             assert!(text.contains(entry.name), "{text}");
             assert!(text.contains(entry.description), "{text}");
         }
-        assert!(matches!(e, DriverError::Unknown { .. }));
+        assert!(matches!(e, DriverError::Unknown(_)));
     }
 
     #[test]

@@ -12,7 +12,7 @@ pub mod sim;
 
 use crate::model::ModelOrigin;
 use teleop_common::config::Config;
-use teleop_common::device::{find_driver, RegistryEntry, StageDriver, UnknownDriver};
+use teleop_common::device::{find_driver, StageDriver, UnknownDriver};
 use teleop_common::hysteresis::HysteresisModel;
 
 /// A stage driver as the slave loop uses it. The extras have defaults, so a
@@ -51,8 +51,8 @@ pub struct DriverContext<'a> {
 /// Why no driver was opened. Both are bad input (exit status 2).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DriverError {
-    #[error("--driver {name}: unknown stage driver; this build knows:\n{known}")]
-    Unknown { name: String, known: String },
+    #[error(transparent)]
+    Unknown(#[from] UnknownDriver),
     #[error("stage driver {driver}: {message}")]
     Open {
         driver: &'static str,
@@ -84,29 +84,11 @@ pub struct StageDriverEntry {
 /// one line here.
 pub const STAGE_DRIVERS: &[StageDriverEntry] = &[sim::ENTRY];
 
-/// The registry's lines are found and listed by the one lookup of
-/// `teleop_common::device`.
-impl RegistryEntry for StageDriverEntry {
-    fn name(&self) -> &'static str {
-        self.name
-    }
-    fn description(&self) -> &'static str {
-        self.description
-    }
-}
-
-impl From<UnknownDriver> for DriverError {
-    fn from(e: UnknownDriver) -> Self {
-        DriverError::Unknown {
-            name: e.name,
-            known: e.known,
-        }
-    }
-}
-
 /// The entry called `name` in [`STAGE_DRIVERS`], or an error listing the known ones.
 pub fn find(name: &str) -> Result<&'static StageDriverEntry, DriverError> {
-    Ok(find_driver(STAGE_DRIVERS, name)?)
+    Ok(find_driver(STAGE_DRIVERS, "stage driver", name, |e| {
+        (e.name, e.description)
+    })?)
 }
 
 #[cfg(test)]
@@ -123,7 +105,7 @@ mod tests {
             assert!(text.contains(entry.name), "{text}");
             assert!(text.contains(entry.description), "{text}");
         }
-        assert!(matches!(e, DriverError::Unknown { .. }));
+        assert!(matches!(e, DriverError::Unknown(_)));
     }
 
     #[test]
