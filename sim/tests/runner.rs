@@ -145,6 +145,8 @@ fn inject_delay_runs_with_the_papers_delays_and_wan_passes_the_check() {
     let st = s.stability.as_ref().unwrap();
     assert!(st.report.absolutely_stable, "{st:?}");
     assert!(out.stability_warning.is_none());
+    assert_eq!(s.parked_settled, Some(true));
+    assert!(out.parking_warning.is_none());
     // T is the handshake's one formula, with T1 + T2 as the measured round
     // trip: max(0.5 s declared, 0.4 s x 1.5) + the exchange hold = 0.6022 s.
     let wan = Config::preset("wan").unwrap();
@@ -184,6 +186,14 @@ fn the_papers_gains_are_flagged_and_do_not_latch_the_amplifier_in_hold() {
         .as_deref()
         .unwrap()
         .contains("NOT absolutely stable"));
+    // The paper's slave never settles while parked: said in the summary
+    // and the warning, as the outcome it is (a live server refuses then).
+    assert_eq!(s.parked_settled, Some(false));
+    assert!(out
+        .parking_warning
+        .as_deref()
+        .unwrap()
+        .contains("did not settle"));
     // The slave rings (b̄s = 5 N s/m) far beyond what `wan` does, and the
     // supervisor holds.
     assert!(s.tracking_rms_nm > 2000.0, "{}", s.tracking_rms_nm);

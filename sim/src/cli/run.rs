@@ -74,7 +74,10 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     }
     .prepare()?;
     let out = prepared.execute()?;
-    if let Some(w) = &out.stability_warning {
+    for w in [&out.stability_warning, &out.parking_warning]
+        .into_iter()
+        .flatten()
+    {
         eprintln!("teleop-sim: WARNING: {w}");
     }
     let files = out.write(&a.out)?;

@@ -26,7 +26,7 @@ pub mod teleop;
 
 pub use scenario::{RunSettings, Scenario, RUN_KEYS, SCENARIO_NAMES};
 pub use summary::Summary;
-pub use teleop::{Teleop, TeleopSample, TeleopSetup};
+pub use teleop::{Parked, Teleop, TeleopSample, TeleopSetup};
 
 use crate::record::{write_csv, Row};
 use figures::Scales;
@@ -216,6 +216,8 @@ pub struct RunOutput {
     pub sweeps: Option<(SweepRecord, SweepRecord)>,
     /// Set when the gains are not absolutely stable at the run's delay.
     pub stability_warning: Option<String>,
+    /// Set when the stage did not park at rest before the session.
+    pub parking_warning: Option<String>,
 }
 
 impl PreparedRun {
@@ -282,6 +284,7 @@ impl PreparedRun {
             hold: None,
             refused_samples: 0,
             shutdown_ramped_down: None,
+            parked_settled: None,
             identification: fit.report.clone(),
             stability: None,
             realtime_factor: f64::NAN,
@@ -341,6 +344,7 @@ impl PreparedRun {
             model: fit.model.clone(),
             sweeps: None,
             stability_warning: None,
+            parking_warning: None,
         })
     }
 
@@ -394,6 +398,20 @@ impl PreparedRun {
         let ramped_down = lp.shut_down();
         let mut s = self.base_summary(fit);
         s.shutdown_ramped_down = Some(ramped_down);
+        s.parked_settled = Some(lp.parking() == Parked::Settled);
+        let parking_warning = match lp.parking() {
+            Parked::Settled => None,
+            Parked::TimedOut {
+                position_m,
+                bound_s,
+            } => Some(format!(
+                "the stage did not settle at {:.3} um within {bound_s:.3} s (conditioning, ramp \
+                 and run.park_s); a live server would refuse every handshake; the session \
+                 engaged from {:.3} um",
+                self.settings.start_position_m * 1e6,
+                position_m * 1e6
+            )),
+        };
         self.fill_tracking(&mut s, &f);
         s.tracking_vs_master_rms_nm = Some(f.vs_master.rms() * 1e9);
         // Force tracking only means something if the needle touched a cell
@@ -429,6 +447,7 @@ impl PreparedRun {
             model: fit.model.clone(),
             sweeps: None,
             stability_warning,
+            parking_warning,
         })
     }
 }

@@ -96,6 +96,10 @@ pub struct Summary {
     /// After the run, the slave's shutdown (Hold, the safe position, 0 V)
     /// finished within its bound (teleoperated).
     pub shutdown_ramped_down: Option<bool>,
+    /// Before the session, the stage parked at rest at its start position
+    /// (teleoperated). `false`: it was still moving at its bound, and the
+    /// session engaged from where it was (a live server would refuse).
+    pub parked_settled: Option<bool>,
     pub identification: IdentificationReport,
     pub stability: Option<StabilitySummary>,
     pub realtime_factor: f64,

@@ -108,10 +108,25 @@ pub struct Teleop {
     offset_m: f64,
     punctured_at_s: Option<f64>,
     hold: Option<(f64, HoldCause)>,
-    /// Parking reached its time bound without settling (gains whose slave
-    /// rings, like the paper's): the session engages from where the stage
-    /// is, so that the run still shows what those gains do.
-    park_unsettled: bool,
+    /// How parking ended, before the session.
+    parking: Parked,
+}
+
+/// How the stage's parking ended before the session started.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Parked {
+    /// At rest at the start position: what a live server waits for.
+    Settled,
+    /// Still moving at its time bound (gains whose slave rings, like the
+    /// paper's): a live server refuses every handshake then; offline the
+    /// session engages from where the stage is, so that the run shows what
+    /// those gains do, and the run's summary says so.
+    TimedOut {
+        /// Where the stage was at the session's start [m].
+        position_m: f64,
+        /// The bound it did not settle within [s].
+        bound_s: f64,
+    },
 }
 
 impl Teleop {
@@ -184,7 +199,7 @@ impl Teleop {
             offset_m: 0.0,
             punctured_at_s: None,
             hold: None,
-            park_unsettled: false,
+            parking: Parked::Settled,
         };
         let peak = conditioning::conditioning_peak_v(s.model, s.world)?;
         lp.park(
@@ -193,6 +208,11 @@ impl Teleop {
             s.park_s,
         )?;
         Ok(lp)
+    }
+
+    /// How parking ended before the session.
+    pub fn parking(&self) -> Parked {
+        self.parking
     }
 
     /// The slave alone (no session, no link) from its first sample: the
@@ -213,14 +233,11 @@ impl Teleop {
         let mut t_ns = 0u64;
         while !self.slave_site.is_ready(t_ns as f64 * 1e-9) {
             if t_ns > limit_ns && matches!(self.slave_site.phase(), SlavePhase::Parking { .. }) {
-                // Moving but never settled: the controller rings. A live
-                // server refuses every handshake then; offline, the run goes
-                // on (flagged) so that it shows what these gains do.
-                eprintln!(
-                    "warning: the stage did not settle at {target_m} m within {park_s} s after \
-                     its {ramp_s:.3} s ramp; the session engages from where it is"
-                );
-                self.park_unsettled = true;
+                // Moving but never settled: the controller rings.
+                self.parking = Parked::TimedOut {
+                    position_m: self.stage.plant().state().position_m,
+                    bound_s: limit_ns as f64 * 1e-9,
+                };
                 break;
             }
             if t_ns > limit_ns || self.slave_site.phase() == SlavePhase::Hold {
@@ -394,7 +411,8 @@ impl Teleop {
                 self.slave_site.phase(),
                 SlavePhase::Idle | SlavePhase::Conditioning { .. } | SlavePhase::Parking { .. }
             );
-            if !self.in_session && (!parking || self.park_unsettled || self.slave_site.is_ready(t))
+            if !self.in_session
+                && (!parking || self.parking != Parked::Settled || self.slave_site.is_ready(t))
             {
                 self.slave_site.engage(t, self.limits, &sensors, m);
                 self.in_session = true;
