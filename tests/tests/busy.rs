@@ -7,10 +7,20 @@ use support::*;
 #[test]
 fn a_second_client_is_refused_while_one_is_engaged() {
     let port = free_port();
-    let srv = server(port, &["--set", "link.watchdog_s=0.2"]);
-    let mut a = client(port, &["--client-id", "alice", "--duration", "4"]);
+    // wan gains (certified for 0.5 s): this test is not about the
+    // certificate, which probes on a loaded 2-core machine can push past the
+    // 12.3 ms the loopback gains tolerate (seen: a refusal at 14.8 ms).
+    let srv = server(port, &["--preset", "wan", "--set", "link.watchdog_s=0.2"]);
+    let mut a = client(
+        port,
+        &["--preset", "wan", "--client-id", "alice", "--duration", "4"],
+    );
     a.wait_for_line("ENGAGED", secs(30.0));
-    let b = client(port, &["--client-id", "bob", "--duration", "1"]).wait(secs(30.0));
+    let b = client(
+        port,
+        &["--preset", "wan", "--client-id", "bob", "--duration", "1"],
+    )
+    .wait(secs(30.0));
     assert_eq!(b.status.code(), Some(3), "{}\n{}", b.stdout, b.stderr);
     let bj = b.json();
     assert_eq!(bj["handshake"], "refused");

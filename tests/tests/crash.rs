@@ -13,26 +13,38 @@ fn kill_9_holds_within_the_watchdog_and_a_restarted_client_engages_again() {
     std::fs::create_dir_all(&dir).unwrap();
     let record = dir.join("server.csv");
     let port = free_port();
-    // A 250 ms watchdog, not the certified 20 ms: the restarted client's
-    // session is about engaging again, and a 100 ms stall of this VM (seen
-    // once in CI) held it on the watchdog, a cause this test does not test.
+    // wan gains (certified for 0.5 s): this test is not about the
+    // certificate, which probes on a loaded 2-core machine can push past the
+    // 12.3 ms the loopback gains tolerate (seen: a refusal at 14.8 ms). A
+    // 250 ms watchdog, not loopback's 20 ms: a 100 ms stall of this VM (seen
+    // once in CI) held the restarted client's session on it, a cause this
+    // test does not test; the kill -9 must still be held within it.
     let srv = server(
         port,
         &[
+            "--preset",
+            "wan",
             "--record",
             record.to_str().unwrap(),
             "--set",
             "link.watchdog_s=0.25",
         ],
     );
-    let mut first = client(port, &["--client-id", "op", "--duration", "60"]);
+    let mut first = client(
+        port,
+        &["--preset", "wan", "--client-id", "op", "--duration", "60"],
+    );
     first.wait_for_line("ENGAGED", secs(30.0));
     std::thread::sleep(secs(1.0));
     first.kill9();
     let _ = first.wait(secs(10.0));
     std::thread::sleep(secs(0.5));
 
-    let again = client(port, &["--client-id", "op", "--duration", "1.5"]).wait(secs(30.0));
+    let again = client(
+        port,
+        &["--preset", "wan", "--client-id", "op", "--duration", "1.5"],
+    )
+    .wait(secs(30.0));
     assert!(again.status.success(), "{}", again.stderr);
     let aj = again.json();
     assert_eq!(aj["handshake"], "accepted", "{aj}");
@@ -44,7 +56,7 @@ fn kill_9_holds_within_the_watchdog_and_a_restarted_client_engages_again() {
     let sj = s.json();
     assert_eq!(sj["handshakes"]["accepted"], 2, "{sj}");
     // The first hold is the crash, noticed well within the watchdog time.
-    let mut cfg = Config::preset("loopback").unwrap();
+    let mut cfg = Config::preset("wan").unwrap();
     cfg.link.watchdog_s = 0.25;
     let t = sj["sessions"][0]["certified_delay_s"].as_f64().unwrap();
     let watchdog = cfg.watchdog_s(t);

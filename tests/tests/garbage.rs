@@ -54,8 +54,11 @@ fn payloads(valid: &[u8], patched: &[Vec<u8>]) -> Vec<Vec<u8>> {
 async fn garbage_on_every_key_is_counted_and_ignored() {
     let port = free_port();
     let (srv, cli) = tokio::task::spawn_blocking(move || {
-        let srv = server(port, &["--set", "link.watchdog_s=0.2"]);
-        let mut cli = client(port, &["--duration", "6"]);
+        // wan gains (certified for 0.5 s): this test is not about the
+        // certificate, which probes on a loaded 2-core machine can push past the
+        // 12.3 ms the loopback gains tolerate (seen: a refusal at 14.8 ms).
+        let srv = server(port, &["--preset", "wan", "--set", "link.watchdog_s=0.2"]);
+        let mut cli = client(port, &["--preset", "wan", "--duration", "6"]);
         cli.wait_for_line("ENGAGED", secs(30.0));
         (srv, cli)
     })

@@ -14,8 +14,34 @@ fn loopback_is_accepted_and_paper_is_refused_with_the_reason() {
         port,
         &["--preset", "loopback", "--set", "link.watchdog_s=0.2"],
     );
-    let cli = client(port, &["--preset", "loopback", "--duration", "1.5"]).wait(secs(60.0));
-    let c = cli.json();
+    // Up to three clients: on a loaded 2-core machine, two stalls during
+    // the probes can raise the measured p99 past the 12.3 ms loopback
+    // tolerates, and the server is right to refuse then. Such a refusal must
+    // name a round trip above the declared bound's T; any other refusal, or
+    // three in a row, fails.
+    let cfg = Config::preset("loopback").unwrap();
+    let mut attempt = 0;
+    let (cli, c) = loop {
+        attempt += 1;
+        let cli = client(port, &["--preset", "loopback", "--duration", "1.5"]).wait(secs(60.0));
+        let c = cli.json();
+        if c["handshake"] == "refused" && attempt < 3 {
+            let why = c["refusal"].as_str().unwrap_or_default().to_string();
+            let at_s = why
+                .split("round-trip delay of ")
+                .nth(1)
+                .and_then(|r| r.split(" ms").next())
+                .and_then(|ms| ms.parse::<f64>().ok())
+                .map(|ms| ms * 1e-3);
+            assert!(
+                at_s.is_some_and(|t| t > cfg.certified_delay_s(None)),
+                "refused for another reason than a slow machine: {why}"
+            );
+            eprintln!("attempt {attempt} refused on a slow round trip: {why}");
+            continue;
+        }
+        break (cli, c);
+    };
     assert!(
         cli.status.success(),
         "client failed: {}\n{}",
@@ -23,7 +49,6 @@ fn loopback_is_accepted_and_paper_is_refused_with_the_reason() {
         cli.stderr
     );
     assert_eq!(c["handshake"], "accepted", "{c}");
-    let cfg = Config::preset("loopback").unwrap();
     let t = c["accept"]["certified_delay_s"].as_f64().unwrap();
     // At least the declared bound plus the sample-and-hold (10.2 ms).
     assert!(t >= cfg.certified_delay_s(None) - 1e-12, "T = {t}");
@@ -44,6 +69,7 @@ fn loopback_is_accepted_and_paper_is_refused_with_the_reason() {
     );
     let sj = s.json();
     assert_eq!(sj["handshakes"]["accepted"], 1, "{sj}");
+    assert_eq!(sj["handshakes"]["refused"], attempt - 1, "{sj}");
     assert_eq!(sj["sessions"][0]["client_id"], "operator");
     assert!(
         sj["sessions"][0]["server_rtt_p99_s"].as_f64().is_some(),

@@ -42,11 +42,14 @@ fn loss_and_jitter_on_udp_do_not_stall_the_loops() {
         assert_ne!(h["cause"], "Watchdog", "{s}");
         assert_ne!(h["cause"], "DelayAboveCertified", "{s}");
     }
-    // Both loops ran at their rate (within 10 %): neither waited on the link.
+    // Both loops ran near their rate: neither waited on the link (a loop
+    // that waited for a lost message would fall far below). 15 %, not 10:
+    // the loops run without real-time priority here, and a loaded machine's
+    // stalls count as missed ticks, which this test does not test.
     let slave = s["slave_rate_hz"].as_f64().unwrap();
     let master = c["master_rate_hz"].as_f64().unwrap();
     assert!(
-        slave > 9_000.0 && master > 9_000.0,
+        slave > 8_500.0 && master > 8_500.0,
         "slave {slave} Hz, master {master} Hz"
     );
     // Messages still flowed at ~the link rate minus the loss.
