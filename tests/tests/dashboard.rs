@@ -127,19 +127,16 @@ fn the_dashboard_shows_live_values_and_its_keys_act() {
         return;
     }
     let port = free_port();
-    // A generous watchdog: a loaded machine must not hold the session
-    // before the operator does.
-    let srv = server(
-        port,
-        &["--preset", "loopback", "--set", "link.watchdog_s=0.5"],
-    );
+    // wan's gains (certified for 0.5 s) and a generous watchdog: this test
+    // is about the screen and the keys, and a loaded machine must neither
+    // refuse a handshake for its probes' p99 (seen: loopback, even with
+    // kf = 25, refused at 35.6 ms) nor hold the session before the operator
+    // does.
+    let srv = server(port, &["--preset", "wan", "--set", "link.watchdog_s=0.5"]);
     let client = bin("teleop-client");
-    // kf = 25 instead of 100: the pair tolerates twice the round trip
-    // (DESIGN §5: T^2 ~ 1/kf), so the second handshake, probed while both
-    // 10 kHz loops run on a loaded machine, is not refused for its p99.
     let cmd = format!(
-        "RUST_LOG=info,zenoh=warn '{}' --connect {} --rig t --preset loopback --keyboard \
-         --set scaling.force=25; echo TELEOP_EXIT=$?; sleep 600",
+        "RUST_LOG=info,zenoh=warn '{}' --connect {} --rig t --preset wan --keyboard; \
+         echo TELEOP_EXIT=$?; sleep 600",
         client.display(),
         endpoint(port)
     );
