@@ -1,9 +1,10 @@
-//! Cost of Llewellyn's check (one delay) and of the largest-delay search.
-//! Target: one check at T = 0.4 s well within 1 s.
+//! Cost of Llewellyn's check (one delay) and of the largest-delay search,
+//! and of the whole handshake decision per preset (what the server runs in
+//! `spawn_blocking`). Target: one check at T = 0.4 s well within 1 s.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
-use teleop_common::config::Config;
+use teleop_common::config::{Config, PRESET_NAMES};
 use teleop_common::control::filter::FilterSpec;
 use teleop_common::stability::{
     check_at_delay, check_stability, is_absolutely_stable, max_delay_s, TwoPortParams,
@@ -65,6 +66,16 @@ fn benches(c: &mut Criterion) {
     c.bench_function("check_stability wan T=0.4 (report incl. max delay)", |b| {
         b.iter(|| check_stability(black_box(&wan), black_box(0.4)).unwrap())
     });
+    // The handshake's decision at the certified T of each preset on both
+    // sides, with no measurement: the check, the largest tolerated delay
+    // and, on a refusal (paper), the designer's suggestions.
+    let mut g = c.benchmark_group("handshake decide");
+    g.sample_size(10);
+    for name in PRESET_NAMES {
+        let pair = Config::preset(name).unwrap().pair();
+        g.bench_function(name, |b| b.iter(|| black_box(&pair).decide(None, false)));
+    }
+    g.finish();
 }
 
 criterion_group!(stability, benches);

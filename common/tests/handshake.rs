@@ -8,7 +8,9 @@ use teleop_common::protocol::handshake::{
     Pair,
 };
 use teleop_common::protocol::{encode_to_vec, HandshakeReply, Refusal, Validate, PROTOCOL_VERSION};
-use teleop_common::stability::check_stability;
+use teleop_common::stability::{
+    apply_suggestion, check_at_delay, check_stability, is_stable_up_to_delay, suggest,
+};
 
 fn preset(name: &str) -> Config {
     Config::preset(name).unwrap()
@@ -100,6 +102,71 @@ fn a_measured_round_trip_above_the_bound_raises_t() {
         }
         other => panic!("{other:?}"),
     }
+}
+
+#[test]
+fn a_pair_that_passes_at_t_but_not_below_it_is_refused() {
+    // `loopback`'s operator feel with a softer, more damped slave and a
+    // 32 Hz force filter, declared for 28 ms: T = 30.2 ms passes the check
+    // at T alone, 15 ms does not (tests/stability.rs has the two-port).
+    let cfg = preset("loopback")
+        .with_overrides(&[
+            "slave.desired.damping=220".into(),
+            "slave.desired.stiffness=1500".into(),
+            "filters.force.cutoff_hz=32".into(),
+            "link.delay_bound_s=0.028".into(),
+        ])
+        .unwrap();
+    let t = cfg.certified_delay_s(None);
+    assert!((t - 0.0302).abs() < 1e-12, "{t}");
+    assert!(
+        check_at_delay(&cfg.two_port(), t)
+            .unwrap()
+            .absolutely_stable
+    );
+    assert!(
+        !check_at_delay(&cfg.two_port(), 0.015)
+            .unwrap()
+            .absolutely_stable
+    );
+    let req = cfg.master_side().request("op", None);
+    let Decision::Refuse(r) = evaluate(&cfg.slave_side(), &req, None, false) else {
+        panic!("accepted at T = {t} s, though 15 ms fails")
+    };
+    let Refusal::Unstable {
+        eta_min,
+        max_delay_s,
+        certified_delay_s,
+        failed_condition,
+        suggestions,
+        ..
+    } = &r
+    else {
+        panic!("{r:?}")
+    };
+    assert_eq!(*certified_delay_s, t);
+    assert!(*eta_min < 1.0);
+    assert!(max_delay_s.is_some_and(|m| m < 0.009), "{max_delay_s:?}");
+    assert!(
+        failed_condition.contains("holds at T but not at every shorter round trip"),
+        "{failed_condition}"
+    );
+    // Each suggestion, applied, certifies every delay up to T.
+    assert!(!suggestions.is_empty());
+    let tp = cfg.two_port();
+    for s in suggest(&tp, t).unwrap() {
+        if s.required.is_some() {
+            let q = apply_suggestion(&tp, &s).unwrap();
+            assert!(is_stable_up_to_delay(&q, t).unwrap(), "{s:?}");
+        }
+    }
+    // The same pair at the shorter declared bound it does tolerate is
+    // accepted, and its certificate covers every delay up to T.
+    let ok = cfg
+        .with_overrides(&["link.delay_bound_s=0.006".into()])
+        .unwrap();
+    let c = accepted(ok.pair().decide(None, false));
+    assert!(c.certified_delay_s() <= c.max_delay_s().unwrap());
 }
 
 #[test]

@@ -564,3 +564,127 @@ fn proposed_presets_certify_their_delays() {
         assert!(!is_absolutely_stable(&p, 1.5 * t).unwrap());
     }
 }
+
+/// A two-port that passes at 30 ms and not at 15 ms: the `loopback`
+/// operator feel (b̄m, kf) with a softer, more damped slave and a 32 Hz
+/// force filter. term2 rises above 2 at the slave's corner, dips below 2
+/// a little higher, and climbs to L > 2: at 30 ms the delay puts psi near
+/// 2 pi in the dip, at 15 ms near pi. Its pass set in T is [0, 8.7 ms],
+/// [20.4, 42.8 ms], then islands.
+fn passes_at_t_not_below() -> TwoPortParams {
+    Config::preset("loopback")
+        .unwrap()
+        .with_overrides(&[
+            "slave.desired.damping=220".into(),
+            "slave.desired.stiffness=1500".into(),
+            "filters.force.cutoff_hz=32".into(),
+        ])
+        .unwrap()
+        .two_port()
+}
+
+#[test]
+fn passing_at_t_does_not_mean_passing_below_it() {
+    let p = passes_at_t_not_below();
+    let t = 0.030;
+    // The premise: the check at T alone passes, a shorter delay fails.
+    assert!(check_at_delay(&p, t).unwrap().absolutely_stable);
+    assert!(!is_absolutely_stable(&p, 0.015).unwrap());
+    // The check up to T refuses, names why, and says where.
+    let c = check_up_to_delay(&p, t).unwrap();
+    assert!(!c.absolutely_stable);
+    assert!(!is_stable_up_to_delay(&p, t).unwrap());
+    assert_eq!(
+        c.failed_condition,
+        Some(FailedCondition::EtaBelowOneAtShorterDelay)
+    );
+    let (w, d) = (c.omega_at_min_rad_s.unwrap(), c.delay_at_min_s);
+    assert!(d > 0.0087 && d < 0.0204, "worst delay {d}");
+    // The reported minimum is eta at the reported frequency and delay.
+    assert!((eta_at(&p, d, w) - c.eta_min).abs() < 1e-9, "{c:?}");
+    assert!(c.eta_min < 0.99, "{c:?}");
+    // The largest tolerated delay is the end of the first passing interval.
+    let md = max_delay_s(&p).unwrap().unwrap();
+    assert!((0.0086..0.0088).contains(&md), "{md}");
+    assert!(is_stable_up_to_delay(&p, 0.999 * md).unwrap());
+    assert!(!is_stable_up_to_delay(&p, 1.001 * md).unwrap());
+}
+
+/// The least eta over 101 delays in [0, t] and `brute_min`'s frequencies
+/// up to 1e4 rad/s.
+fn brute_min_up_to(p: &TwoPortParams, t: f64) -> f64 {
+    let n = 100;
+    (0..=n)
+        .map(|k| brute_min(p, t * k as f64 / n as f64, 1e-3, 1e4).0)
+        .fold(f64::INFINITY, f64::min)
+}
+
+#[test]
+fn the_check_up_to_t_agrees_with_every_delay_on_a_grid() {
+    // Random two-ports as above: where the check up to T passes, every
+    // delay on a fine grid in [0, T] passes; where it fails, its minimum is
+    // reached at the delay and frequency it reports, and a grid gets close.
+    let mut r = ChaCha8Rng::seed_from_u64(12);
+    let lu = |r: &mut ChaCha8Rng, lo: f64, hi: f64| {
+        (lo.ln() + r.random::<f64>() * (hi.ln() - lo.ln())).exp()
+    };
+    let (mut passes, mut fails, mut only_below) = (0, 0, 0);
+    for i in 0..40 {
+        // Around the case above, where passing at T need not mean below it.
+        let mut p = Config::preset("loopback").unwrap().two_port();
+        p.slave_damping_ns_per_m = lu(&mut r, 100.0, 250.0);
+        p.slave_stiffness_n_per_m = lu(&mut r, 10.0, 3e4);
+        p.force_filter.cutoff_hz = lu(&mut r, 20.0, 40.0);
+        let t = lu(&mut r, 2e-3, 0.06);
+        let c = check_up_to_delay(&p, t).unwrap();
+        assert_eq!(c.absolutely_stable, is_stable_up_to_delay(&p, t).unwrap());
+        if c.absolutely_stable {
+            passes += 1;
+            for k in 0..=50 {
+                let d = t * k as f64 / 50.0;
+                assert!(is_absolutely_stable(&p, d).unwrap(), "case {i}: T' = {d}");
+            }
+        } else {
+            fails += 1;
+            if is_absolutely_stable(&p, t).unwrap() {
+                only_below += 1;
+                assert_eq!(
+                    c.failed_condition,
+                    Some(FailedCondition::EtaBelowOneAtShorterDelay)
+                );
+            }
+            assert!((0.0..=t).contains(&c.delay_at_min_s));
+            if let Some(w) = c.omega_at_min_rad_s.filter(|w| *w > 0.0) {
+                let at = eta_at(&p, c.delay_at_min_s, w);
+                assert!((at - c.eta_min).abs() < 1e-7, "case {i}: {at} vs {c:?}");
+                assert!(!is_absolutely_stable(&p, c.delay_at_min_s).unwrap());
+            }
+        }
+        // No delay in [0, T] goes below the reported infimum.
+        if i < 6 {
+            let m = brute_min_up_to(&p, t);
+            assert!(c.eta_min <= m + 1e-6, "case {i}: {} vs grid {m}", c.eta_min);
+        }
+    }
+    assert!(
+        passes >= 5 && fails >= 5 && only_below >= 1,
+        "passes {passes} fails {fails} of which only below T {only_below}"
+    );
+}
+
+#[test]
+fn the_presets_pass_every_delay_up_to_their_largest() {
+    // max_delay_s bisects the check up to T: nothing between steps to miss.
+    for name in ["loopback", "wan"] {
+        let p = Config::preset(name).unwrap().two_port();
+        let md = max_delay_s(&p).unwrap().unwrap();
+        for k in 0..=200 {
+            let d = md * k as f64 / 200.0;
+            assert!(is_absolutely_stable(&p, d).unwrap(), "{name}: T' = {d}");
+        }
+        assert!(
+            !is_stable_up_to_delay(&p, md * (1.0 + 1e-6)).unwrap(),
+            "{name}"
+        );
+    }
+}

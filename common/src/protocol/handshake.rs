@@ -9,8 +9,9 @@
 //! - [`Pair`]: the two together: the combined two-port (DESIGN §5) and the
 //!   certified round trip [`Pair::certified_delay_s`], the one formula.
 //! - [`evaluate`]: version, scaling, then the absolute-stability check of
-//!   the pair at T: [`Decision::Accept`] with a [`Certificate`], or
-//!   [`Decision::Refuse`] with the reason and the suggested gain changes.
+//!   the pair at every delay up to T: [`Decision::Accept`] with a
+//!   [`Certificate`], or [`Decision::Refuse`] with the reason and the
+//!   suggested gain changes.
 //! - [`tolerated_delay_s`]: the client's side of the certificate, from its
 //!   own master side and the Accept.
 
@@ -165,15 +166,15 @@ pub fn watchdog_s(configured_s: f64, link_rate_hz: f64, certified_delay_s: f64) 
     }
 }
 
-/// The round trip T a pair is certified for and the check at T.
+/// The round trip T a pair is certified for and the check up to T.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Certification {
     /// T [s] ([`Pair::certified_delay_s`]).
     pub certified_delay_s: f64,
     /// The measured round-trip p99 that entered T [s].
     pub measured_rtt_p99_s: Option<f64>,
-    /// Llewellyn's check of the pair's two-port at T; its `max_delay_s` is
-    /// the largest T the pair tolerates.
+    /// Llewellyn's check of the pair's two-port at every delay in [0, T];
+    /// its `max_delay_s` is the largest T the pair tolerates.
     pub report: StabilityReport,
 }
 
@@ -242,7 +243,8 @@ impl Pair {
         )
     }
 
-    /// T for `measured_rtt_p99_s` and the check of the two-port at T.
+    /// T for `measured_rtt_p99_s` and the check of the two-port at every
+    /// delay in [0, T] (DESIGN §5, eq. 5.15).
     pub fn certify(
         &self,
         measured_rtt_p99_s: Option<f64>,
@@ -256,8 +258,9 @@ impl Pair {
     }
 
     /// The stability part of the decision (DESIGN §9, eq. 9.4): Accept if the
-    /// pair is absolutely stable at T (or `allow_unstable`), else Refuse with the failed
-    /// condition and what to change.
+    /// pair is absolutely stable at every delay in [0, T] (or
+    /// `allow_unstable`), else Refuse with the failed condition, the delay
+    /// where it fails, and what to change.
     pub fn decide(&self, measured_rtt_p99_s: Option<f64>, allow_unstable: bool) -> Decision {
         let c = match self.certify(measured_rtt_p99_s) {
             Ok(c) => c,
@@ -273,7 +276,7 @@ impl Pair {
                 omega_at_min_rad_s: c.report.omega_at_min_rad_s,
                 max_delay_s: c.report.max_delay_s,
                 certified_delay_s: c.certified_delay_s,
-                failed_condition: describe(c.report.failed_condition),
+                failed_condition: describe_at(c.report.failed_condition, c.report.delay_at_min_s),
                 suggestions: suggestions(&self.two_port(), c.certified_delay_s),
             });
         }
@@ -297,7 +300,7 @@ pub enum Decision {
 pub struct Certificate {
     /// What the two sites run together.
     pub pair: Pair,
-    /// T, the check at T, and the largest tolerated T.
+    /// T, the check up to T, and the largest tolerated T.
     pub certification: Certification,
     /// The gains fail the check and were accepted only because the server
     /// runs with --allow-unstable.
@@ -309,7 +312,7 @@ impl Certificate {
     pub fn certified_delay_s(&self) -> f64 {
         self.certification.certified_delay_s
     }
-    /// min over w > 0 of eta(w) at T (>= 1 is stable).
+    /// min over w > 0 and every delay in [0, T] of eta (>= 1 is stable).
     pub fn eta_min(&self) -> f64 {
         self.certification.report.eta_min
     }
@@ -373,7 +376,7 @@ pub fn check_scaling(slave: &SlaveSide, req: &HandshakeRequest) -> Result<(), Re
 }
 
 /// The whole decision on a request: protocol version, scaling, then the
-/// absolute-stability check of the pair at T. `measured_rtt_p99_s` is the
+/// absolute-stability check of the pair at every delay up to T. `measured_rtt_p99_s` is the
 /// larger of the client's and the server's probe p99.
 pub fn evaluate(
     slave: &SlaveSide,
@@ -429,11 +432,28 @@ fn suggestions(tp: &TwoPortParams, t: f64) -> Vec<String> {
         .unwrap_or_default()
 }
 
+/// The failed Llewellyn condition in words, with the delay where eta is
+/// smallest when that is not T itself.
+fn describe_at(c: Option<FailedCondition>, delay_at_min_s: f64) -> String {
+    match c {
+        Some(FailedCondition::EtaBelowOneAtShorterDelay) => format!(
+            "{} (eta is smallest at a round trip of {:.4} ms)",
+            describe(c),
+            delay_at_min_s * 1e3
+        ),
+        _ => describe(c),
+    }
+}
+
 /// The failed Llewellyn condition in words.
 pub fn describe(c: Option<FailedCondition>) -> String {
     match c {
         None => "none".into(),
         Some(FailedCondition::EtaBelowOne) => "eta(w) >= 1 for all w > 0 does not hold".into(),
+        Some(FailedCondition::EtaBelowOneAtShorterDelay) => {
+            "eta(w) >= 1 holds at T but not at every shorter round trip, which a link below T may have"
+                .into()
+        }
         Some(FailedCondition::H11Poles) => {
             "h11 must have no right-half-plane poles (master stiffness < 0)".into()
         }

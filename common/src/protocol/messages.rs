@@ -367,7 +367,7 @@ pub enum Refusal {
     },
     /// The requested gains fail the absolute-stability check (DESIGN §5).
     Unstable {
-        /// min over w of eta(w) at `certified_delay_s`.
+        /// min over w of eta(w) and over every delay up to `certified_delay_s`.
         eta_min: f64,
         /// Where the minimum is [rad/s], if it is at a finite frequency.
         omega_at_min_rad_s: Option<f64>,
@@ -446,8 +446,8 @@ impl fmt::Display for Refusal {
             } => {
                 write!(
                     f,
-                    "refused: these gains are not absolutely stable at a round-trip delay of \
-                     {:.3} ms: {failed_condition} (eta_min = {eta_min:.4}",
+                    "refused: these gains are not absolutely stable at every round-trip delay \
+                     up to {:.3} ms: {failed_condition} (eta_min = {eta_min:.4}",
                     certified_delay_s * 1e3
                 )?;
                 if let Some(w) = omega_at_min_rad_s {

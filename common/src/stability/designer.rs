@@ -14,7 +14,7 @@
 //!   K / (m̄s^2 prod wc_i) >= 2: the filters must cut off below about b̄s/m̄s,
 //!   and their lag adds to T at low frequency.
 
-use super::llewellyn::{check_at_delay, is_absolutely_stable, max_delay_s, DelayCheck};
+use super::llewellyn::{check_up_to_delay, is_stable_up_to_delay, max_delay_s, DelayCheck};
 use super::two_port::{filter_dc_lag_s, validate_delay, StabilityError, TwoPortParams};
 use crate::control::filter::FilterSpec;
 use serde::{Deserialize, Serialize};
@@ -169,11 +169,12 @@ fn passes_with(
     if q.validate().is_err() {
         return Ok(false);
     }
-    is_absolutely_stable(&q, delay_s)
+    // What a certificate for delay_s needs: every delay up to it (eq. 5.15).
+    is_stable_up_to_delay(&q, delay_s)
 }
 
-/// For round-trip delay `delay_s` [s], each of these changed alone, the rest
-/// fixed: the smallest desired master damping b̄m, the largest desired slave
+/// For every round-trip delay up to `delay_s` [s] (what a certificate for
+/// `delay_s` needs, eq. 5.15), each of these changed alone, the rest fixed: the smallest desired master damping b̄m, the largest desired slave
 /// stiffness k̄s, the largest force scale kf, and the force-filter cutoff.
 ///
 /// `required` is a value that was checked and passes, at a boundary found by
@@ -261,21 +262,21 @@ fn describe(
         Found::Headroom(v, true) => (
             Some(v),
             format!(
-                "passes now at T = {delay_s} s; {what} that still passes (the rest fixed): \
+                "passes now at every T up to {delay_s} s; {what} that still passes (the rest fixed): \
                  {v:.6e}{unit}"
             ),
         ),
         Found::Headroom(v, false) => (
             Some(v),
             format!(
-                "passes now at T = {delay_s} s and still passes at the search limit \
+                "passes now at every T up to {delay_s} s and still passes at the search limit \
                  {v:.6e}{unit}"
             ),
         ),
         Found::Needed(v, dir) => (
             Some(v),
             format!(
-                "fails at T = {delay_s} s; {what} that passes: {} to {v:.6e}{unit} \
+                "fails at some T up to {delay_s} s; {what} that passes: {} to {v:.6e}{unit} \
                  (the rest fixed)",
                 if dir == Dir::Up { "raise" } else { "lower" }
             ),
@@ -283,7 +284,7 @@ fn describe(
         Found::Nothing => (
             None,
             format!(
-                "fails at T = {delay_s} s and no value in [{lo:.3e}, {hi:.3e}]{unit} \
+                "fails at some T up to {delay_s} s and no value in [{lo:.3e}, {hi:.3e}]{unit} \
                  passes with the rest fixed: change another parameter"
             ),
         ),
@@ -332,7 +333,7 @@ fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stab
         (
             Some(low),
             format!(
-                "passes now at T = {delay_s} s; lowest force-filter cutoff that still passes \
+                "passes now at every T up to {delay_s} s; lowest force-filter cutoff that still passes \
                  (order {order} kept, the rest fixed): {low:.6e} Hz; cutoffs from {low:.6e} \
                  to {high:.6e} Hz pass"
             ),
@@ -343,7 +344,7 @@ fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stab
         (
             Some(at),
             format!(
-                "fails at T = {delay_s} s; lower the force-filter cutoff (order {order} kept, \
+                "fails at some T up to {delay_s} s; lower the force-filter cutoff (order {order} kept, \
                  the rest fixed) to at most {at:.6e} Hz, the highest that passes (least \
                  lag); it passes down to {low:.6e} Hz"
             ),
@@ -353,7 +354,7 @@ fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stab
         (
             Some(at),
             format!(
-                "fails at T = {delay_s} s; the filter lags too much: raise the force-filter \
+                "fails at some T up to {delay_s} s; the filter lags too much: raise the force-filter \
                  cutoff (order {order} kept, the rest fixed) to at least {at:.6e} Hz"
             ),
         )
@@ -361,7 +362,7 @@ fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stab
         (
             None,
             format!(
-                "fails at T = {delay_s} s and no force-filter cutoff in [{lo:.3e}, {hi:.3e}] \
+                "fails at some T up to {delay_s} s and no force-filter cutoff in [{lo:.3e}, {hi:.3e}] \
                  Hz passes (order {order} kept, the rest fixed): change another parameter"
             ),
         )
@@ -420,7 +421,7 @@ fn force_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stability
             current: p.force_filter.cutoff_hz,
             required: Some(c),
             note: format!(
-                "force filter is off; at T = {delay_s} s a filter of order {order} with \
+                "force filter is off; at every T up to {delay_s} s a filter of order {order} with \
                  cutoff {c:.6e} Hz passes (highest passing cutoff, least lag); tried {tried}"
             ),
             requires_also: vec![Setting {
@@ -434,7 +435,7 @@ fn force_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stability
             required: None,
             note: format!(
                 "force filter is off; no order-1 or order-2 force filter with cutoff in \
-                 [{lo}, {hi}] Hz passes at T = {delay_s} s with the rest fixed"
+                 [{lo}, {hi}] Hz passes at every T up to {delay_s} s with the rest fixed"
             ),
             requires_also: Vec::new(),
         },
@@ -569,8 +570,9 @@ pub fn design_gain_set(
     if let Some((_, q)) = best {
         coarse = q;
     }
-    // Certify the margin on the whole interval [0, t_design]: back off k̄s
-    // until max_delay_s covers it (the pass set in T need not be monotone).
+    // max_stiffness already checked every delay up to t_design (eq. 5.15);
+    // max_delay_s, bisected to 1e-7, may land just below it: back off k̄s
+    // until it covers t_design, so the reported margin says so too.
     let mut q = coarse;
     let mut backed_off = 0;
     loop {
@@ -586,7 +588,7 @@ pub fn design_gain_set(
         }
         q.slave_stiffness_n_per_m *= 0.95;
     }
-    let check = check_at_delay(&q, goal.delay_s)?;
+    let check = check_up_to_delay(&q, goal.delay_s)?;
     let max_delay = max_delay_s(&q)?;
     let notes = design_notes(&q, goal, t_design, bs_r1, max_delay);
     Ok(GainDesign {

@@ -14,6 +14,25 @@
 //! (`lag` = -arg of the filter, so cos(psi) = cos(angle(Ff Fp) - w T).)
 //! Pass: eta >= 1 - [`ETA_TOLERANCE`] on (0, inf).
 //!
+//! Every delay up to T (DESIGN §5, eq. 5.15): passing at T does not imply
+//! passing at a shorter delay (term2 can dip below 2 in a band where the
+//! delay at T puts psi near 2 pi and a shorter one puts it near pi). T enters
+//! eta only through the phase w T, so at each w the worst delay in [0, T] is
+//! known in closed form:
+//!
+//! ```text
+//! eta_[0,T](w) = min over T' in [0, T] of eta(w; T')
+//!              = min of cos over [lag_f + lag_p, lag_f + lag_p + w T] + term2(w)
+//! ```
+//!
+//! and every delay in [0, T] passes iff eta_[0,T] >= 1 on (0, inf). The same
+//! search below decides it: a sample takes the min of cos over its phase
+//! range, an interval [a, b] over [psi_0(a), psi_T(b)] (lags increase with
+//! w); where psi_T <= pi, cos decreases over the range, so eta_[0,T] = eta at
+//! T and the ratio form applies unchanged; the tail and the w -> 0 side are
+//! those of T (for T > 0 the phase range covers a whole period as w -> inf;
+//! a2 is smallest at the largest delay).
+//!
 //! How "all omega" is covered, without missing a failure anywhere:
 //! - w -> 0: eta = 1 + term2(0+) + a2 w^2 + O(w^4) with, when term2(0+) = 0,
 //!   a2 = K/k̄s^2 - (T + tau)^2/2 (tau = DC lag of the filters). a2 < 0 means
@@ -80,6 +99,9 @@ pub enum FailedCondition {
     ReH22Negative,
     /// eta(w) < 1 somewhere (including "a2 < 0": just above w = 0).
     EtaBelowOne,
+    /// eta(w) >= 1 holds at the delay checked but not at some shorter
+    /// delay ([`check_up_to_delay`]).
+    EtaBelowOneAtShorterDelay,
 }
 
 impl fmt::Display for FailedCondition {
@@ -90,22 +112,28 @@ impl fmt::Display for FailedCondition {
             FailedCondition::ReH11Negative => "re_h11_negative",
             FailedCondition::ReH22Negative => "re_h22_negative",
             FailedCondition::EtaBelowOne => "eta_below_one",
+            FailedCondition::EtaBelowOneAtShorterDelay => "eta_below_one_at_shorter_delay",
         })
     }
 }
 
-/// Result of the check at one round-trip delay.
+/// Result of the check at one round-trip delay ([`check_at_delay`]) or at
+/// every delay up to it ([`check_up_to_delay`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DelayCheck {
     pub absolutely_stable: bool,
-    /// Round-trip delay T = T1 + T2 checked [s].
+    /// Round-trip delay T = T1 + T2 checked (the largest, for a range) [s].
     pub delay_s: f64,
-    /// inf over w > 0 of eta (to ~1e-7). For a passing two-port with k̄s > 0
-    /// this is 1, the w -> 0 limit.
+    /// inf over w > 0 (and over the delays checked) of eta (to ~1e-7). For a
+    /// passing two-port with k̄s > 0 this is 1, the w -> 0 limit.
     pub eta_min: f64,
     /// Where eta_min is reached [rad/s]: Some(0.0) = the w -> 0 limit,
     /// None = approached as w -> infinity.
     pub omega_at_min_rad_s: Option<f64>,
+    /// The delay at which eta_min is reached [s]: `delay_s` for one delay;
+    /// for a range, the worst delay in [0, delay_s] at `omega_at_min_rad_s`
+    /// (`delay_s` at the w -> 0 limit and as w -> infinity).
+    pub delay_at_min_s: f64,
     pub failed_condition: Option<FailedCondition>,
     /// First-order low-frequency delay bound sqrt(4 b̄m b̄s/(Lm kp kf k̄s^2))
     /// minus the filters' DC lag [s] (DESIGN §5): a necessary condition
@@ -113,13 +141,18 @@ pub struct DelayCheck {
     pub low_frequency_delay_bound_s: Option<f64>,
 }
 
-/// Full report: the check at one delay plus the largest delay that passes.
+/// Full report: the check at every delay up to one ([`check_up_to_delay`],
+/// what a certificate needs) plus the largest delay that passes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StabilityReport {
+    /// Every round trip in [0, delay_s] passes.
     pub absolutely_stable: bool,
     pub delay_s: f64,
+    /// inf of eta over w > 0 and the delays in [0, delay_s].
     pub eta_min: f64,
     pub omega_at_min_rad_s: Option<f64>,
+    /// The delay in [0, delay_s] where eta_min is reached [s].
+    pub delay_at_min_s: f64,
     pub failed_condition: Option<FailedCondition>,
     /// Largest T such that every delay in [0, T] passes, capped at
     /// [`MAX_DELAY_CAP_S`]; None when it fails even at T = 0.
@@ -163,19 +196,45 @@ pub fn structural_failure(p: &TwoPortParams) -> Option<FailedCondition> {
 
 /// Fast yes/no: absolutely stable at round-trip delay `delay_s` [s]?
 pub fn is_absolutely_stable(p: &TwoPortParams, delay_s: f64) -> Result<bool, StabilityError> {
+    decide(p, EtaModel::new(p, delay_s), delay_s)
+}
+
+/// Fast yes/no: absolutely stable at every round-trip delay in
+/// [0, `delay_s`] (eq. 5.15)? What a certificate for `delay_s` needs.
+pub fn is_stable_up_to_delay(p: &TwoPortParams, delay_s: f64) -> Result<bool, StabilityError> {
+    decide(p, EtaModel::up_to(p, delay_s), delay_s)
+}
+
+fn decide(p: &TwoPortParams, model: EtaModel, delay_s: f64) -> Result<bool, StabilityError> {
     p.validate()?;
     validate_delay(delay_s)?;
     if structural_failure(p).is_some() {
         return Ok(false);
     }
-    Ok(analyse(&EtaModel::new(p, delay_s), Mode::Decide).passes)
+    Ok(analyse(&model, Mode::Decide).passes)
 }
 
 /// Llewellyn's check at one round-trip delay [s], with eta_min and where.
 pub fn check_at_delay(p: &TwoPortParams, delay_s: f64) -> Result<DelayCheck, StabilityError> {
+    check(p, EtaModel::new(p, delay_s), delay_s)
+}
+
+/// Llewellyn's check at every round-trip delay in [0, `delay_s`] (eq.
+/// 5.15), with eta_min, the frequency and the delay where it is reached.
+/// A two-port that passes at `delay_s` itself but not below fails with
+/// [`FailedCondition::EtaBelowOneAtShorterDelay`].
+pub fn check_up_to_delay(p: &TwoPortParams, delay_s: f64) -> Result<DelayCheck, StabilityError> {
+    let mut c = check(p, EtaModel::up_to(p, delay_s), delay_s)?;
+    if c.failed_condition == Some(FailedCondition::EtaBelowOne) && is_absolutely_stable(p, delay_s)?
+    {
+        c.failed_condition = Some(FailedCondition::EtaBelowOneAtShorterDelay);
+    }
+    Ok(c)
+}
+
+fn check(p: &TwoPortParams, model: EtaModel, delay_s: f64) -> Result<DelayCheck, StabilityError> {
     p.validate()?;
     validate_delay(delay_s)?;
-    let model = EtaModel::new(p, delay_s);
     let bound = model.low_frequency_bound();
     if let Some(failed) = structural_failure(p) {
         let (eta_min, omega) = model.sampled_min();
@@ -184,6 +243,7 @@ pub fn check_at_delay(p: &TwoPortParams, delay_s: f64) -> Result<DelayCheck, Sta
             delay_s,
             eta_min,
             omega_at_min_rad_s: omega,
+            delay_at_min_s: model.worst_delay_s(omega),
             failed_condition: Some(failed),
             low_frequency_delay_bound_s: bound,
         });
@@ -194,20 +254,22 @@ pub fn check_at_delay(p: &TwoPortParams, delay_s: f64) -> Result<DelayCheck, Sta
         delay_s,
         eta_min: out.eta_min,
         omega_at_min_rad_s: out.omega,
+        delay_at_min_s: model.worst_delay_s(out.omega),
         failed_condition: (!out.passes).then_some(FailedCondition::EtaBelowOne),
         low_frequency_delay_bound_s: bound,
     })
 }
 
-/// [`check_at_delay`] plus [`max_delay_s`].
+/// [`check_up_to_delay`] plus [`max_delay_s`]: what the handshake certifies.
 pub fn check_stability(p: &TwoPortParams, delay_s: f64) -> Result<StabilityReport, StabilityError> {
-    let c = check_at_delay(p, delay_s)?;
+    let c = check_up_to_delay(p, delay_s)?;
     let max_delay_s = max_delay_s(p)?;
     Ok(StabilityReport {
         absolutely_stable: c.absolutely_stable,
         delay_s: c.delay_s,
         eta_min: c.eta_min,
         omega_at_min_rad_s: c.omega_at_min_rad_s,
+        delay_at_min_s: c.delay_at_min_s,
         failed_condition: c.failed_condition,
         max_delay_s,
         low_frequency_delay_bound_s: c.low_frequency_delay_bound_s,
@@ -215,12 +277,11 @@ pub fn check_stability(p: &TwoPortParams, delay_s: f64) -> Result<StabilityRepor
 }
 
 /// Largest round-trip delay T [s] such that every delay in [0, T] passes;
-/// None if it fails at T = 0. The pass set in T need not be an interval, so
-/// T is scanned upward (geometric steps of 2 % from 1e-6 of the upper limit)
-/// and the first failure is bisected to 1e-7 relative; a failing island
-/// narrower than one scan step could be missed. The upper limit is
-/// [`MAX_DELAY_CAP_S`] or the low-frequency bound (a necessary condition),
-/// whichever is smaller; a result equal to the cap means "at least".
+/// None if it fails at T = 0. "Every delay in [0, T] passes" (eq. 5.15) is
+/// monotone in T, so T is bisected on it to 1e-7 relative, with nothing
+/// to miss between steps. The upper limit is [`MAX_DELAY_CAP_S`] or the
+/// low-frequency bound (a necessary condition), whichever is smaller; a
+/// result equal to the cap means "at least".
 pub fn max_delay_s(p: &TwoPortParams) -> Result<Option<f64>, StabilityError> {
     p.validate()?;
     if structural_failure(p).is_some() || !is_absolutely_stable(p, 0.0)? {
@@ -237,23 +298,18 @@ pub fn max_delay_s(p: &TwoPortParams) -> Result<Option<f64>, StabilityError> {
     if t_up <= 0.0 {
         return Ok(Some(0.0));
     }
-    let passes = |t: f64| analyse(&EtaModel::new(p, t), Mode::Decide).passes;
-    let (mut lo, mut hi) = (0.0, t_up * 1e-6);
-    loop {
-        if !passes(hi) {
-            break;
-        }
-        if hi >= t_up {
-            return Ok(Some(t_up));
-        }
-        lo = hi;
-        hi = (hi * 1.02).min(t_up);
+    let passes = |t: f64| analyse(&EtaModel::up_to(p, t), Mode::Decide).passes;
+    if passes(t_up) {
+        return Ok(Some(t_up));
     }
+    let (mut lo, mut hi) = (0.0, t_up);
     for _ in 0..200 {
         if hi - lo <= 1e-7 * hi {
             break;
         }
-        let mid = 0.5 * (lo + hi);
+        // Geometric once a passing delay is known: the answer may be many
+        // decades below the upper limit.
+        let mid = if lo > 0.0 { (lo * hi).sqrt() } else { 0.5 * hi };
         if passes(mid) {
             lo = mid;
         } else {
@@ -295,19 +351,26 @@ struct Sample {
     w: f64,
     lag_f: f64,
     lag_p: f64,
-    /// lag_f + lag_p + w T >= 0, increasing in w.
+    /// lag_f + lag_p + w T >= 0, increasing in w (T: the largest delay).
     psi: f64,
+    /// lag_f + lag_p + w T_lo <= psi, increasing in w (T_lo: the smallest
+    /// delay; = psi for one delay).
+    psi_lo: f64,
     /// 1/(|Ff| |Fp|), increasing.
     q: f64,
     /// D(w) = (k̄s - m̄s w^2)^2 + b̄s^2 w^2, convex in w^2.
     d: f64,
     /// w^2/D(w) (its w -> 0 limit at w = 0), unimodal.
     p: f64,
+    /// min of eta over the delays in [T_lo, T].
     eta: f64,
 }
 
 struct EtaModel {
+    /// The largest delay checked [s].
     t: f64,
+    /// The smallest [s]: `t` for one delay, 0 for every delay up to `t`.
+    t_lo: f64,
     k: f64,
     ms: f64,
     bs: f64,
@@ -362,9 +425,11 @@ fn min_cos(lo: f64, hi: f64) -> f64 {
 }
 
 impl EtaModel {
+    /// eta at the one delay `t`.
     fn new(p: &TwoPortParams, t: f64) -> Self {
         EtaModel {
             t,
+            t_lo: t,
             k: 2.0 * p.master_damping_nms_per_rad * p.slave_damping_ns_per_m
                 / (p.lever_arm_m * p.position_scale_m_per_rad * p.force_scale),
             ms: p.slave_mass_kg,
@@ -372,6 +437,48 @@ impl EtaModel {
             ks: p.slave_stiffness_n_per_m,
             ff: p.force_filter,
             fp: p.position_filter,
+        }
+    }
+
+    /// The min of eta over every delay in [0, `t`] (eq. 5.15).
+    fn up_to(p: &TwoPortParams, t: f64) -> Self {
+        EtaModel {
+            t_lo: 0.0,
+            ..EtaModel::new(p, t)
+        }
+    }
+
+    fn is_range(&self) -> bool {
+        self.t_lo < self.t
+    }
+
+    /// min of cos over the phases the delays give at one w.
+    fn cos_min(&self, psi_lo: f64, psi: f64) -> f64 {
+        if self.is_range() {
+            min_cos(psi_lo, psi)
+        } else {
+            psi.cos()
+        }
+    }
+
+    /// The delay in [t_lo, t] where eta is smallest at `omega` (as reported:
+    /// Some(0) the w -> 0 limit, None w -> infinity, both decided at `t`):
+    /// the first where the phase reaches an odd multiple of pi, else the end
+    /// of the range with the smaller cos.
+    fn worst_delay_s(&self, omega: Option<f64>) -> f64 {
+        let w = match omega {
+            Some(w) if w > 0.0 && self.is_range() => w,
+            _ => return self.t,
+        };
+        let lag = filter_lag_rad(&self.ff, w) + filter_lag_rad(&self.fp, w);
+        let (lo, hi) = (lag + w * self.t_lo, lag + w * self.t);
+        let first_odd = PI + TAU * ((lo - PI) / TAU).ceil();
+        if first_odd <= hi {
+            ((first_odd - lag) / w).clamp(self.t_lo, self.t)
+        } else if lo.cos() < hi.cos() {
+            self.t_lo
+        } else {
+            self.t
         }
     }
 
@@ -407,6 +514,7 @@ impl EtaModel {
                 lag_f: 0.0,
                 lag_p: 0.0,
                 psi: 0.0,
+                psi_lo: 0.0,
                 q: 1.0,
                 d: self.ks * self.ks,
                 p: self.p_zero(),
@@ -416,6 +524,7 @@ impl EtaModel {
         let lag_f = filter_lag_rad(&self.ff, w);
         let lag_p = filter_lag_rad(&self.fp, w);
         let psi = lag_f + lag_p + w * self.t;
+        let psi_lo = lag_f + lag_p + w * self.t_lo;
         let q = 1.0 / (self.ff.magnitude_sq(w) * self.fp.magnitude_sq(w)).sqrt();
         let r = self.ks - self.ms * w * w;
         let d = r * r + self.bs * self.bs * w * w;
@@ -426,23 +535,28 @@ impl EtaModel {
             lag_f,
             lag_p,
             psi,
+            psi_lo,
             q,
             d,
             p,
-            eta: psi.cos() + term2,
+            eta: self.cos_min(psi_lo, psi) + term2,
         }
     }
 
-    /// Rigorous lower bound of eta on [a.w, b.w] (K >= 0 assumed: only used
-    /// once the structural conditions hold).
+    /// Rigorous lower bound of eta on [a.w, b.w] and the delays checked (K
+    /// >= 0 assumed: only used once the structural conditions hold).
     fn lower_bound(&self, a: &Sample, b: &Sample) -> f64 {
         let term2_lb = if self.k == 0.0 {
             0.0
         } else {
             self.k * a.q * a.p.min(b.p)
         };
-        let plain = min_cos(a.psi, b.psi) + term2_lb;
-        if b.psi > TAU {
+        // Every phase on [a, b] at every delay lies in [psi_lo(a), psi(b)].
+        let plain = min_cos(a.psi_lo, b.psi) + term2_lb;
+        // The ratio form bounds eta at the largest delay; over a range that
+        // is the minimum only while cos decreases over the phases (psi <= pi).
+        let ratio_valid_to = if self.is_range() { PI } else { TAU };
+        if b.psi > ratio_valid_to {
             return plain;
         }
         // Ratio form: eta - 1 = w^2 (u - v), u = term2/w^2 = K Q/D,

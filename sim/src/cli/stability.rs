@@ -1,5 +1,6 @@
 //! `teleop-sim stability`: Llewellyn's absolute stability of a config's
-//! two-port at a round-trip delay (DESIGN §5), with what to change if it fails.
+//! two-port at every round-trip delay up to one (DESIGN §5, eq. 5.15), with
+//! what to change if it fails.
 
 use super::ConfigSource;
 use serde::Serialize;
@@ -61,7 +62,7 @@ fn print_text(
     writeln!(out, "round-trip delay T = {} s", r.delay_s)?;
     writeln!(
         out,
-        "absolutely stable: {}",
+        "absolutely stable at every round trip in [0, T]: {}",
         if r.absolutely_stable { "yes" } else { "NO" }
     )?;
     let at = match r.omega_at_min_rad_s {
@@ -72,7 +73,12 @@ fn print_text(
         ),
         None => "approached as omega -> infinity".to_string(),
     };
-    writeln!(out, "eta_min = {:.6} {at}", r.eta_min)?;
+    let delay = if r.delay_at_min_s < r.delay_s {
+        format!(", at a round trip of {:.6e} s", r.delay_at_min_s)
+    } else {
+        String::new()
+    };
+    writeln!(out, "eta_min = {:.6} {at}{delay}", r.eta_min)?;
     if let Some(c) = &r.failed_condition {
         writeln!(out, "failed condition: {c}")?;
     }
@@ -100,7 +106,11 @@ fn print_text(
         }
     )?;
     if !o.suggestions.is_empty() {
-        writeln!(out, "each alone, the rest fixed, at T = {} s:", r.delay_s)?;
+        writeln!(
+            out,
+            "each alone, the rest fixed, for every round trip up to T = {} s:",
+            r.delay_s
+        )?;
         for s in &o.suggestions {
             let req = s
                 .required

@@ -360,8 +360,8 @@ impl PreparedRun {
         let certified_delay_s = cert.certified_delay_s;
         let stability_warning = (!report.absolutely_stable).then(|| {
             format!(
-                "the gains of {} are NOT absolutely stable at the T a handshake would certify \
-                 for T1 + T2 = {:.4} s: T = {:.4} s (eta_min = {:.3}; largest round trip they \
+                "the gains of {} are NOT absolutely stable at every round trip up to the T a \
+                 handshake would certify for T1 + T2 = {:.4} s: T = {:.4} s (eta_min = {:.3}; largest round trip they \
                  tolerate: {}); a live server would refuse this session. Running anyway to show \
                  what happens.",
                 self.config_label,
