@@ -14,7 +14,7 @@ use crate::control::master::MasterParams;
 use crate::control::smcpe::SlaveParams;
 use crate::protocol::handshake::{Certificate, MasterSide, Pair, SlaveSide};
 use crate::protocol::messages::{MasterImpedance, SlaveImpedance};
-use crate::safety::{ParkedLimits, SupervisorParams};
+use crate::safety::{ParkedLimits, SupervisorParams, EXCESS_BINS};
 use crate::site::master::MasterSiteParams;
 use crate::site::slave::SlaveSiteParams;
 use crate::stability::TwoPortParams;
@@ -176,8 +176,23 @@ pub struct LinkConfig {
     /// Hold if no master message arrives for this long [s]; 0 = derive it
     /// from the rates and the certified delay.
     pub watchdog_s: f64,
-    /// Hold if the measured round trip stays above the certified delay this long [s].
-    pub delay_excess_hold_s: f64,
+    /// W: the sliding window over which the time above the certified delay
+    /// is measured (DESIGN §10, eq. 10.6) [s].
+    pub delay_excess_window_s: f64,
+    /// Hold when the round trip (with the exchange hold, as T counts it)
+    /// was above T for more than this fraction of W [-].
+    ///
+    /// The defaults (`paper.toml`: W = 1 s, 0.25) are safe because: a link
+    /// above T throughout holds after 0.25 s and one above T a quarter of
+    /// the time or more within about W, however its good samples fall; a
+    /// silent link holds on the watchdog (10 link periods + T: 20 ms for
+    /// `loopback`, 0.51 s for `wan`), and a round trip not measured afresh
+    /// for that long counts as above T, so neither waits for W; and W spans
+    /// more than three of the presets' slowest slave time constants
+    /// (b̄s/k̄s: 10 ms `loopback`, 0.31 s `wan`), so the fraction reads how
+    /// the link is, not one transient of the loop, while the force and
+    /// travel limits still act on every sample.
+    pub delay_excess_fraction: f64,
 }
 
 /// Everything the control system needs, loaded once.
@@ -362,7 +377,25 @@ impl Config {
             ));
         }
         non_negative("link.watchdog_s", l.watchdog_s)?;
-        positive("link.delay_excess_hold_s", l.delay_excess_hold_s)?;
+        // Each of the window's bins spans at least one link period: it
+        // measures messages, not the gaps between them.
+        let shortest_window_s = EXCESS_BINS as f64 / l.rate_hz;
+        if !(l.delay_excess_window_s.is_finite() && l.delay_excess_window_s >= shortest_window_s) {
+            return Err(range(
+                "link.delay_excess_window_s",
+                l.delay_excess_window_s,
+                &format!(
+                    "must be at least {EXCESS_BINS} link periods ({shortest_window_s} s at link.rate_hz)"
+                ),
+            ));
+        }
+        if !(0.0..1.0).contains(&l.delay_excess_fraction) {
+            return Err(range(
+                "link.delay_excess_fraction",
+                l.delay_excess_fraction,
+                "must be >= 0 and < 1 (0: any time above T holds)",
+            ));
+        }
         Ok(())
     }
 
@@ -437,13 +470,16 @@ impl Config {
             + 1.0
     }
 
-    /// What the supervisor enforces for a session certified at `certified_delay_s`.
+    /// What the supervisor enforces for a session certified at
+    /// `certified_delay_s`, with this config on both sides.
     pub fn supervisor_params(&self, certified_delay_s: f64) -> SupervisorParams {
         let sf = &self.slave.safety;
         SupervisorParams {
             watchdog_s: self.watchdog_s(certified_delay_s),
-            delay_excess_hold_s: self.link.delay_excess_hold_s,
+            delay_excess_window_s: self.link.delay_excess_window_s,
+            delay_excess_fraction: self.link.delay_excess_fraction,
             certified_delay_s,
+            exchange_hold_delay_s: self.pair().exchange_hold_delay_s(),
             force_limit_n: sf.force_limit_n,
             travel_min_m: sf.travel_min_m,
             travel_max_m: sf.travel_max_m,
@@ -451,11 +487,12 @@ impl Config {
     }
 
     /// What the supervisor enforces in a session the handshake certified:
-    /// this (the server's) config's limits with the certificate's T and
-    /// watchdog (the pair's exchange rate, not only this side's).
+    /// this (the server's) config's limits with the certificate's T,
+    /// watchdog and exchange hold (the pair's rates, not only this side's).
     pub fn session_supervisor_params(&self, cert: &Certificate) -> SupervisorParams {
         SupervisorParams {
             watchdog_s: cert.watchdog_s(),
+            exchange_hold_delay_s: cert.pair.exchange_hold_delay_s(),
             ..self.supervisor_params(cert.certified_delay_s())
         }
     }

@@ -6,21 +6,36 @@
 //! check, because there is no link to watch.
 //!
 //! Pure and clock-injected: every input carries its time, so the watchdog and
-//! the delay-excess timer are tested without sleeping. The supervisor only
+//! the delay-excess window are tested without sleeping. The supervisor only
 //! decides; what Hold does to the stage (a bounded ramp to the safe position)
 //! is the slave site's business.
+//!
+//! The delay check (DESIGN §10, eq. 10.6) compares with T what the
+//! certificate compares with T: the measured network round trip plus the
+//! exchange's sample-and-hold ([`loop_delay_s`]). A round trip that has not
+//! been measured afresh for the watchdog time counts as above T. It holds
+//! when the time above T over a sliding window exceeds a fraction of the
+//! window ([`ExcessWindow`]), so neither one good sample nor a link above T
+//! only most of the time escapes it.
 
-use crate::protocol::messages::{HoldCause, ServerState};
+use crate::protocol::handshake::loop_delay_s;
+use crate::protocol::messages::{Header, HoldCause, ServerState};
 
 /// Limits the supervisor enforces while engaged.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SupervisorParams {
-    /// No master message for this long holds [s].
+    /// No master message for this long holds [s]; also how long a round
+    /// trip counts as measured after its measurement.
     pub watchdog_s: f64,
-    /// Round trip above `certified_delay_s` for this long holds [s].
-    pub delay_excess_hold_s: f64,
-    /// The round trip the handshake certified [s].
+    /// The delay-excess window W [s] (eq. 10.6).
+    pub delay_excess_window_s: f64,
+    /// Hold when the time above T within W exceeds this fraction of W [-].
+    pub delay_excess_fraction: f64,
+    /// The round trip the handshake certified, T [s].
     pub certified_delay_s: f64,
+    /// The exchange's sample-and-hold the certificate counts in T [s]
+    /// (`Pair::exchange_hold_delay_s`).
+    pub exchange_hold_delay_s: f64,
     /// |Fe| above this holds [N].
     pub force_limit_n: f64,
     /// Position or reference outside this range holds [m].
@@ -40,6 +55,47 @@ pub struct ParkedLimits {
     pub travel_max_m: f64,
 }
 
+/// A measurement of the network round trip (eq. 8.1) and when it was made.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RoundTrip {
+    /// Measured round trip, without the peer's hold [s].
+    pub rtt_s: f64,
+    /// When the message that measured it arrived [s].
+    pub measured_at_s: f64,
+}
+
+/// The latest fresh round trip from the master's headers. A header counts
+/// only when it echoes a slave message newer than the last one counted: a
+/// master that no longer hears the slave keeps echoing the same old message,
+/// and its round trip (eq. 8.1 subtracts the growing hold) would look fine
+/// while the force it renders grows old.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RoundTripTracker {
+    latest: Option<RoundTrip>,
+    last_echo_s: Option<f64>,
+}
+
+impl RoundTripTracker {
+    /// A master message with `header` arrived at `received_at_s`.
+    pub fn on_message(&mut self, header: &Header, received_at_s: f64) {
+        let (Some(echo), Some(rtt_s)) = (header.echo_peer_sent_at_s, header.rtt_s(received_at_s))
+        else {
+            return;
+        };
+        if self.last_echo_s.is_none_or(|last| echo > last) {
+            self.last_echo_s = Some(echo);
+            self.latest = Some(RoundTrip {
+                rtt_s,
+                measured_at_s: received_at_s,
+            });
+        }
+    }
+
+    pub fn latest(&self) -> Option<RoundTrip> {
+        self.latest
+    }
+}
+
 /// What the supervisor looks at, once per slave sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SupervisorInputs {
@@ -48,8 +104,9 @@ pub struct SupervisorInputs {
     pub last_master_rx_s: Option<f64>,
     /// The client's liveliness token is present.
     pub peer_alive: bool,
-    /// The latest round-trip measurement [s], if any.
-    pub rtt_s: Option<f64>,
+    /// The latest fresh round-trip measurement, if any
+    /// ([`RoundTripTracker`]).
+    pub round_trip: Option<RoundTrip>,
     /// Measured needle force [N].
     pub force_n: f64,
     /// Measured stage position [m].
@@ -58,13 +115,111 @@ pub struct SupervisorInputs {
     pub reference_m: f64,
 }
 
+/// Time bins of [`ExcessWindow`]: W is covered in W/EXCESS_BINS steps.
+pub const EXCESS_BINS: usize = 32;
+
+/// The time the delay was above T within the last W seconds (DESIGN §10,
+/// eq. 10.6), kept in a fixed ring of time bins of width W/EXCESS_BINS: no
+/// allocation, O(1) per sample (a sample after a stall clears at most the
+/// whole ring). Each sample's interval since the previous one counts as
+/// above T when the sample is, split exactly across bin boundaries.
+///
+/// Exactly what [`ExcessWindow::above_s`] is: the time above T since the
+/// start of the bin that began EXCESS_BINS bins before the current one, so
+/// over the last W plus the current bin's elapsed part (between W and
+/// W + W/EXCESS_BINS): never less than the time above T over the last W,
+/// at most one bin more. Time before [`ExcessWindow::reset`] counts as
+/// below T.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExcessWindow {
+    bin_s: f64,
+    /// Time above T in each bin [s]; `current` is the bin holding now.
+    bins: [f64; EXCESS_BINS + 1],
+    current: usize,
+    current_start_s: f64,
+    last_s: f64,
+    /// Sum of `bins` [s] (summed afresh at each new bin: no drift).
+    above_s: f64,
+}
+
+impl ExcessWindow {
+    pub fn new(window_s: f64, now_s: f64) -> Self {
+        ExcessWindow {
+            bin_s: window_s / EXCESS_BINS as f64,
+            bins: [0.0; EXCESS_BINS + 1],
+            current: 0,
+            current_start_s: now_s,
+            last_s: now_s,
+            above_s: 0.0,
+        }
+    }
+
+    /// Empty, starting at `now_s`.
+    pub fn reset(&mut self, window_s: f64, now_s: f64) {
+        *self = ExcessWindow::new(window_s, now_s);
+    }
+
+    /// The window's length W [s].
+    pub fn window_s(&self) -> f64 {
+        self.bin_s * EXCESS_BINS as f64
+    }
+
+    /// Time above T within the window (see the type's doc) [s].
+    pub fn above_s(&self) -> f64 {
+        self.above_s
+    }
+
+    /// A sample at `now_s`: the time since the previous one was above T or
+    /// not. A sample earlier than the previous one adds nothing.
+    pub fn step(&mut self, now_s: f64, above: bool) {
+        if !(now_s > self.last_s) {
+            return;
+        }
+        if !(self.bin_s > 0.0 && self.bin_s.is_finite()) {
+            // No window (the config refuses one; this only keeps the loop
+            // below finite): any time above T is too much.
+            self.above_s = if above { f64::INFINITY } else { 0.0 };
+            self.last_s = now_s;
+            return;
+        }
+        // After a stall longer than the ring, every bin but the last few
+        // lies inside it: skip to those.
+        let ring_s = self.bin_s * (EXCESS_BINS + 1) as f64;
+        if now_s - self.current_start_s > 2.0 * ring_s {
+            let skip =
+                ((now_s - self.current_start_s) / self.bin_s).floor() - (EXCESS_BINS + 1) as f64;
+            self.current_start_s += skip * self.bin_s;
+            self.last_s = self.last_s.max(self.current_start_s);
+            self.bins = [0.0; EXCESS_BINS + 1];
+            self.above_s = 0.0;
+        }
+        let mut from = self.last_s;
+        while now_s > self.current_start_s + self.bin_s {
+            let end = self.current_start_s + self.bin_s;
+            if above {
+                self.bins[self.current] += end - from;
+            }
+            from = end;
+            self.current = (self.current + 1) % (EXCESS_BINS + 1);
+            self.bins[self.current] = 0.0;
+            self.current_start_s = end;
+            self.above_s = self.bins.iter().sum();
+        }
+        if above {
+            self.bins[self.current] += now_s - from;
+            self.above_s += now_s - from;
+        }
+        self.last_s = now_s;
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Supervisor {
     params: SupervisorParams,
     state: ServerState,
     cause: Option<HoldCause>,
     engaged_at_s: f64,
-    delay_excess_since_s: Option<f64>,
+    excess: ExcessWindow,
     /// Idle and parking: the limits that apply.
     parked: Option<ParkedLimits>,
     /// Every transition: (time [s], new state, cause).
@@ -78,7 +233,7 @@ impl Supervisor {
             state: ServerState::Idle,
             cause: None,
             engaged_at_s: 0.0,
-            delay_excess_since_s: None,
+            excess: ExcessWindow::new(params.delay_excess_window_s, 0.0),
             parked: None,
             transitions: Vec::with_capacity(16),
         }
@@ -95,6 +250,10 @@ impl Supervisor {
     }
     pub fn transitions(&self) -> &[(f64, ServerState, Option<HoldCause>)] {
         &self.transitions
+    }
+    /// The delay-excess window of the session (eq. 10.6).
+    pub fn excess(&self) -> &ExcessWindow {
+        &self.excess
     }
     /// Idle and armed with the parked limits.
     pub fn is_parked(&self) -> bool {
@@ -122,7 +281,7 @@ impl Supervisor {
     pub fn engage(&mut self, now_s: f64, params: SupervisorParams) {
         self.params = params;
         self.engaged_at_s = now_s;
-        self.delay_excess_since_s = None;
+        self.excess.reset(params.delay_excess_window_s, now_s);
         self.parked = None;
         self.set(now_s, ServerState::Engaged, None);
     }
@@ -179,18 +338,30 @@ impl Supervisor {
         self.state
     }
 
+    /// Eq. 10.6: the window's time above T against the fraction of W.
     fn delay_excess(&mut self, i: &SupervisorInputs) -> Option<HoldCause> {
-        match i.rtt_s {
-            Some(rtt) if rtt > self.params.certified_delay_s => {
-                let since = *self.delay_excess_since_s.get_or_insert(i.now_s);
-                (i.now_s - since >= self.params.delay_excess_hold_s)
-                    .then_some(HoldCause::DelayAboveCertified)
-            }
-            _ => {
-                self.delay_excess_since_s = None;
-                None
-            }
+        let above = self.delay_above(i);
+        self.excess.step(i.now_s, above);
+        let p = &self.params;
+        (self.excess.above_s() > p.delay_excess_fraction * p.delay_excess_window_s)
+            .then_some(HoldCause::DelayAboveCertified)
+    }
+
+    /// The delay compared with T is above it (eq. 10.6a): the latest fresh
+    /// measurement of this session through the certificate's formula, or
+    /// none for longer than the watchdog (counted from engagement when the
+    /// session has none yet).
+    fn delay_above(&self, i: &SupervisorInputs) -> bool {
+        let p = &self.params;
+        let measured = i
+            .round_trip
+            .filter(|m| m.measured_at_s >= self.engaged_at_s);
+        let since_s = measured.map_or(self.engaged_at_s, |m| m.measured_at_s);
+        if i.now_s - since_s > p.watchdog_s {
+            return true;
         }
+        measured
+            .is_some_and(|m| loop_delay_s(m.rtt_s, p.exchange_hold_delay_s) > p.certified_delay_s)
     }
 
     fn set(&mut self, now_s: f64, state: ServerState, cause: Option<HoldCause>) {
@@ -232,8 +403,10 @@ mod tests {
     fn params() -> SupervisorParams {
         SupervisorParams {
             watchdog_s: 0.02,
-            delay_excess_hold_s: 0.5,
+            delay_excess_window_s: 1.0,
+            delay_excess_fraction: 0.25,
             certified_delay_s: 0.01,
+            exchange_hold_delay_s: 0.0022,
             force_limit_n: 0.02,
             travel_min_m: 1e-6,
             travel_max_m: 99e-6,
@@ -245,7 +418,10 @@ mod tests {
             now_s,
             last_master_rx_s: Some(now_s),
             peer_alive: true,
-            rtt_s: Some(0.001),
+            round_trip: Some(RoundTrip {
+                rtt_s: 0.001,
+                measured_at_s: now_s,
+            }),
             force_n: 0.001,
             position_m: 50e-6,
             reference_m: 50e-6,
@@ -308,30 +484,239 @@ mod tests {
         }
     }
 
-    #[test]
-    fn delay_above_certified_must_last_before_it_holds() {
+    /// Inputs at `now_s` with a fresh round trip of `rtt_s`.
+    fn with_rtt(now_s: f64, rtt_s: f64) -> SupervisorInputs {
+        SupervisorInputs {
+            round_trip: Some(RoundTrip {
+                rtt_s,
+                measured_at_s: now_s,
+            }),
+            ..ok_inputs(now_s)
+        }
+    }
+
+    /// Step a fresh engagement at 10 kHz for up to `span_s`, the round trip
+    /// from `rtt_at(t)`; when it held (time since engagement), if it did.
+    fn held_after(span_s: f64, rtt_at: impl Fn(f64) -> f64) -> Option<f64> {
         let mut s = engaged();
-        let mut t = 0.0;
-        // A short excursion above T, then back: no hold.
-        for _ in 0..400 {
-            t += 1e-3;
-            let mut i = ok_inputs(t);
-            i.rtt_s = Some(0.05);
-            assert_eq!(s.step(&i), ServerState::Engaged);
+        for k in 1..=(span_s * 1e4).round() as u64 {
+            let t = k as f64 * 1e-4;
+            if s.step(&with_rtt(t, rtt_at(t))) == ServerState::Hold {
+                assert_eq!(s.cause(), Some(HoldCause::DelayAboveCertified));
+                return Some(t);
+            }
         }
-        s.step(&ok_inputs(t + 1e-3));
-        // A sustained one holds after delay_excess_hold_s.
-        let start = t + 2e-3;
-        t = start;
-        while s.state() == ServerState::Engaged {
-            t += 1e-3;
+        None
+    }
+
+    const ABOVE_S: f64 = 0.05;
+    const BELOW_S: f64 = 0.001;
+
+    #[test]
+    fn a_link_above_t_throughout_holds_after_the_fraction_of_the_window() {
+        let p = params();
+        let at = held_after(2.0, |_| ABOVE_S).expect("never held");
+        let need = p.delay_excess_fraction * p.delay_excess_window_s;
+        assert!(
+            (need..need + 2e-4).contains(&at),
+            "held at {at} s, rule {need} s"
+        );
+    }
+
+    #[test]
+    fn a_link_above_t_99_percent_of_the_time_holds() {
+        // One good sample in every hundred: the old rule reset its timer on
+        // each and never held.
+        let at = held_after(2.0, |t| {
+            if (t * 1e4).round() as u64 % 100 == 0 {
+                BELOW_S
+            } else {
+                ABOVE_S
+            }
+        })
+        .expect("never held");
+        assert!(at < 0.26, "held at {at} s");
+    }
+
+    #[test]
+    fn one_good_sample_does_not_reset() {
+        // Above T throughout but for one sample every 10 ms: held within 2 %
+        // of the all-above case (the good samples delay it by 1 %).
+        let all = held_after(2.0, |_| ABOVE_S).unwrap();
+        let gaps = held_after(2.0, |t| {
+            if (t * 1e4).round() as u64 % 100 == 50 {
+                BELOW_S
+            } else {
+                ABOVE_S
+            }
+        })
+        .unwrap();
+        assert!(gaps - all < 0.02 * all, "{gaps} vs {all}");
+    }
+
+    #[test]
+    fn brief_excursions_above_t_do_not_hold() {
+        // 0.1 s above T in every 0.5 s: at most 0.23 s of any window of
+        // W + one bin, below 0.25 s, for 10 s.
+        assert_eq!(
+            held_after(10.0, |t| if t % 0.5 < 0.1 { ABOVE_S } else { BELOW_S }),
+            None
+        );
+        // One excursion just below the fraction of the window.
+        assert_eq!(
+            held_after(3.0, |t| if (1.0..1.24).contains(&t) {
+                ABOVE_S
+            } else {
+                BELOW_S
+            }),
+            None
+        );
+        // And the same excursion, 20 ms longer than f W, holds.
+        assert!(held_after(3.0, |t| if (1.0..1.27).contains(&t) {
+            ABOVE_S
+        } else {
+            BELOW_S
+        })
+        .is_some());
+    }
+
+    #[test]
+    fn the_delay_compared_with_t_includes_the_exchange_hold() {
+        let p = params();
+        // Below T as measured, above it once the hold is added: holds.
+        let in_band = p.certified_delay_s - 0.5 * p.exchange_hold_delay_s;
+        assert!(held_after(1.0, |_| in_band).is_some());
+        // Below T with the hold: never.
+        let below = p.certified_delay_s - p.exchange_hold_delay_s - 1e-6;
+        assert_eq!(held_after(3.0, |_| below), None);
+    }
+
+    #[test]
+    fn no_fresh_measurement_counts_as_above_t_after_the_watchdog() {
+        let p = params();
+        let need = p.watchdog_s + p.delay_excess_fraction * p.delay_excess_window_s;
+        // Master messages keep arriving (no watchdog) but the last round trip,
+        // a good one, was measured at 0.1 s.
+        let mut s = engaged();
+        let mut held = None;
+        for k in 1..=20_000u64 {
+            let t = k as f64 * 1e-4;
             let mut i = ok_inputs(t);
-            i.rtt_s = Some(0.05);
-            s.step(&i);
-            assert!(t - start < 0.6, "never held");
+            i.round_trip = Some(RoundTrip {
+                rtt_s: BELOW_S,
+                measured_at_s: t.min(0.1),
+            });
+            if s.step(&i) == ServerState::Hold {
+                held = Some(t);
+                break;
+            }
         }
+        let at = held.expect("a stale round trip never held");
         assert_eq!(s.cause(), Some(HoldCause::DelayAboveCertified));
-        assert!(t - start >= 0.5 - 1e-9);
+        let expect = 0.1 + need;
+        assert!(
+            (expect..expect + 2e-4).contains(&at),
+            "held at {at}, expected {expect}"
+        );
+
+        // No measurement at all in this session (one from before it does
+        // not count): above T from the watchdog time after engagement.
+        let mut s = Supervisor::new(params());
+        s.engage(5.0, params());
+        let mut held = None;
+        for k in 1..=20_000u64 {
+            let t = 5.0 + k as f64 * 1e-4;
+            let mut i = ok_inputs(t);
+            i.round_trip = Some(RoundTrip {
+                rtt_s: BELOW_S,
+                measured_at_s: 4.9,
+            });
+            if s.step(&i) == ServerState::Hold {
+                held = Some(t - 5.0);
+                break;
+            }
+        }
+        let at = held.expect("never held without a measurement");
+        assert!(
+            (need..need + 2e-4).contains(&at),
+            "held at {at}, expected {need}"
+        );
+    }
+
+    /// Time above T over [now - W, now] of a 0/1 signal sampled at `ts`
+    /// (each interval (t_k-1, t_k] takes sample k's value), computed directly.
+    fn exact_above_s(ts: &[f64], above: &[bool], now: f64, w: f64) -> f64 {
+        (1..ts.len())
+            .filter(|&k| ts[k] <= now && above[k])
+            .map(|k| (ts[k].min(now) - ts[k - 1].max(now - w)).max(0.0))
+            .sum()
+    }
+
+    #[test]
+    fn the_window_is_between_the_exact_sliding_value_and_one_bin_more() {
+        use rand::{RngExt, SeedableRng};
+        let w = 1.0;
+        let bin = w / EXCESS_BINS as f64;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        let mut win = ExcessWindow::new(w, 0.0);
+        let (mut ts, mut above) = (vec![0.0], vec![false]);
+        let mut t = 0.0;
+        let mut state = false;
+        for k in 0..60_000 {
+            // Irregular samples (late ticks up to 3 ms, one 1.5 s stall) and
+            // runs above and below T of random length.
+            t += if k == 30_000 {
+                1.5
+            } else {
+                rng.random_range(5e-5..3e-4)
+            };
+            if k % 7 == 0 && rng.random_range(0.0..1.0) < 0.1 {
+                state = !state;
+            }
+            win.step(t, state);
+            ts.push(t);
+            above.push(state);
+            if k % 997 == 0 {
+                let exact = exact_above_s(&ts, &above, t, w);
+                let got = win.above_s();
+                assert!(
+                    got >= exact - 1e-9 && got <= exact + bin + 1e-9,
+                    "t {t}: window {got}, exact {exact}"
+                );
+            }
+        }
+        // Steps in time that go back add nothing.
+        let before = win.above_s();
+        win.step(t - 1.0, true);
+        assert_eq!(win.above_s(), before);
+    }
+
+    #[test]
+    fn a_round_trip_is_fresh_only_when_it_echoes_a_newer_slave_message() {
+        let header = |echo_s: f64, hold_s: f64| Header {
+            seq: 0,
+            sent_at_s: 0.0,
+            sent_at_unix_s: None,
+            echo_peer_sent_at_s: Some(echo_s),
+            echo_hold_s: hold_s,
+        };
+        let mut r = RoundTripTracker::default();
+        r.on_message(&header(1.0, 0.0005), 1.002);
+        let first = r.latest().unwrap();
+        assert!((first.rtt_s - 0.0015).abs() < 1e-12);
+        assert_eq!(first.measured_at_s, 1.002);
+        // The master heard nothing new from the slave: the same echo, held
+        // longer. No new measurement, however good it looks.
+        r.on_message(&header(1.0, 0.0105), 1.012);
+        assert_eq!(r.latest(), Some(first));
+        // A newer slave message echoed: a new measurement.
+        r.on_message(&header(1.011, 0.0005), 1.013);
+        assert_eq!(r.latest().unwrap().measured_at_s, 1.013);
+        // No echo: nothing.
+        let mut h = header(2.0, 0.0);
+        h.echo_peer_sent_at_s = None;
+        r.on_message(&h, 2.1);
+        assert_eq!(r.latest().unwrap().measured_at_s, 1.013);
     }
 
     #[test]
@@ -367,7 +752,10 @@ mod tests {
             now_s: 1e3,
             last_master_rx_s: None,
             peer_alive: false,
-            rtt_s: Some(10.0),
+            round_trip: Some(RoundTrip {
+                rtt_s: 10.0,
+                measured_at_s: 0.0,
+            }),
             force_n: 0.0,
             position_m: 0.0,
             reference_m: 0.0,

@@ -25,7 +25,7 @@ use teleop_common::hysteresis::PiCompensator;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
 use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
-use teleop_common::safety::SupervisorParams;
+use teleop_common::safety::{RoundTripTracker, SupervisorParams};
 use teleop_common::site::figures::HoldLog;
 use teleop_common::site::ramp::Conditioning;
 use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlavePhase, SlaveSite};
@@ -179,7 +179,8 @@ pub struct SlaveLoop<D: ServerStage> {
     unix_offset_s: Option<f64>,
     t0_s: Option<f64>,
     last_master_rx_s: Option<f64>,
-    last_rtt_s: Option<f64>,
+    /// The latest fresh round trip of the master's echoes.
+    round_trip: RoundTripTracker,
     last_theta_rad: f64,
     last_fh_n: f64,
     voltage_v: f64,
@@ -211,7 +212,7 @@ impl<D: ServerStage> SlaveLoop<D> {
             unix_offset_s: None,
             t0_s: None,
             last_master_rx_s: None,
-            last_rtt_s: None,
+            round_trip: RoundTripTracker::default(),
             last_theta_rad: 0.0,
             last_fh_n: 0.0,
             reference_m: 0.0,
@@ -269,7 +270,7 @@ impl<D: ServerStage> SlaveLoop<D> {
                 master,
                 last_master_rx_s: self.last_master_rx_s,
                 peer_alive: self.io.flags.peer_alive.load(Ordering::Relaxed),
-                rtt_s: self.last_rtt_s,
+                round_trip: self.round_trip.latest(),
             },
             dt,
         );
@@ -399,9 +400,7 @@ impl<D: ServerStage> SlaveLoop<D> {
         }
         self.headers.on_peer_message(&m.header, r.received_at_s);
         self.last_master_rx_s = Some(r.received_at_s);
-        if r.rtt_s.is_some() {
-            self.last_rtt_s = r.rtt_s;
-        }
+        self.round_trip.on_message(&m.header, r.received_at_s);
         self.last_theta_rad = m.theta_rad;
         self.last_fh_n = m.operator_force_n;
         self.session.master.on_message(rx_t);
@@ -618,11 +617,13 @@ mod tests {
             let t = self.now();
             let r = Received {
                 msg: MasterState {
+                    // Echoes a slave message sent 200 us ago, held 0 s:
+                    // a fresh round trip of 200 us.
                     header: Header {
                         seq,
                         sent_at_s: t,
                         sent_at_unix_s: None,
-                        echo_peer_sent_at_s: None,
+                        echo_peer_sent_at_s: Some(t - 200e-6),
                         echo_hold_s: 0.0,
                     },
                     session_token: token,
@@ -829,6 +830,7 @@ mod tests {
                 if k > 1000 {
                     let t0 = rig.now();
                     let mut m = *rig.master_rx_peek();
+                    m.msg.header.echo_peer_sent_at_s = Some(t0 - 2.0 * t);
                     m.rtt_s = Some(2.0 * t);
                     m.received_at_s = t0;
                     rig.master_tx.write(m);
@@ -842,11 +844,16 @@ mod tests {
         }
         let k = held_after.expect("never held");
         assert_eq!(rig.snap().cause, Some(HoldCause::DelayAboveCertified));
+        // The first echoes of the longer round trip echo slave messages older
+        // than the last one counted: no fresh measurement until they catch
+        // up (2 T later), which counts as above T after the watchdog. So
+        // above T from one watchdog after the change: held f W after that.
         let excess_s = (k - 1000) as f64 * 1e-4;
-        let need = rig.cfg.link.delay_excess_hold_s;
+        let need = rig.cfg.link.delay_excess_fraction * rig.cfg.link.delay_excess_window_s
+            + rig.cfg.watchdog_s(t);
         assert!(
-            excess_s >= need && excess_s < need + 0.01,
-            "held after {excess_s} s"
+            excess_s >= need && excess_s < need + 0.002,
+            "held after {excess_s} s, expected {need} s"
         );
     }
 

@@ -12,7 +12,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
-use teleop_common::protocol::{MasterState, ServerState, SlaveState};
+use teleop_common::protocol::{Header, MasterState, ServerState, SlaveState};
 use teleop_common::record::Row;
 use teleop_common::site::slave::SlaveSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
@@ -105,6 +105,16 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     let mut seq = 0u64;
     let mut send =
         |tx: &mut teleop_net::handoff::LatestWriter<Received<MasterState>>, t: f64, theta: f64| {
+            // Each message echoes a slave message sent 300 us before: a
+            // fresh round trip, as a live master's would be.
+            let slave = Header {
+                seq: 0,
+                sent_at_s: t - 300e-6,
+                sent_at_unix_s: None,
+                echo_peer_sent_at_s: None,
+                echo_hold_s: 0.0,
+            };
+            h.on_peer_message(&slave, t);
             let msg = MasterState {
                 header: h.next(t),
                 session_token: token,

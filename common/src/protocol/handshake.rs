@@ -8,6 +8,9 @@
 //! - [`SlaveSide`]: what the server runs (its config).
 //! - [`Pair`]: the two together: the combined two-port (DESIGN §5) and the
 //!   certified round trip [`Pair::certified_delay_s`], the one formula.
+//! - [`loop_delay_s`]: the delay a network round trip makes in the loops,
+//!   the one quantity compared with T, by the certificate and by the
+//!   supervisor in session.
 //! - [`evaluate`]: version, scaling, then the absolute-stability check of
 //!   the pair at every delay up to T: [`Decision::Accept`] with a
 //!   [`Certificate`], or [`Decision::Refuse`] with the reason and the
@@ -132,10 +135,18 @@ fn two_port_of(
     }
 }
 
-/// The certified round trip T (DESIGN §9, eq. 9.2): the larger of the declared bound
-/// and the measured p99 times the margin, plus the exchange's worst-case
-/// sample-and-hold. The one formula: handshake, config and offline runner
-/// all come here.
+/// The round-trip delay the loops see for a network round trip [s] (DESIGN
+/// §9, eq. 9.2): the transit (what the probes and the header echo measure,
+/// eq. 8.1, without the peer's hold) plus the exchange's worst-case
+/// sample-and-hold. The one quantity compared with T: the certificate
+/// counts its bound this way, the supervisor its measurements.
+pub fn loop_delay_s(network_round_trip_s: f64, exchange_hold_delay_s: f64) -> f64 {
+    network_round_trip_s + exchange_hold_delay_s
+}
+
+/// The certified round trip T (DESIGN §9, eq. 9.2): [`loop_delay_s`] of the
+/// larger of the declared bound and the measured p99 times the margin. The
+/// one formula: handshake, config and offline runner all come here.
 pub fn certified_delay_s(
     declared_delay_bound_s: f64,
     rtt_margin: f64,
@@ -143,7 +154,7 @@ pub fn certified_delay_s(
     exchange_hold_delay_s: f64,
 ) -> f64 {
     let measured = measured_rtt_p99_s.map_or(0.0, |r| r * rtt_margin);
-    declared_delay_bound_s.max(measured) + exchange_hold_delay_s
+    loop_delay_s(declared_delay_bound_s.max(measured), exchange_hold_delay_s)
 }
 
 /// The sample-and-hold delay the exchange adds to the round trip [s] (DESIGN

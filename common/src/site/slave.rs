@@ -30,7 +30,7 @@ use crate::control::ControlError;
 use crate::device::StageSensors;
 use crate::hysteresis::Compensator;
 use crate::protocol::messages::{HoldCause, ServerState};
-use crate::safety::{ParkedLimits, Supervisor, SupervisorInputs, SupervisorParams};
+use crate::safety::{ParkedLimits, RoundTrip, Supervisor, SupervisorInputs, SupervisorParams};
 
 pub use super::ramp::{SETTLE_TIME_S, SETTLE_TOLERANCE_M};
 
@@ -69,8 +69,9 @@ pub struct SlaveCycleInputs {
     pub last_master_rx_s: Option<f64>,
     /// The client's liveliness token is present.
     pub peer_alive: bool,
-    /// Latest round-trip measurement [s].
-    pub rtt_s: Option<f64>,
+    /// Latest fresh round-trip measurement
+    /// ([`crate::safety::RoundTripTracker`]).
+    pub round_trip: Option<RoundTrip>,
 }
 
 /// What one slave sample produced.
@@ -443,7 +444,7 @@ impl<C: Compensator> SlaveSite<C> {
             now_s: i.now_s,
             last_master_rx_s: i.last_master_rx_s,
             peer_alive: i.peer_alive,
-            rtt_s: i.rtt_s,
+            round_trip: i.round_trip,
             force_n: i.sensors.force_n,
             position_m: i.sensors.position_m,
             reference_m: out.reference_m,
@@ -685,7 +686,10 @@ mod tests {
             master: Some(m),
             last_master_rx_s: Some(now_s),
             peer_alive: true,
-            rtt_s: Some(0.001),
+            round_trip: Some(RoundTrip {
+                rtt_s: 0.001,
+                measured_at_s: now_s,
+            }),
         }
     }
 
@@ -873,7 +877,7 @@ mod tests {
             master: None,
             last_master_rx_s: None,
             peer_alive: false,
-            rtt_s: None,
+            round_trip: None,
         }
     }
 

@@ -25,7 +25,7 @@ use teleop_common::config::Config;
 use teleop_common::device::{MasterSensors, StageDriver, StageSensors};
 use teleop_common::hysteresis::{HysteresisModel, PiCompensator};
 use teleop_common::protocol::messages::{HoldCause, ServerState};
-use teleop_common::safety::SupervisorParams;
+use teleop_common::safety::{RoundTrip, SupervisorParams};
 use teleop_common::site::master::{master_sample, MasterCycleOutputs, MasterSite};
 use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlavePhase, SlaveSite};
 use teleop_world::{SimMaster, SimStage, WorldParams};
@@ -272,7 +272,7 @@ impl Teleop {
                 master: None,
                 last_master_rx_s: None,
                 peer_alive: true,
-                rtt_s: None,
+                round_trip: None,
             },
             self.dt_slave_s,
         );
@@ -427,7 +427,12 @@ impl Teleop {
             master: master.filter(|_| self.in_session),
             last_master_rx_s: arrival.filter(|_| self.in_session).map(|a| a as f64 * 1e-9),
             peer_alive: true,
-            rtt_s: arrival.filter(|_| self.in_session).map(|_| self.rtt_s),
+            // Every master state the link delivers echoes a newer slave
+            // state: a fresh round trip of T1 + T2 at each arrival.
+            round_trip: arrival.filter(|_| self.in_session).map(|a| RoundTrip {
+                rtt_s: self.rtt_s,
+                measured_at_s: a as f64 * 1e-9,
+            }),
         };
         let out = self.slave_site.step(&inputs, self.dt_slave_s);
         let applied = self.stage.write_voltage(out.voltage_v, self.dt_slave_s);
