@@ -177,7 +177,7 @@ pub struct LinkConfig {
     /// from the rates and the certified delay.
     pub watchdog_s: f64,
     /// W: the sliding window over which the time above the certified delay
-    /// is measured (DESIGN §10, eq. 10.6) [s].
+    /// is measured (DESIGN §10, eq. 10.10) [s].
     pub delay_excess_window_s: f64,
     /// Hold when the round trip (with the exchange hold, as T counts it)
     /// was above T for more than this fraction of W [-].

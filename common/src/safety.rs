@@ -10,9 +10,9 @@
 //! decides; what Hold does to the stage (a bounded ramp to the safe position)
 //! is the slave site's business.
 //!
-//! The delay check (DESIGN §10, eq. 10.6) compares with T what the
-//! certificate compares with T: the measured network round trip plus the
-//! exchange's sample-and-hold ([`loop_delay_s`]). A round trip that has not
+//! The delay check (DESIGN §10, eqs. 10.6, 10.9, 10.10) compares with T
+//! what the certificate compares with T: the measured network round trip
+//! plus the exchange's sample-and-hold ([`loop_delay_s`]). A round trip that has not
 //! been measured afresh for the watchdog time counts as above T. It holds
 //! when the time above T over a sliding window exceeds a fraction of the
 //! window ([`ExcessWindow`]), so neither one good sample nor a link above T
@@ -27,7 +27,7 @@ pub struct SupervisorParams {
     /// No master message for this long holds [s]; also how long a round
     /// trip counts as measured after its measurement.
     pub watchdog_s: f64,
-    /// The delay-excess window W [s] (eq. 10.6).
+    /// The delay-excess window W [s] (eq. 10.10).
     pub delay_excess_window_s: f64,
     /// Hold when the time above T within W exceeds this fraction of W [-].
     pub delay_excess_fraction: f64,
@@ -119,7 +119,7 @@ pub struct SupervisorInputs {
 pub const EXCESS_BINS: usize = 32;
 
 /// The time the delay was above T within the last W seconds (DESIGN §10,
-/// eq. 10.6), kept in a fixed ring of time bins of width W/EXCESS_BINS: no
+/// eq. 10.10), kept in a fixed ring of time bins of width W/EXCESS_BINS: no
 /// allocation, O(1) per sample (a sample after a stall clears at most the
 /// whole ring). Each sample's interval since the previous one counts as
 /// above T when the sample is, split exactly across bin boundaries.
@@ -172,7 +172,8 @@ impl ExcessWindow {
     /// A sample at `now_s`: the time since the previous one was above T or
     /// not. A sample earlier than the previous one adds nothing.
     pub fn step(&mut self, now_s: f64, above: bool) {
-        if !(now_s > self.last_s) {
+        // Also refuses a NaN time.
+        if now_s.partial_cmp(&self.last_s) != Some(std::cmp::Ordering::Greater) {
             return;
         }
         if !(self.bin_s > 0.0 && self.bin_s.is_finite()) {
@@ -251,7 +252,7 @@ impl Supervisor {
     pub fn transitions(&self) -> &[(f64, ServerState, Option<HoldCause>)] {
         &self.transitions
     }
-    /// The delay-excess window of the session (eq. 10.6).
+    /// The delay-excess window of the session (eq. 10.10).
     pub fn excess(&self) -> &ExcessWindow {
         &self.excess
     }
@@ -347,7 +348,7 @@ impl Supervisor {
             .then_some(HoldCause::DelayAboveCertified)
     }
 
-    /// The delay compared with T is above it (eq. 10.6a): the latest fresh
+    /// The delay compared with T is above it (eq. 10.9): the latest fresh
     /// measurement of this session through the certificate's formula, or
     /// none for longer than the watchdog (counted from engagement when the
     /// session has none yet).
@@ -528,7 +529,7 @@ mod tests {
         // One good sample in every hundred: the old rule reset its timer on
         // each and never held.
         let at = held_after(2.0, |t| {
-            if (t * 1e4).round() as u64 % 100 == 0 {
+            if ((t * 1e4).round() as u64).is_multiple_of(100) {
                 BELOW_S
             } else {
                 ABOVE_S
