@@ -34,7 +34,7 @@ pub struct Args {
     /// A built-in preset: paper, loopback or wan [default: loopback].
     #[arg(long, value_name = "NAME")]
     pub preset: Option<String>,
-    /// Override one config key, e.g. --set link.delay_excess_hold_s=0.2
+    /// Override one config key, e.g. --set link.delay_excess_window_s=2.0
     /// (repeatable; world.* keys reach the simulated world).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,

@@ -28,7 +28,7 @@ fn loopback_is_accepted_and_paper_is_refused_with_the_reason() {
         if c["handshake"] == "refused" && attempt < 3 {
             let why = c["refusal"].as_str().unwrap_or_default().to_string();
             let at_s = why
-                .split("round-trip delay of ")
+                .split("every round-trip delay up to ")
                 .nth(1)
                 .and_then(|r| r.split(" ms").next())
                 .and_then(|ms| ms.parse::<f64>().ok())
