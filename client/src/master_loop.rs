@@ -181,7 +181,7 @@ impl<D: ClientDevice> MasterLoop<D> {
                 session_token: token,
                 theta_rad: out.theta_rad,
                 theta_dot_rad_s: out.theta_dot_rad_s,
-                theta_ddot_desired_rad_s2: out.theta_ddot_desired_rad_s2,
+                theta_ddot_rad_s2: out.theta_ddot_rad_s2,
                 operator_force_n: out.operator_force_n,
             });
         }

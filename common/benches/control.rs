@@ -30,7 +30,7 @@ fn benches(c: &mut Criterion) {
                 fe_n: 1e-3,
                 theta_rad: x / kp,
                 theta_dot_rad_s: 0.0,
-                theta_ddot_desired_rad_s2: 0.0,
+                theta_ddot_rad_s2: 0.0,
             };
             black_box(slave.step(black_box(&i), 1e-4).unwrap())
         })
@@ -61,7 +61,7 @@ fn benches(c: &mut Criterion) {
                 fe_n: 1e-3,
                 theta_rad: x / kp,
                 theta_dot_rad_s: 0.0,
-                theta_ddot_desired_rad_s2: 0.0,
+                theta_ddot_rad_s2: 0.0,
             };
             black_box(full.step(black_box(&i), 1e-4).unwrap())
         })

@@ -13,7 +13,7 @@ use crate::control::filter::FilterSpec;
 use crate::control::master::MasterParams;
 use crate::control::smcpe::SlaveParams;
 use crate::protocol::handshake::{Certificate, MasterSide, Pair, SlaveSide};
-use crate::protocol::messages::{MasterImpedance, SlaveImpedance};
+use crate::protocol::messages::{MasterImpedance, MasterPlant, SlaveImpedance};
 use crate::safety::{ParkedLimits, SupervisorParams, EXCESS_BINS};
 use crate::site::master::MasterSiteParams;
 use crate::site::slave::SlaveSiteParams;
@@ -516,6 +516,12 @@ impl Config {
                 stiffness_n_m_per_rad: m.desired.stiffness,
                 lever_arm_m: m.lever_arm,
             },
+            plant: MasterPlant {
+                inertia_kg_m2: m.plant.inertia,
+                damping_n_m_s_per_rad: m.plant.damping,
+                stiffness_n_m_per_rad: m.plant.stiffness,
+            },
+            velocity_cutoff_hz: m.velocity_cutoff_hz,
             position_scale_m_per_rad: self.scaling.position,
             force_scale: self.scaling.force,
             force_filter: self.filters.force,
@@ -537,6 +543,7 @@ impl Config {
             position_scale_m_per_rad: self.scaling.position,
             position_filter: self.filters.position,
             slave_rate_hz: s.rate_hz,
+            controller: self.slave_params(),
             link_rate_hz: self.link.rate_hz,
             declared_delay_bound_s: self.link.delay_bound_s,
             rtt_margin: self.link.rtt_margin,

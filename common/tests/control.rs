@@ -151,7 +151,7 @@ fn inputs(xs_m: f64, fe_n: f64, th: (f64, f64, f64)) -> SlaveInputs {
         fe_n,
         theta_rad: th.0,
         theta_dot_rad_s: th.1,
-        theta_ddot_desired_rad_s2: th.2,
+        theta_ddot_rad_s2: th.2,
     }
 }
 
@@ -604,9 +604,9 @@ fn non_finite_inputs_never_reach_the_command() {
             },
         ),
         (
-            "theta_ddot_desired_rad_s2",
+            "theta_ddot_rad_s2",
             SlaveInputs {
-                theta_ddot_desired_rad_s2: f64::NAN,
+                theta_ddot_rad_s2: f64::NAN,
                 ..good
             },
         ),
@@ -820,14 +820,13 @@ fn push(t: f64) -> f64 {
 
 /// Run the master against its plant; `fe(t)` is the received force before
 /// Ff and `ff(t)` what the desired model sees after Ff. Returns the worst
-/// |theta - theta_desired| relative to the peak |theta_desired|, and the same
-/// for theta''_d against the desired model's acceleration.
+/// |theta - theta_desired| relative to the peak |theta_desired|.
 fn master_vs_desired(
     p: MasterParams,
     fe: impl Fn(f64) -> f64,
     ff: impl Fn(f64) -> f64,
     estimate_velocity: bool,
-) -> (f64, f64) {
+) -> f64 {
     let mut c = MasterController::new(p).unwrap();
     let mut motor = Motor {
         p,
@@ -836,7 +835,7 @@ fn master_vs_desired(
     };
     let (mut th_d, mut dth_d) = (0.0, 0.0);
     let mut svf = StateVariableFilter::new(1_000.0, FS).unwrap();
-    let (mut worst, mut peak, mut worst_a, mut peak_a) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let (mut worst, mut peak) = (0.0f64, 0.0f64);
     for k in 0..10_000 {
         let t = k as f64 * DT;
         let dth = if estimate_velocity {
@@ -858,14 +857,7 @@ fn master_vs_desired(
         assert!(!out.saturated);
         worst = worst.max((motor.th - th_d).abs());
         peak = peak.max(th_d.abs());
-        // The desired model's acceleration now (eq. 9).
         let rhs = p.lever_arm_m * (push(t) - p.force_scale * ff(t));
-        let acc_d = (rhs
-            - p.desired_damping_n_m_s_per_rad * dth_d
-            - p.desired_stiffness_n_m_per_rad * th_d)
-            / p.desired_inertia_kg_m2;
-        worst_a = worst_a.max((out.theta_ddot_desired_rad_s2 - acc_d).abs());
-        peak_a = peak_a.max(acc_d.abs());
         motor.advance(out.torque_nm, push(t));
         advance_msd(
             p.desired_inertia_kg_m2,
@@ -876,7 +868,7 @@ fn master_vs_desired(
             &mut dth_d,
         );
     }
-    (worst / peak, worst_a / peak_a)
+    worst / peak
 }
 
 /// Table 1: the handle feels j̄m, b̄m, k̄m under a known Fh and Fe (eq. 9).
@@ -885,16 +877,15 @@ fn master_feels_the_desired_impedance() {
     let p = paper_master();
     // 2 uN of cell force from 0.3 s (0.8 mN at the handle, kf = 400).
     let fe = |t: f64| if t >= 0.3 { 2e-6 } else { 0.0 };
-    let (dev, dev_a) = master_vs_desired(p, fe, fe, false);
+    let dev = master_vs_desired(p, fe, fe, false);
     assert!(dev < 5e-3, "theta deviates by {dev} of its peak");
-    assert!(dev_a < 1e-2, "theta''_d deviates by {dev_a} of its peak");
     // With a spring on both sides and the velocity estimated from the angle.
     let p = MasterParams {
         plant_stiffness_n_m_per_rad: 2e-3,
         desired_stiffness_n_m_per_rad: 5e-4,
         ..paper_master()
     };
-    let (dev, _) = master_vs_desired(p, fe, fe, true);
+    let dev = master_vs_desired(p, fe, fe, true);
     assert!(dev < 1e-2, "with k and estimated velocity: {dev}");
 }
 
@@ -938,8 +929,8 @@ fn master_filters_the_received_force() {
             "t {t}"
         );
     }
-    let (dev, dev_a) = master_vs_desired(p, fe, ff, false);
-    assert!(dev < 5e-3 && dev_a < 2e-2, "{dev} {dev_a}");
+    let dev = master_vs_desired(p, fe, ff, false);
+    assert!(dev < 5e-3, "{dev}");
 }
 
 #[test]
@@ -963,9 +954,6 @@ fn master_torque_saturates_and_says_so() {
         )
         .unwrap();
     assert_eq!(out.torque_nm, -p.torque_limit_nm);
-    // theta''_d still tells the slave what the desired impedance would do.
-    let want = p.lever_arm_m * -1e4 / p.desired_inertia_kg_m2;
-    assert!((out.theta_ddot_desired_rad_s2 - want).abs() < 1e-9 * want.abs());
 }
 
 #[test]

@@ -70,9 +70,12 @@ fn loopback_is_accepted_with_the_hold_delays_added() {
     );
     assert!(c.report().absolutely_stable && !c.unstable_override);
     assert!(c.eta_min() >= 1.0 - 1e-9);
-    // The certificate: the largest tolerated T (12.3 ms, the preset says) and the margin.
+    // The certificate: the largest tolerated T (53 ms, the preset says),
+    // ideal and as built, and the margin.
+    assert!(c.certification.as_built.passes);
     let max = c.max_delay_s().unwrap();
-    assert!((0.0122..0.0125).contains(&max), "{max}");
+    assert!((0.0530..0.0536).contains(&max), "{max}");
+    assert!(max <= c.report().max_delay_s.unwrap());
     assert!((c.margin_s().unwrap() - (max - 0.0102)).abs() < 1e-15);
     // Watchdog: 10 link periods + T.
     assert!((c.watchdog_s() - (0.010 + 0.0102)).abs() < 1e-12);
@@ -89,15 +92,15 @@ fn loopback_is_accepted_with_the_hold_delays_added() {
 fn a_measured_round_trip_above_the_bound_raises_t() {
     let cfg = preset("loopback");
     let req = cfg.master_side().request("op", None);
-    // 7 ms x 1.5 = 10.5 ms > the 8 ms bound; + 2.2 ms = 12.7 ms: beyond
-    // the 12.3 ms these gains tolerate.
-    match evaluate(&cfg.slave_side(), &req, Some(7e-3), false) {
+    // 40 ms x 1.5 = 60 ms > the 8 ms bound; + 2.2 ms = 62.2 ms: beyond
+    // the 53 ms these gains tolerate.
+    match evaluate(&cfg.slave_side(), &req, Some(40e-3), false) {
         Decision::Refuse(Refusal::Unstable {
             certified_delay_s,
             max_delay_s,
             ..
         }) => {
-            assert!((certified_delay_s - 0.0127).abs() < 1e-12);
+            assert!((certified_delay_s - 0.0622).abs() < 1e-12);
             assert!(max_delay_s.unwrap() < certified_delay_s);
         }
         other => panic!("{other:?}"),
@@ -106,11 +109,14 @@ fn a_measured_round_trip_above_the_bound_raises_t() {
 
 #[test]
 fn a_pair_that_passes_at_t_but_not_below_it_is_refused() {
-    // `loopback`'s operator feel with a softer, more damped slave and a
-    // 32 Hz force filter, declared for 28 ms: T = 30.2 ms passes the check
-    // at T alone, 15 ms does not (tests/stability.rs has the two-port).
+    // `loopback`'s operator feel with the ideal two-port of a lighter,
+    // softer slave (m̄s = 0.8 kg), kf = 100 and a 32 Hz force filter,
+    // declared for 28 ms: T = 30.2 ms passes the ideal check at T alone,
+    // 15 ms does not (tests/stability.rs has the two-port).
     let cfg = preset("loopback")
         .with_overrides(&[
+            "slave.desired.mass=0.8".into(),
+            "scaling.force=100".into(),
             "slave.desired.damping=220".into(),
             "slave.desired.stiffness=1500".into(),
             "filters.force.cutoff_hz=32".into(),
@@ -146,7 +152,11 @@ fn a_pair_that_passes_at_t_but_not_below_it_is_refused() {
     };
     assert_eq!(*certified_delay_s, t);
     assert!(*eta_min < 1.0);
-    assert!(max_delay_s.is_some_and(|m| m < 0.009), "{max_delay_s:?}");
+    // The ideal two-port tolerates up to ~9 ms; the loops as built no
+    // delay at all (m̄s below the stage's mass, see below): none passes both.
+    let ideal = check_stability(&cfg.two_port(), t).unwrap().max_delay_s;
+    assert!(ideal.is_some_and(|m| m < 0.009), "{ideal:?}");
+    assert_eq!(*max_delay_s, None);
     assert!(
         failed_condition.contains("holds at T but not at every shorter round trip"),
         "{failed_condition}"
@@ -160,13 +170,31 @@ fn a_pair_that_passes_at_t_but_not_below_it_is_refused() {
             assert!(is_stable_up_to_delay(&q, t).unwrap(), "{s:?}");
         }
     }
-    // The same pair at the shorter declared bound it does tolerate is
-    // accepted, and its certificate covers every delay up to T.
+    // At the shorter declared bound it does tolerate, the ideal two-port
+    // passes every delay up to T; the loops as built do not (m̄s = 0.8 kg
+    // is below the stage's 2.17 kg: the mass reduction makes the stage
+    // active at high frequency), and the refusal says so.
     let ok = cfg
         .with_overrides(&["link.delay_bound_s=0.006".into()])
         .unwrap();
-    let c = accepted(ok.pair().decide(None, false));
-    assert!(c.certified_delay_s() <= c.max_delay_s().unwrap());
+    let c = ok.pair().certify(None).unwrap();
+    assert!(c.report.absolutely_stable);
+    assert!(c.certified_delay_s <= c.report.max_delay_s.unwrap());
+    assert!(!c.as_built.passes);
+    let Decision::Refuse(Refusal::Unstable {
+        failed_condition,
+        suggestions,
+        ..
+    }) = ok.pair().decide(None, false)
+    else {
+        panic!("accepted though the loops as built are active")
+    };
+    assert!(
+        failed_condition.contains("stage as built is active")
+            && failed_condition.contains("the ideal two-port passes"),
+        "{failed_condition}"
+    );
+    assert!(suggestions.is_empty());
 }
 
 #[test]
@@ -188,7 +216,13 @@ fn paper_gains_are_refused_with_the_reason_and_suggestions() {
         panic!("{r:?}")
     };
     assert!(*eta_min < 1.0);
-    assert!(max_delay_s.unwrap() < 1e-4, "{max_delay_s:?}");
+    // The ideal two-port tolerates no delay (the tail); the loops as built
+    // not even zero (Re h11 < 0: 4 mN s/m of desired damping through a
+    // 200 Hz velocity filter): none passes both.
+    let ideal = check_stability(&cfg.two_port(), 0.0).unwrap().max_delay_s;
+    assert!(ideal.is_some_and(|m| m < 1e-4), "{ideal:?}");
+    assert!(!cfg.pair().certify(None).unwrap().as_built.passes);
+    assert_eq!(*max_delay_s, None);
     // 0.4 s declared + 2/10 kHz + 2/10 kHz.
     assert!((certified_delay_s - 0.4004).abs() < 1e-12);
     assert!(
@@ -210,7 +244,7 @@ fn paper_gains_are_refused_with_the_reason_and_suggestions() {
     // --allow-unstable accepts, flagged.
     let c = accepted(evaluate(&cfg.slave_side(), &req, Some(200e-6), true));
     assert!(c.unstable_override);
-    assert!(c.margin_s().unwrap() < 0.0);
+    assert_eq!(c.margin_s(), None);
 }
 
 #[test]

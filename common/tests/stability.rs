@@ -121,8 +121,9 @@ fn max_delay_matches_low_frequency_bound_when_it_binds() {
         - lag;
     assert!(closed > 0.02 && closed < 0.2, "closed {closed}");
     let md = max_delay_s(&p).unwrap().unwrap();
+    // The bisection stops at 1e-7 of T: nothing else separates the two.
     assert!(
-        (md - closed).abs() < 0.03 * closed,
+        (md - closed).abs() < 2e-7 * closed,
         "max delay {md} vs closed form {closed}"
     );
     assert!(is_absolutely_stable(&p, 0.99 * md).unwrap());
@@ -131,8 +132,9 @@ fn max_delay_matches_low_frequency_bound_when_it_binds() {
     let mut q = p;
     q.slave_stiffness_n_per_m *= 0.5;
     let md2 = max_delay_s(&q).unwrap().unwrap();
+    // (T + lag) = sqrt(4 b̄m b̄s / (Lm kp kf)) / k̄s: halving k̄s doubles it.
     assert!(
-        ((md2 + lag) / (md + lag) - 2.0).abs() < 0.06,
+        ((md2 + lag) / (md + lag) - 2.0).abs() < 1e-6,
         "{md2} vs {md}"
     );
 }
@@ -292,6 +294,26 @@ fn random_two_ports_agree_with_brute_force() {
                 "case {i}: {} vs brute {m}",
                 c.eta_min
             );
+            // And the refusal is right: the failure it names is there.
+            match c.omega_at_min_rad_s {
+                // eta straight from h11..h22 at the reported frequency.
+                Some(w) if w > 0.0 => assert!(
+                    eta_from_h(&p, t, w) < 1.0 - 1e-9,
+                    "case {i}: refused at w = {w}, where eta_from_h = {}",
+                    eta_from_h(&p, t, w)
+                ),
+                // Just above w = 0: the low-frequency bound is below T.
+                Some(_) => assert!(
+                    c.low_frequency_delay_bound_s.is_some_and(|b| b < t),
+                    "case {i}: refused at w -> 0 with bound {:?} >= T = {t}",
+                    c.low_frequency_delay_bound_s
+                ),
+                // As w -> inf: brute force far out sees eta near the limit.
+                None => assert!(
+                    brute_min(&p, t, 1e5, 1e8).0 < 1.0 - 1e-6,
+                    "case {i}: refused in the tail, but eta >= 1 up to 1e8 rad/s"
+                ),
+            }
         }
     }
     assert!(passes >= 5 && fails >= 5, "passes {passes} fails {fails}");
@@ -575,6 +597,8 @@ fn passes_at_t_not_below() -> TwoPortParams {
     Config::preset("loopback")
         .unwrap()
         .with_overrides(&[
+            "slave.desired.mass=0.8".into(),
+            "scaling.force=100".into(),
             "slave.desired.damping=220".into(),
             "slave.desired.stiffness=1500".into(),
             "filters.force.cutoff_hz=32".into(),

@@ -87,7 +87,7 @@ fn master_state(h: &mut HeaderBuilder, now_s: f64, k: u64) -> MasterState {
         session_token: 0x5EED_0001,
         theta_rad: 0.5 + x,
         theta_dot_rad_s: -0.25 + x,
-        theta_ddot_desired_rad_s2: 12.5 + x,
+        theta_ddot_rad_s2: 12.5 + x,
         operator_force_n: 0.125 + x,
     }
 }

@@ -105,7 +105,7 @@ fn master_state(h: &mut HeaderBuilder, now_s: f64) -> MasterState {
         session_token: 1,
         theta_rad: 0.5,
         theta_dot_rad_s: 0.1,
-        theta_ddot_desired_rad_s2: 2.0,
+        theta_ddot_rad_s2: 2.0,
         operator_force_n: 0.01,
     }
 }

@@ -125,7 +125,7 @@ async fn two_loop_threads_exchange_state_at_link_rate() {
                 session_token: token,
                 theta_rad: (tick.now_s * 3.0).sin(),
                 theta_dot_rad_s: 0.0,
-                theta_ddot_desired_rad_s2: 0.0,
+                theta_ddot_rad_s2: 0.0,
                 operator_force_n: 0.0,
             });
             if tick.index + 1 >= ticks {

@@ -39,7 +39,7 @@ fn master(header: Header, token: u64, theta: f64) -> MasterState {
         session_token: token,
         theta_rad: theta,
         theta_dot_rad_s: 0.0,
-        theta_ddot_desired_rad_s2: 0.0,
+        theta_ddot_rad_s2: 0.0,
         operator_force_n: 0.5,
     }
 }
@@ -339,6 +339,7 @@ async fn probes_and_handshake_queries_are_answered() {
                     link_rate_hz: r.link_rate_hz,
                     certified_delay_s: r.declared_delay_bound_s,
                     eta_min: 1.1,
+                    max_delay_s: Some(0.05),
                     measured_rtt_p99_s: r.measured_rtt_p99_s,
                 }),
                 Err((_, Some(v))) if *v != PROTOCOL_VERSION => {
@@ -366,6 +367,12 @@ async fn probes_and_handshake_queries_are_answered() {
             stiffness_n_m_per_rad: 0.0,
             lever_arm_m: 0.15,
         },
+        plant: MasterPlant {
+            inertia_kg_m2: 3.5e-5,
+            damping_n_m_s_per_rad: 0.0023,
+            stiffness_n_m_per_rad: 0.0,
+        },
+        velocity_cutoff_hz: 500.0,
         position_scale_m_per_rad: 1e-4 / std::f64::consts::PI,
         force_scale: 400.0,
         force_filter: teleop_common::control::filter::FilterSpec {

@@ -374,7 +374,7 @@ impl<D: ServerStage> SlaveLoop<D> {
         let sample = MasterSample {
             theta_rad: m.theta_rad,
             theta_dot_rad_s: m.theta_dot_rad_s,
-            theta_ddot_desired_rad_s2: m.theta_ddot_desired_rad_s2,
+            theta_ddot_rad_s2: m.theta_ddot_rad_s2,
         };
         let t = now - self.t0_s.unwrap_or(now);
         let rx_t = r.received_at_s - self.t0_s.unwrap_or(now);
@@ -629,7 +629,7 @@ mod tests {
                     session_token: token,
                     theta_rad: theta,
                     theta_dot_rad_s: theta_dot,
-                    theta_ddot_desired_rad_s2: 0.0,
+                    theta_ddot_rad_s2: 0.0,
                     operator_force_n: 0.0,
                 },
                 received_at_s: t,

@@ -120,7 +120,7 @@ fn slave_tick_does_not_allocate_after_warm_up() {
                 session_token: token,
                 theta_rad: theta,
                 theta_dot_rad_s: 0.3,
-                theta_ddot_desired_rad_s2: 0.0,
+                theta_ddot_rad_s2: 0.0,
                 operator_force_n: 0.01,
             };
             seq += 1;

@@ -92,7 +92,7 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
         session_token: 1,
         theta_rad: 0.123_456_789,
         theta_dot_rad_s: 0.0,
-        theta_ddot_desired_rad_s2: 0.0,
+        theta_ddot_rad_s2: 0.0,
         operator_force_n: 0.0,
     };
     let slave = SlaveState {

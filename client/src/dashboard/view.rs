@@ -450,6 +450,7 @@ mod tests {
             link_rate_hz: 1000.0,
             certified_delay_s: 0.0102,
             eta_min: 1.0123,
+            max_delay_s: Some(0.05),
             measured_rtt_p99_s: Some(3e-4),
         }
     }

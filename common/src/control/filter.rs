@@ -174,7 +174,13 @@ impl LowPass {
     /// period `1 / sample_rate_hz`: what the loop really runs, for comparison
     /// with the analog model.
     pub fn discrete_response(&self, omega_rad_s: f64, sample_rate_hz: f64) -> Complex<f64> {
-        let zi = Complex::from_polar(1.0, -omega_rad_s / sample_rate_hz); // z^-1
+        self.response_z(Complex::from_polar(1.0, omega_rad_s / sample_rate_hz))
+    }
+
+    /// Transfer function of the discrete filter at any `z` (the stability
+    /// check also evaluates it off the unit circle, DESIGN §5.6).
+    pub fn response_z(&self, z: Complex<f64>) -> Complex<f64> {
+        let zi = z.inv();
         let num = Complex::new(self.b0, 0.0) + zi * self.b1 + zi * zi * self.b2;
         let den = Complex::new(1.0, 0.0) + zi * self.a1 + zi * zi * self.a2;
         num / den
@@ -271,6 +277,23 @@ impl StateVariableFilter {
 
     pub fn state(&self) -> FilteredState {
         self.state
+    }
+
+    /// Transfer functions from the input to x, x' and x'' at `z`, exactly
+    /// what [`StateVariableFilter::step`] runs (DESIGN §5.6): with the
+    /// trapezoidal derivative S = (2/T)(1 - z^-1)/(1 + z^-1),
+    /// X = wn^2 / (S^2 + 2 zeta wn S + wn^2), X' = S X, X'' = S^2 X, written
+    /// over the common denominator so that z = -1 is no singularity.
+    pub fn response_z(&self, z: Complex<f64>) -> [Complex<f64>; 3] {
+        let zi = z.inv();
+        let one = Complex::new(1.0, 0.0);
+        let d = (one - zi) / self.half_dt_s; // (2/T)(1 - z^-1)
+        let p = one + zi;
+        let den = d * d + d * p * self.two_zeta_wn + p * p * self.wn2;
+        let x = p * p * self.wn2 / den;
+        let dx = d * p * self.wn2 / den;
+        let ddx = d * d * self.wn2 / den;
+        [x, dx, ddx]
     }
 }
 
@@ -416,6 +439,46 @@ mod tests {
 
     /// The estimator's x is the order-2 LowPass, to rounding: one filter,
     /// whether it runs on the position or on a scalar such as the past uF.
+    #[test]
+    fn state_variable_filter_response_is_what_step_runs() {
+        // Drive with a sine, compare the steady state with response_z.
+        for f_hz in [3.0, 180.0, 1200.0, 4700.0] {
+            let mut svf = StateVariableFilter::new(1000.0, FS).unwrap();
+            let w = 2.0 * PI * f_hz;
+            let h = svf.response_z(Complex::from_polar(1.0, w / FS));
+            let n = 40_000;
+            let mut worst = [0.0f64; 3];
+            for k in 0..n {
+                let t = k as f64 / FS;
+                let s = svf.step((w * t).sin());
+                if k > n - 2000 {
+                    for (i, y) in [s.x, s.dx, s.ddx].into_iter().enumerate() {
+                        let want = (h[i] * Complex::from_polar(1.0, w * t)).im;
+                        let scale = h[i].norm().max(1e-12);
+                        worst[i] = worst[i].max((y - want).abs() / scale);
+                    }
+                }
+            }
+            for (i, e) in worst.iter().enumerate() {
+                // Round-off of a tiny response near Nyquist: ~1e-8.
+                assert!(*e < 1e-7, "{f_hz} Hz output {i}: relative error {e}");
+            }
+        }
+        // The low pass alike.
+        let mut lp = LowPass::new(spec(2, 40.0), FS).unwrap();
+        let w = 2.0 * PI * 55.0;
+        let h = lp.discrete_response(w, FS);
+        let mut worst: f64 = 0.0;
+        for k in 0..40_000 {
+            let t = k as f64 / FS;
+            let y = lp.step((w * t).sin());
+            if k > 38_000 {
+                worst = worst.max((y - (h * Complex::from_polar(1.0, w * t)).im).abs());
+            }
+        }
+        assert!(worst < 1e-9, "low pass: {worst}");
+    }
+
     #[test]
     fn state_variable_filter_is_the_order_two_low_pass() {
         let mut svf = StateVariableFilter::new(300.0, FS).unwrap();

@@ -80,9 +80,6 @@ pub struct MasterInputs {
 pub struct MasterOutputs {
     /// Motor torque command um, clamped to the limit [N m].
     pub torque_nm: f64,
-    /// theta''_d of the desired impedance, sent to the slave with theta and
-    /// theta' so it need not differentiate a delayed signal [rad/s^2].
-    pub theta_ddot_desired_rad_s2: f64,
     /// The force the operator should feel, kf Ff(Fe) [N].
     pub reflected_force_n: f64,
     /// The torque limit clipped the command: the handle does not feel the
@@ -107,6 +104,11 @@ impl MasterController {
 
     pub fn params(&self) -> &MasterParams {
         &self.p
+    }
+
+    /// Ff as the loop runs it (for the as-built two-port, DESIGN §5.6).
+    pub fn force_filter(&self) -> &LowPass {
+        &self.force_filter
     }
 
     /// Start with the force filter at rest at `fe_received_n`.
@@ -154,14 +156,9 @@ impl MasterController {
             + (km - r * kd) * i.theta_rad
             + (r - 1.0) * lm * i.operator_force_n
             - r * lm * reflected;
-        // eq. 9 (DESIGN §2) solved for theta''.
-        let theta_ddot_d =
-            (lm * (i.operator_force_n - reflected) - bd * i.theta_dot_rad_s - kd * i.theta_rad)
-                / jd;
         let torque = um.clamp(-p.torque_limit_nm, p.torque_limit_nm);
         Ok(MasterOutputs {
             torque_nm: torque,
-            theta_ddot_desired_rad_s2: theta_ddot_d,
             reflected_force_n: reflected,
             saturated: torque != um,
         })

@@ -3,6 +3,8 @@
 //! hysteresis is whatever [`Compensator`] is plugged in.
 
 use super::filter::{FilterSpec, LowPass, StateVariableFilter};
+use super::sampled::{zero_order_hold, HeldSecondOrder};
+use nalgebra::Complex;
 use super::{check_finite, non_negative, positive, ControlError};
 use crate::hysteresis::Compensator;
 
@@ -100,7 +102,7 @@ pub struct SlaveInputs {
     /// Master rate theta' as received [rad/s].
     pub theta_dot_rad_s: f64,
     /// Master's desired acceleration theta''_d as received [rad/s^2].
-    pub theta_ddot_desired_rad_s2: f64,
+    pub theta_ddot_rad_s2: f64,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -223,7 +225,7 @@ impl<C: Compensator> Smcpe<C> {
         let vr = kp * f(i.theta_dot_rad_s);
         self.ref_x.reset(xr);
         self.ref_v.reset(vr);
-        self.ref_a.reset(kp * f(i.theta_ddot_desired_rad_s2));
+        self.ref_a.reset(kp * f(i.theta_ddot_rad_s2));
         self.est_x.reset(xs);
         self.est_fe.reset(fe);
         self.est_xr.reset(xr);
@@ -259,7 +261,7 @@ impl<C: Compensator> Smcpe<C> {
         let vr = kp * f(i.theta_dot_rad_s);
         self.ref_x.reset(xr);
         self.ref_v.reset(vr);
-        self.ref_a.reset(kp * f(i.theta_ddot_desired_rad_s2));
+        self.ref_a.reset(kp * f(i.theta_ddot_rad_s2));
         self.est_xr.reset(xr);
         self.est_vr.reset(vr);
         // S = e' + (b̄s e + I)/m̄s = 0 with e = F[xs] - xr, e' = F[xs]' - xr'.
@@ -283,7 +285,7 @@ impl<C: Compensator> Smcpe<C> {
         check_finite("fe_n", i.fe_n)?;
         check_finite("theta_rad", i.theta_rad)?;
         check_finite("theta_dot_rad_s", i.theta_dot_rad_s)?;
-        check_finite("theta_ddot_desired_rad_s2", i.theta_ddot_desired_rad_s2)?;
+        check_finite("theta_ddot_rad_s2", i.theta_ddot_rad_s2)?;
         if !(dt_s.is_finite() && dt_s > 0.0) {
             return Err(ControlError::NonFinite {
                 name: "dt_s",
@@ -307,7 +309,7 @@ impl<C: Compensator> Smcpe<C> {
         // xr'' = kp theta''_d, each through Fp.
         let xr = self.ref_x.step(kp * i.theta_rad);
         let vr = self.ref_v.step(kp * i.theta_dot_rad_s);
-        let ar = self.ref_a.step(kp * i.theta_ddot_desired_rad_s2);
+        let ar = self.ref_a.step(kp * i.theta_ddot_rad_s2);
 
         // The one estimator filter F on everything measured.
         let x = self.est_x.step(i.xs_m);
@@ -378,3 +380,113 @@ impl<C: Compensator> Smcpe<C> {
         })
     }
 }
+
+/// The SMCPE linearised (DESIGN §5.6): inside the boundary layer
+/// (|S| < phi, so gamma sat(S/phi) = (gamma/phi) S), no voltage clipping,
+/// the hysteresis cancelled by the compensator (the stage gets uF), and the
+/// stage equal to its identified model, driven through the command's
+/// zero-order hold. Every filter is the controller's own.
+pub struct SlaveLinearisation<'a, C: Compensator> {
+    ctrl: &'a Smcpe<C>,
+    plant: HeldSecondOrder,
+}
+
+/// uF (1 - F z^-1) = alpha xs_k + beta: the control law of one sample with
+/// the sampled stage position xs_k still unknown.
+struct LawTerms {
+    alpha: Complex<f64>,
+    beta: Complex<f64>,
+    q: Complex<f64>,
+}
+
+impl<C: Compensator> Smcpe<C> {
+    /// This controller linearised (see [`SlaveLinearisation`]).
+    pub fn linearised(&self) -> SlaveLinearisation<'_, C> {
+        let p = &self.p;
+        SlaveLinearisation {
+            ctrl: self,
+            plant: HeldSecondOrder::new(
+                p.plant_mass_kg,
+                p.plant_damping_n_s_per_m,
+                p.plant_stiffness_n_per_m,
+                p.sample_rate_hz,
+            ),
+        }
+    }
+}
+
+impl<C: Compensator> SlaveLinearisation<'_, C> {
+    /// The law of [`Smcpe::step`] at `z` for a received (theta, theta',
+    /// theta'') and a cell force `fe` (eqs. 4.1-4.9 in phasor form).
+    fn law(&self, z: Complex<f64>, received: [Complex<f64>; 3], fe: Complex<f64>) -> LawTerms {
+        let c = self.ctrl;
+        let p = &c.p;
+        let one = Complex::new(1.0, 0.0);
+        let zi = z.inv();
+        let ts = 1.0 / p.sample_rate_hz;
+        let (ms, md, bd, kd) = (
+            p.plant_mass_kg,
+            p.desired_mass_kg,
+            p.desired_damping_n_s_per_m,
+            p.desired_stiffness_n_per_m,
+        );
+        let (bs, ks) = (p.plant_damping_n_s_per_m, p.plant_stiffness_n_per_m);
+        let g = p.gamma_n / p.phi_m_per_s + p.lambda_n_s_per_m;
+        let kp = p.position_scale_m_per_rad;
+        let fp = c.ref_x.response_z(z);
+        let (xr, vr, ar) = (
+            fp * received[0] * kp,
+            fp * received[1] * kp,
+            fp * received[2] * kp,
+        );
+        let [fx, fdx, fddx] = c.est_x.response_z(z);
+        // The integral of S sums the increments of earlier samples.
+        let integ = zi * ts / (one - zi);
+        let fe_f = fx * fe;
+        // Affine in xs_k: (coefficient, constant).
+        let e = (fx, -(fx * xr));
+        let de = (fdx, -(fx * vr));
+        let s_a = de.0 + (e.0 * bd + e.0 * kd * integ) / md;
+        let s_b = de.1 + (e.1 * bd + (e.1 * kd + fe_f) * integ) / md;
+        let pest_a = fddx * ms + fdx * bs + fx * ks;
+        // uF = ms xr'' + bs F[xs]' + ks F[xs] + Fe - (ms/md)(bd e' + kd e + Fe)
+        //      - (pest without its past-uF term) + F[uF z^-1] - G S.
+        let alpha = fdx * bs + fx * ks - (de.0 * bd + e.0 * kd) * (ms / md) - pest_a - s_a * g;
+        let beta = ar * ms + fe - (de.1 * bd + e.1 * kd + fe) * (ms / md) - fe_f - s_b * g;
+        LawTerms {
+            alpha,
+            beta,
+            q: one - fx * zi,
+        }
+    }
+
+    /// The continuous stage position xs(j omega) [m] for the received
+    /// (theta, theta', theta'') and the cell force `fe`, each a phasor.
+    pub fn stage_position(
+        &self,
+        omega_rad_s: f64,
+        received: [Complex<f64>; 3],
+        fe: Complex<f64>,
+    ) -> Complex<f64> {
+        let fs = self.ctrl.p.sample_rate_hz;
+        let z = Complex::from_polar(1.0, omega_rad_s / fs);
+        let l = self.law(z, received, fe);
+        let gd = self.plant.response_z(z);
+        let gc = self.plant.continuous(omega_rad_s);
+        // Sampled xs = Gd uF - Gc Fe (Fe taken band-limited), uF q = alpha xs + beta.
+        let xs_k = (gd * l.beta - gc * fe * l.q) / (l.q - gd * l.alpha);
+        let uf = (l.alpha * xs_k + l.beta) / l.q;
+        gc * (zero_order_hold(omega_rad_s, fs) * uf - fe)
+    }
+
+    /// f(z) = (1 - F z^-1) - Gd(z) alpha(z): its zeros are the poles of the
+    /// slave's closed loop, its poles those of the filters, the held plant
+    /// and the two integrators at z = 1 (the integral of S and the
+    /// perturbation estimate). f(inf) = 1.
+    pub fn characteristic(&self, z: Complex<f64>) -> Complex<f64> {
+        let zero = Complex::new(0.0, 0.0);
+        let l = self.law(z, [zero; 3], zero);
+        l.q - self.plant.response_z(z) * l.alpha
+    }
+}
+

@@ -136,7 +136,7 @@ mod tests {
             session_token: 0xDEAD_BEEF_0123_4567,
             theta_rad: 0.75,
             theta_dot_rad_s: -1.5,
-            theta_ddot_desired_rad_s2: 120.0,
+            theta_ddot_rad_s2: 120.0,
             operator_force_n: 2.5,
         }
     }
@@ -170,6 +170,12 @@ mod tests {
                 stiffness_n_m_per_rad: 0.0,
                 lever_arm_m: 0.15,
             },
+            plant: MasterPlant {
+                inertia_kg_m2: 3.5e-5,
+                damping_n_m_s_per_rad: 0.0023,
+                stiffness_n_m_per_rad: 0.0,
+            },
+            velocity_cutoff_hz: 500.0,
             position_scale_m_per_rad: 1e-4 / std::f64::consts::PI,
             force_scale: 400.0,
             force_filter: FilterSpec {
@@ -197,6 +203,7 @@ mod tests {
             link_rate_hz: 10_000.0,
             certified_delay_s: 0.01,
             eta_min: 1.02,
+            max_delay_s: Some(0.012),
             measured_rtt_p99_s: None,
         })
     }

@@ -19,10 +19,14 @@
 //!   own master side and the Accept.
 
 use super::messages::{
-    HandshakeAccept, HandshakeRequest, MasterImpedance, Refusal, SlaveImpedance, MAX_SUGGESTIONS,
-    MAX_TEXT_LEN, PROTOCOL_VERSION,
+    HandshakeAccept, HandshakeRequest, MasterImpedance, MasterPlant, Refusal, SlaveImpedance,
+    MAX_SUGGESTIONS, MAX_TEXT_LEN, PROTOCOL_VERSION,
 };
 use crate::control::filter::FilterSpec;
+use crate::control::master::MasterParams;
+use crate::control::smcpe::SlaveParams;
+use crate::site::master::MasterSiteParams;
+use crate::stability::as_built::{AsBuiltCheck, AsBuiltFailure, AsBuiltTwoPort};
 use crate::stability::{
     check_stability, max_delay_s, suggest, FailedCondition, StabilityError, StabilityReport,
     TwoPortParams,
@@ -37,6 +41,10 @@ const SCALE_REL_TOL: f64 = 1e-9;
 pub struct MasterSide {
     /// j̄m, b̄m, k̄m and Lm (DESIGN §2).
     pub impedance: MasterImpedance,
+    /// jm, bm, km: the motor the impedance is realised on (DESIGN §5.6).
+    pub plant: MasterPlant,
+    /// Cutoff of the theta' / theta'' estimator [Hz].
+    pub velocity_cutoff_hz: f64,
     /// kp the client multiplies its angle with [m/rad] (DESIGN §1).
     pub position_scale_m_per_rad: f64,
     /// kf [-] (DESIGN §1).
@@ -56,12 +64,36 @@ impl MasterSide {
     pub fn from_request(req: &HandshakeRequest) -> MasterSide {
         MasterSide {
             impedance: req.master,
+            plant: req.plant,
+            velocity_cutoff_hz: req.velocity_cutoff_hz,
             position_scale_m_per_rad: req.position_scale_m_per_rad,
             force_scale: req.force_scale,
             force_filter: req.force_filter,
             master_rate_hz: req.master_rate_hz,
             link_rate_hz: req.link_rate_hz,
             declared_delay_bound_s: req.declared_delay_bound_s,
+        }
+    }
+
+    /// The master site this side runs, for the as-built two-port (DESIGN
+    /// §5.6). The torque limit is no part of the linear model (clipping is
+    /// in `stability::as_built::LEFT_OUT`), so it is left unbounded here.
+    pub fn site_params(&self) -> MasterSiteParams {
+        MasterSiteParams {
+            controller: MasterParams {
+                plant_inertia_kg_m2: self.plant.inertia_kg_m2,
+                plant_damping_n_m_s_per_rad: self.plant.damping_n_m_s_per_rad,
+                plant_stiffness_n_m_per_rad: self.plant.stiffness_n_m_per_rad,
+                desired_inertia_kg_m2: self.impedance.inertia_kg_m2,
+                desired_damping_n_m_s_per_rad: self.impedance.damping_n_m_s_per_rad,
+                desired_stiffness_n_m_per_rad: self.impedance.stiffness_n_m_per_rad,
+                lever_arm_m: self.impedance.lever_arm_m,
+                force_scale: self.force_scale,
+                force_filter: self.force_filter,
+                torque_limit_nm: f64::MAX,
+                sample_rate_hz: self.master_rate_hz,
+            },
+            velocity_cutoff_hz: self.velocity_cutoff_hz,
         }
     }
 
@@ -72,6 +104,8 @@ impl MasterSide {
             protocol_version: PROTOCOL_VERSION,
             client_id: client_id.to_string(),
             master: self.impedance,
+            plant: self.plant,
+            velocity_cutoff_hz: self.velocity_cutoff_hz,
             position_scale_m_per_rad: self.position_scale_m_per_rad,
             force_scale: self.force_scale,
             force_filter: self.force_filter,
@@ -95,6 +129,9 @@ pub struct SlaveSide {
     pub position_filter: FilterSpec,
     /// Slave loop rate [Hz].
     pub slave_rate_hz: f64,
+    /// The SMCPE as the slave runs it (its gains, filters, identified
+    /// stage), for the as-built two-port (DESIGN §5.6).
+    pub controller: SlaveParams,
     /// Rate the slave sends its state at [Hz].
     pub link_rate_hz: f64,
     /// Round trip T1 + T2 the server's config declares [s].
@@ -184,19 +221,31 @@ pub struct Certification {
     pub certified_delay_s: f64,
     /// The measured round-trip p99 that entered T [s].
     pub measured_rtt_p99_s: Option<f64>,
-    /// Llewellyn's check of the pair's two-port at every delay in [0, T];
-    /// its `max_delay_s` is the largest T the pair tolerates.
+    /// Llewellyn's check of the pair's ideal two-port at every delay in
+    /// [0, T] (DESIGN §5).
     pub report: StabilityReport,
+    /// The same conditions on the loops as built (DESIGN §5.6).
+    pub as_built: AsBuiltCheck,
+    /// Largest T that both pass [s]; None if no delay does.
+    pub max_delay_s: Option<f64>,
 }
 
 impl Certification {
+    /// Both checks pass at every delay in [0, T].
+    pub fn passes(&self) -> bool {
+        self.report.absolutely_stable && self.as_built.passes
+    }
+
     /// Largest tolerated T minus the certified T [s]; `None` if the gains
     /// tolerate no delay at all.
     pub fn margin_s(&self) -> Option<f64> {
-        self.report
-            .max_delay_s
-            .map(|max| max - self.certified_delay_s)
+        self.max_delay_s.map(|max| max - self.certified_delay_s)
     }
+}
+
+/// The smaller of two tolerated delays; None (no delay passes) wins.
+fn smaller_tolerance(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    Some(a?.min(b?))
 }
 
 impl Pair {
@@ -212,6 +261,12 @@ impl Pair {
             &self.slave.impedance,
             self.slave.position_filter,
         )
+    }
+
+    /// The pair's loops as built (DESIGN §5.6): the master site the client
+    /// runs and the SMCPE the server runs.
+    pub fn as_built(&self) -> Result<AsBuiltTwoPort, StabilityError> {
+        AsBuiltTwoPort::new(self.master.site_params(), self.slave.controller)
     }
 
     /// The exchange's rate: the slower of the two sides' [Hz] (DESIGN §9, eq. 9.1).
@@ -261,10 +316,16 @@ impl Pair {
         measured_rtt_p99_s: Option<f64>,
     ) -> Result<Certification, StabilityError> {
         let t = self.certified_delay_s(measured_rtt_p99_s);
+        let report = check_stability(&self.two_port(), t)?;
+        let built = self.as_built()?;
+        let as_built = built.check(t)?;
+        let max_delay_s = smaller_tolerance(report.max_delay_s, built.max_delay_s());
         Ok(Certification {
             certified_delay_s: t,
             measured_rtt_p99_s,
-            report: check_stability(&self.two_port(), t)?,
+            report,
+            as_built,
+            max_delay_s,
         })
     }
 
@@ -285,15 +346,38 @@ impl Pair {
             return Decision::Refuse(Refusal::Unstable {
                 eta_min: c.report.eta_min,
                 omega_at_min_rad_s: c.report.omega_at_min_rad_s,
-                max_delay_s: c.report.max_delay_s,
+                max_delay_s: c.max_delay_s,
                 certified_delay_s: c.certified_delay_s,
                 failed_condition: describe_at(c.report.failed_condition, c.report.delay_at_min_s),
                 suggestions: suggestions(&self.two_port(), c.certified_delay_s),
             });
         }
+        if let (Some(failed), false) = (c.as_built.failed, allow_unstable) {
+            // The ideal two-port passes; the loops as built do not. The
+            // designer's suggestions are for the ideal model, so none here:
+            // the sentence says what to change.
+            let a = &c.as_built;
+            let at = match failed {
+                AsBuiltFailure::ReH11Negative => a.omega_at_re_h11_min_rad_s,
+                AsBuiltFailure::ReH22Negative => a.omega_at_re_h22_min_rad_s,
+                _ => a.omega_at_eta_min_rad_s,
+            };
+            return Decision::Refuse(Refusal::Unstable {
+                eta_min: a.eta_min,
+                omega_at_min_rad_s: Some(at),
+                max_delay_s: c.max_delay_s,
+                certified_delay_s: c.certified_delay_s,
+                failed_condition: clip(&format!(
+                    "{} (at {:.1} Hz; the ideal two-port passes)",
+                    failed.describe(),
+                    at / std::f64::consts::TAU
+                )),
+                suggestions: Vec::new(),
+            });
+        }
         Decision::Accept(Box::new(Certificate {
             pair: *self,
-            unstable_override: !c.report.absolutely_stable,
+            unstable_override: !c.passes(),
             certification: c,
         }))
     }
@@ -327,9 +411,9 @@ impl Certificate {
     pub fn eta_min(&self) -> f64 {
         self.certification.report.eta_min
     }
-    /// Largest round trip the pair tolerates [s].
+    /// Largest round trip the pair tolerates, ideal and as built [s].
     pub fn max_delay_s(&self) -> Option<f64> {
-        self.certification.report.max_delay_s
+        self.certification.max_delay_s
     }
     /// Largest tolerated T minus T [s].
     pub fn margin_s(&self) -> Option<f64> {
@@ -354,6 +438,7 @@ impl Certificate {
             link_rate_hz: s.link_rate_hz,
             certified_delay_s: self.certified_delay_s(),
             eta_min: self.eta_min(),
+            max_delay_s: self.max_delay_s(),
             measured_rtt_p99_s: self.certification.measured_rtt_p99_s,
         }
     }
@@ -412,12 +497,14 @@ pub fn larger_p99(a: Option<f64>, b: Option<f64>) -> Option<f64> {
     }
 }
 
-/// Largest round trip the accepted pair tolerates [s], on the client: its
-/// master side with the Accept's slave impedance and position filter, the
-/// two-port the server checked. `None` if it fails even at T = 0 or cannot
-/// be checked.
+/// Largest round trip the accepted pair tolerates [s], on the client: the
+/// smaller of the server's figure (ideal and as built, DESIGN §5.6: only
+/// the server knows its SMCPE) and the client's own check of the ideal
+/// two-port of its master side with the Accept's slave impedance and
+/// position filter. `None` if either says no delay passes.
 pub fn tolerated_delay_s(master: &MasterSide, accept: &HandshakeAccept) -> Option<f64> {
-    max_delay_s(&two_port_of(master, &accept.slave, accept.position_filter)).ok()?
+    let ours = max_delay_s(&two_port_of(master, &accept.slave, accept.position_filter)).ok()?;
+    smaller_tolerance(ours, accept.max_delay_s)
 }
 
 /// The suggested changes at T, one line each, fit for the wire.

@@ -48,7 +48,7 @@ pub struct MasterState {
     /// theta' [rad/s].
     pub theta_dot_rad_s: f64,
     /// theta''_d = (Lm (Fh - kf Fe_d) - b̄m theta' - k̄m theta) / j̄m [rad/s^2] (DESIGN §2).
-    pub theta_ddot_desired_rad_s2: f64,
+    pub theta_ddot_rad_s2: f64,
     /// Operator force Fh on the handle [N].
     pub operator_force_n: f64,
 }
@@ -68,8 +68,8 @@ impl Validate for MasterState {
         in_range("theta_rad", self.theta_rad, -1e4, 1e4)?;
         in_range("theta_dot_rad_s", self.theta_dot_rad_s, -1e5, 1e5)?;
         in_range(
-            "theta_ddot_desired_rad_s2",
-            self.theta_ddot_desired_rad_s2,
+            "theta_ddot_rad_s2",
+            self.theta_ddot_rad_s2,
             -1e8,
             1e8,
         )?;
@@ -212,6 +212,37 @@ impl Validate for MasterImpedance {
     }
 }
 
+/// The motor as identified (DESIGN §2: jm, bm, km). The as-built check
+/// (DESIGN §5.6) needs it: the master realises its impedance by cancelling
+/// this plant through a velocity filter and a held torque.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MasterPlant {
+    /// jm [kg m^2].
+    pub inertia_kg_m2: f64,
+    /// bm [N m s/rad].
+    pub damping_n_m_s_per_rad: f64,
+    /// km [N m/rad].
+    pub stiffness_n_m_per_rad: f64,
+}
+
+impl Validate for MasterPlant {
+    fn validate(&self) -> Result<(), ValidationError> {
+        positive("master.plant.inertia_kg_m2", self.inertia_kg_m2, 1e3)?;
+        in_range(
+            "master.plant.damping_n_m_s_per_rad",
+            self.damping_n_m_s_per_rad,
+            0.0,
+            1e6,
+        )?;
+        in_range(
+            "master.plant.stiffness_n_m_per_rad",
+            self.stiffness_n_m_per_rad,
+            0.0,
+            1e9,
+        )
+    }
+}
+
 /// Desired impedance of the slave, DESIGN §4 (m̄s, b̄s, k̄s).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SlaveImpedance {
@@ -268,6 +299,10 @@ pub struct HandshakeRequest {
     /// Who asks; a key-expression chunk (it names the liveliness token).
     pub client_id: String,
     pub master: MasterImpedance,
+    /// The motor the impedance is realised on (DESIGN §5.6).
+    pub plant: MasterPlant,
+    /// Cutoff of the filter that estimates theta' and theta'' [Hz].
+    pub velocity_cutoff_hz: f64,
     /// kp: slave reference per handle angle [m/rad] (DESIGN §1).
     pub position_scale_m_per_rad: f64,
     /// kf: reflected force per measured force [-] (DESIGN §1).
@@ -291,6 +326,7 @@ impl Validate for HandshakeRequest {
         validate_name("client id", &self.client_id)
             .map_err(|e| ValidationError::new("client_id", e.to_string()))?;
         self.master.validate()?;
+        self.plant.validate()?;
         positive(
             "position_scale_m_per_rad",
             self.position_scale_m_per_rad,
@@ -302,6 +338,14 @@ impl Validate for HandshakeRequest {
         positive("master_rate_hz", self.master_rate_hz, MAX_RATE_HZ)?;
         positive("link_rate_hz", self.link_rate_hz, MAX_RATE_HZ)?;
         validate_filter("force_filter", &self.force_filter, self.master_rate_hz)?;
+        validate_filter(
+            "velocity_filter",
+            &FilterSpec {
+                order: 2,
+                cutoff_hz: self.velocity_cutoff_hz,
+            },
+            self.master_rate_hz,
+        )?;
         in_range(
             "declared_delay_bound_s",
             self.declared_delay_bound_s,
@@ -331,6 +375,9 @@ pub struct HandshakeAccept {
     pub certified_delay_s: f64,
     /// min over w > 0 of Llewellyn's eta(w) at `certified_delay_s` (>= 1 is stable).
     pub eta_min: f64,
+    /// Largest round trip the pair tolerates, the ideal and the as-built
+    /// two-port both (DESIGN §5.6) [s]; None if no delay passes.
+    pub max_delay_s: Option<f64>,
     /// Round-trip p99 the certificate took into account [s], if measured.
     pub measured_rtt_p99_s: Option<f64>,
 }
@@ -348,6 +395,7 @@ impl Validate for HandshakeAccept {
             MAX_DELAY_S,
         )?;
         finite("eta_min", self.eta_min)?;
+        optional("max_delay_s", self.max_delay_s, |f, v| in_range(f, v, 0.0, 1e3))?;
         optional("measured_rtt_p99_s", self.measured_rtt_p99_s, |f, v| {
             in_range(f, v, 0.0, MAX_DELAY_S)
         })
@@ -557,8 +605,8 @@ pub struct Status {
     /// Round-trip delay certified at the handshake [s].
     pub certified_delay_s: Option<f64>,
     /// Name of the device driver the sender runs (`StageDriver::name` on
-    /// the server, `MasterDevice::name` on the client). Added within
-    /// protocol version 1: the status travels as JSON, so a status without
+    /// the server, `MasterDevice::name` on the client). Added without a
+    /// version change: the status travels as JSON, so a status without
     /// it reads as `None` and a reader that does not know it ignores it.
     #[serde(default)]
     pub driver: Option<String>,

@@ -2,6 +2,8 @@
 //! state message's content out (DESIGN §2).
 
 use crate::control::filter::StateVariableFilter;
+use crate::control::sampled::zero_order_hold;
+use nalgebra::Complex;
 use crate::control::master::{MasterController, MasterInputs, MasterParams};
 use crate::control::ControlError;
 use crate::device::{MasterDevice, MasterSensors};
@@ -24,8 +26,12 @@ pub struct MasterCycleOutputs {
     pub theta_rad: f64,
     /// Estimated theta' [rad/s].
     pub theta_dot_rad_s: f64,
-    /// Desired theta'' from the impedance model [rad/s^2] (eq. 30 input).
-    pub theta_ddot_desired_rad_s2: f64,
+    /// Estimated theta'' [rad/s^2], from the same filter as theta': the
+    /// slave's xr'' (eq. 4.1). Not the desired model's acceleration, which
+    /// differs from the handle's whenever the master does not realise its
+    /// impedance (saturation, a stiff grip, the sample-and-hold) and would
+    /// couple the cell force back into the reference (DESIGN §5.6).
+    pub theta_ddot_rad_s2: f64,
     /// Operator force Fh [N].
     pub operator_force_n: f64,
     /// Force rendered to the operator, kf * Ff(Fe received) [N].
@@ -87,7 +93,7 @@ impl MasterSite {
                 torque_nm: o.torque_nm,
                 theta_rad: sensors.angle_rad,
                 theta_dot_rad_s: est.dx,
-                theta_ddot_desired_rad_s2: o.theta_ddot_desired_rad_s2,
+                theta_ddot_rad_s2: est.ddx,
                 operator_force_n: sensors.operator_force_n,
                 reflected_force_n: o.reflected_force_n,
                 saturated: o.saturated,
@@ -102,6 +108,64 @@ impl MasterSite {
                 }
             }
         }
+    }
+}
+
+/// The master site linearised at one frequency, the handle angle imposed
+/// (DESIGN §5.6): the hybrid parameters of port 1 and what the site sends.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MasterResponse {
+    /// h11 = Fh / vm with no received force [N s/m].
+    pub h11: Complex<f64>,
+    /// h12 = Fh / (-Fe) per received cell force, without the link [-].
+    pub h12: Complex<f64>,
+    /// theta, theta', theta'' sent per unit theta [1, 1/s, 1/s^2].
+    pub sent: [Complex<f64>; 3],
+}
+
+impl MasterSite {
+    /// The site as it runs (its velocity filter, its Ff, its rate) driving
+    /// the identified motor through the torque's zero-order hold, at
+    /// `omega_rad_s`, with theta imposed (DESIGN eqs. 5.19-5.21). The load
+    /// cell reads Fh before the sample's torque is written, so the
+    /// (r - 1) Lm Fh term of eq. 2.3 sees last sample's torque: a loop with
+    /// its pole at z = 1 - r ([`MasterSite::force_loop_pole`]).
+    pub fn linear_response(&self, omega_rad_s: f64) -> MasterResponse {
+        let p = self.ctrl.params();
+        let fs = p.sample_rate_hz;
+        let z = Complex::from_polar(1.0, omega_rad_s / fs);
+        let zi = z.inv();
+        let s = Complex::new(0.0, omega_rad_s);
+        let [_, v_dx, v_ddx] = self.velocity.response_z(z);
+        let ff = self.ctrl.force_filter().response_z(z);
+        let hold = zero_order_hold(omega_rad_s, fs);
+        let r = p.plant_inertia_kg_m2 / p.desired_inertia_kg_m2;
+        let a = p.plant_damping_n_m_s_per_rad - r * p.desired_damping_n_m_s_per_rad;
+        let b = p.plant_stiffness_n_m_per_rad - r * p.desired_stiffness_n_m_per_rad;
+        let c = r - 1.0;
+        let lm = p.lever_arm_m;
+        // Torque the motor needs per rad of imposed motion [N m/rad].
+        let zm = s * s * p.plant_inertia_kg_m2
+            + s * p.plant_damping_n_m_s_per_rad
+            + p.plant_stiffness_n_m_per_rad;
+        let loop_den = Complex::new(1.0, 0.0) + zi * c;
+        // eq. 2.3 with Lm Fh_k = [zm theta]_k - um_{k-1}.
+        let um_theta = (v_dx * a + b + zm * c) / loop_den;
+        let fh_theta = (zm - hold * um_theta) / lm;
+        let um_fe = -(ff * (r * lm * p.force_scale)) / loop_den;
+        let fh_fe = -(hold * um_fe) / lm;
+        MasterResponse {
+            h11: fh_theta / (s * lm),
+            h12: -fh_fe,
+            sent: [Complex::new(1.0, 0.0), v_dx, v_ddx],
+        }
+    }
+
+    /// The pole 1 - r of the load-cell term's loop (r = jm / j̄m): the
+    /// handle's impedance with a rigid grip is stable only when |1 - r| < 1.
+    pub fn force_loop_pole(&self) -> f64 {
+        let p = self.ctrl.params();
+        1.0 - p.plant_inertia_kg_m2 / p.desired_inertia_kg_m2
     }
 }
 
@@ -168,7 +232,7 @@ mod tests {
             let o = m.step(bad, Some(1e-3), DT);
             assert!(o.refused);
             assert_eq!(o.torque_nm, 0.0);
-            assert!(o.theta_rad.is_finite() && o.theta_ddot_desired_rad_s2.is_finite());
+            assert!(o.theta_rad.is_finite() && o.theta_ddot_rad_s2.is_finite());
             assert_eq!(m.refused(), k as u64 + 1);
         }
         // A NaN force from the wire is refused the same way.

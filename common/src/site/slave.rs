@@ -55,7 +55,7 @@ pub struct SlaveSiteParams {
 pub struct MasterSample {
     pub theta_rad: f64,
     pub theta_dot_rad_s: f64,
-    pub theta_ddot_desired_rad_s2: f64,
+    pub theta_ddot_rad_s2: f64,
 }
 
 /// Everything one slave sample looks at.
@@ -526,7 +526,7 @@ impl<C: Compensator> SlaveSite<C> {
         MasterSample {
             theta_rad: x_m / kp,
             theta_dot_rad_s: v_m_per_s / kp,
-            theta_ddot_desired_rad_s2: 0.0,
+            theta_ddot_rad_s2: 0.0,
         }
     }
 
@@ -536,7 +536,7 @@ impl<C: Compensator> SlaveSite<C> {
             fe_n: s.force_n,
             theta_rad: m.theta_rad + offset_rad,
             theta_dot_rad_s: m.theta_dot_rad_s,
-            theta_ddot_desired_rad_s2: m.theta_ddot_desired_rad_s2,
+            theta_ddot_rad_s2: m.theta_ddot_rad_s2,
         }
     }
 
@@ -698,7 +698,7 @@ mod tests {
         MasterSample {
             theta_rad,
             theta_dot_rad_s: 0.0,
-            theta_ddot_desired_rad_s2: 0.0,
+            theta_ddot_rad_s2: 0.0,
         }
     }
 

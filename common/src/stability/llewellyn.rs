@@ -415,7 +415,7 @@ fn lag_rate_sup(f: &FilterSpec, a: f64, lag_a: f64, b: f64, lag_b: f64) -> f64 {
 }
 
 /// min of cos over [lo, hi] (lo <= hi).
-fn min_cos(lo: f64, hi: f64) -> f64 {
+pub(crate) fn min_cos(lo: f64, hi: f64) -> f64 {
     let k = ((lo - PI) / TAU).ceil();
     if PI + TAU * k <= hi {
         -1.0

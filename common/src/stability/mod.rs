@@ -6,6 +6,7 @@
 //!   delay up to it, and the largest delay that passes.
 //! - [`designer`]: what to change so a delay passes, and whole gain sets.
 
+pub mod as_built;
 pub mod designer;
 pub mod llewellyn;
 pub mod two_port;

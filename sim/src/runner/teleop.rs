@@ -390,7 +390,7 @@ impl Teleop {
             self.master_sample = Some(MasterSample {
                 theta_rad: out.theta_rad,
                 theta_dot_rad_s: out.theta_dot_rad_s,
-                theta_ddot_desired_rad_s2: out.theta_ddot_desired_rad_s2,
+                theta_ddot_rad_s2: out.theta_ddot_rad_s2,
             });
         }
         self.master_sensors = sensors;
