@@ -281,7 +281,11 @@ fn udp_jitter_with_reorder_reorders_and_loses_only_what_loss_drops() {
     cfg.reorder = true;
     cfg.seed = 11;
     let relay = relay::start(&cfg).unwrap();
-    let got = udp_numbers_through(rx, relay.local_addr(), N, Duration::from_micros(100));
+    // 2 kHz, not 10: the jitter releases datagrams in bursts, and a reader
+    // descheduled for 30 ms on a loaded 2-core machine then overflowed the
+    // receive buffer (~280 small datagrams at the default rmem) at 10 kHz,
+    // losing datagrams the relay had forwarded (seen once in CI-like load).
+    let got = udp_numbers_through(rx, relay.local_addr(), N, Duration::from_micros(500));
     let stats = relay.stop();
     assert_eq!(stats.c2s.items, N);
     assert_eq!(
@@ -294,7 +298,7 @@ fn udp_jitter_with_reorder_reorders_and_loses_only_what_loss_drops() {
     let overtaken = got.windows(2).filter(|w| w[1] < w[0]).count();
     assert!(
         overtaken > 100,
-        "only {overtaken} reorderings with 3 ms jitter at 10 kHz"
+        "only {overtaken} reorderings with 3 ms jitter at 2 kHz"
     );
     let mut sorted = got.clone();
     sorted.sort();

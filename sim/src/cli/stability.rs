@@ -1,10 +1,11 @@
 //! `teleop-sim stability`: Llewellyn's absolute stability of a config's
-//! two-port at every round-trip delay up to one (DESIGN §5, eq. 5.15), with
-//! what to change if it fails.
+//! two-port at every round-trip delay up to one (DESIGN §5, eq. 5.15), ideal
+//! and as built (§5.6), with what to change if it fails.
 
 use super::ConfigSource;
 use serde::Serialize;
 use std::io::Write;
+use teleop_common::stability::as_built::{AsBuiltCheck, LEFT_OUT};
 use teleop_common::stability::{check_stability, suggest, StabilityReport, Suggestion};
 
 #[derive(clap::Args, Debug)]
@@ -28,6 +29,14 @@ struct Output<'a> {
     /// measurement: delay_bound_s plus the exchange's sample-and-hold [s].
     handshake_delay_s: f64,
     suggestions: Vec<Suggestion>,
+    /// The loops as built at the same delay (DESIGN §5.6).
+    as_built: AsBuiltCheck,
+    /// Largest round trip the loops as built tolerate [s].
+    as_built_max_delay_s: Option<f64>,
+    /// Both pass: what a handshake at this T accepts.
+    certified: bool,
+    /// What the as-built two-port leaves out (the termination lab runs it).
+    as_built_left_out: &'static [&'static str],
 }
 
 pub fn run(a: Args) -> anyhow::Result<i32> {
@@ -39,10 +48,16 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     let tp = cfg.two_port();
     let report = check_stability(&tp, delay_s)?;
     let suggestions = suggest(&tp, delay_s)?;
+    let built = cfg.pair().as_built()?;
+    let as_built = built.check(delay_s)?;
     let out = Output {
         report: &report,
         handshake_delay_s: cfg.certified_delay_s(None),
         suggestions,
+        certified: report.absolutely_stable && as_built.passes,
+        as_built,
+        as_built_max_delay_s: built.max_delay_s(),
+        as_built_left_out: &LEFT_OUT,
     };
     if a.json {
         print_text(&out, &cfg, &mut std::io::stderr())?;
@@ -105,10 +120,46 @@ fn print_text(
             _ => "which these gains do NOT cover",
         }
     )?;
+    let b = &o.as_built;
+    writeln!(
+        out,
+        "as built (filters, rates, holds; to {:.0} Hz): {}",
+        b.checked_to_rad_s / std::f64::consts::TAU,
+        match b.failed {
+            None => "passes at every round trip in [0, T]".to_string(),
+            Some(f) => format!("FAILS: {}", f.describe()),
+        }
+    )?;
+    writeln!(
+        out,
+        "  eta_min {:.6} at {:.2} Hz; min Re h11 {:.4e} N s/m at {:.2} Hz; min Re h22 {:.4e} m/(N s) at {:.2} Hz",
+        b.eta_min,
+        b.omega_at_eta_min_rad_s / std::f64::consts::TAU,
+        b.re_h11_min_ns_per_m,
+        b.omega_at_re_h11_min_rad_s / std::f64::consts::TAU,
+        b.re_h22_min_m_per_ns,
+        b.omega_at_re_h22_min_rad_s / std::f64::consts::TAU,
+    )?;
+    writeln!(
+        out,
+        "  master load-cell loop pole {:.4}; slave closed-loop poles outside the unit circle: {}",
+        b.master_force_loop_pole, b.slave_unstable_poles
+    )?;
+    writeln!(
+        out,
+        "  largest round trip as built: {}",
+        o.as_built_max_delay_s
+            .map_or("none (unstable even at T = 0)".to_string(), |t| format!("{t:.6e} s"))
+    )?;
+    writeln!(out, "  left out of the model (the termination lab runs them):")?;
+    for l in o.as_built_left_out {
+        writeln!(out, "    - {l}")?;
+    }
     if !o.suggestions.is_empty() {
         writeln!(
             out,
-            "each alone, the rest fixed, for every round trip up to T = {} s:",
+            "each alone, the rest fixed, for every round trip up to T = {} s (the ideal two-port: \
+             check the loops as built again after a change):",
             r.delay_s
         )?;
         for s in &o.suggestions {

@@ -356,21 +356,24 @@ impl PreparedRun {
         let hold_s = pair.exchange_hold_delay_s();
         let round_trip = self.t1_s + self.t2_s;
         let cert = pair.certify(Some(round_trip))?;
-        let report = cert.report;
+        let certified = cert.passes();
+        let tolerated_delay_s = cert.max_delay_s;
         let certified_delay_s = cert.certified_delay_s;
-        let stability_warning = (!report.absolutely_stable).then(|| {
+        let (report, as_built) = (cert.report, cert.as_built);
+        let stability_warning = (!certified).then(|| {
+            let why = match as_built.failed {
+                Some(f) if report.absolutely_stable => format!(" as built: {}", f.describe()),
+                _ => format!(" (eta_min = {:.3})", report.eta_min),
+            };
             format!(
                 "the gains of {} are NOT absolutely stable at every round trip up to the T a \
-                 handshake would certify for T1 + T2 = {:.4} s: T = {:.4} s (eta_min = {:.3}; largest round trip they \
-                 tolerate: {}); a live server would refuse this session. Running anyway to show \
+                 handshake would certify for T1 + T2 = {:.4} s: T = {:.4} s{why}; largest round trip they \
+                 tolerate: {}; a live server would refuse this session. Running anyway to show \
                  what happens.",
                 self.config_label,
                 round_trip,
                 certified_delay_s,
-                report.eta_min,
-                report
-                    .max_delay_s
-                    .map_or("none".to_string(), |t| format!("{t:.3e} s")),
+                tolerated_delay_s.map_or("none".to_string(), |t| format!("{t:.3e} s")),
             )
         });
         let mut lp = Teleop::new(&TeleopSetup {
@@ -431,7 +434,10 @@ impl PreparedRun {
             round_trip_s: round_trip,
             certified_delay_s,
             exchange_hold_s: hold_s,
+            certified,
+            tolerated_delay_s,
             report,
+            as_built,
         });
         s.realtime_factor = self.settings.duration_s / wall_s.max(1e-9);
         s.realtime_factor_cpu = self.settings.duration_s / cpu_s.max(1e-9);

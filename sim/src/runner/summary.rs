@@ -29,6 +29,7 @@ use super::identification::IdentificationReport;
 use super::metrics::ErrorStats;
 use serde::Serialize;
 use teleop_common::protocol::messages::HoldCause;
+use teleop_common::stability::as_built::AsBuiltCheck;
 use teleop_common::stability::StabilityReport;
 
 /// The stability check of the run's delay, as a handshake would make it
@@ -43,8 +44,16 @@ pub struct StabilitySummary {
     pub certified_delay_s: f64,
     /// The exchange's worst-case sample-and-hold included in T [s].
     pub exchange_hold_s: f64,
+    /// The ideal two-port and the loops as built both pass every delay in
+    /// [0, T]: what a handshake accepts (DESIGN §5.6, §9).
+    pub certified: bool,
+    /// Largest T both pass [s]; None if no delay does.
+    pub tolerated_delay_s: Option<f64>,
+    /// The ideal two-port's check (DESIGN §5).
     #[serde(flatten)]
     pub report: StabilityReport,
+    /// The loops as built (DESIGN §5.6).
+    pub as_built: AsBuiltCheck,
 }
 
 /// When and why the slave first left Engaged.
