@@ -273,7 +273,10 @@ fn a_released_handle_does_what_the_as_built_check_says() {
         let c = built.check(0.0).unwrap();
         assert!(c.re_h11_min_ns_per_m >= 0.0, "{name}: {c:?}");
         let g = released_handle_growth(cfg.master_site_params());
-        assert!(g < 1e-6, "{name}: the released handle's energy went to {g} of the flick");
+        assert!(
+            g < 1e-6,
+            "{name}: the released handle's energy went to {g} of the flick"
+        );
     }
     // The old loops: Re h11 < 0, and the released handle's motion grows
     // (until the torque limit, 1 N m, which it does not reach here).
@@ -349,5 +352,8 @@ fn a_free_stage_does_what_the_pole_count_says() {
         Some(AsBuiltFailure::SlaveLoopUnstable)
     );
     let g = free_stage_growth(cfg.slave_params());
-    assert!(g > 10.0, "the paper's free stage only went to {g} of its offset");
+    assert!(
+        g > 10.0,
+        "the paper's free stage only went to {g} of its offset"
+    );
 }

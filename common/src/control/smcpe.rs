@@ -4,9 +4,9 @@
 
 use super::filter::{FilterSpec, LowPass, StateVariableFilter};
 use super::sampled::{zero_order_hold, HeldSecondOrder};
-use nalgebra::Complex;
 use super::{check_finite, non_negative, positive, ControlError};
 use crate::hysteresis::Compensator;
+use nalgebra::Complex;
 
 /// Parameters of the slave controller.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -489,4 +489,3 @@ impl<C: Compensator> SlaveLinearisation<'_, C> {
         l.q - self.plant.response_z(z) * l.alpha
     }
 }
-

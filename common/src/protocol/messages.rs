@@ -67,12 +67,7 @@ impl Validate for MasterState {
         self.header.validate()?;
         in_range("theta_rad", self.theta_rad, -1e4, 1e4)?;
         in_range("theta_dot_rad_s", self.theta_dot_rad_s, -1e5, 1e5)?;
-        in_range(
-            "theta_ddot_rad_s2",
-            self.theta_ddot_rad_s2,
-            -1e8,
-            1e8,
-        )?;
+        in_range("theta_ddot_rad_s2", self.theta_ddot_rad_s2, -1e8, 1e8)?;
         in_range("operator_force_n", self.operator_force_n, -1e4, 1e4)
     }
 }
@@ -395,7 +390,9 @@ impl Validate for HandshakeAccept {
             MAX_DELAY_S,
         )?;
         finite("eta_min", self.eta_min)?;
-        optional("max_delay_s", self.max_delay_s, |f, v| in_range(f, v, 0.0, 1e3))?;
+        optional("max_delay_s", self.max_delay_s, |f, v| {
+            in_range(f, v, 0.0, 1e3)
+        })?;
         optional("measured_rtt_p99_s", self.measured_rtt_p99_s, |f, v| {
             in_range(f, v, 0.0, MAX_DELAY_S)
         })

@@ -2,11 +2,11 @@
 //! state message's content out (DESIGN §2).
 
 use crate::control::filter::StateVariableFilter;
-use crate::control::sampled::zero_order_hold;
-use nalgebra::Complex;
 use crate::control::master::{MasterController, MasterInputs, MasterParams};
+use crate::control::sampled::zero_order_hold;
 use crate::control::ControlError;
 use crate::device::{MasterDevice, MasterSensors};
+use nalgebra::Complex;
 
 /// Master-site parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]

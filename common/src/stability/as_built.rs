@@ -241,7 +241,10 @@ impl AsBuiltTwoPort {
     }
 
     fn grid(&self) -> Vec<Point> {
-        let (a, b) = (LOW_OMEGA_RAD_S.ln(), (self.nyquist_rad_s * (1.0 - 1e-9)).ln());
+        let (a, b) = (
+            LOW_OMEGA_RAD_S.ln(),
+            (self.nyquist_rad_s * (1.0 - 1e-9)).ln(),
+        );
         (0..GRID_POINTS)
             .map(|i| self.point((a + (b - a) * i as f64 / (GRID_POINTS - 1) as f64).exp()))
             .collect()
@@ -265,7 +268,9 @@ impl AsBuiltTwoPort {
             Some(AsBuiltFailure::SlaveLoopUnstable)
         } else if re11 < -1e-9 * scale11 {
             Some(AsBuiltFailure::ReH11Negative)
-        } else if re22 < 0.0 && re22.abs() > 1e-9 * grid.iter().map(|p| p.re22.abs()).fold(0.0, f64::max) {
+        } else if re22 < 0.0
+            && re22.abs() > 1e-9 * grid.iter().map(|p| p.re22.abs()).fold(0.0, f64::max)
+        {
             Some(AsBuiltFailure::ReH22Negative)
         } else if eta_min < 1.0 - ETA_TOLERANCE || !curvature_ok {
             Some(AsBuiltFailure::EtaBelowOne)
@@ -295,7 +300,8 @@ impl AsBuiltTwoPort {
         let vals: Vec<f64> = grid.iter().map(q).collect();
         let mut minima: Vec<usize> = (0..vals.len())
             .filter(|&i| {
-                (i == 0 || vals[i] <= vals[i - 1]) && (i + 1 == vals.len() || vals[i] <= vals[i + 1])
+                (i == 0 || vals[i] <= vals[i - 1])
+                    && (i + 1 == vals.len() || vals[i] <= vals[i + 1])
             })
             .collect();
         minima.sort_by(|&a, &b| vals[a].total_cmp(&vals[b]));

@@ -149,9 +149,14 @@ fn print_text(
         out,
         "  largest round trip as built: {}",
         o.as_built_max_delay_s
-            .map_or("none (unstable even at T = 0)".to_string(), |t| format!("{t:.6e} s"))
+            .map_or("none (unstable even at T = 0)".to_string(), |t| format!(
+                "{t:.6e} s"
+            ))
     )?;
-    writeln!(out, "  left out of the model (the termination lab runs them):")?;
+    writeln!(
+        out,
+        "  left out of the model (the termination lab runs them):"
+    )?;
     for l in o.as_built_left_out {
         writeln!(out, "    - {l}")?;
     }
