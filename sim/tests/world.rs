@@ -354,6 +354,69 @@ fn contact_force_follows_hunt_crossley_before_puncture() {
     assert!(!c.state().punctured);
 }
 
+#[test]
+fn a_wall_stops_the_needle_never_pulls_never_breaks_and_settles() {
+    let wall = CellParams {
+        kind: CellKind::Wall,
+        surface_position_m: 20e-6,
+        ..CellParams::default()
+    };
+    let (stage, trace) = press_into_cell(&wall);
+    let truth = stage.truth();
+    // 8 V drives the free stage to ~60 um: the wall holds it at the surface
+    // (the force over K_w beyond it), and the stage's own spring pushes.
+    let f = truth.force_n;
+    assert!(f > 1.0, "the stage presses with its own stiffness: {f} N");
+    let beyond = truth.position_m - wall.surface_position_m;
+    assert!(
+        beyond > 0.0 && beyond < 1.01 * f / wall.wall_stiffness_n_per_m + 1e-9,
+        "needle {beyond:e} m beyond the wall under {f} N"
+    );
+    assert!(!truth.cell.punctured);
+    assert!(trace.iter().all(|&x| x >= 0.0));
+    // Passive as simulated: a step of the drive against the wall rings
+    // down instead of growing (the held force's half-step lag would act as
+    // -50 N s/m; the wall's 200 N s/m pay for it).
+    let mut stage = stage;
+    let mut forces = Vec::new();
+    for k in 0..20_000 {
+        stage.read(k as f64 * DT);
+        stage.write_voltage(if k < 10 { 10.0 } else { 8.0 }, DT);
+        forces.push(stage.truth().force_n);
+    }
+    let spread = |w: &[f64]| {
+        let (lo, hi) = w
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+                (a.min(x), b.max(x))
+            });
+        hi - lo
+    };
+    let early = spread(&forces[..2_000]);
+    let late = spread(&forces[18_000..]);
+    assert!(early > 0.0 && late < 0.01 * early, "ring {early} N -> {late} N");
+    // Away from the wall there is no force.
+    let mut c = Cell::new(&wall);
+    let away = CellInputs {
+        t_s: 0.0,
+        tip_position_m: 19e-6,
+        tip_velocity_m_s: 1.0,
+    };
+    assert_eq!(c.step(away, DT), 0.0);
+}
+
+#[test]
+fn wall_parameters_are_validated_by_name() {
+    let mut w = WorldParams::default();
+    w.set("cell.kind", "wall").unwrap();
+    assert_eq!(w.cell.kind, CellKind::Wall);
+    let e = w.set("cell.wall_stiffness_n_per_m", "0").unwrap_err();
+    assert!(e.to_string().contains("cell.wall_stiffness_n_per_m"), "{e}");
+    let e = w.set("cell.wall_damping_n_s_per_m", "-1").unwrap_err();
+    assert!(e.to_string().contains("cell.wall_damping_n_s_per_m"), "{e}");
+    assert!(w.set("cell.kind", "glass").is_err());
+}
+
 // ---------------------------------------------------------------- determinism
 
 fn run_stage(seed: u64) -> Vec<(f64, f64)> {
@@ -519,6 +582,63 @@ fn hand_pulls_handle_to_intent_and_resisting_torque_deflects_it() {
         "Fh noise {}",
         std_dev(&fh)
     );
+}
+
+#[test]
+fn a_released_handle_feels_no_hand_at_all() {
+    let mp = MasterParams::default();
+    // Never held: the intent pulls nothing.
+    let never = OperatorParams {
+        hand_stiffness_n_per_m: 0.0,
+        hand_damping_n_s_per_m: 0.0,
+        ..scripted_hold(0.3)
+    };
+    let mut m = SimMaster::new(&mp, &never, 1).unwrap();
+    for _ in 0..2000 {
+        m.write_torque(0.0, DT);
+        assert_eq!(m.truth().hand_force_n, 0.0);
+    }
+    assert_eq!(m.truth().angle_rad, 0.0);
+    // Held, then let go at 0.1 s while the hand moves it at 1 rad/s: the
+    // force is the hand's before and exactly 0 after; from then on the
+    // handle coasts on its own damping (jm / bm = 15 ms), wherever the
+    // intent goes.
+    let op = OperatorParams {
+        release_time_s: 0.1,
+        task: TaskKind::Scripted,
+        scripted: ScriptedParams {
+            points: vec![[0.0, 0.0], [10.0, 10.0]],
+        },
+        ..OperatorParams::default()
+    };
+    let mut m = SimMaster::new(&mp, &op, 1).unwrap();
+    for _ in 0..900 {
+        m.write_torque(0.0, DT);
+    }
+    assert!(m.truth().hand_force_n.abs() > 1e-4, "held: {:?}", m.truth());
+    while m.truth().hand_force_n != 0.0 {
+        assert!(m.time_s() < 0.1 + 1.5 * DT, "still held at {}", m.time_s());
+        m.write_torque(0.0, DT);
+    }
+    let at_release = m.truth();
+    assert!(at_release.velocity_rad_s.abs() > 0.1, "{at_release:?}");
+    for _ in 0..1000 {
+        m.write_torque(0.0, DT);
+        assert_eq!(m.truth().hand_force_n, 0.0);
+    }
+    let tc = mp.inertia_kg_m2 / mp.damping_n_m_s_per_rad;
+    let coast = at_release.velocity_rad_s * tc * (1.0 - (-0.1 / tc).exp());
+    let moved = m.truth().angle_rad - at_release.angle_rad;
+    assert!(
+        (moved - coast).abs() < 0.02 * coast.abs() + 1e-6,
+        "moved {moved} rad, coasting {coast} rad"
+    );
+    assert!(OperatorParams {
+        release_time_s: -1.0,
+        ..OperatorParams::default()
+    }
+    .validate()
+    .is_err());
 }
 
 /// A fake force reflection: the "cell" resists from 1.0 rad, up to

@@ -10,6 +10,14 @@
 //!     Fe = F_p exp(-(t - t_p)/tau) + c_in x' + F_fr s(x' / v_fr),
 //! s(u) = u / (1 + |u|) a smooth sign.
 //! Fe is positive when the cell pushes back against the needle.
+//!
+//! `kind = "wall"` puts a rigid, passive wall at the same surface instead
+//! (the stiffest environment a needle meets, for the termination lab): a
+//! unilateral Kelvin-Voigt contact that never breaks,
+//!     Fe = max(0, K_w d + B_w d')      (d > 0),
+//! K_w far above the stage's own stiffness, so that the needle stops at
+//! the surface, and B_w enough to keep the contact passive as simulated
+//! (see [`CellParams::wall_damping_n_s_per_m`]).
 
 use super::{check_finite, check_non_negative, check_positive, WorldError};
 use serde::{Deserialize, Serialize};
@@ -18,6 +26,17 @@ use serde::{Deserialize, Serialize};
 #[inline]
 fn smooth_sign(x: f64) -> f64 {
     x / (1.0 + x.abs())
+}
+
+/// What stands in front of the needle.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CellKind {
+    /// The cell: Hunt-Crossley membrane that punctures, drag inside.
+    #[default]
+    Membrane,
+    /// A rigid wall (the `wall_*` parameters); never punctures.
+    Wall,
 }
 
 /// Parameters of the cell. SI units.
@@ -52,6 +71,20 @@ pub struct CellParams {
     /// Velocity that smooths the friction's sign [m/s]: half the friction
     /// at this speed. Default 1e-6.
     pub friction_velocity_m_s: f64,
+    /// The membrane above, or a rigid wall at `surface_position_m`.
+    /// Default `membrane`.
+    pub kind: CellKind,
+    /// Wall stiffness K_w [N/m]. Default 1e6: 3x the stage's own 3.45e5
+    /// and 1e4 x the membrane's ~100 N/m, so 1 mN stops the needle within
+    /// 1 nm of the surface.
+    pub wall_stiffness_n_per_m: f64,
+    /// Wall damping B_w [N s/m]. Default 200. Fe is computed from the
+    /// stage's state at the start of each step and held over it
+    /// (`SimStage`), which lags K_w d by half a step: like a damping of
+    /// -K_w dt / 2 (-50 N s/m at 1e6 N/m and 10 kHz). B_w must exceed that
+    /// for the wall to stay passive in the simulation; 200 does at any
+    /// step up to 0.4 ms.
+    pub wall_damping_n_s_per_m: f64,
 }
 
 impl Default for CellParams {
@@ -67,6 +100,9 @@ impl Default for CellParams {
             drag_n_s_per_m: 1.0,
             friction_n: 1e-4,
             friction_velocity_m_s: 1e-6,
+            kind: CellKind::Membrane,
+            wall_stiffness_n_per_m: 1e6,
+            wall_damping_n_s_per_m: 200.0,
         }
     }
 }
@@ -88,6 +124,8 @@ impl CellParams {
         check_non_negative("cell.drag_n_s_per_m", self.drag_n_s_per_m)?;
         check_non_negative("cell.friction_n", self.friction_n)?;
         check_positive("cell.friction_velocity_m_s", self.friction_velocity_m_s)?;
+        check_positive("cell.wall_stiffness_n_per_m", self.wall_stiffness_n_per_m)?;
+        check_non_negative("cell.wall_damping_n_s_per_m", self.wall_damping_n_s_per_m)?;
         Ok(())
     }
 
@@ -193,7 +231,12 @@ impl Cell {
         };
         let in_contact = d > 0.0;
         let mut force = 0.0;
-        if !self.state.punctured {
+        if p.kind == CellKind::Wall {
+            if in_contact {
+                // Pushes back, never pulls the needle in (unilateral).
+                force = (p.wall_stiffness_n_per_m * d + p.wall_damping_n_s_per_m * vel).max(0.0);
+            }
+        } else if !self.state.punctured {
             if in_contact {
                 // Hunt-Crossley, never pulling the needle in.
                 force = (p.stiffness_n_per_m_pow * self.pow_n(d) * (1.0 + p.damping_s_per_m * vel))

@@ -131,7 +131,9 @@ impl StageDriver for SimStage {
         }
         let s = *self.plant.state();
         // Fe from the state at the start of the step, held over it: the
-        // cell (~100 N/m) is 3000x softer than the stage, so this is stable.
+        // cell (~100 N/m) is 3000x softer than the stage, so this is stable;
+        // a wall is stiffer than the stage, and its damping pays for the
+        // half-step lag (`CellParams::wall_damping_n_s_per_m`).
         let fe = self.cell.step(
             CellInputs {
                 t_s: self.t_s,
@@ -306,7 +308,12 @@ impl MasterDevice for SimMaster {
             },
             dt_s,
         );
-        let (kc, bc) = self.coupling;
+        // Once the hand has let go, nothing couples it to the handle.
+        let (kc, bc) = if self.operator.holds_handle(self.t_s) {
+            self.coupling
+        } else {
+            (0.0, 0.0)
+        };
         let s = self.motor.step(
             MotorInputs {
                 torque_nm: torque,
@@ -319,9 +326,12 @@ impl MasterDevice for SimMaster {
         );
         self.t_s += dt_s;
         self.torque_nm = torque;
-        self.hand_force_n =
+        self.hand_force_n = if self.operator.holds_handle(self.t_s) {
             self.operator
-                .hand_force_n(self.lever_arm_m, i1, s.angle_rad, s.velocity_rad_s);
+                .hand_force_n(self.lever_arm_m, i1, s.angle_rad, s.velocity_rad_s)
+        } else {
+            0.0
+        };
         self.sensors
             .sample(s.angle_rad, self.hand_force_n, dt_s, &mut self.rng);
         torque

@@ -7,7 +7,8 @@
 //! Where things live:
 //! - [`stage`]: piezo stage truth (amplifier, hysteresis, creep, mechanics,
 //!   strain gauge, needle load cell);
-//! - [`cell`]: the fish-egg-like cell (contact, puncture, drag inside);
+//! - [`cell`]: the fish-egg-like cell (contact, puncture, drag inside), or
+//!   a rigid wall in its place;
 //! - [`master`]: the DC motor of the handle, its encoder and load cell;
 //! - [`operator`]: the hand (spring-damper) and its intended trajectories;
 //! - [`devices`]: [`SimStage`]/[`SimMaster`], implementing the device traits;
@@ -30,7 +31,7 @@ pub mod sensor;
 pub mod stage;
 pub mod sweep;
 
-pub use cell::{Cell, CellInputs, CellParams, CellState};
+pub use cell::{Cell, CellInputs, CellKind, CellParams, CellState};
 pub use devices::{MasterTruth, SimMaster, SimStage, StageTruth};
 pub use master::{MasterParams, Motor, MotorInputs, MotorState};
 pub use operator::{

@@ -10,6 +10,9 @@
 //! - `scripted`: (time_s, angle_rad) points, linearly interpolated;
 //! - `idle`: hold the start angle.
 //!
+//! The hand may let go (`release_time_s`): from then on Fh = 0, the
+//! released handle of the termination lab.
+//!
 //! Angles are handle angles: kp = 1e-4/pi m/rad, so 1 rad of handle is
 //! 31.8 um of stage and pi rad is the 100 um travel.
 
@@ -142,6 +145,13 @@ pub struct OperatorParams {
     pub hand_stiffness_n_per_m: f64,
     /// Hand damping at the handle [N s/m]. Default 2.
     pub hand_damping_n_s_per_m: f64,
+    /// The hand lets go of the handle at this time [s]: from then on it
+    /// exerts no force at all (Fh = 0, neither stiffness nor damping act;
+    /// the intent runs on and moves nothing). 0 = never. Default 0. A
+    /// handle released while the hand moves it, as opposed to one never
+    /// held (stiffness and damping 0), starts the released loop from a
+    /// state with energy in it.
+    pub release_time_s: f64,
     /// Intended trajectory. Default `injection`.
     pub task: TaskKind,
     /// Which force the hand watches for the puncture. Default `handle`.
@@ -159,6 +169,7 @@ impl Default for OperatorParams {
         Self {
             hand_stiffness_n_per_m: 100.0,
             hand_damping_n_s_per_m: 2.0,
+            release_time_s: 0.0,
             task: TaskKind::Injection,
             felt_force: FeltForce::Handle,
             perception_bandwidth_hz: 10.0,
@@ -180,6 +191,7 @@ impl OperatorParams {
             "operator.hand_damping_n_s_per_m",
             self.hand_damping_n_s_per_m,
         )?;
+        check_non_negative("operator.release_time_s", self.release_time_s)?;
         check_positive(
             "operator.perception_bandwidth_hz",
             self.perception_bandwidth_hz,
@@ -346,6 +358,12 @@ impl Operator {
     /// The hand's filtered perception of the force [N].
     pub fn felt_force_filtered_n(&self) -> f64 {
         self.felt_filtered_n
+    }
+
+    /// The hand is on the handle at `t_s` (it lets go at
+    /// `release_time_s`, if that is not 0).
+    pub fn holds_handle(&self, t_s: f64) -> bool {
+        self.p.release_time_s == 0.0 || t_s < self.p.release_time_s
     }
 
     /// Hand stiffness and damping as a rotary coupling at the shaft:
