@@ -363,8 +363,8 @@ fn a_wall_stops_the_needle_never_pulls_never_breaks_and_settles() {
     };
     let (stage, trace) = press_into_cell(&wall);
     let truth = stage.truth();
-    // 8 V drives the free stage to ~60 um: the wall holds it at the surface
-    // (the force over K_w beyond it), and the stage's own spring pushes.
+    // 8 V drives the free stage to ~60 um: the wall holds it back, the
+    // force over K_w beyond its surface, and never lets it through.
     let f = truth.force_n;
     assert!(f > 1.0, "the stage presses with its own stiffness: {f} N");
     let beyond = truth.position_m - wall.surface_position_m;
@@ -376,7 +376,7 @@ fn a_wall_stops_the_needle_never_pulls_never_breaks_and_settles() {
     assert!(trace.iter().all(|&x| x >= 0.0));
     // Passive as simulated: a step of the drive against the wall rings
     // down instead of growing (the held force's half-step lag would act as
-    // -50 N s/m; the wall's 200 N s/m pay for it).
+    // -15 N s/m; the wall's 50 N s/m pay for it).
     let mut stage = stage;
     let mut forces = Vec::new();
     for k in 0..20_000 {
@@ -394,7 +394,10 @@ fn a_wall_stops_the_needle_never_pulls_never_breaks_and_settles() {
     };
     let early = spread(&forces[..2_000]);
     let late = spread(&forces[18_000..]);
-    assert!(early > 0.0 && late < 0.01 * early, "ring {early} N -> {late} N");
+    assert!(
+        early > 0.0 && late < 0.01 * early,
+        "ring {early} N -> {late} N"
+    );
     // Away from the wall there is no force.
     let mut c = Cell::new(&wall);
     let away = CellInputs {

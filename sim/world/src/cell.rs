@@ -15,9 +15,9 @@
 //! (the stiffest environment a needle meets, for the termination lab): a
 //! unilateral Kelvin-Voigt contact that never breaks,
 //!     Fe = max(0, K_w d + B_w d')      (d > 0),
-//! K_w far above the stage's own stiffness, so that the needle stops at
-//! the surface, and B_w enough to keep the contact passive as simulated
-//! (see [`CellParams::wall_damping_n_s_per_m`]).
+//! K_w far above the membrane's stiffness and the slave's rendered one, so
+//! that the needle stops at the surface, and B_w enough to keep the contact
+//! passive as simulated (see [`CellParams::wall_damping_n_s_per_m`]).
 
 use super::{check_finite, check_non_negative, check_positive, WorldError};
 use serde::{Deserialize, Serialize};
@@ -74,16 +74,20 @@ pub struct CellParams {
     /// The membrane above, or a rigid wall at `surface_position_m`.
     /// Default `membrane`.
     pub kind: CellKind,
-    /// Wall stiffness K_w [N/m]. Default 1e6: 3x the stage's own 3.45e5
-    /// and 1e4 x the membrane's ~100 N/m, so 1 mN stops the needle within
-    /// 1 nm of the surface.
+    /// Wall stiffness K_w [N/m]. Default 3e5: as stiff as the stage itself,
+    /// 3000 x the membrane (~100 N/m) and 12 x the stiffest slave impedance
+    /// of the presets but `paper`'s: from the slave's side a wall (1 mN
+    /// stops the needle within 3.3 nm). Stiffer is allowed; but the
+    /// needle's own few nm of jitter (sensor noise through the controller)
+    /// becomes K_w x 5 nm of force, at 1e6 N/m enough to trip the slave's
+    /// 20 mN force limit on a stable loop.
     pub wall_stiffness_n_per_m: f64,
-    /// Wall damping B_w [N s/m]. Default 200. Fe is computed from the
+    /// Wall damping B_w [N s/m]. Default 50. Fe is computed from the
     /// stage's state at the start of each step and held over it
     /// (`SimStage`), which lags K_w d by half a step: like a damping of
-    /// -K_w dt / 2 (-50 N s/m at 1e6 N/m and 10 kHz). B_w must exceed that
-    /// for the wall to stay passive in the simulation; 200 does at any
-    /// step up to 0.4 ms.
+    /// -K_w dt / 2 (-15 N s/m at 3e5 N/m and 10 kHz). B_w must exceed that
+    /// for the wall to stay passive in the simulation; 50 does at any step
+    /// up to 0.33 ms (scale it with K_w).
     pub wall_damping_n_s_per_m: f64,
 }
 
@@ -101,8 +105,8 @@ impl Default for CellParams {
             friction_n: 1e-4,
             friction_velocity_m_s: 1e-6,
             kind: CellKind::Membrane,
-            wall_stiffness_n_per_m: 1e6,
-            wall_damping_n_s_per_m: 200.0,
+            wall_stiffness_n_per_m: 3e5,
+            wall_damping_n_s_per_m: 50.0,
         }
     }
 }
