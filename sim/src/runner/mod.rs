@@ -12,7 +12,9 @@
 //! - [`figures`]: the PNG plots of a record.
 //!
 //! Use: [`RunRequest::prepare`] (config, `--set`, world, delays), then
-//! [`PreparedRun::execute`], then [`RunOutput::write`].
+//! [`PreparedRun::execute`], then [`RunOutput::write`]. Several runs of
+//! one stage (the termination lab's grid) identify its model once:
+//! [`PreparedRun::model_fit`], then [`PreparedRun::execute_with`].
 
 pub mod clock;
 pub mod figures;
@@ -32,7 +34,7 @@ use crate::record::{write_csv, Row};
 use figures::Scales;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
 use std::path::{Path, PathBuf};
-use summary::{pct_of_peak, Figures, HoldSummary, StabilitySummary};
+use summary::{pct_of_peak, pct_of_samples, Figures, HoldSummary, StabilitySummary};
 use teleop_common::config::{Config, ConfigError};
 use teleop_common::control::ControlError;
 use teleop_common::hysteresis::{HysteresisError, HysteresisModel, IdentifyOptions};
@@ -54,6 +56,13 @@ pub enum RunError {
     Stability(StabilityError),
     #[error("`{key}`: {why}")]
     Setting { key: String, why: String },
+    /// The slave site held or never came to rest while parking, before
+    /// any session (`run.park_s`): nothing to run.
+    #[error("`run.park_s`: {why}")]
+    NotParked {
+        why: String,
+        cause: Option<teleop_common::protocol::messages::HoldCause>,
+    },
 }
 
 // Hand-written (not #[from]) so that the inner error is shown once, not
@@ -207,6 +216,9 @@ pub struct RunOutput {
     pub summary: Summary,
     /// One row per slave sample (run.csv).
     pub rows: Vec<Row>,
+    /// What clipped each row's commands (teleoperated runs): the flags
+    /// the summary's saturation percentages count.
+    pub clipped: Option<Vec<Clipped>>,
     /// kp theta_true + offset per row (teleoperated runs) [m].
     pub master_scaled_m: Option<Vec<f64>>,
     pub scales: Option<Scales>,
@@ -218,6 +230,15 @@ pub struct RunOutput {
     pub stability_warning: Option<String>,
     /// Set when the stage did not park at rest before the session.
     pub parking_warning: Option<String>,
+}
+
+/// Which limits clipped one teleoperated sample's commands.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Clipped {
+    /// The amplifier range or the slew limit (`voltage_saturated_pct`).
+    pub voltage: bool,
+    /// The master's torque limit (`master_torque_saturated_pct`).
+    pub torque: bool,
 }
 
 impl PreparedRun {
@@ -244,15 +265,24 @@ impl PreparedRun {
     /// Run the scenario.
     pub fn execute(&self) -> Result<RunOutput, RunError> {
         let (fit, train, test) = self.model_fit()?;
-        let mut out = if self.scenario.is_teleoperated() {
-            self.execute_teleop(&fit)?
-        } else {
-            self.execute_open_loop(&fit)?
-        };
+        let mut out = self.execute_with(&fit)?;
         if self.scenario == Scenario::Sweep {
             out.sweeps = Some((train, test));
         }
         Ok(out)
+    }
+
+    /// Run the scenario with a model already fitted by [`model_fit`] of a
+    /// run on the same stage (`world.stage`, `world.seed`, `slave.rate_hz`:
+    /// what the identification sweeps depend on). No sweep files.
+    ///
+    /// [`model_fit`]: PreparedRun::model_fit
+    pub fn execute_with(&self, fit: &ModelFit) -> Result<RunOutput, RunError> {
+        if self.scenario.is_teleoperated() {
+            self.execute_teleop(fit)
+        } else {
+            self.execute_open_loop(fit)
+        }
     }
 
     fn base_summary(&self, fit: &ModelFit) -> Summary {
@@ -299,11 +329,7 @@ impl PreparedRun {
         s.tracking_rms_pct_travel = 100.0 * f.tracking.rms() / travel;
         s.tracking_max_pct_travel = 100.0 * f.tracking.max_abs() / travel;
         s.tracking_measured_rms_nm = f.measured.rms() * 1e9;
-        s.voltage_saturated_pct = if f.samples > 0 {
-            100.0 * f.saturated as f64 / f.samples as f64
-        } else {
-            0.0
-        };
+        s.voltage_saturated_pct = pct_of_samples(f.saturated, f.samples);
         s.peak_force_n = f.peak_force_n;
         s.steps = f.samples;
     }
@@ -339,6 +365,7 @@ impl PreparedRun {
         Ok(RunOutput {
             summary: s,
             rows: r.rows,
+            clipped: None,
             master_scaled_m: None,
             scales: None,
             model: fit.model.clone(),
@@ -384,6 +411,7 @@ impl PreparedRun {
         })?;
         let n = (self.settings.duration_s * cfg.slave.rate_hz).round() as usize;
         let mut rows = Vec::with_capacity(n);
+        let mut clipped = Vec::with_capacity(n);
         let mut master = Vec::with_capacity(n);
         let mut f = Figures::default();
         let kf = cfg.scaling.force;
@@ -391,6 +419,10 @@ impl PreparedRun {
         for _ in 0..n {
             let smp = lp.step();
             accumulate(&mut f, &smp, kf);
+            clipped.push(Clipped {
+                voltage: smp.saturated,
+                torque: smp.master_saturated,
+            });
             master.push(smp.master_scaled_m);
             rows.push(smp.row);
         }
@@ -422,9 +454,8 @@ impl PreparedRun {
         }
         s.puncture_time_s = lp.punctured_at_s();
         s.puncture_felt_s = lp.master().truth().puncture_felt_s;
-        s.master_torque_saturated_pct =
-            Some(100.0 * f.master_saturated as f64 / f.samples.max(1) as f64);
-        s.engaged_pct = Some(100.0 * f.engaged as f64 / f.samples.max(1) as f64);
+        s.master_torque_saturated_pct = Some(pct_of_samples(f.master_saturated, f.samples));
+        s.engaged_pct = Some(pct_of_samples(f.engaged, f.samples));
         s.hold = lp.hold().map(|(t_s, cause)| HoldSummary { t_s, cause });
         s.refused_samples = lp.slave_site().refused() + lp.master_site().refused();
         s.stability = Some(StabilitySummary {
@@ -438,6 +469,7 @@ impl PreparedRun {
         Ok(RunOutput {
             summary: s,
             rows,
+            clipped: Some(clipped),
             master_scaled_m: Some(master),
             scales: Some(Scales {
                 kp_m_per_rad: lp.kp_m_per_rad(),

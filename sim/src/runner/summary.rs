@@ -123,6 +123,16 @@ pub struct Figures {
     pub engaged: u64,
 }
 
+/// `count` of `samples` in % (0 without samples): the one formula of the
+/// saturation and engagement shares, over a run or part of one.
+pub fn pct_of_samples(count: u64, samples: u64) -> f64 {
+    if samples > 0 {
+        100.0 * count as f64 / samples as f64
+    } else {
+        0.0
+    }
+}
+
 /// x / peak in %, or None when there was no force to speak of.
 pub fn pct_of_peak(rms: f64, peak: f64) -> Option<f64> {
     (peak > 0.0 && rms.is_finite()).then(|| 100.0 * rms / peak)

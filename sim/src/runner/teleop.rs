@@ -241,14 +241,14 @@ impl Teleop {
                 break;
             }
             if t_ns > limit_ns || self.slave_site.phase() == SlavePhase::Hold {
-                return Err(RunError::Setting {
-                    key: "run.park_s".into(),
+                return Err(RunError::NotParked {
                     why: format!(
                         "the stage did not park at {target_m} m within {park_s} s after its \
                          {ramp_s:.3} s ramp (site {:?}, cause {:?})",
                         self.slave_site.phase(),
                         self.slave_site.cause()
                     ),
+                    cause: self.slave_site.cause(),
                 });
             }
             self.slave_alone(t_ns);
