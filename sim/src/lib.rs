@@ -11,4 +11,5 @@ pub mod plot;
 pub mod record;
 pub mod relay;
 pub mod runner;
+pub mod terminations;
 pub mod transparency;

@@ -1,6 +1,8 @@
 //! teleop-sim: the simulator, the offline experiments and the tools.
 //! Exit status: 0 on success (a stability report is a success whether the
-//! gains pass or not), 2 on bad input with a message that names the problem.
+//! gains pass or not), 2 on bad input with a message that names the problem;
+//! `terminations` also exits 1 (a certified case not bounded) or 3 (the
+//! certificate refuses).
 
 mod cli;
 

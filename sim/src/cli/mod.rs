@@ -8,6 +8,7 @@ mod plot;
 mod preset;
 mod run;
 mod stability;
+mod terminations;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -46,6 +47,11 @@ pub enum Command {
     /// 400 ms round trip, and with jitter) and tabulate and plot what the
     /// delay does to tracking, force and the operator's feel.
     DelayEffects(delay_effects::Args),
+    /// Check Llewellyn's promise in the time domain: the offline loop against
+    /// released, gripped, free, cell and wall terminations at 0 and at the
+    /// certified round trip T; is every response bounded? Exit 0 yes, 1 no,
+    /// 3 the certificate refuses T (see --help).
+    Terminations(terminations::Args),
 }
 
 /// Where the control configuration comes from: a file or a preset.
@@ -86,5 +92,6 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Plot(a) => plot::run(a),
         Command::Demo(a) => demo::run(a),
         Command::DelayEffects(a) => delay_effects::run(a),
+        Command::Terminations(a) => terminations::run(a),
     }
 }
