@@ -739,7 +739,8 @@ pub fn exit_code(certificate_accepts: bool, cases: &[CaseReport]) -> i32 {
 pub struct Lab {
     request: LabRequest,
     base: PreparedRun,
-    fit: ModelFit,
+    /// Identified once, at the end of [`Lab::new`].
+    fit: Option<ModelFit>,
     geometry: Geometry,
     certified_delay_s: f64,
     exchange_hold_s: f64,
@@ -819,11 +820,10 @@ impl Lab {
             force_limit_n: cfg.slave.safety.force_limit_n,
             cell_depth_m,
         };
-        let (fit, _, _) = base.model_fit()?;
-        let lab = Lab {
+        let mut lab = Lab {
             request,
             base,
-            fit,
+            fit: None,
             geometry,
             certified_delay_s,
             exchange_hold_s,
@@ -848,6 +848,9 @@ impl Lab {
                 }
             }
         }
+        // Last: the identification is the slow part of the set-up.
+        let (fit, _, _) = lab.base.model_fit()?;
+        lab.fit = Some(fit);
         Ok(lab)
     }
 
@@ -1003,7 +1006,10 @@ impl Lab {
             from_s: self.quiet_from_s(&e, round_trip_s),
             to_s: duration_s,
         };
-        match prepared.execute_with(&self.fit) {
+        let Some(fit) = &self.fit else {
+            return Err(input("model", "not identified"));
+        };
+        match prepared.execute_with(fit) {
             Ok(out) => Ok(self.judge(t, round_trip_s, &e, duration_s, windows, &out)),
             Err(RunError::NotParked { why, cause }) => {
                 let (k, b) = t.grip();
