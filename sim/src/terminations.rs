@@ -65,7 +65,7 @@ pub const WALL_INTENT_MAX_M: f64 = 1e-6;
 /// Needle speed of the hand's motion, free and into the cell [m/s].
 pub const PRESS_SPEED_M_S: f64 = 30e-6;
 /// Needle speed toward the wall [m/s]: slow, so that the impact stays a
-/// few mN (v sqrt(K_w m_s) ~ 5 mN at 3 um/s).
+/// few mN (v sqrt(K_w m_s): 2.6 mN at 3 um/s on the default wall).
 pub const WALL_SPEED_M_S: f64 = 3e-6;
 /// The hand holds still this long before it moves [s].
 pub const LEAD_IN_S: f64 = 0.1;
@@ -436,7 +436,7 @@ impl ChannelFigures {
     /// Growing, persistent, or neither (at rest or decaying).
     pub fn verdict(&self, rule: &Rule) -> Option<Verdict> {
         let late = self.late.rms;
-        if !(late > self.floor) {
+        if late.is_nan() || late <= self.floor {
             return None;
         }
         let early = self.early.rms;
@@ -967,6 +967,8 @@ impl Lab {
             Hand::Grip { .. } => 0.0,
         };
         set("world.operator.release_time_s", format!("{release:e}"));
+        // Whatever a config file's [world] says: the environment is the case's.
+        set("world.cell.enabled", e.surface_m.is_some().to_string());
         if let Some(x) = e.surface_m {
             set("world.cell.surface_position_m", format!("{x:e}"));
             let kind = if t.environment == Environment::Wall {

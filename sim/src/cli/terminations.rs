@@ -33,11 +33,12 @@ pub struct Args {
     /// the loops see at most T.
     #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub delay: Option<f64>,
-    /// Simulated time of every case [s] (default: the hand's motion, then
-    /// 2 s or 6 T of quiet, whichever is longer).
+    /// Simulated time of every case [s] (default: the hand's motion and a
+    /// round trip, then 2 s or 6 T of quiet, whichever is longer).
     #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub duration: Option<f64>,
-    /// Hand stiffnesses of the grips [N/m], comma-separated.
+    /// Hand stiffnesses of the grips [N/m], comma-separated (default
+    /// 0,100,1000,5000).
     #[arg(
         long,
         value_name = "N_PER_M",
@@ -45,7 +46,8 @@ pub struct Args {
         allow_negative_numbers = true
     )]
     pub stiffness: Option<Vec<f64>>,
-    /// Hand dampings of the grips [N s/m], comma-separated.
+    /// Hand dampings of the grips [N s/m], comma-separated (default
+    /// 0,0.5,2,20).
     #[arg(
         long,
         value_name = "N_S_PER_M",
@@ -53,7 +55,7 @@ pub struct Args {
         allow_negative_numbers = true
     )]
     pub damping: Option<Vec<f64>>,
-    /// Environments, comma-separated: free, cell, wall.
+    /// Environments, comma-separated (default all three).
     #[arg(long = "env", value_name = "NAMES", value_delimiter = ',',
           value_parser = clap::builder::PossibleValuesParser::new(ENVIRONMENT_NAMES))]
     pub env: Option<Vec<String>>,
