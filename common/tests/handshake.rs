@@ -70,11 +70,11 @@ fn loopback_is_accepted_with_the_hold_delays_added() {
     );
     assert!(c.report().absolutely_stable && !c.unstable_override);
     assert!(c.eta_min() >= 1.0 - 1e-9);
-    // The certificate: the largest tolerated T (53 ms, the preset says),
+    // The certificate: the largest tolerated T (48.8 ms, the preset says),
     // ideal and as built, and the margin.
     assert!(c.certification.as_built.passes);
     let max = c.max_delay_s().unwrap();
-    assert!((0.0530..0.0536).contains(&max), "{max}");
+    assert!((0.0485..0.0490).contains(&max), "{max}");
     assert!(max <= c.report().max_delay_s.unwrap());
     assert!((c.margin_s().unwrap() - (max - 0.0102)).abs() < 1e-15);
     // Watchdog: 10 link periods + T.
@@ -93,7 +93,7 @@ fn a_measured_round_trip_above_the_bound_raises_t() {
     let cfg = preset("loopback");
     let req = cfg.master_side().request("op", None);
     // 40 ms x 1.5 = 60 ms > the 8 ms bound; + 2.2 ms = 62.2 ms: beyond
-    // the 53 ms these gains tolerate.
+    // the 48.8 ms these gains tolerate.
     match evaluate(&cfg.slave_side(), &req, Some(40e-3), false) {
         Decision::Refuse(Refusal::Unstable {
             certified_delay_s,
@@ -110,13 +110,14 @@ fn a_measured_round_trip_above_the_bound_raises_t() {
 #[test]
 fn a_pair_that_passes_at_t_but_not_below_it_is_refused() {
     // `loopback`'s operator feel with the ideal two-port of a lighter,
-    // softer slave (m̄s = 0.8 kg), kf = 100 and a 32 Hz force filter,
+    // softer slave (m̄s = 0.8 kg), kf = 100, no Fp and a 32 Hz force filter,
     // declared for 28 ms: T = 30.2 ms passes the ideal check at T alone,
     // 15 ms does not (tests/stability.rs has the two-port).
     let cfg = preset("loopback")
         .with_overrides(&[
             "slave.desired.mass=0.8".into(),
             "scaling.force=100".into(),
+            "filters.position.order=0".into(),
             "slave.desired.damping=220".into(),
             "slave.desired.stiffness=1500".into(),
             "filters.force.cutoff_hz=32".into(),

@@ -599,6 +599,7 @@ fn passes_at_t_not_below() -> TwoPortParams {
         .with_overrides(&[
             "slave.desired.mass=0.8".into(),
             "scaling.force=100".into(),
+            "filters.position.order=0".into(),
             "slave.desired.damping=220".into(),
             "slave.desired.stiffness=1500".into(),
             "filters.force.cutoff_hz=32".into(),

@@ -35,6 +35,7 @@ use crate::runner::{PreparedRun, RunError, RunOutput, RunRequest, Scenario};
 use serde::Serialize;
 use teleop_common::config::Config;
 use teleop_common::protocol::messages::HoldCause;
+use teleop_common::stability::as_built::AsBuiltCheck;
 use teleop_common::stability::{check_stability, StabilityReport};
 
 /// Hand stiffnesses of the default grid [N/m]: none, the world's default
@@ -703,10 +704,13 @@ pub struct LabReport {
     /// The delayed cases' network round trip: T minus the hold, so that
     /// the loops see at most T [s].
     pub round_trip_s: f64,
-    /// The certificate accepts the configuration at T.
+    /// The certificate accepts the configuration at T: the ideal two-port
+    /// and the loops as built both pass (DESIGN §5.6).
     pub certificate_accepts: bool,
-    /// Llewellyn's check at every round trip up to T.
+    /// Llewellyn's check of the ideal two-port at every round trip up to T.
     pub stability: StabilityReport,
+    /// The same conditions on the loops as built.
+    pub as_built: AsBuiltCheck,
     /// Every case bounded (whatever the certificate says).
     pub all_bounded: bool,
     /// The cases not bounded: "termination @ delay s".
@@ -746,6 +750,7 @@ pub struct Lab {
     exchange_hold_s: f64,
     round_trip_s: f64,
     stability: StabilityReport,
+    as_built: AsBuiltCheck,
     rule: Rule,
 }
 
@@ -795,14 +800,17 @@ impl Lab {
         let pair = cfg.pair();
         let exchange_hold_s = pair.exchange_hold_delay_s();
         // The handshake's T and its check, or the same check at --delay.
-        let (certified_delay_s, stability) = match request.delay_s {
+        let (certified_delay_s, stability, as_built) = match request.delay_s {
             None => {
                 let c = pair.certify(None).map_err(RunError::from)?;
-                (c.certified_delay_s, c.report)
+                (c.certified_delay_s, c.report, c.as_built)
             }
             Some(t) => (
                 t,
                 check_stability(&pair.two_port(), t).map_err(RunError::from)?,
+                pair.as_built()
+                    .and_then(|b| b.check(t))
+                    .map_err(RunError::from)?,
             ),
         };
         // Rounded to the picosecond: 0.001 - 0.0004 reads 0.0006.
@@ -829,6 +837,7 @@ impl Lab {
             exchange_hold_s,
             round_trip_s,
             stability,
+            as_built,
             rule: Rule::default(),
         };
         // Every case must leave a quiet part to judge.
@@ -858,10 +867,13 @@ impl Lab {
         self.certified_delay_s
     }
     pub fn certificate_accepts(&self) -> bool {
-        self.stability.absolutely_stable
+        self.stability.absolutely_stable && self.as_built.passes
     }
     pub fn stability(&self) -> &StabilityReport {
         &self.stability
+    }
+    pub fn as_built(&self) -> &AsBuiltCheck {
+        &self.as_built
     }
     pub fn exchange_hold_s(&self) -> f64 {
         self.exchange_hold_s
@@ -1186,6 +1198,7 @@ impl Lab {
             round_trip_s: self.round_trip_s,
             certificate_accepts: accepts,
             stability: self.stability.clone(),
+            as_built: self.as_built.clone(),
             all_bounded: unbounded.is_empty(),
             unbounded,
             exit_code: exit_code(accepts, &cases),

@@ -216,3 +216,25 @@ fn help_documents_the_exit_codes() {
         assert!(help.contains(s), "no `{s}` in:\n{help}");
     }
 }
+
+/// Llewellyn's promise, checked in the time domain: every preset the
+/// certificate accepts keeps every case of the full grid bounded (released
+/// handle, grips up to 5000 N/m and 20 N s/m; free stage, cell, rigid wall;
+/// at no delay and at the certified one). About 10 s per preset.
+#[test]
+fn every_accepted_preset_passes_every_case() {
+    for preset in ["loopback", "wan"] {
+        let out = lab(&["--preset", preset, "--json"]);
+        let doc = json_of(&out);
+        assert_eq!(doc["certificate_accepts"], true, "{preset}");
+        assert_eq!(
+            doc["unbounded"].as_array().map(|u| u.len()),
+            Some(0),
+            "{preset}: {}",
+            doc["unbounded"]
+        );
+        assert_eq!(doc["all_bounded"], true, "{preset}");
+        assert_eq!(doc["cases"].as_array().unwrap().len(), 102, "{preset}");
+        assert_eq!(out.status.code(), Some(0), "{preset}");
+    }
+}

@@ -792,6 +792,13 @@ mod tests {
         assert_eq!(s.state(), ServerState::Hold);
         assert_eq!(s.cause(), Some(HoldCause::OperatorRequest));
         let (mut last_ref, mut last_v) = (stage.x, s.voltage_v());
+        // The ramp reaches the SMCPE through Fp: a second-order Butterworth
+        // overshoots a velocity step by e^-pi = 4.3 % (analog; its
+        // bilinear discretisation a little more, 4.33 % seen): 5 %.
+        let overshoot = match c.filters.position.order {
+            2 => 0.05,
+            _ => 0.0,
+        };
         // 58 um at 20 um/s: 2.9 s, then settle.
         for k in 0..40_000 {
             // The master keeps sending; Hold ignores it.
@@ -799,7 +806,7 @@ mod tests {
             assert_eq!(o.state, ServerState::Hold);
             assert!(
                 (o.reference_m - last_ref).abs()
-                    <= sf.hold_ramp_m_per_s * DT * (1.0 + 1e-9) + 1e-15,
+                    <= sf.hold_ramp_m_per_s * DT * (1.0 + overshoot + 1e-9) + 1e-15,
                 "sample {k}: reference moved {} m",
                 o.reference_m - last_ref
             );
@@ -813,7 +820,8 @@ mod tests {
             last_v = o.voltage_v;
             t += DT;
         }
-        assert_eq!(last_ref, sf.hold_position_m);
+        // Through Fp the reference settles on the safe position (to 1 pm).
+        assert!((last_ref - sf.hold_position_m).abs() < 1e-12, "{last_ref}");
         assert!(
             (stage.x - sf.hold_position_m).abs() < 0.05e-6,
             "stage at {} m, safe position {} m",

@@ -148,8 +148,11 @@ fn print_header(lab: &Lab, out: &mut dyn Write) -> std::io::Result<()> {
             "certificate: REFUSES at T (eta_min {:.3}, {}; largest round trip tolerated {tolerates}): \
              a live server would refuse this session; the grid runs anyway to show what the gains do",
             s.eta_min,
-            s.failed_condition
-                .map_or("?".to_string(), |c| c.to_string())
+            match (s.failed_condition, lab.as_built().failed) {
+                (Some(c), _) => c.to_string(),
+                (None, Some(f)) => format!("as built: {}", f.describe()),
+                (None, None) => "?".to_string(),
+            }
         )?;
     }
     writeln!(
