@@ -11,8 +11,26 @@ use teleop_net::query::{measure_rtt, request_retrying, RttMeasurement};
 use teleop_net::MonotonicClock;
 use tracing::info;
 
-/// How long one handshake query waits for its reply.
+/// How long one handshake query waits for its reply on a fast link; a
+/// slow one adds [`attempt_timeout`]'s share for the server's probes.
 pub const HANDSHAKE_ATTEMPT_TIMEOUT: Duration = Duration::from_secs(8);
+
+/// The server's probes per handshake that wait their round trip in turn:
+/// 3 warm-up and the first 20 (server `--probes`).
+const SERVER_SEQUENTIAL_PROBES: f64 = 23.0;
+
+/// How long one handshake query waits: [`HANDSHAKE_ATTEMPT_TIMEOUT`] plus
+/// the server's sequential probes at the round trip the client measured.
+/// At 0.4 s of round trip the probes alone take 9.2 s, so a fixed 8 s
+/// timed every handshake out (seen with `delay-effects`' 400 ms case).
+pub fn attempt_timeout(measured_rtt_p99_s: Option<f64>) -> Duration {
+    let rtt = measured_rtt_p99_s
+        .filter(|r| r.is_finite() && *r > 0.0)
+        .unwrap_or(0.0);
+    // Bounded: the request's own validation caps a round trip at 60 s.
+    HANDSHAKE_ATTEMPT_TIMEOUT
+        + Duration::from_secs_f64((SERVER_SEQUENTIAL_PROBES * rtt).min(1500.0))
+}
 /// Handshake queries sent before the client gives up.
 pub const HANDSHAKE_ATTEMPTS: usize = 3;
 
@@ -57,15 +75,16 @@ pub async fn handshake(
         rtt.p99_s.unwrap_or(f64::NAN) * 1e6
     );
     let req = cfg.master_side().request(client_id, rtt.p99_s);
-    // The server probes back (up to ~1 s, plus 2 s for each lost probe)
-    // and checks the pair before it answers: 8 s covers that with margin,
-    // and three attempts keep a lost query or reply on UDP from ending
-    // the session before it starts.
+    // The server probes back (23 round trips in turn, up to ~1 s more,
+    // plus 2 s for each lost probe) and checks the pair before it
+    // answers: `attempt_timeout` covers that with margin, and three
+    // attempts keep a lost query or reply on UDP from ending the session
+    // before it starts.
     let reply: HandshakeReply = request_retrying(
         session,
         &keys.session,
         &req,
-        HANDSHAKE_ATTEMPT_TIMEOUT,
+        attempt_timeout(rtt.p99_s),
         HANDSHAKE_ATTEMPTS,
     )
     .await
@@ -83,4 +102,18 @@ pub fn no_server(keys: &Keys, waited: Duration) -> String {
         waited.as_secs_f64(),
         keys.rig()
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_slow_link_gives_the_servers_probes_their_time() {
+        assert_eq!(attempt_timeout(None), HANDSHAKE_ATTEMPT_TIMEOUT);
+        assert_eq!(attempt_timeout(Some(f64::NAN)), HANDSHAKE_ATTEMPT_TIMEOUT);
+        // 0.4 s of round trip: 23 probes take 9.2 s, more than the base.
+        let t = attempt_timeout(Some(0.4));
+        assert!((t.as_secs_f64() - (8.0 + 9.2)).abs() < 1e-9, "{t:?}");
+    }
 }

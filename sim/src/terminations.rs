@@ -705,7 +705,7 @@ pub struct LabReport {
     /// the loops see at most T [s].
     pub round_trip_s: f64,
     /// The certificate accepts the configuration at T: the ideal two-port
-    /// and the loops as built both pass (DESIGN §5.6).
+    /// and the loops as built both pass (DESIGN §12).
     pub certificate_accepts: bool,
     /// Llewellyn's check of the ideal two-port at every round trip up to T.
     pub stability: StabilityReport,

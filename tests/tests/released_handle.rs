@@ -2,7 +2,7 @@
 //! hand released (no stiffness, no damping) against the real server, the
 //! `loopback` gains. Llewellyn's certificate covers this termination (a
 //! force source of zero is passive), so the loops must stay quiet: before
-//! the as-built check (DESIGN §5.6) the handle oscillated against its
+//! the as-built check (DESIGN §12) the handle oscillated against its
 //! torque limit and the stage voltage sat at its limits on about half of
 //! the samples, the reference buzzing by 0.78 um peak to peak.
 

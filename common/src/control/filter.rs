@@ -178,7 +178,7 @@ impl LowPass {
     }
 
     /// Transfer function of the discrete filter at any `z` (the stability
-    /// check also evaluates it off the unit circle, DESIGN §5.6).
+    /// check also evaluates it off the unit circle, DESIGN §12).
     pub fn response_z(&self, z: Complex<f64>) -> Complex<f64> {
         let zi = z.inv();
         let num = Complex::new(self.b0, 0.0) + zi * self.b1 + zi * zi * self.b2;
@@ -280,7 +280,7 @@ impl StateVariableFilter {
     }
 
     /// Transfer functions from the input to x, x' and x'' at `z`, exactly
-    /// what [`StateVariableFilter::step`] runs (DESIGN §5.6): with the
+    /// what [`StateVariableFilter::step`] runs (DESIGN §12): with the
     /// trapezoidal derivative S = (2/T)(1 - z^-1)/(1 + z^-1),
     /// X = wn^2 / (S^2 + 2 zeta wn S + wn^2), X' = S X, X'' = S^2 X, written
     /// over the common denominator so that z = -1 is no singularity.

@@ -106,7 +106,7 @@ impl MasterController {
         &self.p
     }
 
-    /// Ff as the loop runs it (for the as-built two-port, DESIGN §5.6).
+    /// Ff as the loop runs it (for the as-built two-port, DESIGN §12).
     pub fn force_filter(&self) -> &LowPass {
         &self.force_filter
     }

@@ -1,5 +1,5 @@
 //! The sample-and-hold between a loop and its continuous plant (DESIGN
-//! §5.6): what a command held over one sample does, for the as-built
+//! §12): what a command held over one sample does, for the as-built
 //! two-port. No state, no loop runs this: it describes how the loops and
 //! the devices meet (`device.rs`: a sample reads, steps, then writes a
 //! command the device holds until the next write).
@@ -7,7 +7,7 @@
 use nalgebra::{Complex, Matrix2, Matrix3, Vector2};
 
 /// A zero-order hold's frequency response, normalised to 1 at DC:
-/// (1 - e^{-j w Ts}) / (j w Ts) (DESIGN eq. 5.17). Its phase is half a
+/// (1 - e^{-j w Ts}) / (j w Ts) (DESIGN eq. 12.1). Its phase is half a
 /// sample; its magnitude falls to 2/pi at the Nyquist frequency.
 pub fn zero_order_hold(omega_rad_s: f64, sample_rate_hz: f64) -> Complex<f64> {
     let x = omega_rad_s / sample_rate_hz; // w Ts
@@ -19,7 +19,7 @@ pub fn zero_order_hold(omega_rad_s: f64, sample_rate_hz: f64) -> Complex<f64> {
 
 /// The continuous plant 1 / (m s^2 + b s + k) driven through a zero-order
 /// hold and read at the sample instants: its exact discrete equivalent
-/// x_k = C (zI - Phi)^-1 Gamma u_k (DESIGN eq. 5.18), with Phi = e^{A Ts}
+/// x_k = C (zI - Phi)^-1 Gamma u_k (DESIGN eq. 12.2), with Phi = e^{A Ts}
 /// and Gamma = integral_0^Ts e^{A t} dt B.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HeldSecondOrder {

@@ -381,7 +381,7 @@ impl<C: Compensator> Smcpe<C> {
     }
 }
 
-/// The SMCPE linearised (DESIGN §5.6): inside the boundary layer
+/// The SMCPE linearised (DESIGN §12): inside the boundary layer
 /// (|S| < phi, so gamma sat(S/phi) = (gamma/phi) S), no voltage clipping,
 /// the hysteresis cancelled by the compensator (the stage gets uF), and the
 /// stage equal to its identified model, driven through the command's

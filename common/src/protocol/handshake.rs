@@ -41,7 +41,7 @@ const SCALE_REL_TOL: f64 = 1e-9;
 pub struct MasterSide {
     /// j̄m, b̄m, k̄m and Lm (DESIGN §2).
     pub impedance: MasterImpedance,
-    /// jm, bm, km: the motor the impedance is realised on (DESIGN §5.6).
+    /// jm, bm, km: the motor the impedance is realised on (DESIGN §12).
     pub plant: MasterPlant,
     /// Cutoff of the theta' / theta'' estimator [Hz].
     pub velocity_cutoff_hz: f64,
@@ -76,7 +76,7 @@ impl MasterSide {
     }
 
     /// The master site this side runs, for the as-built two-port (DESIGN
-    /// §5.6). The torque limit is no part of the linear model (clipping is
+    /// §12). The torque limit is no part of the linear model (clipping is
     /// in `stability::as_built::LEFT_OUT`), so it is left unbounded here.
     pub fn site_params(&self) -> MasterSiteParams {
         MasterSiteParams {
@@ -130,7 +130,7 @@ pub struct SlaveSide {
     /// Slave loop rate [Hz].
     pub slave_rate_hz: f64,
     /// The SMCPE as the slave runs it (its gains, filters, identified
-    /// stage), for the as-built two-port (DESIGN §5.6).
+    /// stage), for the as-built two-port (DESIGN §12).
     pub controller: SlaveParams,
     /// Rate the slave sends its state at [Hz].
     pub link_rate_hz: f64,
@@ -224,7 +224,7 @@ pub struct Certification {
     /// Llewellyn's check of the pair's ideal two-port at every delay in
     /// [0, T] (DESIGN §5).
     pub report: StabilityReport,
-    /// The same conditions on the loops as built (DESIGN §5.6).
+    /// The same conditions on the loops as built (DESIGN §12).
     pub as_built: AsBuiltCheck,
     /// Largest T that both pass [s]; None if no delay does.
     pub max_delay_s: Option<f64>,
@@ -263,7 +263,7 @@ impl Pair {
         )
     }
 
-    /// The pair's loops as built (DESIGN §5.6): the master site the client
+    /// The pair's loops as built (DESIGN §12): the master site the client
     /// runs and the SMCPE the server runs.
     pub fn as_built(&self) -> Result<AsBuiltTwoPort, StabilityError> {
         AsBuiltTwoPort::new(self.master.site_params(), self.slave.controller)
@@ -498,7 +498,7 @@ pub fn larger_p99(a: Option<f64>, b: Option<f64>) -> Option<f64> {
 }
 
 /// Largest round trip the accepted pair tolerates [s], on the client: the
-/// smaller of the server's figure (ideal and as built, DESIGN §5.6: only
+/// smaller of the server's figure (ideal and as built, DESIGN §12: only
 /// the server knows its SMCPE) and the client's own check of the ideal
 /// two-port of its master side with the Accept's slave impedance and
 /// position filter. `None` if either says no delay passes.

@@ -208,7 +208,7 @@ impl Validate for MasterImpedance {
 }
 
 /// The motor as identified (DESIGN §2: jm, bm, km). The as-built check
-/// (DESIGN §5.6) needs it: the master realises its impedance by cancelling
+/// (DESIGN §12) needs it: the master realises its impedance by cancelling
 /// this plant through a velocity filter and a held torque.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct MasterPlant {
@@ -294,7 +294,7 @@ pub struct HandshakeRequest {
     /// Who asks; a key-expression chunk (it names the liveliness token).
     pub client_id: String,
     pub master: MasterImpedance,
-    /// The motor the impedance is realised on (DESIGN §5.6).
+    /// The motor the impedance is realised on (DESIGN §12).
     pub plant: MasterPlant,
     /// Cutoff of the filter that estimates theta' and theta'' [Hz].
     pub velocity_cutoff_hz: f64,
@@ -371,7 +371,7 @@ pub struct HandshakeAccept {
     /// min over w > 0 of Llewellyn's eta(w) at `certified_delay_s` (>= 1 is stable).
     pub eta_min: f64,
     /// Largest round trip the pair tolerates, the ideal and the as-built
-    /// two-port both (DESIGN §5.6) [s]; None if no delay passes.
+    /// two-port both (DESIGN §12) [s]; None if no delay passes.
     pub max_delay_s: Option<f64>,
     /// Round-trip p99 the certificate took into account [s], if measured.
     pub measured_rtt_p99_s: Option<f64>,

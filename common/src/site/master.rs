@@ -30,7 +30,7 @@ pub struct MasterCycleOutputs {
     /// slave's xr'' (eq. 4.1). Not the desired model's acceleration, which
     /// differs from the handle's whenever the master does not realise its
     /// impedance (saturation, a stiff grip, the sample-and-hold) and would
-    /// couple the cell force back into the reference (DESIGN §5.6).
+    /// couple the cell force back into the reference (DESIGN §12).
     pub theta_ddot_rad_s2: f64,
     /// Operator force Fh [N].
     pub operator_force_n: f64,
@@ -112,7 +112,7 @@ impl MasterSite {
 }
 
 /// The master site linearised at one frequency, the handle angle imposed
-/// (DESIGN §5.6): the hybrid parameters of port 1 and what the site sends.
+/// (DESIGN §12): the hybrid parameters of port 1 and what the site sends.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MasterResponse {
     /// h11 = Fh / vm with no received force [N s/m].
@@ -126,7 +126,7 @@ pub struct MasterResponse {
 impl MasterSite {
     /// The site as it runs (its velocity filter, its Ff, its rate) driving
     /// the identified motor through the torque's zero-order hold, at
-    /// `omega_rad_s`, with theta imposed (DESIGN eqs. 5.19-5.21). The load
+    /// `omega_rad_s`, with theta imposed (DESIGN eqs. 12.3-12.5). The load
     /// cell reads Fh before the sample's torque is written, so the
     /// (r - 1) Lm Fh term of eq. 2.3 sees last sample's torque: a loop with
     /// its pole at z = 1 - r ([`MasterSite::force_loop_pole`]).

@@ -1,4 +1,4 @@
-//! The two-port of the loops as they run (DESIGN §5.6), and Llewellyn's
+//! The two-port of the loops as they run (DESIGN §12), and Llewellyn's
 //! conditions on it.
 //!
 //! [`super::llewellyn`] proves absolute stability of the *ideal* two-port
@@ -157,7 +157,7 @@ impl AsBuiltTwoPort {
         })
     }
 
-    /// H(j omega) without the link (eqs. 5.19-5.23).
+    /// H(j omega) without the link (eqs. 12.3-12.7).
     pub fn hybrid(&self, omega_rad_s: f64) -> Hybrid {
         let m = self.master.linear_response(omega_rad_s);
         let lin = self.slave.linearised();
@@ -208,7 +208,7 @@ impl AsBuiltTwoPort {
         (-winding).max(0)
     }
 
-    /// Every condition at every delay in [0, `delay_s`] (DESIGN eq. 5.24).
+    /// Every condition at every delay in [0, `delay_s`] (DESIGN eq. 12.8).
     pub fn check(&self, delay_s: f64) -> Result<AsBuiltCheck, StabilityError> {
         validate_delay(delay_s)?;
         let grid = self.grid();

@@ -1,6 +1,6 @@
 //! `teleop-sim stability`: Llewellyn's absolute stability of a config's
 //! two-port at every round-trip delay up to one (DESIGN §5, eq. 5.15), ideal
-//! and as built (§5.6), with what to change if it fails.
+//! and as built (§12), with what to change if it fails.
 
 use super::ConfigSource;
 use serde::Serialize;
@@ -29,7 +29,7 @@ struct Output<'a> {
     /// measurement: delay_bound_s plus the exchange's sample-and-hold [s].
     handshake_delay_s: f64,
     suggestions: Vec<Suggestion>,
-    /// The loops as built at the same delay (DESIGN §5.6).
+    /// The loops as built at the same delay (DESIGN §12).
     as_built: AsBuiltCheck,
     /// Largest round trip the loops as built tolerate [s].
     as_built_max_delay_s: Option<f64>,

@@ -45,14 +45,14 @@ pub struct StabilitySummary {
     /// The exchange's worst-case sample-and-hold included in T [s].
     pub exchange_hold_s: f64,
     /// The ideal two-port and the loops as built both pass every delay in
-    /// [0, T]: what a handshake accepts (DESIGN §5.6, §9).
+    /// [0, T]: what a handshake accepts (DESIGN §12, §9).
     pub certified: bool,
     /// Largest T both pass [s]; None if no delay does.
     pub tolerated_delay_s: Option<f64>,
     /// The ideal two-port's check (DESIGN §5).
     #[serde(flatten)]
     pub report: StabilityReport,
-    /// The loops as built (DESIGN §5.6).
+    /// The loops as built (DESIGN §12).
     pub as_built: AsBuiltCheck,
 }
 
