@@ -114,6 +114,19 @@ fn the_masters_h11_is_what_the_site_does_with_the_handle_imposed() {
     }
 }
 
+/// One RK4 step of x'' = accel(t, x, x') over `h` from (x, v) at `t`.
+fn rk4(t: f64, x: f64, v: f64, h: f64, accel: impl Fn(f64, f64, f64) -> f64) -> (f64, f64) {
+    let f = |t: f64, x: f64, v: f64| (v, accel(t, x, v));
+    let (k1x, k1v) = f(t, x, v);
+    let (k2x, k2v) = f(t + 0.5 * h, x + 0.5 * h * k1x, v + 0.5 * h * k1v);
+    let (k3x, k3v) = f(t + 0.5 * h, x + 0.5 * h * k2x, v + 0.5 * h * k2v);
+    let (k4x, k4v) = f(t + h, x + h * k3x, v + h * k3v);
+    (
+        x + h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x),
+        v + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v),
+    )
+}
+
 /// The SMCPE on its identified stage: the stage integrated by RK4 with 100
 /// substeps per sample under the held force and a continuous cell force
 /// `fe(t)`; the reference fed as `received(t)`. Returns the continuous xs's
@@ -158,14 +171,10 @@ fn measured_stage_position(
         let force = ks * out.voltage_v;
         for j in 0..sub {
             let ts = t + j as f64 * h;
-            let f = |tt: f64, x: f64, v: f64| (v, (force - fe(tt) - bs * v - ks * x) / ms);
             let x_before = x;
-            let (k1x, k1v) = f(ts, x, v);
-            let (k2x, k2v) = f(ts + 0.5 * h, x + 0.5 * h * k1x, v + 0.5 * h * k1v);
-            let (k3x, k3v) = f(ts + 0.5 * h, x + 0.5 * h * k2x, v + 0.5 * h * k2v);
-            let (k4x, k4v) = f(ts + h, x + h * k3x, v + h * k3v);
-            x += h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x);
-            v += h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v);
+            (x, v) = rk4(ts, x, v, h, |tt, x, v| {
+                (force - fe(tt) - bs * v - ks * x) / ms
+            });
             if k >= settle {
                 // Trapezoid rule for the integral of x e^{-jwt}.
                 let e = |tt: f64| Complex::from_polar(1.0, -w * tt);
@@ -249,13 +258,7 @@ fn released_handle_growth(params: MasterSiteParams) -> f64 {
         let sub = 20;
         let h = dt / sub as f64;
         for _ in 0..sub {
-            let f = |_th: f64, dth: f64, th_: f64| (dth, (u - bm * dth - km * th_) / jm);
-            let (a1, b1) = f(th, dth, th);
-            let (a2, b2) = f(th, dth + 0.5 * h * b1, th + 0.5 * h * a1);
-            let (a3, b3) = f(th, dth + 0.5 * h * b2, th + 0.5 * h * a2);
-            let (a4, b4) = f(th, dth + h * b3, th + h * a3);
-            th += h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
-            dth += h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4);
+            (th, dth) = rk4(0.0, th, dth, h, |_, th, dth| (u - bm * dth - km * th) / jm);
         }
         if k > n / 2 {
             peak_late = peak_late.max(energy(0.0, dth));
@@ -317,13 +320,7 @@ fn free_stage_growth(p: SlaveParams) -> f64 {
         let sub = 20;
         let h = dt / sub as f64;
         for _ in 0..sub {
-            let f = |x: f64, v: f64| (v, (force - bs * v - ks * x) / ms);
-            let (a1, b1) = f(x, v);
-            let (a2, b2) = f(x + 0.5 * h * a1, v + 0.5 * h * b1);
-            let (a3, b3) = f(x + 0.5 * h * a2, v + 0.5 * h * b2);
-            let (a4, b4) = f(x + h * a3, v + h * b3);
-            x += h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
-            v += h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4);
+            (x, v) = rk4(0.0, x, v, h, |_, x, v| (force - bs * v - ks * x) / ms);
         }
         if k > n / 2 {
             late = late.max(x.abs());

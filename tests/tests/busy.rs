@@ -9,7 +9,7 @@ fn a_second_client_is_refused_while_one_is_engaged() {
     let port = free_port();
     // wan gains (certified for 0.5 s): this test is not about the
     // certificate, which probes on a loaded 2-core machine can push past the
-    // 12.3 ms the loopback gains tolerate (seen: a refusal at 14.8 ms).
+    // the loopback gains' tolerance (12.3 ms then, 48.8 ms since the as-built check; seen: a refusal at 14.8 ms).
     let srv = server(port, &["--preset", "wan", "--set", "link.watchdog_s=0.2"]);
     let mut a = client(
         port,

@@ -15,7 +15,7 @@ fn kill_9_holds_within_the_watchdog_and_a_restarted_client_engages_again() {
     let port = free_port();
     // wan gains (certified for 0.5 s): this test is not about the
     // certificate, which probes on a loaded 2-core machine can push past the
-    // 12.3 ms the loopback gains tolerate (seen: a refusal at 14.8 ms). A
+    // the loopback gains' tolerance (12.3 ms then, 48.8 ms since the as-built check; seen: a refusal at 14.8 ms). A
     // 250 ms watchdog, not loopback's 20 ms: a 100 ms stall of this VM (seen
     // once in CI) held the restarted client's session on it, a cause this
     // test does not test; the kill -9 must still be held within it.

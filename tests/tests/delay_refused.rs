@@ -1,7 +1,8 @@
 //! A preset whose gains do not tolerate the delay the handshake measures is
-//! refused: the loopback preset tolerates 12.3 ms of round trip; through a
-//! relay adding 15 ms the client is told why and exits with status 3, and
-//! the stage never leaves its parked position.
+//! refused: the loopback preset tolerates 48.8 ms of round trip; through a
+//! relay adding 40 ms (certified T = 1.5 x 40 + 2.2 = 62 ms) the client is
+//! told why and exits with status 3, and the stage never leaves its parked
+//! position.
 
 mod support;
 use support::*;
@@ -10,7 +11,7 @@ use support::*;
 fn a_delay_the_gains_cannot_tolerate_is_refused_at_the_handshake() {
     let port = free_port();
     let srv = server_on("tcp", port, &["--preset", "loopback"]);
-    let relay = Relay::start("tcp", port, &["--t1", "0.010", "--t2", "0.005"]);
+    let relay = Relay::start("tcp", port, &["--t1", "0.030", "--t2", "0.010"]);
     let cli = client_on(
         "tcp",
         relay.port,

@@ -56,7 +56,7 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
     let (srv, cli) = tokio::task::spawn_blocking(move || {
         // wan gains (certified for 0.5 s): this test is not about the
         // certificate, which probes on a loaded 2-core machine can push past the
-        // 12.3 ms the loopback gains tolerate (seen: a refusal at 14.8 ms).
+        // the loopback gains' tolerance (12.3 ms then, 48.8 ms since the as-built check; seen: a refusal at 14.8 ms).
         let srv = server(port, &["--preset", "wan", "--set", "link.watchdog_s=0.2"]);
         let mut cli = client(port, &["--preset", "wan", "--duration", "6"]);
         cli.wait_for_line("ENGAGED", secs(30.0));

@@ -15,7 +15,7 @@ fn loopback_is_accepted_and_paper_is_refused_with_the_reason() {
         &["--preset", "loopback", "--set", "link.watchdog_s=0.2"],
     );
     // Up to three clients: on a loaded 2-core machine, two stalls during
-    // the probes can raise the measured p99 past the 12.3 ms loopback
+    // the probes can raise the measured p99 past the 48.8 ms loopback
     // tolerates, and the server is right to refuse then. Such a refusal must
     // name a round trip above the declared bound's T; any other refusal, or
     // three in a row, fails.

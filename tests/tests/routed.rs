@@ -6,7 +6,7 @@
 //! The gains are `wan`'s: this test is about routing, not about how much
 //! delay the gains tolerate. Through two routers beside two 10 kHz loops on
 //! a 2-core machine the handshake's probes measured a p99 of up to 7.6 ms,
-//! which with the exchange's hold exceeds what `loopback` tolerates (12.3 ms)
+//! which with the exchange's hold exceeded what `loopback` tolerated (12.3 ms then, 48.8 ms now)
 //! and would make the test fail on a slow run for a reason it does not test.
 
 mod support;

@@ -11,7 +11,7 @@ fn loss_and_jitter_on_udp_do_not_stall_the_loops() {
     let port = free_udp_port();
     // wan gains (certified for 0.5 s): the test is about the loops under loss,
     // not about the certificate, which a lost or late probe on a loaded
-    // machine can push past what the loopback gains tolerate (12.3 ms).
+    // machine can push past what the loopback gains tolerate (48.8 ms).
     let srv = server_on("udp", port, &["--preset", "wan"]);
     let relay = Relay::start(
         "udp",

@@ -144,9 +144,7 @@ struct Point {
 impl AsBuiltTwoPort {
     /// The sites as the loops build them.
     pub fn new(master: MasterSiteParams, slave: SlaveParams) -> Result<Self, StabilityError> {
-        let bad = |e: crate::control::ControlError| {
-            StabilityError::NoPassingValue(format!("the loops cannot be built: {e}"))
-        };
+        let bad = |e: crate::control::ControlError| StabilityError::Loops(e.to_string());
         let lever_arm_m = master.controller.lever_arm_m;
         let nyquist_rad_s = PI * master.controller.sample_rate_hz.min(slave.sample_rate_hz);
         Ok(AsBuiltTwoPort {

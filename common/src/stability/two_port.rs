@@ -33,6 +33,10 @@ pub enum StabilityError {
     /// A design goal field is out of range.
     #[error("invalid design goal: {0}")]
     InvalidGoal(&'static str),
+    /// The loops of the as-built two-port cannot be built from these
+    /// parameters (a filter above Nyquist, say).
+    #[error("the loops cannot be built: {0}")]
+    Loops(String),
     /// A configuration key this module does not know.
     #[error("unknown two-port parameter key {0:?}")]
     UnknownKey(String),
