@@ -93,7 +93,9 @@ fn loopback_is_accepted_and_paper_is_refused_with_the_reason() {
     for part in [
         "not absolutely stable",
         "eta_min",
-        "they tolerate at most",
+        // The paper's loops as built are unstable even without delay
+        // (docs/DESIGN.md §12): no delay to tolerate.
+        "they are not stable even without delay",
         "  - ",
     ] {
         assert!(why.contains(part), "{part:?} missing from {why}");
