@@ -402,7 +402,7 @@ async fn probes_and_handshake_queries_are_answered() {
     assert_eq!(
         reply,
         HandshakeReply::Refuse(Refusal::VersionMismatch {
-            server: 1,
+            server: PROTOCOL_VERSION,
             client: 9
         })
     );
