@@ -317,9 +317,8 @@ impl Pair {
     ) -> Result<Certification, StabilityError> {
         let t = self.certified_delay_s(measured_rtt_p99_s);
         let report = check_stability(&self.two_port(), t)?;
-        let built = self.as_built()?;
-        let as_built = built.check(t)?;
-        let max_delay_s = smaller_tolerance(report.max_delay_s, built.max_delay_s());
+        let (as_built, built_max_s) = self.as_built()?.check_and_max_delay(t)?;
+        let max_delay_s = smaller_tolerance(report.max_delay_s, built_max_s);
         Ok(Certification {
             certified_delay_s: t,
             measured_rtt_p99_s,

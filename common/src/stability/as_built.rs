@@ -129,6 +129,18 @@ pub struct Hybrid {
     pub h22: Complex<f64>,
 }
 
+/// One sampling of H: the grid and what does not depend on the delay.
+struct Sampled {
+    grid: Vec<Point>,
+    /// (min of Re h11, where), (min of Re h22, where).
+    re11: (f64, f64),
+    re22: (f64, f64),
+    pole: f64,
+    unstable: i64,
+    /// The first delay-independent condition that fails, if any.
+    structural: Option<AsBuiltFailure>,
+}
+
 /// What the grid keeps per frequency: everything eta needs, delay apart.
 #[derive(Debug, Clone, Copy)]
 struct Point {
@@ -209,18 +221,34 @@ impl AsBuiltTwoPort {
     /// Every condition at every delay in [0, `delay_s`] (DESIGN eq. 12.8).
     pub fn check(&self, delay_s: f64) -> Result<AsBuiltCheck, StabilityError> {
         validate_delay(delay_s)?;
-        let grid = self.grid();
-        Ok(self.check_on(&grid, delay_s))
+        Ok(self.check_on(&self.sample(), delay_s))
     }
 
     /// Largest T such that the as-built conditions hold at every delay in
     /// [0, T], capped at [`MAX_DELAY_CAP_S`]; None if they fail at 0.
     pub fn max_delay_s(&self) -> Option<f64> {
-        let grid = self.grid();
-        if !self.check_on(&grid, 0.0).passes {
+        self.max_delay_on(&self.sample())
+    }
+
+    /// [`AsBuiltTwoPort::check`] and [`AsBuiltTwoPort::max_delay_s`] on one
+    /// sampling of H: what a certificate needs.
+    pub fn check_and_max_delay(
+        &self,
+        delay_s: f64,
+    ) -> Result<(AsBuiltCheck, Option<f64>), StabilityError> {
+        validate_delay(delay_s)?;
+        let sampled = self.sample();
+        Ok((
+            self.check_on(&sampled, delay_s),
+            self.max_delay_on(&sampled),
+        ))
+    }
+
+    fn max_delay_on(&self, sampled: &Sampled) -> Option<f64> {
+        if !self.check_on(sampled, 0.0).passes {
             return None;
         }
-        if self.check_on(&grid, MAX_DELAY_CAP_S).passes {
+        if self.check_on(sampled, MAX_DELAY_CAP_S).passes {
             return Some(MAX_DELAY_CAP_S);
         }
         let (mut lo, mut hi) = (0.0, MAX_DELAY_CAP_S);
@@ -229,7 +257,7 @@ impl AsBuiltTwoPort {
                 break;
             }
             let mid = if lo > 0.0 { (lo * hi).sqrt() } else { 0.5 * hi };
-            if self.check_on(&grid, mid).passes {
+            if self.check_on(sampled, mid).passes {
                 lo = mid;
             } else {
                 hi = mid;
@@ -238,56 +266,68 @@ impl AsBuiltTwoPort {
         Some(lo)
     }
 
-    fn grid(&self) -> Vec<Point> {
+    /// H on the grid and every delay-independent condition, once: only eta
+    /// depends on the delay.
+    fn sample(&self) -> Sampled {
         let (a, b) = (
             LOW_OMEGA_RAD_S.ln(),
             (self.nyquist_rad_s * (1.0 - 1e-9)).ln(),
         );
-        (0..GRID_POINTS)
+        let grid: Vec<Point> = (0..GRID_POINTS)
             .map(|i| self.point((a + (b - a) * i as f64 / (GRID_POINTS - 1) as f64).exp()))
-            .collect()
-    }
-
-    fn check_on(&self, grid: &[Point], delay_s: f64) -> AsBuiltCheck {
-        let eta = |p: &Point| min_cos(p.phase - p.w * delay_s, p.phase) + p.term2;
-        let (eta_min, w_eta) = self.polished_min(grid, &eta);
-        let (re11, w11) = self.polished_min(grid, &|p: &Point| p.re11);
-        let (re22, w22) = self.polished_min(grid, &|p: &Point| p.re22);
-        let low = &grid[0];
-        let curvature = (eta(low) - 1.0) / (low.w * low.w);
+            .collect();
+        let re11 = self.polished_min(&grid, &|p: &Point| p.re11);
+        let re22 = self.polished_min(&grid, &|p: &Point| p.re22);
+        let scale11 = grid[0].re11.abs().max(f64::MIN_POSITIVE);
+        let scale22 = grid.iter().map(|p| p.re22.abs()).fold(0.0, f64::max);
         let pole = self.master.force_loop_pole();
         let unstable = self.slave_unstable_poles();
-        // Relative slack of the curvature: a delay change of 1e-4 of T.
-        let curvature_ok = curvature >= -1e-4 * (delay_s * delay_s).max(1e-12);
-        let scale11 = self.hybrid(low.w).h11.re.abs().max(f64::MIN_POSITIVE);
-        let failed = if pole.abs() >= 1.0 {
+        let structural = if pole.abs() >= 1.0 {
             Some(AsBuiltFailure::MasterForceLoop)
         } else if unstable > 0 {
             Some(AsBuiltFailure::SlaveLoopUnstable)
-        } else if re11 < -1e-9 * scale11 {
+        } else if re11.0 < -1e-9 * scale11 {
             Some(AsBuiltFailure::ReH11Negative)
-        } else if re22 < 0.0
-            && re22.abs() > 1e-9 * grid.iter().map(|p| p.re22.abs()).fold(0.0, f64::max)
-        {
+        } else if re22.0 < 0.0 && re22.0.abs() > 1e-9 * scale22 {
             Some(AsBuiltFailure::ReH22Negative)
-        } else if eta_min < 1.0 - ETA_TOLERANCE || !curvature_ok {
-            Some(AsBuiltFailure::EtaBelowOne)
         } else {
             None
         };
+        Sampled {
+            grid,
+            re11,
+            re22,
+            pole,
+            unstable,
+            structural,
+        }
+    }
+
+    fn check_on(&self, sampled: &Sampled, delay_s: f64) -> AsBuiltCheck {
+        let grid = &sampled.grid;
+        let eta = |p: &Point| min_cos(p.phase - p.w * delay_s, p.phase) + p.term2;
+        let (eta_min, w_eta) = self.polished_min(grid, &eta);
+        let low = &grid[0];
+        let curvature = (eta(low) - 1.0) / (low.w * low.w);
+        // Relative slack of the curvature: a delay change of 1e-4 of T.
+        let curvature_ok = curvature >= -1e-4 * (delay_s * delay_s).max(1e-12);
+        let failed = sampled
+            .structural
+            .or((eta_min < 1.0 - ETA_TOLERANCE || !curvature_ok)
+                .then_some(AsBuiltFailure::EtaBelowOne));
         AsBuiltCheck {
             passes: failed.is_none(),
             delay_s,
             failed,
             eta_min,
             omega_at_eta_min_rad_s: w_eta,
-            re_h11_min_ns_per_m: re11,
-            omega_at_re_h11_min_rad_s: w11,
-            re_h22_min_m_per_ns: re22,
-            omega_at_re_h22_min_rad_s: w22,
+            re_h11_min_ns_per_m: sampled.re11.0,
+            omega_at_re_h11_min_rad_s: sampled.re11.1,
+            re_h22_min_m_per_ns: sampled.re22.0,
+            omega_at_re_h22_min_rad_s: sampled.re22.1,
             low_frequency_curvature_s2: curvature,
-            master_force_loop_pole: pole,
-            slave_unstable_poles: unstable,
+            master_force_loop_pole: sampled.pole,
+            slave_unstable_poles: sampled.unstable,
             checked_to_rad_s: self.nyquist_rad_s,
         }
     }

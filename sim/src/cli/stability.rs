@@ -48,15 +48,14 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     let tp = cfg.two_port();
     let report = check_stability(&tp, delay_s)?;
     let suggestions = suggest(&tp, delay_s)?;
-    let built = cfg.pair().as_built()?;
-    let as_built = built.check(delay_s)?;
+    let (as_built, as_built_max_delay_s) = cfg.pair().as_built()?.check_and_max_delay(delay_s)?;
     let out = Output {
         report: &report,
         handshake_delay_s: cfg.certified_delay_s(None),
         suggestions,
         certified: report.absolutely_stable && as_built.passes,
         as_built,
-        as_built_max_delay_s: built.max_delay_s(),
+        as_built_max_delay_s,
         as_built_left_out: &LEFT_OUT,
     };
     if a.json {
