@@ -2,6 +2,8 @@
 //! from a config, the pair's two-port, the one formula for T, the decision,
 //! and the client's tolerated delay.
 
+mod cases;
+
 use teleop_common::config::Config;
 use teleop_common::protocol::handshake::{
     certified_delay_s, evaluate, exchange_hold_delay_s, tolerated_delay_s, Decision, MasterSide,
@@ -14,6 +16,27 @@ use teleop_common::stability::{
 
 fn preset(name: &str) -> Config {
     Config::preset(name).unwrap()
+}
+
+/// The fields of a `Refusal::Unstable`, or a panic naming the refusal.
+fn unstable(r: &Refusal) -> (&f64, &Option<f64>, &f64, &String, &Vec<String>) {
+    match r {
+        Refusal::Unstable {
+            eta_min,
+            max_delay_s,
+            certified_delay_s,
+            failed_condition,
+            suggestions,
+            ..
+        } => (
+            eta_min,
+            max_delay_s,
+            certified_delay_s,
+            failed_condition,
+            suggestions,
+        ),
+        other => panic!("{other:?}"),
+    }
 }
 
 fn accepted(d: Decision) -> Box<teleop_common::protocol::handshake::Certificate> {
@@ -113,16 +136,8 @@ fn a_pair_that_passes_at_t_but_not_below_it_is_refused() {
     // softer slave (m̄s = 0.8 kg), kf = 100, no Fp and a 32 Hz force filter,
     // declared for 28 ms: T = 30.2 ms passes the ideal check at T alone,
     // 15 ms does not (tests/stability.rs has the two-port).
-    let cfg = preset("loopback")
-        .with_overrides(&[
-            "slave.desired.mass=0.8".into(),
-            "scaling.force=100".into(),
-            "filters.position.order=0".into(),
-            "slave.desired.damping=220".into(),
-            "slave.desired.stiffness=1500".into(),
-            "filters.force.cutoff_hz=32".into(),
-            "link.delay_bound_s=0.028".into(),
-        ])
+    let cfg = cases::passes_at_t_not_below()
+        .with_overrides(&["link.delay_bound_s=0.028".into()])
         .unwrap();
     let t = cfg.certified_delay_s(None);
     assert!((t - 0.0302).abs() < 1e-12, "{t}");
@@ -140,17 +155,7 @@ fn a_pair_that_passes_at_t_but_not_below_it_is_refused() {
     let Decision::Refuse(r) = evaluate(&cfg.slave_side(), &req, None, false) else {
         panic!("accepted at T = {t} s, though 15 ms fails")
     };
-    let Refusal::Unstable {
-        eta_min,
-        max_delay_s,
-        certified_delay_s,
-        failed_condition,
-        suggestions,
-        ..
-    } = &r
-    else {
-        panic!("{r:?}")
-    };
+    let (eta_min, max_delay_s, certified_delay_s, failed_condition, suggestions) = unstable(&r);
     assert_eq!(*certified_delay_s, t);
     assert!(*eta_min < 1.0);
     // The ideal two-port tolerates up to ~9 ms; the loops as built no
@@ -205,17 +210,7 @@ fn paper_gains_are_refused_with_the_reason_and_suggestions() {
     let Decision::Refuse(r) = evaluate(&cfg.slave_side(), &req, Some(200e-6), false) else {
         panic!("accepted")
     };
-    let Refusal::Unstable {
-        eta_min,
-        max_delay_s,
-        certified_delay_s,
-        failed_condition,
-        suggestions,
-        ..
-    } = &r
-    else {
-        panic!("{r:?}")
-    };
+    let (eta_min, max_delay_s, certified_delay_s, failed_condition, suggestions) = unstable(&r);
     assert!(*eta_min < 1.0);
     // The ideal two-port tolerates no delay (the tail); the loops as built
     // not even zero (Re h11 < 0: 4 mN s/m of desired damping through a

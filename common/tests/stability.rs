@@ -1,6 +1,8 @@
 //! Llewellyn check, max delay and designer against closed forms, brute
 //! force and their own definitions (DESIGN §5).
 
+mod cases;
+
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::f64::consts::PI;
@@ -594,18 +596,7 @@ fn proposed_presets_certify_their_delays() {
 /// 2 pi in the dip, at 15 ms near pi. Its pass set in T is [0, 8.7 ms],
 /// [20.4, 42.8 ms], then islands.
 fn passes_at_t_not_below() -> TwoPortParams {
-    Config::preset("loopback")
-        .unwrap()
-        .with_overrides(&[
-            "slave.desired.mass=0.8".into(),
-            "scaling.force=100".into(),
-            "filters.position.order=0".into(),
-            "slave.desired.damping=220".into(),
-            "slave.desired.stiffness=1500".into(),
-            "filters.force.cutoff_hz=32".into(),
-        ])
-        .unwrap()
-        .two_port()
+    cases::passes_at_t_not_below().two_port()
 }
 
 #[test]
