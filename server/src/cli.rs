@@ -25,7 +25,7 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 pub struct Args {
     #[command(flatten)]
     pub zenoh: ZenohArgs,
-    /// Rig name: every key is under teleop/@v2/<rig>/.
+    /// Rig name: every key is under teleop/@v3/<rig>/.
     #[arg(long, default_value = "rig")]
     pub rig: String,
     /// A TOML config file (`teleop-sim preset loopback` prints one).
@@ -76,7 +76,7 @@ pub struct Args {
     /// round trip, so one stall of the machine does not refuse the session.
     #[arg(long, value_name = "N", default_value_t = 100)]
     pub probes: usize,
-    /// Publish the status on teleop/@v2/<rig>/status/server (and refresh
+    /// Publish the status on teleop/@v3/<rig>/status/server (and refresh
     /// the status view) this often [s].
     #[arg(long, value_name = "SECONDS", default_value_t = 0.5)]
     pub status_every: f64,
