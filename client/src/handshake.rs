@@ -6,8 +6,10 @@
 use anyhow::Context;
 use std::time::Duration;
 use teleop_common::config::Config;
+use teleop_common::protocol::auth::Authenticator;
+use teleop_common::protocol::handshake::prove_session;
 use teleop_common::protocol::{HandshakeReply, Keys};
-use teleop_net::query::{measure_rtt, request_retrying, RttMeasurement};
+use teleop_net::query::{measure_rtt, request_all_retrying, RttMeasurement};
 use teleop_net::MonotonicClock;
 use tracing::info;
 
@@ -34,9 +36,29 @@ pub fn attempt_timeout(measured_rtt_p99_s: Option<f64>) -> Duration {
 /// Handshake queries sent before the client gives up.
 pub const HANDSHAKE_ATTEMPTS: usize = 3;
 
+/// What a new handshake proves: the session in force (its token and key)
+/// and a counter above every one used before in it (DESIGN §8.4).
+#[derive(Debug, Clone)]
+pub struct Proof {
+    pub token: u64,
+    pub counter: u64,
+    pub auth: Authenticator,
+}
+
+/// How a handshake ended.
+#[derive(Debug)]
+pub enum Outcome {
+    /// One server answered.
+    Reply(HandshakeReply),
+    /// More than one party answered on the session key: the client trusts
+    /// none of them. The text names them.
+    Ambiguous(String),
+}
+
 /// Probe the round trip to the server (after a short warm-up), then send
-/// the handshake; the reply and the probes' figures. Used for the first
-/// session and for every new handshake the operator asks for.
+/// the handshake (with `proof` while a session is in force); the one answer
+/// and the probes' figures. Used for the first session and for every new
+/// handshake the operator asks for.
 pub async fn handshake(
     session: &zenoh::Session,
     keys: &Keys,
@@ -44,7 +66,8 @@ pub async fn handshake(
     client_id: &str,
     probes: usize,
     clock: MonotonicClock,
-) -> anyhow::Result<(HandshakeReply, RttMeasurement)> {
+    proof: Option<Proof>,
+) -> anyhow::Result<(Outcome, RttMeasurement)> {
     // Warm-up: the first queries on a fresh route are slower (ms) than the
     // link is; they would inflate the p99 that enters the certificate.
     measure_rtt(
@@ -74,13 +97,17 @@ pub async fn handshake(
         rtt.p50_s.unwrap_or(f64::NAN) * 1e6,
         rtt.p99_s.unwrap_or(f64::NAN) * 1e6
     );
-    let req = cfg.master_side().request(client_id, rtt.p99_s);
+    let mut req = cfg.master_side().request(client_id, rtt.p99_s);
+    if let Some(p) = proof {
+        req = prove_session(req, p.token, p.counter, &p.auth)
+            .context("cannot prove the current session")?;
+    }
     // The server probes back (23 round trips in turn, up to ~1 s more,
     // plus 2 s for each lost probe) and checks the pair before it
     // answers: `attempt_timeout` covers that with margin, and three
     // attempts keep a lost query or reply on UDP from ending the session
     // before it starts.
-    let reply: HandshakeReply = request_retrying(
+    let mut answers = request_all_retrying::<_, HandshakeReply>(
         session,
         &keys.session,
         &req,
@@ -89,7 +116,30 @@ pub async fn handshake(
     )
     .await
     .context("handshake")?;
-    Ok((reply, rtt))
+    if answers.len() > 1 {
+        return Ok((Outcome::Ambiguous(ambiguous(keys, &answers)), rtt));
+    }
+    let reply = answers.remove(0).context("handshake")?;
+    Ok((Outcome::Reply(reply), rtt))
+}
+
+/// Why more than one answer is refused, naming each answer.
+fn ambiguous(keys: &Keys, answers: &[anyhow::Result<HandshakeReply>]) -> String {
+    let named: Vec<String> = answers
+        .iter()
+        .map(|a| match a {
+            Ok(HandshakeReply::Accept(acc)) => format!("an Accept from server {}", acc.server_id),
+            Ok(HandshakeReply::Refuse(r)) => format!("a refusal ({r})"),
+            Err(e) => format!("an unusable answer ({e:#})"),
+        })
+        .collect();
+    format!(
+        "refused: {} parties answered the handshake on {} ({}): a rig has one server, \
+         so another server or a rogue queryable is on this rig's key; trusting none of them",
+        answers.len(),
+        keys.session,
+        named.join("; ")
+    )
 }
 
 /// Why no handshake happened: nobody answered on the session key.

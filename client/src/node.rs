@@ -14,7 +14,7 @@
 
 use crate::cli::Args;
 use crate::drivers::ClientDevice;
-use crate::handshake::{handshake, no_server};
+use crate::handshake::{handshake, no_server, Outcome};
 use crate::logs::LogRouter;
 use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams};
 use crate::session::{self, SessionEnd, SessionIo};
@@ -36,6 +36,7 @@ use teleop_net::pubsub::{
 use teleop_net::query::{serve_probes, wait_for_queryable};
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{spawn_loop, LoopConfig, LoopHandle};
+use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
 use tracing::{info, warn};
 
@@ -81,17 +82,18 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         .probe_client(&args.client_id)
         .map_err(|e| anyhow!("--client-id: {e}"))?;
     let probes = serve_probes(&session, &probe_key).await?;
-    let (subscriber, slave_rx) =
-        declare_state_subscriber::<SlaveState, _>(&session, &keys.slave_state, clock).await?;
-    let publisher = StatePublisher::declare(&session, &keys.master_state).await?;
+    let session_keys = Arc::new(SessionKeys::new());
+    let (subscriber, slave_rx) = declare_state_subscriber::<SlaveState, _>(
+        &session,
+        &keys.slave_state,
+        clock,
+        session_keys.clone(),
+    )
+    .await?;
+    let publisher =
+        StatePublisher::declare(&session, &keys.master_state, session_keys.clone()).await?;
     let sent = publisher.counters();
     let status_pub = declare_status_publisher(&session, &keys.status_client).await?;
-    let server_alive = Arc::new(AtomicBool::new(false));
-    let sa = server_alive.clone();
-    let _watch = watch_liveliness(&session, &keys.alive_server, move |c| {
-        sa.store(matches!(c, Liveness::Alive(_)), Ordering::Relaxed);
-    })
-    .await?;
 
     // Find the server, measure, handshake.
     let wait = Duration::from_secs_f64(args.wait_server);
@@ -101,23 +103,36 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         let _ = session.close().await;
         return Ok(summary);
     }
-    let (reply, rtt) =
-        handshake(&session, &keys, &cfg, &args.client_id, args.probes, clock).await?;
+    let (outcome, rtt) = handshake(
+        &session,
+        &keys,
+        &cfg,
+        &args.client_id,
+        args.probes,
+        clock,
+        None,
+    )
+    .await?;
     summary.probe_rtt_p50_s = rtt.p50_s;
     summary.probe_rtt_p99_s = rtt.p99_s;
-    let accept = match reply {
-        HandshakeReply::Refuse(r) => {
+    let refusal = match outcome {
+        Outcome::Reply(HandshakeReply::Accept(a)) => Ok(a),
+        Outcome::Reply(HandshakeReply::Refuse(r)) => Err(r.to_string()),
+        Outcome::Ambiguous(why) => Err(why),
+    };
+    let accept = match refusal {
+        Err(why) => {
             summary.handshake = HandshakeOutcome::Refused;
-            summary.refusal = Some(r.to_string());
+            summary.refusal = Some(why);
             summary.stop_reason = "refused".into();
             drop(alive_token);
             let _ = session.close().await;
             return Ok(summary);
         }
-        HandshakeReply::Accept(a) => a,
+        Ok(a) => a,
     };
     summary.handshake = HandshakeOutcome::Accepted;
-    summary.accept = Some(accept.clone());
+    summary.accept = Some(accept.public());
     summary.sessions_accepted = 1;
     info!(
         "handshake accepted: T = {:.3} ms certified, eta_min = {:.4}, slave at {} Hz, link at {} Hz",
@@ -126,7 +141,22 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         accept.slave_rate_hz,
         accept.link_rate_hz
     );
-    subscriber.set_session_token(Some(accept.session_token));
+    // Slave states tagged with the session's key are taken from now on:
+    // the server proves itself through them.
+    session_keys.install(
+        accept.session_token,
+        &accept.session_key,
+        accept.link_rate_hz,
+    );
+    let server_alive = Arc::new(AtomicBool::new(false));
+    let sa = server_alive.clone();
+    let server_key = keys
+        .alive_server(&accept.server_id)
+        .map_err(|e| anyhow!("the Accept's server id: {e}"))?;
+    let _watch = watch_liveliness(&session, &server_key, move |c| {
+        sa.store(matches!(c, Liveness::Alive(_)), Ordering::Relaxed);
+    })
+    .await?;
     if !wait_for_subscribers(publisher.publisher(), Duration::from_secs(5)).await? {
         warn!("the server's master-state subscriber did not match within 5 s; sending anyway");
     }
@@ -169,6 +199,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
             snapshots: snapshot_rx,
             timing: timing_rx,
             server_alive,
+            session_keys: session_keys.clone(),
             token,
             stop: stop.clone(),
             keyboard,

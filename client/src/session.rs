@@ -11,7 +11,7 @@ use crate::cli::Args;
 use crate::dashboard::view::{DashInfo, LiveFrame, SessionInfo};
 use crate::dashboard::{Dashboard, UiCommand, UiUpdate, FRAME_PERIOD};
 use crate::hand::KeyboardTarget;
-use crate::handshake::handshake;
+use crate::handshake::{handshake, Outcome, Proof};
 use crate::logs::LogRouter;
 use crate::master_loop::ClientSnapshot;
 use crate::status_line::StatusLine;
@@ -20,6 +20,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
+use teleop_common::protocol::auth::Domain;
 use teleop_common::protocol::handshake::tolerated_delay_s;
 use teleop_common::protocol::link::LoopTimingSummary;
 use teleop_common::protocol::{
@@ -28,8 +29,9 @@ use teleop_common::protocol::{
 };
 use teleop_net::handoff::LatestReader;
 use teleop_net::pubsub::{publish_status, StateSubscriber};
-use teleop_net::query::{request, RttMeasurement};
+use teleop_net::query::{request_sealed, RttMeasurement};
 use teleop_net::rt_loop::LoopHandle;
+use teleop_net::session_keys::SessionKeys;
 use teleop_net::MonotonicClock;
 use tokio::sync::mpsc::{unbounded_channel, UnboundedReceiver, UnboundedSender};
 use tracing::{info, warn};
@@ -48,6 +50,8 @@ pub struct SessionIo {
     pub timing: LatestReader<LoopTimingSummary>,
     /// The server's liveliness token is visible.
     pub server_alive: Arc<AtomicBool>,
+    /// The sessions' keys (the subscriber and the publisher use them).
+    pub session_keys: Arc<SessionKeys>,
     /// The loop thread's session token (a new handshake changes it).
     pub token: Arc<AtomicU64>,
     /// The loop thread's stop flag (set if the dashboard cannot start).
@@ -69,7 +73,7 @@ pub struct SessionEnd {
 
 /// Results of the work the session hands to tasks (it never waits on them).
 enum Background {
-    Handshake(anyhow::Result<(HandshakeReply, RttMeasurement)>),
+    Handshake(anyhow::Result<(Outcome, RttMeasurement)>),
     Hold {
         seq: u64,
         reply: anyhow::Result<OperatorCommandReply>,
@@ -138,6 +142,8 @@ struct Session<'a> {
     current: HandshakeAccept,
     handshaking: bool,
     hold_seq: u64,
+    /// Counter of this client's session proofs (one per new handshake).
+    proof_counter: u64,
     snap: ClientSnapshot,
     timing: LoopTimingSummary,
     next_status: tokio::time::Instant,
@@ -186,6 +192,7 @@ pub async fn run(
         current: accept,
         handshaking: false,
         hold_seq: 0,
+        proof_counter: 0,
         snap: ClientSnapshot::default(),
         timing: LoopTimingSummary::default(),
         next_status: tokio::time::Instant::now() + every,
@@ -244,7 +251,7 @@ impl Session<'_> {
     fn show_session(&self) {
         if self.dash.is_some() {
             self.send(UiUpdate::Session(Box::new(SessionInfo {
-                accept: self.current.clone(),
+                accept: self.current.public(),
                 max_delay_s: None,
             })));
             spawn_tolerated_delay(&self.io.cfg, &self.current, &self.bg_tx);
@@ -263,13 +270,25 @@ impl Session<'_> {
             action: OperatorAction::Hold,
         };
         info!("hold #{}: asking the server to hold", self.hold_seq);
+        let Some(auth) = self.io.session_keys.for_token(cmd.session_token) else {
+            warn!("hold #{}: this session has no key", self.hold_seq);
+            return;
+        };
         let (s, k, tx) = (
             self.io.session.clone(),
             self.io.keys.command.clone(),
             self.bg_tx.clone(),
         );
         tokio::spawn(async move {
-            let reply = request(&s, &k, &cmd, Duration::from_secs(3)).await;
+            let reply = request_sealed(
+                &s,
+                &k,
+                &cmd,
+                &auth,
+                Domain::OperatorCommand,
+                Duration::from_secs(3),
+            )
+            .await;
             let _ = tx.send(Background::Hold {
                 seq: cmd.seq,
                 reply,
@@ -294,8 +313,19 @@ impl Session<'_> {
             self.bg_tx.clone(),
         );
         let (n, clock) = (self.io.args.probes, self.io.clock);
+        // While the session lasts the server wants proof of its key.
+        self.proof_counter += 1;
+        let proof = self
+            .io
+            .session_keys
+            .for_token(self.current.session_token)
+            .map(|auth| Proof {
+                token: self.current.session_token,
+                counter: self.proof_counter,
+                auth,
+            });
         tokio::spawn(async move {
-            let r = handshake(&s, &k, &c, &id, n, clock).await;
+            let r = handshake(&s, &k, &c, &id, n, clock, proof).await;
             let _ = tx.send(Background::Handshake(r));
         });
     }
@@ -306,22 +336,42 @@ impl Session<'_> {
                 self.handshaking = false;
                 self.send(UiUpdate::Handshaking(false));
                 match r {
-                    Ok((HandshakeReply::Accept(a), _)) => {
+                    Ok((Outcome::Reply(HandshakeReply::Accept(a)), _))
+                        if a.server_id != self.current.server_id =>
+                    {
+                        // Only the server of this session can continue it.
+                        let why = format!(
+                            "new handshake answered by server {}, not by this session's server {}: \
+                             ignored",
+                            a.server_id, self.current.server_id
+                        );
+                        warn!("{why}");
+                        self.send(UiUpdate::Refused(why));
+                    }
+                    Ok((Outcome::Reply(HandshakeReply::Accept(a)), _)) => {
                         info!(
                             "new session accepted: T = {:.3} ms certified, eta_min = {:.4}",
                             a.certified_delay_s * 1e3,
                             a.eta_min
                         );
-                        self.subscriber.set_session_token(Some(a.session_token));
+                        self.io.session_keys.install(
+                            a.session_token,
+                            &a.session_key,
+                            a.link_rate_hz,
+                        );
                         self.io.token.store(a.session_token, Ordering::Relaxed);
                         self.summary.sessions_accepted += 1;
-                        self.summary.accept = Some(a.clone());
+                        self.summary.accept = Some(a.public());
                         self.current = a;
                         self.show_session();
                     }
-                    Ok((HandshakeReply::Refuse(r), _)) => {
+                    Ok((Outcome::Reply(HandshakeReply::Refuse(r)), _)) => {
                         warn!("new handshake refused: {r}");
                         self.send(UiUpdate::Refused(r.to_string()));
+                    }
+                    Ok((Outcome::Ambiguous(why), _)) => {
+                        warn!("new handshake: {why}");
+                        self.send(UiUpdate::Refused(why));
                     }
                     Err(e) => {
                         warn!("new handshake failed: {e:#}");
@@ -391,7 +441,6 @@ impl Session<'_> {
                     _ => PeerState::Connecting,
                 },
                 hold_cause: self.snap.hold_cause,
-                session_token: Some(self.current.session_token),
                 peer: Some(self.io.keys.rig().to_string()),
                 loop_timing: self.timing.clone(),
                 link,

@@ -193,6 +193,17 @@ pub struct LinkConfig {
     /// the link is, not one transient of the loop, while the force and
     /// travel limits still act on every sample.
     pub delay_excess_fraction: f64,
+    /// On the server: the largest delay bound, or measured round-trip p99,
+    /// a client may declare at the handshake [s]. Both set T, and T the
+    /// watchdog: the server, not the client, bounds how long the stage may
+    /// follow a silent stream.
+    #[serde(default = "default_max_client_delay_s")]
+    pub max_client_delay_s: f64,
+}
+
+/// Default of `link.max_client_delay_s`: twice the `wan` preset's bound.
+fn default_max_client_delay_s() -> f64 {
+    1.0
 }
 
 /// Everything the control system needs, loaded once.
@@ -367,6 +378,16 @@ impl Config {
                 "link.delay_bound_s",
                 l.delay_bound_s,
                 "must be at most 10 s",
+            ));
+        }
+        if !(l.max_client_delay_s.is_finite()
+            && l.max_client_delay_s >= l.delay_bound_s
+            && l.max_client_delay_s <= 10.0)
+        {
+            return Err(range(
+                "link.max_client_delay_s",
+                l.max_client_delay_s,
+                "must be at least link.delay_bound_s and at most 10 s",
             ));
         }
         if !(l.rtt_margin.is_finite() && l.rtt_margin >= 1.0) {
@@ -548,6 +569,7 @@ impl Config {
             declared_delay_bound_s: self.link.delay_bound_s,
             rtt_margin: self.link.rtt_margin,
             watchdog_s: self.link.watchdog_s,
+            max_client_delay_s: self.link.max_client_delay_s,
         }
     }
 

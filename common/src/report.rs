@@ -8,7 +8,7 @@
 
 use crate::hysteresis::FitReport;
 use crate::protocol::link::{LinkSummary, LoopTimingSummary};
-use crate::protocol::{HandshakeAccept, HoldCause};
+use crate::protocol::{HoldCause, PublicAccept};
 use serde::{Deserialize, Serialize};
 
 pub use crate::site::figures::HoldEvent;
@@ -56,6 +56,17 @@ pub struct HandshakeCounts {
     pub refused: u64,
     /// Requests that did not decode or validate (also counted as refused).
     pub bad_requests: u64,
+    /// Refused because a session was engaged or its holder alive and the
+    /// request did not prove that session's key (DESIGN §8.4), whatever
+    /// client id it claimed; replayed proofs included.
+    #[serde(default)]
+    pub unproven: u64,
+    /// Refused at once: every handshake slot was busy.
+    #[serde(default)]
+    pub overloaded: u64,
+    /// Cut off at the server's per-handshake deadline.
+    #[serde(default)]
+    pub timed_out: u64,
     /// The last refusal, in words.
     pub last_refusal: Option<String>,
 }
@@ -71,6 +82,21 @@ pub struct Rejected {
     pub session_queries: u64,
     /// Probe queries that did not decode.
     pub probe_queries: u64,
+    /// Master-state payloads not tagged with the session's key.
+    #[serde(default)]
+    pub master_state_forged: u64,
+    /// Master states further ahead in sequence than the client can count.
+    #[serde(default)]
+    pub master_state_too_far_ahead: u64,
+    /// Master states seen before (replays, network duplicates).
+    #[serde(default)]
+    pub master_state_duplicate: u64,
+    /// Operator commands not tagged with the session's key.
+    #[serde(default)]
+    pub commands_forged: u64,
+    /// Operator commands of a `seq` already applied (replays).
+    #[serde(default)]
+    pub commands_replayed: u64,
     /// Loop samples whose inputs the controller refused (NaN, inf).
     pub refused_samples: u64,
 }
@@ -133,7 +159,8 @@ pub struct ClientSummary {
     pub handshake: HandshakeOutcome,
     /// The refusal (or why no server answered), in words.
     pub refusal: Option<String>,
-    pub accept: Option<HandshakeAccept>,
+    /// The last accepted session, without its key.
+    pub accept: Option<PublicAccept>,
     /// Round trip the client's probes measured before the handshake [s].
     pub probe_rtt_p50_s: Option<f64>,
     pub probe_rtt_p99_s: Option<f64>,

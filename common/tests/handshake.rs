@@ -5,6 +5,7 @@
 mod cases;
 
 use teleop_common::config::Config;
+use teleop_common::protocol::auth::SessionKey;
 use teleop_common::protocol::handshake::{
     certified_delay_s, evaluate, exchange_hold_delay_s, tolerated_delay_s, Decision, MasterSide,
     Pair,
@@ -102,7 +103,7 @@ fn loopback_is_accepted_with_the_hold_delays_added() {
     assert!((c.margin_s().unwrap() - (max - 0.0102)).abs() < 1e-15);
     // Watchdog: 10 link periods + T.
     assert!((c.watchdog_s() - (0.010 + 0.0102)).abs() < 1e-12);
-    let a = c.accept(7);
+    let a = c.accept(7, SessionKey::from_bytes([7; 32]), "s");
     assert!(a.validate().is_ok());
     assert_eq!(a.session_token, 7);
     assert_eq!(a.slave.stiffness_n_per_m, cfg.slave.desired.stiffness);
@@ -342,7 +343,7 @@ fn the_clients_tolerated_delay_is_the_servers_largest_tolerated_t() {
         .unwrap();
     let req = client.master_side().request("op", Some(200e-6));
     let c = accepted(evaluate(&server.slave_side(), &req, Some(200e-6), false));
-    let a = c.accept(1);
+    let a = c.accept(1, SessionKey::from_bytes([1; 32]), "s");
     let on_client = tolerated_delay_s(&client.master_side(), &a);
     assert!(on_client.is_some());
     assert_eq!(on_client, c.max_delay_s());

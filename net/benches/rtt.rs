@@ -34,14 +34,22 @@ mod support;
 use std::sync::Arc;
 use std::time::Duration;
 use support::{flag, has, quantile};
+use teleop_common::protocol::auth::{SessionKey, TAG_BYTES};
 use teleop_common::protocol::codec::encode_to_vec;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState};
 use teleop_net::handoff::latest;
 use teleop_net::pubsub::{declare_state_subscriber, wait_for_subscribers, StatePublisher};
+use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
+
+/// Both processes hold this session's key, as the two sites do after a
+/// handshake: the project's path tags and checks every message.
+fn bench_keys() -> Arc<SessionKeys> {
+    SessionKeys::keyed(0x5EED_0001, &SessionKey::from_bytes([0x5E; 32]), 1e5)
+}
 
 const REPLY_TIMEOUT: Duration = Duration::from_millis(200);
 const KEY_QUIT: &str = "bench/rtt/quit";
@@ -114,8 +122,9 @@ fn payload_sizes() -> (usize, usize) {
     let m = master_state(&mut h, 1234.5678, 7);
     let s = slave_state(&mut h, 1234.5679, &m);
     (
-        encode_to_vec(&m).expect("valid").len(),
-        encode_to_vec(&s).expect("valid").len(),
+        // What the project puts: the message and its tag.
+        encode_to_vec(&m).expect("valid").len() + TAG_BYTES,
+        encode_to_vec(&s).expect("valid").len() + TAG_BYTES,
     )
 }
 
@@ -167,14 +176,16 @@ async fn ping(port: u16, n: usize, rounds: usize, warmup: usize) {
     }
     // Project publishers and subscribers.
     let mut proj = Vec::new();
+    let keys = bench_keys();
     for v in [Variant::Project, Variant::ProjectPump] {
         let (km, ks) = v.keys();
-        let publisher = StatePublisher::declare(&session, km)
+        let publisher = StatePublisher::declare(&session, km, keys.clone())
             .await
             .expect("state publisher");
-        let (sub, rx) = declare_state_subscriber::<SlaveState, _>(&session, ks, clock)
-            .await
-            .expect("state subscriber");
+        let (sub, rx) =
+            declare_state_subscriber::<SlaveState, _>(&session, ks, clock, keys.clone())
+                .await
+                .expect("state subscriber");
         proj.push((v, publisher, sub, rx));
     }
     let quit = session.declare_publisher(KEY_QUIT).await.expect("quit");
@@ -319,8 +330,9 @@ async fn pong(port: u16) {
         raw_pubs.push((v, Arc::new(p)));
     }
     let mut proj_pubs = Vec::new();
+    let keys = bench_keys();
     for v in [Variant::Project, Variant::ProjectPump] {
-        let p = StatePublisher::declare(&session, v.keys().1)
+        let p = StatePublisher::declare(&session, v.keys().1, keys.clone())
             .await
             .expect("state publisher");
         assert!(wait_for_subscribers(p.publisher(), Duration::from_secs(20))
@@ -347,14 +359,22 @@ async fn pong(port: u16) {
     let mut proj_pubs = proj_pubs.into_iter();
     let direct = proj_pubs.next().unwrap();
     let pumped = proj_pubs.next().unwrap();
-    let (sub_direct, mut rx_direct) =
-        declare_state_subscriber::<MasterState, _>(&session, Variant::Project.keys().0, clock)
-            .await
-            .expect("state subscriber");
-    let (sub_pump, mut rx_pump) =
-        declare_state_subscriber::<MasterState, _>(&session, Variant::ProjectPump.keys().0, clock)
-            .await
-            .expect("state subscriber");
+    let (sub_direct, mut rx_direct) = declare_state_subscriber::<MasterState, _>(
+        &session,
+        Variant::Project.keys().0,
+        clock,
+        keys.clone(),
+    )
+    .await
+    .expect("state subscriber");
+    let (sub_pump, mut rx_pump) = declare_state_subscriber::<MasterState, _>(
+        &session,
+        Variant::ProjectPump.keys().0,
+        clock,
+        keys.clone(),
+    )
+    .await
+    .expect("state subscriber");
 
     // project: wake on the handoff, reply with StatePublisher::send.
     let t_direct = tokio::spawn(async move {

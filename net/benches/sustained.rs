@@ -262,7 +262,13 @@ async fn side(
     } else {
         CongestionControl::Drop
     };
-    let publisher = StatePublisher::declare_with(&session, out_key, cc)
+    // Both sides hold session 1's key, as after a handshake.
+    let keys = teleop_net::session_keys::SessionKeys::keyed(
+        1,
+        &teleop_common::protocol::auth::SessionKey::from_bytes([0x5E; 32]),
+        o.rate_hz,
+    );
+    let publisher = StatePublisher::declare_with(&session, out_key, cc, keys.clone())
         .await
         .expect("publisher");
     let period = 1.0 / o.rate_hz;
@@ -275,7 +281,7 @@ async fn side(
 
     macro_rules! run {
         ($out:ty, $in:ty, $make:ident) => {{
-            let (sub, mut rx) = declare_state_subscriber::<$in, _>(&session, in_key, clock)
+            let (sub, mut rx) = declare_state_subscriber::<$in, _>(&session, in_key, clock, keys.clone())
                 .await
                 .expect("subscriber");
             assert!(

@@ -4,6 +4,8 @@
 //! - [`handoff`]: lock-free latest-value slot and queue between a loop
 //!   thread and the async side;
 //! - [`rt_loop`]: the periodic loop runner for the 10 kHz loop threads;
+//! - [`session_keys`]: fresh session keys and the keys of the current and
+//!   the previous session, shared by a site's publisher and subscriber;
 //! - [`pubsub`]: state/status publishers and subscribers, liveliness;
 //! - [`query`]: typed request/reply (handshake, round-trip probes);
 //! - [`record`]: CSV recorder that never blocks the loop;
@@ -25,6 +27,7 @@ pub mod pubsub;
 pub mod query;
 pub mod record;
 pub mod rt_loop;
+pub mod session_keys;
 pub mod summary_text;
 pub mod zenoh_opts;
 

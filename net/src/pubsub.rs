@@ -1,8 +1,9 @@
 //! Publishers, subscribers and liveliness for the control link, configured
 //! as DESIGN §8 requires:
 //! - state streams: `express(true)`, `Priority::RealTime`,
-//!   `CongestionControl::Drop`; received by a callback that decodes and keeps
-//!   only the latest value in a [`crate::handoff`] (never zenoh's default
+//!   `CongestionControl::Drop`; every message tagged with its session's key
+//!   (DESIGN §8.4); received by a callback that checks the size and the tag,
+//!   then decodes and keeps only the latest value in a [`crate::handoff`] (never zenoh's default
 //!   256-sample FIFO, which blocks zenoh's receive thread when full);
 //! - status: JSON at `Priority::DataLow`, so bulk traffic never competes
 //!   with the state streams;
@@ -10,6 +11,7 @@
 //!   writer, so [`wait_for_subscribers`] must succeed before engaging.
 
 use crate::handoff::{latest, LatestReader, LatestWriter, QueueReader};
+use crate::session_keys::{Keyed, SessionKeys};
 use anyhow::{anyhow, Context};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -17,7 +19,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 use teleop_common::clock::Clock;
-use teleop_common::protocol::codec::{decode, CodecError, Encoder};
+use teleop_common::protocol::auth::Authenticator;
+use teleop_common::protocol::codec::{decode_sealed, Encoder, FrameError, MAX_FRAME_BYTES};
 use teleop_common::protocol::link::{LinkStats, LinkSummary};
 use teleop_common::protocol::{StateMessage, Status, Validate};
 use zenoh::liveliness::LivelinessToken;
@@ -141,18 +144,30 @@ pub struct PublishCounters {
     /// Messages the codec refused (invalid values): a bug upstream.
     pub invalid: AtomicU64,
     pub put_errors: AtomicU64,
+    /// Messages of a session whose key this site does not hold (before
+    /// the first session, or older than the previous one): not sent.
+    pub unkeyed: AtomicU64,
 }
 
-/// Encodes with one reusable buffer and puts on a state publisher.
+/// Encodes with one reusable buffer, tags with the key of the message's
+/// session (DESIGN §8.4), and puts on a state publisher.
 pub struct StatePublisher {
     publisher: Publisher<'static>,
     encoder: Encoder,
     counters: Arc<PublishCounters>,
+    keys: Arc<SessionKeys>,
+    /// The key of the last message's session: looked up again only when
+    /// the token changes.
+    cached: Option<(u64, Authenticator)>,
 }
 
 impl StatePublisher {
-    pub async fn declare(session: &Session, key: &str) -> anyhow::Result<Self> {
-        Self::declare_with(session, key, CongestionControl::Drop).await
+    pub async fn declare(
+        session: &Session,
+        key: &str,
+        keys: Arc<SessionKeys>,
+    ) -> anyhow::Result<Self> {
+        Self::declare_with(session, key, CongestionControl::Drop, keys).await
     }
 
     /// As [`StatePublisher::declare`], with the given congestion control
@@ -161,11 +176,14 @@ impl StatePublisher {
         session: &Session,
         key: &str,
         congestion: CongestionControl,
+        keys: Arc<SessionKeys>,
     ) -> anyhow::Result<Self> {
         Ok(Self {
             publisher: declare_state_publisher_with(session, key, congestion).await?,
             encoder: Encoder::new(),
             counters: Arc::default(),
+            keys,
+            cached: None,
         })
     }
 
@@ -177,9 +195,21 @@ impl StatePublisher {
         self.counters.clone()
     }
 
-    /// Encode and put one message.
-    pub async fn send<T: Serialize + Validate>(&mut self, msg: &T) -> anyhow::Result<()> {
-        let bytes = match self.encoder.encode(msg) {
+    /// Encode, tag and put one message. A message of a session without a
+    /// key here is counted (`unkeyed`) and not sent: no one could check it.
+    pub async fn send<T: Serialize + Validate + StateMessage>(
+        &mut self,
+        msg: &T,
+    ) -> anyhow::Result<()> {
+        let token = msg.session_token();
+        if self.cached.as_ref().is_none_or(|(t, _)| *t != token) {
+            self.cached = self.keys.for_token(token).map(|a| (token, a));
+        }
+        let Some((_, auth)) = &self.cached else {
+            self.counters.unkeyed.fetch_add(1, Ordering::Relaxed);
+            return Ok(());
+        };
+        let bytes = match self.encoder.encode_sealed(msg, auth, T::DOMAIN) {
             Ok(b) => b,
             Err(e) => {
                 self.counters.invalid.fetch_add(1, Ordering::Relaxed);
@@ -204,7 +234,7 @@ impl StatePublisher {
     /// Errors are counted and logged at most once a second.
     pub async fn pump<T>(mut self, mut reader: LatestReader<T>) -> PumpReport
     where
-        T: Serialize + Validate + Clone + Send,
+        T: Serialize + Validate + StateMessage + Clone + Send,
     {
         let mut last_log = std::time::Instant::now() - Duration::from_secs(2);
         while reader.changed().await {
@@ -245,7 +275,7 @@ impl StatePublisher {
     /// because the queue was full.
     pub async fn pump_queue<T>(mut self, mut reader: QueueReader<T>) -> PumpReport
     where
-        T: Serialize + Validate + Send,
+        T: Serialize + Validate + StateMessage + Send,
     {
         let mut last_log = std::time::Instant::now() - Duration::from_secs(2);
         while reader.changed().await {
@@ -325,8 +355,11 @@ where
 struct SubInner<T> {
     writer: LatestWriter<Received<T>>,
     stats: LinkStats,
-    session_token: Option<u64>,
-    last_error: Option<CodecError>,
+    /// The keys as of `keys_generation` (refreshed when it changes).
+    keys_generation: Option<u64>,
+    current: Option<Keyed>,
+    previous: Option<Keyed>,
+    last_error: Option<FrameError>,
 }
 
 /// Shared between the zenoh callback and the async side; the loop never
@@ -342,22 +375,86 @@ impl<T> SubShared<T> {
     }
 }
 
-/// A state-stream subscription: decodes, validates, filters by session
-/// token and sequence number, stamps arrival time, and hands the newest
-/// message to the loop. Dropping it undeclares the subscriber.
+impl<T: DeserializeOwned + Validate + StateMessage + Send> SubInner<T> {
+    /// Follow a new session of `keys`: its key, and a sequence that
+    /// restarts (bounded by the peer's rate).
+    fn refresh_keys(&mut self, keys: &SessionKeys, now_s: f64) {
+        if self.keys_generation == Some(keys.generation()) {
+            return;
+        }
+        let (generation, current, previous) = keys.snapshot();
+        let new_session =
+            current.as_ref().map(|k| k.token) != self.current.as_ref().map(|k| k.token);
+        if let (true, Some(c)) = (new_session, &current) {
+            self.stats.new_session(now_s, 2.0 * c.peer_rate_hz);
+        }
+        self.keys_generation = Some(generation);
+        self.current = current;
+        self.previous = previous;
+    }
+
+    /// One payload: size, tag, decoding, session, sequence, in that order.
+    /// Only an authentic message of the current session in sequence
+    /// reaches the loop and the link statistics.
+    fn on_payload(&mut self, bytes: &[u8], now_s: f64) {
+        let Some(cur) = &self.current else {
+            // No session keyed yet: nothing can be checked, nothing is used.
+            self.stats.on_forged();
+            return;
+        };
+        match decode_sealed::<T>(bytes, &cur.auth, T::DOMAIN) {
+            Ok(msg) if msg.session_token() != cur.token => {
+                // Authentic but naming another session: the sender's bug.
+                self.stats.on_rejected();
+            }
+            Ok(msg) => {
+                if self.stats.on_message(msg.header(), now_s).accepted() {
+                    let rtt_s = msg.header().rtt_s(now_s);
+                    self.writer.write(Received {
+                        msg,
+                        received_at_s: now_s,
+                        rtt_s,
+                    });
+                }
+            }
+            Err(FrameError::Auth(e)) => {
+                let old = self
+                    .previous
+                    .as_ref()
+                    .is_some_and(|p| decode_sealed::<T>(bytes, &p.auth, T::DOMAIN).is_ok());
+                if old {
+                    self.stats.on_foreign();
+                } else {
+                    self.stats.on_forged();
+                    self.last_error = Some(FrameError::Auth(e));
+                }
+            }
+            Err(e) => {
+                self.stats.on_rejected();
+                self.last_error = Some(e);
+            }
+        }
+    }
+}
+
+/// A state-stream subscription: checks size and tag, decodes, validates,
+/// filters by session and sequence number, stamps arrival time, and hands
+/// the newest message to the loop. Dropping it undeclares the subscriber.
 pub struct StateSubscriber<T> {
     _subscriber: Subscriber<()>,
     shared: Arc<SubShared<T>>,
     key: String,
 }
 
-/// Declare a state subscriber on `key`. Arrival times come from `clock`,
-/// which must be the loop's time base. Returns the subscriber and the
-/// loop's end of the handoff.
+/// Declare a state subscriber on `key` whose messages are checked with
+/// the site's `keys`. Arrival times come from `clock`, which must be the
+/// loop's time base. Returns the subscriber and the loop's end of the
+/// handoff.
 pub async fn declare_state_subscriber<T, C>(
     session: &Session,
     key: &str,
     clock: C,
+    keys: Arc<SessionKeys>,
 ) -> anyhow::Result<(StateSubscriber<T>, LatestReader<Received<T>>)>
 where
     T: DeserializeOwned + Validate + StateMessage + Send + 'static,
@@ -370,7 +467,9 @@ where
         inner: Mutex::new(SubInner {
             writer,
             stats,
-            session_token: None,
+            keys_generation: None,
+            current: None,
+            previous: None,
             last_error: None,
         }),
     });
@@ -382,28 +481,19 @@ where
             if sample.kind() != SampleKind::Put {
                 return;
             }
-            let decoded = decode::<T>(&sample.payload().to_bytes());
+            let payload = sample.payload();
             let mut g = cb_shared.lock();
-            match decoded {
-                Err(e) => {
-                    g.stats.on_rejected();
-                    g.last_error = Some(e);
-                }
-                Ok(msg) => {
-                    if g.session_token.is_some_and(|t| t != msg.session_token()) {
-                        g.stats.on_foreign();
-                        return;
-                    }
-                    if g.stats.on_message(msg.header(), now).accepted() {
-                        let rtt_s = msg.header().rtt_s(now);
-                        g.writer.write(Received {
-                            msg,
-                            received_at_s: now,
-                            rtt_s,
-                        });
-                    }
-                }
+            g.refresh_keys(&keys, now);
+            // The size before anything is copied.
+            if payload.len() > MAX_FRAME_BYTES {
+                g.stats.on_rejected();
+                g.last_error = Some(FrameError::TooLarge {
+                    len: payload.len(),
+                    max: MAX_FRAME_BYTES,
+                });
+                return;
             }
+            g.on_payload(&payload.to_bytes(), now);
         })
         .await
         .map_err(|e| anyhow!("cannot subscribe to {key}: {e}"))?;
@@ -422,16 +512,6 @@ impl<T> StateSubscriber<T> {
         &self.key
     }
 
-    /// Accept only messages with this session token (`None`: any). A change
-    /// restarts the sequence filter: the new session counts from 0.
-    pub fn set_session_token(&self, token: Option<u64>) {
-        let mut g = self.shared.lock();
-        if g.session_token != token {
-            g.session_token = token;
-            g.stats.new_session();
-        }
-    }
-
     /// Link statistics at `now_s` (same clock as the subscriber's).
     pub fn summary(&self, now_s: f64) -> LinkSummary {
         self.shared.lock().stats.summary(now_s)
@@ -442,8 +522,8 @@ impl<T> StateSubscriber<T> {
         f(&mut self.shared.lock().stats)
     }
 
-    /// Why the last rejected payload was rejected.
-    pub fn last_error(&self) -> Option<CodecError> {
+    /// Why the last rejected (or forged) payload was refused.
+    pub fn last_error(&self) -> Option<FrameError> {
         self.shared.lock().last_error.clone()
     }
 }

@@ -7,10 +7,13 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 use std::marker::PhantomData;
 use std::time::Duration;
+use teleop_common::protocol::auth::{Authenticator, Domain};
+use teleop_common::protocol::codec::MAX_FRAME_BYTES;
 use teleop_common::protocol::codec::{decode, encode_to_vec, peek_protocol_version, CodecError};
 use teleop_common::protocol::link::SampleWindow;
 use teleop_common::protocol::{Probe, ProbeReply, Validate};
 use zenoh::handlers::FifoChannelHandler;
+use zenoh::query::{ConsolidationMode, QueryTarget};
 use zenoh::query::{Query, Queryable};
 use zenoh::Session;
 
@@ -65,6 +68,116 @@ where
     bail!("{} ({attempts} attempts)", no_reply(key, attempt_timeout))
 }
 
+/// Every answer to one query on `key`: each queryable that matches is
+/// asked (`QueryTarget::All`) and no answer is merged into another
+/// (`ConsolidationMode::None`), so a second server or a rogue queryable on
+/// the key shows as a second answer instead of hiding behind the first.
+/// Waits until every queryable has answered or `timeout`. Each answer is
+/// decoded on its own; an empty list means nobody answered.
+pub async fn request_all<Req, Rep>(
+    session: &Session,
+    key: &str,
+    req: &Req,
+    timeout: Duration,
+) -> anyhow::Result<Vec<anyhow::Result<Rep>>>
+where
+    Req: Serialize + Validate,
+    Rep: DeserializeOwned + Validate,
+{
+    let payload = encode_to_vec(req).map_err(|e| anyhow!("cannot encode the request: {e}"))?;
+    let replies = session
+        .get(key.to_string())
+        .payload(payload)
+        .target(QueryTarget::All)
+        .consolidation(ConsolidationMode::None)
+        .timeout(timeout)
+        .await
+        .map_err(|e| anyhow!("query on {key} failed: {e}"))?;
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        out.push(decode_reply::<Rep>(key, &reply));
+        // A flood of answers is itself an answer: no more are read.
+        if out.len() >= 16 {
+            break;
+        }
+    }
+    Ok(out)
+}
+
+/// [`request_all`], asking again (up to `attempts`) only while nobody
+/// answers: on a lossy transport the query or its reply can be lost.
+pub async fn request_all_retrying<Req, Rep>(
+    session: &Session,
+    key: &str,
+    req: &Req,
+    attempt_timeout: Duration,
+    attempts: usize,
+) -> anyhow::Result<Vec<anyhow::Result<Rep>>>
+where
+    Req: Serialize + Validate,
+    Rep: DeserializeOwned + Validate,
+{
+    let attempts = attempts.max(1);
+    for attempt in 1..=attempts {
+        let answers = request_all(session, key, req, attempt_timeout).await?;
+        if !answers.is_empty() {
+            return Ok(answers);
+        }
+        if attempt < attempts {
+            tracing::warn!(
+                "no reply on {key} within {:.1} s (attempt {attempt} of {attempts}): asking again",
+                attempt_timeout.as_secs_f64()
+            );
+        }
+    }
+    bail!("{} ({attempts} attempts)", no_reply(key, attempt_timeout))
+}
+
+fn decode_reply<Rep: DeserializeOwned + Validate>(
+    key: &str,
+    reply: &zenoh::query::Reply,
+) -> anyhow::Result<Rep> {
+    match reply.result() {
+        Ok(sample) => decode::<Rep>(&sample.payload().to_bytes())
+            .map_err(|e| anyhow!("the reply from {key} is unusable: {e}")),
+        Err(err) => {
+            let text = err.payload().try_to_string().map(|s| s.into_owned());
+            bail!(
+                "{key} answered with an error: {}",
+                text.unwrap_or_else(|_| "<not text>".into())
+            )
+        }
+    }
+}
+
+/// [`request`] with the request tagged as a `domain` frame under `auth`
+/// (an operator command): the server checks the tag before decoding.
+pub async fn request_sealed<Req, Rep>(
+    session: &Session,
+    key: &str,
+    req: &Req,
+    auth: &Authenticator,
+    domain: Domain,
+    timeout: Duration,
+) -> anyhow::Result<Rep>
+where
+    Req: Serialize + Validate,
+    Rep: DeserializeOwned + Validate,
+{
+    let bytes = encode_to_vec(req).map_err(|e| anyhow!("cannot encode the request: {e}"))?;
+    let payload = auth.seal_to_vec(domain, &bytes);
+    let replies = session
+        .get(key.to_string())
+        .payload(payload)
+        .timeout(timeout)
+        .await
+        .map_err(|e| anyhow!("query on {key} failed: {e}"))?;
+    match replies.recv_async().await {
+        Ok(reply) => decode_reply::<Rep>(key, &reply),
+        Err(_) => bail!("{}", no_reply(key, timeout)),
+    }
+}
+
 fn no_reply(key: &str, timeout: Duration) -> String {
     format!(
         "no reply on {key} within {:.1} s: is the server running and reachable \
@@ -92,18 +205,7 @@ where
         .await
         .map_err(|e| anyhow!("query on {key} failed: {e}"))?;
     match replies.recv_async().await {
-        Ok(reply) => match reply.result() {
-            Ok(sample) => decode::<Rep>(&sample.payload().to_bytes())
-                .map(Some)
-                .map_err(|e| anyhow!("the reply from {key} is unusable: {e}")),
-            Err(err) => {
-                let text = err.payload().try_to_string().map(|s| s.into_owned());
-                bail!(
-                    "{key} answered with an error: {}",
-                    text.unwrap_or_else(|_| "<not text>".into())
-                )
-            }
-        },
+        Ok(reply) => decode_reply::<Rep>(key, &reply).map(Some),
         Err(_) => Ok(None),
     }
 }
@@ -166,11 +268,19 @@ pub async fn declare_typed_queryable<Req>(
 }
 
 impl<Req: DeserializeOwned + Validate> TypedQueryable<Req> {
-    /// Next request; `None` when the queryable is closed.
+    /// Next request; `None` when the queryable is closed. A payload above
+    /// [`MAX_FRAME_BYTES`] is refused before it is copied.
     pub async fn recv(&self) -> Option<Incoming<Req>> {
         let query = self.queryable.recv_async().await.ok()?;
         let request = match query.payload() {
             None => Err((CodecError::Empty, None)),
+            Some(p) if p.len() > MAX_FRAME_BYTES => Err((
+                CodecError::TooLarge {
+                    len: p.len(),
+                    max: MAX_FRAME_BYTES,
+                },
+                None,
+            )),
             Some(p) => {
                 let bytes = p.to_bytes();
                 decode::<Req>(&bytes).map_err(|e| (e, peek_protocol_version(&bytes)))
@@ -178,7 +288,45 @@ impl<Req: DeserializeOwned + Validate> TypedQueryable<Req> {
         };
         Some(Incoming { request, query })
     }
+
+    /// Next request as a tagged `domain` frame (an operator command): the
+    /// tag is checked under `auth` (`None`: no session, nothing can be
+    /// checked) before the bytes are decoded. A frame that fails reads as
+    /// `Err((CodecError::Malformed("not tagged with the session's key")))`.
+    pub async fn recv_sealed(
+        &self,
+        auth: impl FnOnce() -> Option<Authenticator>,
+        domain: Domain,
+    ) -> Option<Incoming<Req>> {
+        let query = self.queryable.recv_async().await.ok()?;
+        let request = match query.payload() {
+            None => Err((CodecError::Empty, None)),
+            Some(p) if p.len() > MAX_FRAME_BYTES => Err((
+                CodecError::TooLarge {
+                    len: p.len(),
+                    max: MAX_FRAME_BYTES,
+                },
+                None,
+            )),
+            Some(p) => {
+                let frame = p.to_bytes();
+                match auth() {
+                    None => Err((CodecError::Malformed(NOT_AUTHENTIC.into()), None)),
+                    Some(a) => match a.open(domain, &frame) {
+                        Ok(bytes) => {
+                            decode::<Req>(bytes).map_err(|e| (e, peek_protocol_version(bytes)))
+                        }
+                        Err(_) => Err((CodecError::Malformed(NOT_AUTHENTIC.into()), None)),
+                    },
+                }
+            }
+        };
+        Some(Incoming { request, query })
+    }
 }
+
+/// Why [`TypedQueryable::recv_sealed`] refused a frame.
+pub const NOT_AUTHENTIC: &str = "not tagged with the current session's key";
 
 impl<Req> Incoming<Req> {
     /// Answer with `reply` (encoded by the codec).

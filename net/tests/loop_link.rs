@@ -37,20 +37,30 @@ async fn two_loop_threads_exchange_state_at_link_rate() {
     let keys = Keys::new("loop-link").unwrap();
     let clock = MonotonicClock::new();
 
-    let (srv_sub, mut srv_in) =
-        declare_state_subscriber::<MasterState, _>(&server, &keys.master_state, clock)
-            .await
-            .unwrap();
-    let (cli_sub, mut cli_in) =
-        declare_state_subscriber::<SlaveState, _>(&client, &keys.slave_state, clock)
-            .await
-            .unwrap();
-    srv_sub.set_session_token(Some(token));
-    cli_sub.set_session_token(Some(token));
-    let srv_pub = StatePublisher::declare(&server, &keys.slave_state)
+    // Each site holds the session's key, as after a handshake.
+    let key = teleop_common::protocol::auth::SessionKey::from_bytes([0x77; 32]);
+    let srv_keys = teleop_net::session_keys::SessionKeys::keyed(token, &key, rate_hz);
+    let cli_keys = teleop_net::session_keys::SessionKeys::keyed(token, &key, rate_hz);
+    let (srv_sub, mut srv_in) = declare_state_subscriber::<MasterState, _>(
+        &server,
+        &keys.master_state,
+        clock,
+        srv_keys.clone(),
+    )
+    .await
+    .unwrap();
+    let (cli_sub, mut cli_in) = declare_state_subscriber::<SlaveState, _>(
+        &client,
+        &keys.slave_state,
+        clock,
+        cli_keys.clone(),
+    )
+    .await
+    .unwrap();
+    let srv_pub = StatePublisher::declare(&server, &keys.slave_state, srv_keys)
         .await
         .unwrap();
-    let cli_pub = StatePublisher::declare(&client, &keys.master_state)
+    let cli_pub = StatePublisher::declare(&client, &keys.master_state, cli_keys)
         .await
         .unwrap();
     assert!(

@@ -4,10 +4,12 @@
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
+use teleop_common::protocol::auth::{Authenticator, Domain, SessionKey};
 use teleop_common::protocol::link::{HeaderBuilder, SampleWindow};
 use teleop_common::protocol::*;
 use teleop_net::pubsub::*;
 use teleop_net::query::*;
+use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock, ZenohArgs};
 use zenoh::Session;
 
@@ -74,19 +76,29 @@ async fn state_streams_round_trip_through_the_handoff() {
     let clock = MonotonicClock::new();
     let token = 0x5EED;
 
-    let (srv_sub, mut srv_in) =
-        declare_state_subscriber::<MasterState, _>(&server, &keys.master_state, clock)
-            .await
-            .unwrap();
-    srv_sub.set_session_token(Some(token));
-    let (cli_sub, mut cli_in) =
-        declare_state_subscriber::<SlaveState, _>(&client, &keys.slave_state, clock)
-            .await
-            .unwrap();
-    let mut cli_pub = StatePublisher::declare(&client, &keys.master_state)
+    let key = SessionKey::from_bytes([0x5E; 32]);
+    let srv_keys = SessionKeys::keyed(token, &key, 1e4);
+    let cli_keys = SessionKeys::keyed(token, &key, 1e4);
+    let (srv_sub, mut srv_in) = declare_state_subscriber::<MasterState, _>(
+        &server,
+        &keys.master_state,
+        clock,
+        srv_keys.clone(),
+    )
+    .await
+    .unwrap();
+    let (cli_sub, mut cli_in) = declare_state_subscriber::<SlaveState, _>(
+        &client,
+        &keys.slave_state,
+        clock,
+        cli_keys.clone(),
+    )
+    .await
+    .unwrap();
+    let mut cli_pub = StatePublisher::declare(&client, &keys.master_state, cli_keys)
         .await
         .unwrap();
-    let mut srv_pub = StatePublisher::declare(&server, &keys.slave_state)
+    let mut srv_pub = StatePublisher::declare(&server, &keys.slave_state, srv_keys)
         .await
         .unwrap();
     assert!(
@@ -172,15 +184,21 @@ async fn state_streams_round_trip_through_the_handoff() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn garbage_and_foreign_sessions_are_counted_not_used() {
+async fn garbage_forgeries_and_foreign_sessions_are_counted_not_used() {
     let (server, client) = pair().await;
     let keys = Keys::new("loopback-garbage").unwrap();
     let clock = MonotonicClock::new();
+    // Session 7 is current, session 6 the one before; 9 is a stranger's.
+    let k6 = SessionKey::from_bytes([6; 32]);
+    let k7 = SessionKey::from_bytes([7; 32]);
+    let site = SessionKeys::keyed(6, &k6, 1e4);
+    site.install(7, &k7, 1e4);
+    let (a6, a7) = (Authenticator::new(&k6), Authenticator::new(&k7));
+    let a9 = Authenticator::new(&SessionKey::from_bytes([9; 32]));
     let (sub, mut inbox) =
-        declare_state_subscriber::<MasterState, _>(&server, &keys.master_state, clock)
+        declare_state_subscriber::<MasterState, _>(&server, &keys.master_state, clock, site)
             .await
             .unwrap();
-    sub.set_session_token(Some(7));
     let raw = client
         .declare_publisher(keys.master_state.clone())
         .await
@@ -188,26 +206,56 @@ async fn garbage_and_foreign_sessions_are_counted_not_used() {
     assert!(wait_for_subscribers(&raw, Duration::from_secs(5))
         .await
         .unwrap());
+    let seal = |a: &Authenticator, bytes: &[u8]| a.seal_to_vec(Domain::MasterState, bytes);
 
-    // Noise, a truncated message, a NaN, a foreign token, then a good one.
+    // Noise; a good frame truncated; an unsealed message with the right
+    // token (what a listener can make); a stranger's key; a slave-state tag
+    // on master-state bytes: all forged. A NaN sealed with the session's
+    // key: rejected. Session 6's message: foreign.
     let mut hb = HeaderBuilder::new();
-    let good = encode_to_vec(&master(hb.next(1.0), 7, 0.25)).unwrap();
+    let bytes = encode_to_vec(&master(hb.next(1.0), 7, 0.25)).unwrap();
+    let good = seal(&a7, &bytes);
     raw.put(vec![0xFFu8; 300]).await.unwrap();
     raw.put(&good[..good.len() - 3]).await.unwrap();
-    let mut nan = good.clone();
+    raw.put(bytes.clone()).await.unwrap();
+    raw.put(seal(&a9, &bytes)).await.unwrap();
+    raw.put(a7.seal_to_vec(Domain::SlaveState, &bytes))
+        .await
+        .unwrap();
+    let mut nan = bytes.clone();
     // theta_rad is the f64 right after the header and the token varint:
     // overwrite the last 8+8+8+8 bytes' first f64 with a NaN pattern.
     let at = nan.len() - 32;
     nan[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
-    raw.put(nan).await.unwrap();
-    raw.put(encode_to_vec(&master(hb.next(1.1), 8, 0.5)).unwrap())
-        .await
-        .unwrap();
-    eventually("the four bad payloads", Duration::from_secs(5), || {
-        sub.summary(clock.now_s()).received == 4
+    raw.put(seal(&a7, &nan)).await.unwrap();
+    raw.put(seal(
+        &a6,
+        &encode_to_vec(&master(hb.next(1.1), 6, 0.5)).unwrap(),
+    ))
+    .await
+    .unwrap();
+    // An oversize payload: refused before it is copied.
+    raw.put(vec![
+        0u8;
+        teleop_common::protocol::codec::MAX_FRAME_BYTES + 1
+    ])
+    .await
+    .unwrap();
+    eventually("the eight bad payloads", Duration::from_secs(5), || {
+        sub.summary(clock.now_s()).received == 8
     })
     .await;
     assert!(!inbox.has_new(), "a bad payload reached the handoff");
+    let s = sub.summary(clock.now_s());
+    assert_eq!(
+        (s.forged, s.rejected, s.foreign, s.accepted),
+        (5, 2, 1, 0),
+        "{s:?}"
+    );
+    assert_eq!(
+        s.rtt_last_s, None,
+        "nothing unauthentic enters the statistics"
+    );
     raw.put(good.clone()).await.unwrap();
 
     eventually("the good message", Duration::from_secs(5), || {
@@ -216,21 +264,33 @@ async fn garbage_and_foreign_sessions_are_counted_not_used() {
     .await;
     let r = *inbox.latest().unwrap();
     assert_eq!(r.msg.theta_rad, 0.25);
-    eventually("all five counted", Duration::from_secs(5), || {
-        sub.summary(clock.now_s()).received == 5
-    })
+    // A replay of the good one is dropped by the sequence filter; one
+    // authentic message u64::MAX ahead would stall the stream: refused.
+    raw.put(good).await.unwrap();
+    let mut far = master(hb.next(1.2), 7, 0.75);
+    far.header.seq = u64::MAX;
+    raw.put(seal(&a7, &encode_to_vec(&far).unwrap()))
+        .await
+        .unwrap();
+    let next = seal(&a7, &encode_to_vec(&master(hb.next(1.3), 7, 1.0)).unwrap());
+    raw.put(next).await.unwrap();
+    eventually(
+        "the replay, the jump and the next",
+        Duration::from_secs(5),
+        || sub.summary(clock.now_s()).received == 12,
+    )
     .await;
     let s = sub.summary(clock.now_s());
-    assert_eq!((s.rejected, s.foreign, s.accepted), (3, 1, 1), "{s:?}");
-    let why = sub.last_error().unwrap().to_string();
-    assert!(why.contains("theta_rad") && why.contains("NaN"), "{why}");
-    // A duplicate of the good one is dropped by the sequence filter.
-    raw.put(good).await.unwrap();
-    eventually("the duplicate", Duration::from_secs(5), || {
-        sub.summary(clock.now_s()).duplicate == 1
-    })
-    .await;
-    assert!(!inbox.has_new());
+    assert_eq!(
+        (s.duplicate, s.too_far_ahead, s.accepted),
+        (1, 1, 2),
+        "{s:?}"
+    );
+    assert_eq!(
+        inbox.latest().unwrap().msg.theta_rad,
+        1.0,
+        "the stream went on"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -329,6 +389,8 @@ async fn probes_and_handshake_queries_are_answered() {
                 }
                 Ok(r) => HandshakeReply::Accept(HandshakeAccept {
                     session_token: 1234,
+                    session_key: SessionKey::from_bytes([0x12; 32]),
+                    server_id: "5e1f".into(),
                     slave: SlaveImpedance {
                         mass_kg: 0.8,
                         damping_n_s_per_m: 5.0,
@@ -384,6 +446,7 @@ async fn probes_and_handshake_queries_are_answered() {
         declared_delay_bound_s: 0.01,
         measured_rtt_p99_s: Some(p99),
         allow_unstable: false,
+        session_proof: None,
     };
     let reply: HandshakeReply = request(&client, &keys.session, &req, Duration::from_secs(2))
         .await
@@ -451,7 +514,6 @@ async fn matching_times_out_without_subscriber_and_status_travels_as_json() {
         time_s: 1.0,
         state: PeerState::Hold,
         hold_cause: Some(HoldCause::Watchdog),
-        session_token: Some(3),
         peer: None,
         loop_timing: Default::default(),
         link: Default::default(),

@@ -5,36 +5,44 @@
 //! the client's liveliness token; `--probes` round-trip probes to the
 //! client's probe queryable; the handshake model
 //! ([`teleop_common::protocol::handshake::evaluate`], DESIGN §9: Llewellyn at
-//! T = certified_delay_s(max(client p99, server p99))); on Accept the subscriber switches to the new token, the
-//! loop gets an [`EngageCommand`], and only then is the Accept sent.
+//! T = certified_delay_s(max(client p99, server p99))); on Accept a fresh
+//! session key is installed (the subscriber then takes only master states
+//! tagged with it), the loop gets an [`EngageCommand`], and only then is
+//! the Accept, carrying the key, sent.
+//!
+//! Ownership (DESIGN §8.4): while a session is engaged or its holder's
+//! liveliness token is alive, a handshake must prove that session's key,
+//! whatever client id it claims. Handshakes are served concurrently, at
+//! most [`MAX_CONCURRENT_HANDSHAKES`] at once, each within
+//! [`handshake_deadline`]: one slow or hostile client cannot starve another.
 
 use crate::shared::{lock, Shared};
 use crate::slave_loop::{EngageCommand, OperatorHold};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
+use teleop_common::protocol::auth::Domain;
 use teleop_common::protocol::handshake::{self, Decision};
 use teleop_common::protocol::{
     HandshakeReply, HandshakeRequest, OperatorAction, OperatorCommand, OperatorCommandReply, Probe,
-    ProbeReply, Refusal, PROTOCOL_VERSION,
+    ProbeReply, Refusal, ServerState, PROTOCOL_VERSION,
 };
 use teleop_common::report::SessionRecord;
 use teleop_net::handoff::LatestWriter;
 use teleop_net::pubsub::{watch_liveliness, Liveness};
+use teleop_net::query::NOT_AUTHENTIC;
 use teleop_net::query::{declare_typed_queryable, measure_rtt, Incoming};
+use teleop_net::session_keys::fresh_session;
 use tracing::{error, info, warn};
 
-/// A fresh, non-zero session token.
-fn new_token() -> u64 {
-    use std::hash::{BuildHasher, Hasher};
-    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
-    h.write_u128(
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos()),
-    );
-    h.write_u32(std::process::id());
-    h.finish().max(1)
+/// Handshakes served at once; one more is refused at once (counted).
+pub const MAX_CONCURRENT_HANDSHAKES: usize = 4;
+
+/// How long the server works on one handshake at most: its probes (23 in
+/// turn, 2 s for each lost one) at the largest round trip it lets a client
+/// claim, the check, and margin. Past it the request is refused.
+pub fn handshake_deadline(max_client_delay_s: f64) -> Duration {
+    Duration::from_secs_f64(10.0 + 25.0 * max_client_delay_s.clamp(0.0, 10.0))
 }
 
 /// Follow the clients' liveliness tokens: the set of live clients (the
@@ -101,9 +109,30 @@ pub async fn serve_operator_commands(
 ) -> anyhow::Result<tokio::task::JoinHandle<()>> {
     let q = declare_typed_queryable::<OperatorCommand>(&sh.session, &sh.keys.command).await?;
     Ok(tokio::spawn(async move {
-        while let Some(incoming) = q.recv().await {
+        loop {
+            // The tag is checked under the current session's key first.
+            let keys = sh.session_keys.clone();
+            let Some(incoming) = q
+                .recv_sealed(
+                    move || keys.current().map(|k| k.auth),
+                    Domain::OperatorCommand,
+                )
+                .await
+            else {
+                break;
+            };
             let reply = match &incoming.request {
                 Ok(c) => decide_command(&sh, c, &mut hold_tx),
+                Err((teleop_common::protocol::CodecError::Malformed(m), _))
+                    if m == NOT_AUTHENTIC =>
+                {
+                    sh.commands_forged.fetch_add(1, Ordering::Relaxed);
+                    warn!("operator command refused: {NOT_AUTHENTIC}");
+                    OperatorCommandReply::Refused {
+                        seq: 0,
+                        reason: format!("{NOT_AUTHENTIC}: handshake first"),
+                    }
+                }
                 Err((e, version)) => {
                     warn!("operator command: unusable request: {e}");
                     OperatorCommandReply::Refused {
@@ -145,15 +174,25 @@ fn decide_command(
     if sh.flags.shutdown.load(Ordering::Relaxed) {
         return refuse("the server is shutting down (already holding)".into());
     }
-    let (holder, token) = {
-        let h = lock(&sh.holder);
-        (h.client_id.clone(), h.token)
-    };
-    if holder.as_deref() != Some(c.client_id.as_str()) || token != Some(c.session_token) {
-        return refuse(format!(
-            "not the current session (the rig is held by {}; handshake first)",
-            holder.as_deref().unwrap_or("nobody")
-        ));
+    {
+        // The tag proved the current key; the token and the seq must match
+        // it too, and a seq is taken once.
+        let mut h = lock(&sh.holder);
+        if h.client_id.as_deref() != Some(c.client_id.as_str()) || h.token != Some(c.session_token)
+        {
+            return refuse(format!(
+                "not the current session (the rig is held by {}; handshake first)",
+                h.client_id.as_deref().unwrap_or("nobody")
+            ));
+        }
+        if h.last_command_seq.is_some_and(|last| c.seq <= last) {
+            sh.commands_replayed.fetch_add(1, Ordering::Relaxed);
+            return refuse(format!(
+                "command #{} was already applied (a replay?): the seq must increase",
+                c.seq
+            ));
+        }
+        h.last_command_seq = Some(c.seq);
     }
     match c.action {
         OperatorAction::Hold => hold_tx.write(OperatorHold {
@@ -167,32 +206,106 @@ fn decide_command(
     OperatorCommandReply::Applied { seq: c.seq }
 }
 
-/// Answer handshakes, counting the refusals.
+/// Answer handshakes, counting the refusals: each in its own task, at
+/// most [`MAX_CONCURRENT_HANDSHAKES`] at once, each within
+/// [`handshake_deadline`].
 pub async fn serve_handshakes(
     sh: Arc<Shared>,
-    mut cmd_tx: LatestWriter<EngageCommand>,
+    cmd_tx: LatestWriter<EngageCommand>,
 ) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    *lock(&sh.engage_tx) = Some(cmd_tx);
     let q = declare_typed_queryable::<HandshakeRequest>(&sh.session, &sh.keys.session).await?;
+    let slots = Arc::new(tokio::sync::Semaphore::new(MAX_CONCURRENT_HANDSHAKES));
+    let deadline = handshake_deadline(sh.cfg.link.max_client_delay_s);
     Ok(tokio::spawn(async move {
         while let Some(incoming) = q.recv().await {
-            let reply = handle_handshake(&sh, &incoming, &mut cmd_tx).await;
-            if let HandshakeReply::Refuse(r) = &reply {
-                let mut c = lock(&sh.counts);
-                c.refused += 1;
-                c.last_refusal = Some(r.to_string());
-            }
-            if let Err(e) = incoming.reply(&reply).await {
-                warn!("handshake reply: {e:#}");
-            }
+            let Ok(permit) = slots.clone().try_acquire_owned() else {
+                lock(&sh.counts).overloaded += 1;
+                let r = Refusal::BadRequest(format!(
+                    "the server is answering {MAX_CONCURRENT_HANDSHAKES} handshakes already; \
+                     try again in a few seconds"
+                ));
+                send_reply(&sh, &incoming, HandshakeReply::Refuse(r)).await;
+                continue;
+            };
+            let sh = sh.clone();
+            tokio::spawn(async move {
+                let reply =
+                    match tokio::time::timeout(deadline, handle_handshake(&sh, &incoming)).await {
+                        Ok(r) => r,
+                        Err(_) => {
+                            lock(&sh.counts).timed_out += 1;
+                            HandshakeReply::Refuse(Refusal::BadRequest(format!(
+                                "the handshake took longer than the server's {:.0} s deadline \
+                             (is the client's probe queryable answering?)",
+                                deadline.as_secs_f64()
+                            )))
+                        }
+                    };
+                send_reply(&sh, &incoming, reply).await;
+                drop(permit);
+            });
         }
     }))
 }
 
-async fn handle_handshake(
-    sh: &Shared,
-    incoming: &Incoming<HandshakeRequest>,
-    cmd_tx: &mut LatestWriter<EngageCommand>,
-) -> HandshakeReply {
+async fn send_reply(sh: &Shared, incoming: &Incoming<HandshakeRequest>, reply: HandshakeReply) {
+    if let HandshakeReply::Refuse(r) = &reply {
+        let mut c = lock(&sh.counts);
+        c.refused += 1;
+        c.last_refusal = Some(r.to_string());
+    }
+    if let Err(e) = incoming.reply(&reply).await {
+        warn!("handshake reply: {e:#}");
+    }
+}
+
+/// The session a handshake must prove, if one is in force: engaged, or
+/// its holder's liveliness token alive (a held session whose client is
+/// gone ended with it). `(holder, token)`.
+fn session_in_force(sh: &Shared) -> Option<(String, u64)> {
+    in_force_locked(sh, &lock(&sh.holder))
+}
+
+/// [`session_in_force`] with the holder already locked (lock order:
+/// holder, then the snapshot and the live set).
+fn in_force_locked(sh: &Shared, h: &crate::shared::Holder) -> Option<(String, u64)> {
+    let (id, token) = (h.client_id.clone()?, h.token?);
+    let engaged = lock(&sh.latest).is_some_and(|s| s.state == ServerState::Engaged);
+    let alive = lock(&sh.alive).contains(&id);
+    (engaged || alive).then_some((id, token))
+}
+
+/// Whether `req` proves the key of session `token` with a counter not
+/// used before; takes the counter if so (a proof is good once).
+fn take_proof(sh: &Shared, req: &HandshakeRequest, token: u64) -> Result<(), String> {
+    let Some(proof) = req.session_proof else {
+        return Err("it carries no proof of the current session's key".into());
+    };
+    if proof.token != token {
+        return Err("its proof names another session".into());
+    }
+    let Some(auth) = sh.session_keys.for_token(token) else {
+        return Err("the current session has no key".into());
+    };
+    if !handshake::proof_checks(req, &auth) {
+        return Err("its proof does not check under the current session's key".into());
+    }
+    let mut h = lock(&sh.holder);
+    if h.token != Some(token) {
+        return Err("the session it proves has just ended".into());
+    }
+    if h.last_proof_counter.is_some_and(|c| proof.counter <= c) {
+        return Err(format!(
+            "its proof's counter {} was used before (a replay?)",
+            proof.counter
+        ));
+    }
+    h.last_proof_counter = Some(proof.counter);
+    Ok(())
+}
+
+async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) -> HandshakeReply {
     let refuse = HandshakeReply::Refuse;
     let req = match &incoming.request {
         Ok(r) => r,
@@ -218,16 +331,21 @@ async fn handle_handshake(
     if sh.flags.shutdown.load(Ordering::Relaxed) {
         return refuse(Refusal::BadRequest("the server is shutting down".into()));
     }
-    let busy_with = {
-        let holder = lock(&sh.holder);
-        holder
-            .client_id
-            .clone()
-            .filter(|h| *h != id && lock(&sh.alive).contains(h))
-    };
-    if let Some(holder) = busy_with {
-        info!("handshake from {id} refused: the rig is held by {holder}");
-        return refuse(Refusal::Busy { holder });
+    // The session this handshake must prove (and may replace), if any.
+    let in_force = session_in_force(sh);
+    if let Some((holder, token)) = &in_force {
+        if let Err(why) = take_proof(sh, req, *token) {
+            lock(&sh.counts).unproven += 1;
+            info!("handshake from {id} refused: the rig is held by {holder} and {why}");
+            return refuse(Refusal::Busy {
+                holder: holder.clone(),
+            });
+        }
+        if *holder != id {
+            return refuse(Refusal::BadRequest(format!(
+                "a session is proven by client {holder:?} only; this request claims {id:?}"
+            )));
+        }
     }
     let slave = sh.cfg.slave_side();
     if let Err(r) = handshake::check_scaling(&slave, req) {
@@ -325,20 +443,43 @@ async fn handle_handshake(
                 .map_or("no delay at all".into(), |t| format!("{:.4} ms", t * 1e3))
         );
     }
-    let token = new_token();
+    let (token, key) = match fresh_session() {
+        Ok(s) => s,
+        Err(e) => {
+            error!("{e:#}");
+            return refuse(Refusal::BadRequest(
+                "the server cannot draw a session key".into(),
+            ));
+        }
+    };
     {
+        // Claim the rig: only if the session this request saw (none, or
+        // the one it proved) is still the one in force; a concurrent
+        // handshake may have taken it meanwhile.
         let mut h = lock(&sh.holder);
+        let seen = in_force.as_ref().map(|(_, t)| *t);
+        let now_in_force = in_force_locked(sh, &h).map(|(_, t)| t);
+        if now_in_force.is_some() && now_in_force != seen {
+            let holder = h.client_id.clone().unwrap_or_default();
+            info!("handshake from {id} refused: {holder} took the rig meanwhile");
+            return refuse(Refusal::Busy { holder });
+        }
         h.client_id = Some(id.clone());
         h.token = Some(token);
+        h.last_proof_counter = req.session_proof.map(|p| p.counter);
+        h.last_command_seq = None;
+        // Master states tagged with this key are taken from now on.
+        sh.session_keys.install(token, &key, req.link_rate_hz);
     }
     sh.flags.peer_alive.store(true, Ordering::Relaxed);
-    sh.subscriber.set_session_token(Some(token));
     let t = cert.certified_delay_s();
-    cmd_tx.write(EngageCommand {
-        token,
-        limits: sh.cfg.session_supervisor_params(&cert),
-        accepted_at_s: sh.clock.now_s(),
-    });
+    if let Some(tx) = lock(&sh.engage_tx).as_mut() {
+        tx.write(EngageCommand {
+            token,
+            limits: sh.cfg.session_supervisor_params(&cert),
+            accepted_at_s: sh.clock.now_s(),
+        });
+    }
     *lock(&sh.certified_delay_s) = Some(t);
     lock(&sh.counts).accepted += 1;
     lock(&sh.sessions).push(SessionRecord {
@@ -356,5 +497,5 @@ async fn handle_handshake(
         cert.eta_min(),
         cert.watchdog_s() * 1e3
     );
-    HandshakeReply::Accept(cert.accept(token))
+    HandshakeReply::Accept(cert.accept(token, key, &sh.server_id))
 }

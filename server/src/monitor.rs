@@ -151,7 +151,6 @@ pub fn build_status(sh: &Shared, timing: &LoopTimingSummary, over: Option<PeerSt
         time_s: sh.clock.now_s(),
         state: over.unwrap_or_else(|| snap.map_or(PeerState::Idle, |s| peer_state(s.state))),
         hold_cause: snap.and_then(|s| s.cause),
-        session_token: snap.and_then(|s| s.token),
         peer: holder,
         loop_timing: timing.clone(),
         link: sh.subscriber.summary(sh.clock.now_s()),

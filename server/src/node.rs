@@ -43,6 +43,7 @@ use teleop_net::pubsub::{
 };
 use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{spawn_loop, LoopConfig, LoopHandle};
+use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
 use tracing::{info, warn};
 
@@ -110,10 +111,33 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         teleop_net::zenoh_opts::describe(&zargs),
         keys.rig()
     );
-    let alive_token = declare_alive_token(&session, &keys.alive_server).await?;
-    let (subscriber, master_rx) =
-        declare_state_subscriber::<MasterState, _>(&session, &keys.master_state, clock).await?;
-    let publisher = StatePublisher::declare(&session, &keys.slave_state).await?;
+    // A rig has one server: refuse to be the second.
+    let server_id = session.zid().to_string();
+    if let Some(other) = other_server(&session, &keys, &server_id).await? {
+        anyhow::bail!(
+            "rig {:?} already has a live server ({other}: its liveliness token {} is up); \
+             refusing to serve the same rig twice. Stop it first, or choose another --rig",
+            keys.rig(),
+            keys.alive_server(&other).unwrap_or_default()
+        );
+    }
+    let alive_token = declare_alive_token(
+        &session,
+        &keys
+            .alive_server(&server_id)
+            .map_err(|e| anyhow!("server id: {e}"))?,
+    )
+    .await?;
+    let session_keys = Arc::new(SessionKeys::new());
+    let (subscriber, master_rx) = declare_state_subscriber::<MasterState, _>(
+        &session,
+        &keys.master_state,
+        clock,
+        session_keys.clone(),
+    )
+    .await?;
+    let publisher =
+        StatePublisher::declare(&session, &keys.slave_state, session_keys.clone()).await?;
     let sent = publisher.counters();
     let status_pub = declare_status_publisher(&session, &keys.status_server).await?;
 
@@ -127,6 +151,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         session.clone(),
         flags.clone(),
         subscriber,
+        session_keys,
     ));
     let _live = watch_clients(shared.clone()).await?;
 
@@ -240,6 +265,33 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     }
     view.finish();
     Ok(summary)
+}
+
+/// How long the server asks the network for another server of its rig.
+const OTHER_SERVER_WAIT: Duration = Duration::from_secs(1);
+
+/// The id of another live server of this rig, if the network knows one.
+async fn other_server(
+    session: &zenoh::Session,
+    keys: &Keys,
+    own_id: &str,
+) -> anyhow::Result<Option<String>> {
+    let replies = session
+        .liveliness()
+        .get(keys.alive_server_any.clone())
+        .timeout(OTHER_SERVER_WAIT)
+        .await
+        .map_err(|e| anyhow!("liveliness query on {} failed: {e}", keys.alive_server_any))?;
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            if let Some(id) = keys.server_id_of(sample.key_expr().as_str()) {
+                if id != own_id {
+                    return Ok(Some(id.to_string()));
+                }
+            }
+        }
+    }
+    Ok(None)
 }
 
 /// The slave controller (with the model's compensator) and its loop thread.

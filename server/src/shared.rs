@@ -3,14 +3,16 @@
 //! thread never touches it (it talks through handoffs and atomics only).
 
 use crate::cli::Args;
-use crate::slave_loop::{LoopFlags, Snapshot};
+use crate::slave_loop::{EngageCommand, LoopFlags, Snapshot};
 use std::collections::HashSet;
 use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex, MutexGuard};
 use teleop_common::config::Config;
 use teleop_common::protocol::{Keys, MasterState};
 use teleop_common::report::{HandshakeCounts, SessionRecord};
+use teleop_net::handoff::LatestWriter;
 use teleop_net::pubsub::StateSubscriber;
+use teleop_net::session_keys::SessionKeys;
 use teleop_net::MonotonicClock;
 
 /// Who holds the rig, shared by the handshake task and the liveliness callback.
@@ -18,6 +20,11 @@ use teleop_net::MonotonicClock;
 pub struct Holder {
     pub client_id: Option<String>,
     pub token: Option<u64>,
+    /// Highest session-proof counter taken in this session: a proof is
+    /// good once (DESIGN §8.4).
+    pub last_proof_counter: Option<u64>,
+    /// Highest operator-command `seq` applied in this session.
+    pub last_command_seq: Option<u64>,
 }
 
 /// State shared by the tasks of the server.
@@ -38,7 +45,20 @@ pub struct Shared {
     pub counts: Mutex<HandshakeCounts>,
     pub sessions: Mutex<Vec<SessionRecord>>,
     pub bad_probes: AtomicU64,
+    /// Operator commands refused: not tagged with the session's key; a
+    /// `seq` already applied.
+    pub commands_forged: AtomicU64,
+    pub commands_replayed: AtomicU64,
     pub subscriber: StateSubscriber<MasterState>,
+    /// The sessions' keys, for the state subscriber and publisher and the
+    /// command queryable.
+    pub session_keys: Arc<SessionKeys>,
+    /// This server instance (its Zenoh id): the Accept and the liveliness
+    /// token name it.
+    pub server_id: String,
+    /// The loop's engage handoff: the handshakes run concurrently, one at a
+    /// time writes it.
+    pub engage_tx: Mutex<Option<LatestWriter<EngageCommand>>>,
 }
 
 impl Shared {
@@ -53,7 +73,9 @@ impl Shared {
         session: zenoh::Session,
         flags: Arc<LoopFlags>,
         subscriber: StateSubscriber<MasterState>,
+        session_keys: Arc<SessionKeys>,
     ) -> Self {
+        let server_id = session.zid().to_string();
         Shared {
             keys,
             driver,
@@ -69,7 +91,12 @@ impl Shared {
             counts: Mutex::default(),
             sessions: Mutex::default(),
             bad_probes: AtomicU64::new(0),
+            commands_forged: AtomicU64::new(0),
+            commands_replayed: AtomicU64::new(0),
             subscriber,
+            session_keys,
+            server_id,
+            engage_tx: Mutex::new(None),
         }
     }
 }

@@ -16,7 +16,7 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::{Axis, Block, Chart, Dataset, GraphType, Paragraph, Wrap};
 use ratatui::Frame;
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
-use teleop_common::protocol::{HandshakeAccept, ServerState};
+use teleop_common::protocol::{PublicAccept, ServerState};
 
 /// What does not change during a run.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,7 +43,8 @@ pub struct LiveFrame {
 /// The accepted session's certificate.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionInfo {
-    pub accept: HandshakeAccept,
+    /// The session in force (never its key).
+    pub accept: PublicAccept,
     /// Largest round trip these gains tolerate [s], computed on the client
     /// from the Accept's slave side and its own master side (None: not even
     /// at T = 0, or not computed).
@@ -437,9 +438,10 @@ mod tests {
         }
     }
 
-    fn accept() -> HandshakeAccept {
-        HandshakeAccept {
+    fn accept() -> PublicAccept {
+        PublicAccept {
             session_token: 0xBEEF,
+            server_id: "5e1f".into(),
             slave: SlaveImpedance {
                 mass_kg: 0.8,
                 damping_n_s_per_m: 5.0,

@@ -5,6 +5,7 @@
 //! This is the only file that names bincode: changing the encoding is a
 //! change here plus a bump of `PROTOCOL_VERSION`.
 
+use super::auth::{AuthError, Authenticator, Domain, TAG_BYTES};
 use super::validate::{Validate, ValidationError};
 use bincode::config::{Configuration, Limit, LittleEndian, Varint};
 use serde::de::DeserializeOwned;
@@ -13,6 +14,9 @@ use serde::Serialize;
 /// Largest encoded message accepted or produced [bytes]. State messages are
 /// ~60-90 bytes; a refusal with suggestions stays well below.
 pub const MAX_MESSAGE_BYTES: usize = 4096;
+
+/// Largest authenticated frame: a message and its tag [bytes].
+pub const MAX_FRAME_BYTES: usize = MAX_MESSAGE_BYTES + TAG_BYTES;
 
 type WireConfig = Configuration<LittleEndian, Varint, Limit<MAX_MESSAGE_BYTES>>;
 
@@ -60,6 +64,37 @@ pub fn decode<T: DeserializeOwned + Validate>(bytes: &[u8]) -> Result<T, CodecEr
     Ok(msg)
 }
 
+/// Why an authenticated frame was not turned into a message.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FrameError {
+    /// Larger than [`MAX_FRAME_BYTES`]: refused before anything else.
+    #[error("frame of {len} bytes exceeds the {max}-byte limit")]
+    TooLarge { len: usize, max: usize },
+    /// Not tagged with this session's key (checked before decoding).
+    #[error("{0}")]
+    Auth(#[from] AuthError),
+    /// Authentic but unusable: a bug of the sender.
+    #[error("{0}")]
+    Codec(#[from] CodecError),
+}
+
+/// Check the tag of a `domain` frame under `auth`, then decode and
+/// validate its message: nothing of an unauthenticated frame is read.
+pub fn decode_sealed<T: DeserializeOwned + Validate>(
+    frame: &[u8],
+    auth: &Authenticator,
+    domain: Domain,
+) -> Result<T, FrameError> {
+    if frame.len() > MAX_FRAME_BYTES {
+        return Err(FrameError::TooLarge {
+            len: frame.len(),
+            max: MAX_FRAME_BYTES,
+        });
+    }
+    let bytes = auth.open(domain, frame)?;
+    Ok(decode(bytes)?)
+}
+
 /// The protocol version at the start of a payload whose first field is a
 /// `u16` version (a [`super::messages::HandshakeRequest`]), even if the rest
 /// does not decode: lets a server answer `VersionMismatch` rather than
@@ -70,8 +105,8 @@ pub fn peek_protocol_version(bytes: &[u8]) -> Option<u16> {
         .map(|(v, _)| v)
 }
 
-/// Encodes into one buffer of [`MAX_MESSAGE_BYTES`] allocated once, so
-/// encoding on the hot path does not allocate.
+/// Encodes into one buffer of [`MAX_FRAME_BYTES`] allocated once, so
+/// encoding (and tagging) on the hot path does not allocate.
 pub struct Encoder {
     buf: Box<[u8]>,
 }
@@ -85,24 +120,41 @@ impl Default for Encoder {
 impl Encoder {
     pub fn new() -> Self {
         Self {
-            buf: vec![0; MAX_MESSAGE_BYTES].into_boxed_slice(),
+            buf: vec![0; MAX_FRAME_BYTES].into_boxed_slice(),
         }
     }
 
     /// Validate and encode `msg`; the bytes are valid until the next call.
     pub fn encode<T: Serialize + Validate>(&mut self, msg: &T) -> Result<&[u8], CodecError> {
-        msg.validate()?;
-        let n =
-            bincode::serde::encode_into_slice(msg, &mut self.buf, wire_config()).map_err(|e| {
-                match e {
-                    bincode::error::EncodeError::UnexpectedEnd => CodecError::TooLarge {
-                        len: MAX_MESSAGE_BYTES + 1,
-                        max: MAX_MESSAGE_BYTES,
-                    },
-                    other => CodecError::Encode(other.to_string()),
-                }
-            })?;
+        let n = self.encode_len(msg)?;
         Ok(&self.buf[..n])
+    }
+
+    /// Validate, encode and tag `msg` as a `domain` frame under `auth`.
+    pub fn encode_sealed<T: Serialize + Validate>(
+        &mut self,
+        msg: &T,
+        auth: &Authenticator,
+        domain: Domain,
+    ) -> Result<&[u8], CodecError> {
+        let n = self.encode_len(msg)?;
+        // The buffer keeps TAG_BYTES beyond the largest message.
+        let end = auth
+            .seal_in_place(domain, &mut self.buf, n)
+            .ok_or_else(|| CodecError::Encode("no room for the tag".into()))?;
+        Ok(&self.buf[..end])
+    }
+
+    fn encode_len<T: Serialize + Validate>(&mut self, msg: &T) -> Result<usize, CodecError> {
+        msg.validate()?;
+        bincode::serde::encode_into_slice(msg, &mut self.buf[..MAX_MESSAGE_BYTES], wire_config())
+            .map_err(|e| match e {
+                bincode::error::EncodeError::UnexpectedEnd => CodecError::TooLarge {
+                    len: MAX_MESSAGE_BYTES + 1,
+                    max: MAX_MESSAGE_BYTES,
+                },
+                other => CodecError::Encode(other.to_string()),
+            })
     }
 }
 
@@ -187,12 +239,19 @@ mod tests {
             declared_delay_bound_s: 0.4,
             measured_rtt_p99_s: Some(150e-6),
             allow_unstable: false,
+            session_proof: Some(SessionProof {
+                token: 7,
+                counter: 3,
+                tag: [0xA5; crate::protocol::auth::TAG_BYTES],
+            }),
         }
     }
 
     fn accept() -> HandshakeReply {
         HandshakeReply::Accept(HandshakeAccept {
             session_token: 99,
+            session_key: crate::protocol::auth::SessionKey::from_bytes([7; 32]),
+            server_id: "5e1f".into(),
             slave: SlaveImpedance {
                 mass_kg: 0.8,
                 damping_n_s_per_m: 5.0,
@@ -236,7 +295,6 @@ mod tests {
             time_s: 10.0,
             state: PeerState::Engaged,
             hold_cause: None,
-            session_token: Some(5),
             peer: Some("op-1".into()),
             loop_timing: LoopTimingSummary {
                 nominal_period_s: 1e-4,
@@ -304,6 +362,48 @@ mod tests {
             echo_sent_at_s: 1.5,
         });
         round_trip(&status());
+    }
+
+    #[test]
+    fn a_sealed_state_decodes_only_with_its_key_and_stream() {
+        use crate::protocol::auth::{Authenticator, Domain, SessionKey, TAG_BYTES};
+        let a = Authenticator::new(&SessionKey::from_bytes([3; 32]));
+        let b = Authenticator::new(&SessionKey::from_bytes([4; 32]));
+        let mut enc = Encoder::new();
+        let frame = enc
+            .encode_sealed(&master(), &a, Domain::MasterState)
+            .unwrap()
+            .to_vec();
+        assert_eq!(
+            frame.len(),
+            encode_to_vec(&master()).unwrap().len() + TAG_BYTES
+        );
+        assert_eq!(
+            decode_sealed::<MasterState>(&frame, &a, Domain::MasterState).unwrap(),
+            master()
+        );
+        assert!(matches!(
+            decode_sealed::<MasterState>(&frame, &b, Domain::MasterState),
+            Err(FrameError::Auth(_))
+        ));
+        assert!(matches!(
+            decode_sealed::<MasterState>(&frame, &a, Domain::SlaveState),
+            Err(FrameError::Auth(_))
+        ));
+        // An unsealed message is no frame; an oversize one is refused first.
+        let plain = encode_to_vec(&master()).unwrap();
+        assert!(decode_sealed::<MasterState>(&plain, &a, Domain::MasterState).is_err());
+        let big = vec![0u8; MAX_FRAME_BYTES + 1];
+        assert!(matches!(
+            decode_sealed::<MasterState>(&big, &a, Domain::MasterState),
+            Err(FrameError::TooLarge { .. })
+        ));
+        // Every bit flip of the frame is refused by the tag.
+        for i in 0..frame.len() {
+            let mut f = frame.clone();
+            f[i] ^= 0x10;
+            assert!(decode_sealed::<MasterState>(&f, &a, Domain::MasterState).is_err());
+        }
     }
 
     #[test]

@@ -18,9 +18,11 @@
 //! - [`tolerated_delay_s`]: the client's side of the certificate, from its
 //!   own master side and the Accept.
 
+use super::auth::{Authenticator, SessionKey};
+use super::codec::{encode_to_vec, CodecError};
 use super::messages::{
-    HandshakeAccept, HandshakeRequest, MasterImpedance, MasterPlant, Refusal, SlaveImpedance,
-    MAX_SUGGESTIONS, MAX_TEXT_LEN, PROTOCOL_VERSION,
+    HandshakeAccept, HandshakeRequest, MasterImpedance, MasterPlant, Refusal, SessionProof,
+    SlaveImpedance, MAX_SUGGESTIONS, MAX_TEXT_LEN, PROTOCOL_VERSION,
 };
 use crate::control::filter::FilterSpec;
 use crate::control::master::MasterParams;
@@ -114,8 +116,50 @@ impl MasterSide {
             declared_delay_bound_s: self.declared_delay_bound_s,
             measured_rtt_p99_s,
             allow_unstable: false,
+            session_proof: None,
         }
     }
+}
+
+/// `req` with a proof that its sender holds the key of session `token`
+/// (DESIGN §8.4): what a client sends to engage again while its session
+/// lasts. `counter` must grow from one proof to the next.
+pub fn prove_session(
+    mut req: HandshakeRequest,
+    token: u64,
+    counter: u64,
+    auth: &Authenticator,
+) -> Result<HandshakeRequest, CodecError> {
+    req.session_proof = None;
+    let bytes = encode_to_vec(&req)?;
+    let tag = auth.tag(
+        SessionProof::DOMAIN,
+        &SessionProof::signed_bytes(counter, &bytes),
+    );
+    req.session_proof = Some(SessionProof {
+        token,
+        counter,
+        tag,
+    });
+    Ok(req)
+}
+
+/// Whether `req`'s proof checks out under `auth` (the key of the session
+/// its proof names); the caller checks the token and the counter.
+pub fn proof_checks(req: &HandshakeRequest, auth: &Authenticator) -> bool {
+    let Some(proof) = req.session_proof else {
+        return false;
+    };
+    let mut bare = req.clone();
+    bare.session_proof = None;
+    let Ok(bytes) = encode_to_vec(&bare) else {
+        return false;
+    };
+    auth.verify(
+        SessionProof::DOMAIN,
+        &SessionProof::signed_bytes(proof.counter, &bytes),
+        &proof.tag,
+    )
 }
 
 /// The server's side of the two-port and of the exchange.
@@ -140,6 +184,9 @@ pub struct SlaveSide {
     pub rtt_margin: f64,
     /// Configured master watchdog [s]; 0 = derived (see [`watchdog_s`]).
     pub watchdog_s: f64,
+    /// Largest delay bound or measured round trip a client may claim [s]
+    /// ([`check_delay_claims`]).
+    pub max_client_delay_s: f64,
 }
 
 /// A master side and a slave side together: what the two sites run.
@@ -426,11 +473,14 @@ impl Certificate {
         self.pair.watchdog_s(self.certified_delay_s())
     }
 
-    /// The Accept message for `token`.
-    pub fn accept(&self, token: u64) -> HandshakeAccept {
+    /// The Accept message for session `token`, keyed `key`, from server
+    /// instance `server_id`.
+    pub fn accept(&self, token: u64, key: SessionKey, server_id: &str) -> HandshakeAccept {
         let s = &self.pair.slave;
         HandshakeAccept {
             session_token: token,
+            session_key: key,
+            server_id: server_id.to_string(),
             slave: s.impedance,
             position_filter: s.position_filter,
             slave_rate_hz: s.slave_rate_hz,
@@ -470,6 +520,29 @@ pub fn check_scaling(slave: &SlaveSide, req: &HandshakeRequest) -> Result<(), Re
     Ok(())
 }
 
+/// The delay a client declares, and the round trip it says it measured,
+/// set T and with it the server's watchdog: the server caps both
+/// (`link.max_client_delay_s`), so no client can make the stage follow a
+/// stream that may fall silent for a minute before the watchdog holds.
+pub fn check_delay_claims(slave: &SlaveSide, req: &HandshakeRequest) -> Result<(), Refusal> {
+    let cap = slave.max_client_delay_s;
+    let claims = [
+        ("declared delay bound", Some(req.declared_delay_bound_s)),
+        ("measured round-trip p99", req.measured_rtt_p99_s),
+    ];
+    for (what, v) in claims {
+        if let Some(v) = v.filter(|v| *v > cap) {
+            return Err(Refusal::BadRequest(format!(
+                "the client's {what} is {:.1} ms, above this server's cap of {:.1} ms \
+                 (link.max_client_delay_s on the server)",
+                v * 1e3,
+                cap * 1e3
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// The whole decision on a request: protocol version, scaling, then the
 /// absolute-stability check of the pair at every delay up to T. `measured_rtt_p99_s` is the
 /// larger of the client's and the server's probe p99.
@@ -483,6 +556,9 @@ pub fn evaluate(
         return Decision::Refuse(r);
     }
     if let Err(r) = check_scaling(slave, req) {
+        return Decision::Refuse(r);
+    }
+    if let Err(r) = check_delay_claims(slave, req) {
         return Decision::Refuse(r);
     }
     Pair::new(MasterSide::from_request(req), *slave).decide(measured_rtt_p99_s, allow_unstable)

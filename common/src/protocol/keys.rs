@@ -99,8 +99,9 @@ pub struct Keys {
     pub status_server: String,
     /// JSON [`super::messages::Status`] of the client (bulk priority).
     pub status_client: String,
-    /// Liveliness token of the server.
-    pub alive_server: String,
+    /// Liveliness key expression matching every server's token (a rig has
+    /// one server: a second one finds the first's token here and refuses).
+    pub alive_server_any: String,
     /// Liveliness key expression matching every client's token.
     pub alive_client_any: String,
     /// Queryable of the server: operator commands
@@ -122,7 +123,7 @@ impl Keys {
             probe: format!("{prefix}/probe"),
             status_server: format!("{prefix}/status/server"),
             status_client: format!("{prefix}/status/client"),
-            alive_server: format!("{prefix}/alive/server"),
+            alive_server_any: format!("{prefix}/alive/server/*"),
             alive_client_any: format!("{prefix}/alive/client/*"),
             command: format!("{prefix}/command"),
             prefix,
@@ -136,6 +137,21 @@ impl Keys {
     /// `teleop/@v3/<rig>`: everything of this rig is below it.
     pub fn prefix(&self) -> &str {
         &self.prefix
+    }
+
+    /// Liveliness token key of the server instance `server_id` (its Zenoh
+    /// id, as in [`super::messages::HandshakeAccept::server_id`]).
+    pub fn alive_server(&self, server_id: &str) -> Result<String, NameError> {
+        validate_name("server id", server_id)?;
+        Ok(format!("{}/alive/server/{server_id}", self.prefix))
+    }
+
+    /// The server id in a liveliness key of [`Keys::alive_server`].
+    pub fn server_id_of<'k>(&self, key: &'k str) -> Option<&'k str> {
+        let rest = key.strip_prefix(self.prefix.as_str())?;
+        let id = rest.strip_prefix("/alive/server/")?;
+        validate_name("server id", id).ok()?;
+        Some(id)
     }
 
     /// Liveliness token key of client `client_id`.
@@ -173,7 +189,15 @@ mod tests {
         assert_eq!(k.session, "teleop/@v3/bench-1/session");
         assert_eq!(k.status_server, "teleop/@v3/bench-1/status/server");
         assert_eq!(k.status_client, "teleop/@v3/bench-1/status/client");
-        assert_eq!(k.alive_server, "teleop/@v3/bench-1/alive/server");
+        assert_eq!(
+            k.alive_server("5e1f").unwrap(),
+            "teleop/@v3/bench-1/alive/server/5e1f"
+        );
+        assert_eq!(k.alive_server_any, "teleop/@v3/bench-1/alive/server/*");
+        assert_eq!(
+            k.server_id_of("teleop/@v3/bench-1/alive/server/5e1f"),
+            Some("5e1f")
+        );
         assert_eq!(
             k.alive_client("op_a").unwrap(),
             "teleop/@v3/bench-1/alive/client/op_a"
@@ -218,7 +242,7 @@ mod tests {
         let k = Keys::new("rig").unwrap();
         let key = k.alive_client("c-7").unwrap();
         assert_eq!(k.client_id_of(&key), Some("c-7"));
-        assert_eq!(k.client_id_of(&k.alive_server), None);
+        assert_eq!(k.client_id_of(&k.alive_server("5e1f").unwrap()), None);
         assert_eq!(k.client_id_of("teleop/@v3/other/alive/client/c-7"), None);
         assert!(k.alive_client("bad/id").is_err());
     }

@@ -11,6 +11,7 @@
 //! and before encoding. The limits there are wire sanity limits (a value
 //! outside them is corruption or a bug), not the safety limits of the rig.
 
+use super::auth::{Domain, SessionKey, TAG_BYTES};
 use super::keys::validate_name;
 use super::validate::{finite, in_range, optional, positive, text, Validate, ValidationError};
 use crate::control::filter::FilterSpec;
@@ -19,20 +20,21 @@ use std::fmt;
 
 pub use super::keys::PROTOCOL_VERSION;
 pub use super::link::header::Header;
-pub use super::validate::MAX_DELAY_S;
+pub use super::validate::{MAX_DELAY_S, MAX_RATE_HZ};
 
 /// Longest free-text field (failed condition, suggestion, status message) [bytes].
 pub const MAX_TEXT_LEN: usize = 512;
 /// Most suggestions a refusal may carry.
 pub const MAX_SUGGESTIONS: usize = 16;
-/// Highest loop or link rate accepted [Hz].
-pub const MAX_RATE_HZ: f64 = 100_000.0;
 
 /// Common access to the two state streams.
 pub trait StateMessage {
+    /// What the stream's tag is made for (DESIGN §8.4).
+    const DOMAIN: Domain;
     fn header(&self) -> &Header;
-    /// Token the server handed out in [`HandshakeAccept`]; a message with
-    /// another token belongs to another (older) session.
+    /// Token the server handed out in [`HandshakeAccept`]: the session's
+    /// public name. It tells which key a message is tagged with; it is no
+    /// credential (every listener sees it), the tag is.
     fn session_token(&self) -> u64;
 }
 
@@ -54,6 +56,7 @@ pub struct MasterState {
 }
 
 impl StateMessage for MasterState {
+    const DOMAIN: Domain = Domain::MasterState;
     fn header(&self) -> &Header {
         &self.header
     }
@@ -155,6 +158,7 @@ pub struct SlaveState {
 }
 
 impl StateMessage for SlaveState {
+    const DOMAIN: Domain = Domain::SlaveState;
     fn header(&self) -> &Header {
         &self.header
     }
@@ -314,6 +318,34 @@ pub struct HandshakeRequest {
     pub measured_rtt_p99_s: Option<f64>,
     /// Accept gains that fail the stability check (explicit operator override).
     pub allow_unstable: bool,
+    /// While a session is engaged or its holder alive, a new handshake is
+    /// refused unless it proves that session's key (DESIGN §8.4).
+    pub session_proof: Option<SessionProof>,
+}
+
+/// Proof that a handshake comes from the holder of the session `token`:
+/// the tag, under that session's key, of the request as encoded with
+/// `session_proof: None`, preceded by `counter` (little endian). The
+/// server takes each counter once per session and only increasing, so a
+/// captured proof cannot be replayed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SessionProof {
+    pub token: u64,
+    pub counter: u64,
+    pub tag: [u8; TAG_BYTES],
+}
+
+impl SessionProof {
+    /// The bytes the proof's tag covers: `counter` then the request
+    /// without its proof, as the codec encodes it.
+    pub fn signed_bytes(counter: u64, request_without_proof: &[u8]) -> Vec<u8> {
+        let mut v = Vec::with_capacity(8 + request_without_proof.len());
+        v.extend_from_slice(&counter.to_le_bytes());
+        v.extend_from_slice(request_without_proof);
+        v
+    }
+
+    pub const DOMAIN: Domain = Domain::HandshakeProof;
 }
 
 impl Validate for HandshakeRequest {
@@ -353,11 +385,18 @@ impl Validate for HandshakeRequest {
     }
 }
 
-/// What the server runs, once it has accepted.
+/// What the server runs, once it has accepted. It carries the session's
+/// secret key: it travels only as the reply to the client's query (and on
+/// the secured deployment inside TLS), and is never logged, recorded or
+/// shown (see [`HandshakeAccept::public`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct HandshakeAccept {
     /// Token every state message of this session carries.
     pub session_token: u64,
+    /// Key of every tag of this session (DESIGN §8.4).
+    pub session_key: SessionKey,
+    /// The accepting server's instance (its Zenoh id), for naming it.
+    pub server_id: String,
     pub slave: SlaveImpedance,
     /// Fp: filter the slave applies to the received reference (DESIGN §5).
     pub position_filter: FilterSpec,
@@ -379,6 +418,19 @@ pub struct HandshakeAccept {
 
 impl Validate for HandshakeAccept {
     fn validate(&self) -> Result<(), ValidationError> {
+        if self.session_token == 0 {
+            return Err(ValidationError::new(
+                "session_token",
+                "is 0, which no session has",
+            ));
+        }
+        if self.session_key.is_zero() {
+            return Err(ValidationError::new(
+                "session_key",
+                "is all zeros: not a key drawn for this session",
+            ));
+        }
+        text("server_id", &self.server_id, MAX_TEXT_LEN)?;
         self.slave.validate()?;
         positive("slave_rate_hz", self.slave_rate_hz, MAX_RATE_HZ)?;
         positive("link_rate_hz", self.link_rate_hz, MAX_RATE_HZ)?;
@@ -396,6 +448,40 @@ impl Validate for HandshakeAccept {
         optional("measured_rtt_p99_s", self.measured_rtt_p99_s, |f, v| {
             in_range(f, v, 0.0, MAX_DELAY_S)
         })
+    }
+}
+
+/// An Accept without its key: what a summary, a record or a display of the
+/// session may keep.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PublicAccept {
+    pub session_token: u64,
+    pub server_id: String,
+    pub slave: SlaveImpedance,
+    pub position_filter: FilterSpec,
+    pub slave_rate_hz: f64,
+    pub link_rate_hz: f64,
+    pub certified_delay_s: f64,
+    pub eta_min: f64,
+    pub max_delay_s: Option<f64>,
+    pub measured_rtt_p99_s: Option<f64>,
+}
+
+impl HandshakeAccept {
+    /// Everything but the key.
+    pub fn public(&self) -> PublicAccept {
+        PublicAccept {
+            session_token: self.session_token,
+            server_id: self.server_id.clone(),
+            slave: self.slave,
+            position_filter: self.position_filter,
+            slave_rate_hz: self.slave_rate_hz,
+            link_rate_hz: self.link_rate_hz,
+            certified_delay_s: self.certified_delay_s,
+            eta_min: self.eta_min,
+            max_delay_s: self.max_delay_s,
+            measured_rtt_p99_s: self.measured_rtt_p99_s,
+        }
     }
 }
 
@@ -594,7 +680,6 @@ pub struct Status {
     pub time_s: f64,
     pub state: PeerState,
     pub hold_cause: Option<HoldCause>,
-    pub session_token: Option<u64>,
     /// Client id of the session's peer (on the server) or the rig (on the client).
     pub peer: Option<String>,
     pub loop_timing: super::link::loop_timing::LoopTimingSummary,
@@ -650,8 +735,10 @@ impl fmt::Display for OperatorAction {
 }
 
 /// Client -> server on the command queryable (`Keys::command`): an operator
-/// request for the session `session_token`. A command for another session
-/// (an old token, another client's) is refused, never applied.
+/// request for the session `session_token`, sent tagged with that
+/// session's key ([`Domain::OperatorCommand`]). A command for another
+/// session (an old token, another client's), with a bad tag, or with a
+/// `seq` not above the last one applied is refused, never applied.
 ///
 /// `protocol_version` is the first field, as in [`HandshakeRequest`], so a
 /// server can name a version mismatch even when the rest does not decode.

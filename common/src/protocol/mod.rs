@@ -5,9 +5,10 @@
 //!
 //! Who imports whom (no circle): `validate` and `keys` import nothing here;
 //! `link` imports `validate`; `messages` imports `keys`, `link`, `validate`;
-//! `codec` imports `validate`; `handshake` imports `messages` (and the
+//! `codec` imports `validate`; `auth` imports nothing here; `handshake` imports `messages` (and the
 //! stability check).
 
+pub mod auth;
 pub mod codec;
 pub mod handshake;
 pub mod keys;

@@ -4,6 +4,9 @@
 
 use std::fmt;
 
+/// Highest loop or link rate accepted [Hz].
+pub const MAX_RATE_HZ: f64 = 100_000.0;
+
 /// Longest delay any field may state [s]; more is not a teleoperation link.
 pub const MAX_DELAY_S: f64 = 60.0;
 

@@ -119,16 +119,22 @@ impl OneWayJitter {
     }
 }
 
-/// Everything known about one incoming state stream. Feed it every decoded
-/// message ([`LinkStats::on_message`]) and every payload that failed to
-/// decode ([`LinkStats::on_rejected`]).
+/// Everything known about one incoming state stream. Feed it every
+/// authenticated, decoded message ([`LinkStats::on_message`]) and count
+/// every other payload by cause: [`LinkStats::on_rejected`] (does not
+/// decode), [`LinkStats::on_forged`] (tag does not check), and
+/// [`LinkStats::on_foreign`] (another session's). Only the first enter the
+/// round-trip and rate statistics. Every counter saturates.
 #[derive(Debug, Clone)]
 pub struct LinkStats {
     pub seq: SeqFilter,
-    /// Payloads that failed decoding or validation.
+    /// Payloads that failed decoding or validation (oversize ones too).
     pub rejected: u64,
-    /// Valid messages of another session (wrong session token).
+    /// Authentic messages of another (the previous) session.
     pub foreign: u64,
+    /// Payloads whose tag is not this session's (or that came when no
+    /// session was keyed): forgeries, bit flips, strangers.
+    pub forged: u64,
     /// Every payload that arrived, valid or not.
     pub received: u64,
     rtt: LogHistogram,
@@ -155,6 +161,7 @@ impl LinkStats {
             seq: SeqFilter::new(),
             rejected: 0,
             foreign: 0,
+            forged: 0,
             received: 0,
             rtt: LogHistogram::for_times(),
             rtt_last_s: None,
@@ -179,8 +186,8 @@ impl LinkStats {
     /// A decoded message of the current session arrived at `received_at_s`
     /// (own clock). Returns whether to use it.
     pub fn on_message(&mut self, header: &Header, received_at_s: f64) -> SeqVerdict {
-        self.received += 1;
-        let verdict = self.seq.check(header.seq);
+        self.received = self.received.saturating_add(1);
+        let verdict = self.seq.check(header.seq, received_at_s);
         if verdict.accepted() {
             if let Some(rtt) = header.rtt_s(received_at_s) {
                 self.rtt.record(rtt);
@@ -202,19 +209,26 @@ impl LinkStats {
 
     /// A payload that did not decode or validate.
     pub fn on_rejected(&mut self) {
-        self.received += 1;
-        self.rejected += 1;
+        self.received = self.received.saturating_add(1);
+        self.rejected = self.rejected.saturating_add(1);
     }
 
-    /// A valid message carrying another session's token.
+    /// An authentic message of another session.
     pub fn on_foreign(&mut self) {
-        self.received += 1;
-        self.foreign += 1;
+        self.received = self.received.saturating_add(1);
+        self.foreign = self.foreign.saturating_add(1);
     }
 
-    /// New session: the sequence restarts; counters and histograms are kept.
-    pub fn new_session(&mut self) {
-        self.seq.reset();
+    /// A payload whose tag does not check under the session's key.
+    pub fn on_forged(&mut self) {
+        self.received = self.received.saturating_add(1);
+        self.forged = self.forged.saturating_add(1);
+    }
+
+    /// New session at `now_s`, its peer sending at most `max_rate_hz`: the
+    /// sequence restarts; counters and histograms are kept.
+    pub fn new_session(&mut self, now_s: f64, max_rate_hz: f64) {
+        self.seq.reset(now_s, max_rate_hz);
     }
 
     /// Start a new reporting interval for the percentiles (counters go on).
@@ -244,8 +258,10 @@ impl LinkStats {
             late: self.seq.late,
             duplicate: self.seq.duplicate,
             stale: self.seq.stale,
+            too_far_ahead: self.seq.too_far_ahead,
             rejected: self.rejected,
             foreign: self.foreign,
+            forged: self.forged,
             rtt_last_s: self.rtt_last_s,
             rtt_p50_s,
             rtt_p99_s: self.rtt.quantile(0.99),
@@ -270,8 +286,14 @@ pub struct LinkSummary {
     pub late: u64,
     pub duplicate: u64,
     pub stale: u64,
+    /// Sequence numbers further ahead than the peer can have counted.
+    #[serde(default)]
+    pub too_far_ahead: u64,
     pub rejected: u64,
     pub foreign: u64,
+    /// Payloads whose tag does not check (see [`LinkStats::forged`]).
+    #[serde(default)]
+    pub forged: u64,
     /// Last round trip T1 + T2 [s].
     pub rtt_last_s: Option<f64>,
     pub rtt_p50_s: Option<f64>,
