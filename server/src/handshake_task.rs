@@ -25,7 +25,7 @@ use teleop_common::protocol::auth::Domain;
 use teleop_common::protocol::handshake::{self, Decision};
 use teleop_common::protocol::{
     HandshakeReply, HandshakeRequest, OperatorAction, OperatorCommand, OperatorCommandReply, Probe,
-    ProbeReply, Refusal, ServerState, PROTOCOL_VERSION,
+    ProbeReply, Refusal, PROTOCOL_VERSION,
 };
 use teleop_common::report::SessionRecord;
 use teleop_net::handoff::LatestWriter;
@@ -64,9 +64,11 @@ pub async fn watch_clients(sh: Arc<Shared>) -> anyhow::Result<zenoh::pubsub::Sub
         } else {
             lock(&sh.alive).remove(id);
         }
-        if lock(&sh.holder).client_id.as_deref() == Some(id) {
+        let mut h = lock(&sh.holder);
+        if h.client_id.as_deref() == Some(id) && !h.gone {
             sh.flags.peer_alive.store(alive, Ordering::Relaxed);
             if !alive {
+                h.gone = true;
                 warn!("client {id}: liveliness token gone");
             }
         }
@@ -260,20 +262,19 @@ async fn send_reply(sh: &Shared, incoming: &Incoming<HandshakeRequest>, reply: H
     }
 }
 
-/// The session a handshake must prove, if one is in force: engaged, or
-/// its holder's liveliness token alive (a held session whose client is
-/// gone ended with it). `(holder, token)`.
+/// The session a handshake must prove, if one is in force: engaged or
+/// held, as long as its holder's liveliness token has stayed up since the
+/// Accept (a session whose client's token went ended with it, and a new
+/// token under the same id does not revive it). `(holder, token)`.
 fn session_in_force(sh: &Shared) -> Option<(String, u64)> {
-    in_force_locked(sh, &lock(&sh.holder))
+    in_force_locked(&lock(&sh.holder))
 }
 
-/// [`session_in_force`] with the holder already locked (lock order:
-/// holder, then the snapshot and the live set).
-fn in_force_locked(sh: &Shared, h: &crate::shared::Holder) -> Option<(String, u64)> {
+/// [`session_in_force`] with the holder already locked.
+fn in_force_locked(h: &crate::shared::Holder) -> Option<(String, u64)> {
     let (id, token) = (h.client_id.clone()?, h.token?);
-    let engaged = lock(&sh.latest).is_some_and(|s| s.state == ServerState::Engaged);
-    let alive = lock(&sh.alive).contains(&id);
-    (engaged || alive).then_some((id, token))
+    // Gone means the loop holds on PeerLost: the session cannot go on.
+    (!h.gone).then_some((id, token))
 }
 
 /// Whether `req` proves the key of session `token` with a counter not
@@ -458,7 +459,7 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         // handshake may have taken it meanwhile.
         let mut h = lock(&sh.holder);
         let seen = in_force.as_ref().map(|(_, t)| *t);
-        let now_in_force = in_force_locked(sh, &h).map(|(_, t)| t);
+        let now_in_force = in_force_locked(&h).map(|(_, t)| t);
         if now_in_force.is_some() && now_in_force != seen {
             let holder = h.client_id.clone().unwrap_or_default();
             info!("handshake from {id} refused: {holder} took the rig meanwhile");
@@ -468,6 +469,7 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         h.token = Some(token);
         h.last_proof_counter = req.session_proof.map(|p| p.counter);
         h.last_command_seq = None;
+        h.gone = false;
         // Master states tagged with this key are taken from now on.
         sh.session_keys.install(token, &key, req.link_rate_hz);
     }

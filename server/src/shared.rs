@@ -25,6 +25,10 @@ pub struct Holder {
     pub last_proof_counter: Option<u64>,
     /// Highest operator-command `seq` applied in this session.
     pub last_command_seq: Option<u64>,
+    /// The holder's liveliness token went away: the session is over for
+    /// good (a new token under the same client id is a new client, who
+    /// must handshake; it revives nothing).
+    pub gone: bool,
 }
 
 /// State shared by the tasks of the server.
