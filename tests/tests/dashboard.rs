@@ -198,7 +198,9 @@ fn the_dashboard_shows_live_values_and_its_keys_act() {
     // The dashboard is gone (main screen back).
     assert!(!end.contains("keys: e engage"), "{end}");
 
-    // A hold for the first (old) session is refused, not applied.
+    // A hold for the first (old) session, made by a listener that knows the
+    // token but not the key, is refused, not applied: the token is no
+    // credential.
     let old = u64::from_str_radix(&token0, 16).expect("hex token");
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -223,9 +225,10 @@ fn the_dashboard_shows_live_values_and_its_keys_act() {
         })
         .expect("the server answers the command");
     match &reply {
-        OperatorCommandReply::Refused { seq: 99, reason } => {
-            assert!(reason.contains("not the current session"), "{reason}")
-        }
+        OperatorCommandReply::Refused { reason, .. } => assert!(
+            reason.contains(teleop_net::query::NOT_AUTHENTIC),
+            "{reason}"
+        ),
         other => panic!("a stale hold was not refused: {other:?}"),
     }
 

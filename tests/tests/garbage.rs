@@ -204,12 +204,13 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
         "only the client's own exit holds: {sj}"
     );
     assert_eq!(sj["rejected"]["refused_samples"], 0, "{sj}");
-    // Counted: every master-state payload is garbage to the server (the
-    // undecodable ones as rejected; none decodes with a valid value).
-    let rejected_m = sj["rejected"]["master_state"].as_u64().unwrap();
-    assert_eq!(rejected_m, m_payloads.len() as u64, "{sj}");
-    let rejected_s = cj["link_to_master"]["rejected"].as_u64().unwrap();
-    assert_eq!(rejected_s, s_payloads.len() as u64, "{cj}");
+    // Counted: every master-state payload is garbage to the server, and
+    // none carries the session's tag: all forged, none even decoded.
+    let forged_m = sj["rejected"]["master_state_forged"].as_u64().unwrap();
+    assert_eq!(forged_m, m_payloads.len() as u64, "{sj}");
+    assert_eq!(sj["rejected"]["master_state"], 0, "{sj}");
+    let forged_s = cj["link_to_master"]["forged"].as_u64().unwrap();
+    assert_eq!(forged_s, s_payloads.len() as u64, "{cj}");
     // Handshake and probe queries: each unusable request counted.
     let bad_hs = sj["rejected"]["session_queries"].as_u64().unwrap();
     let bad_probes = sj["rejected"]["probe_queries"].as_u64().unwrap();
