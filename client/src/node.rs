@@ -40,6 +40,9 @@ use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
 use tracing::{info, warn};
 
+/// How long the client waits for the accepting server's liveliness token.
+const SERVER_TOKEN_WAIT: Duration = Duration::from_secs(3);
+
 /// Everything the client was started with, resolved.
 pub struct ClientSetup {
     pub args: Args,
@@ -157,6 +160,26 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         sa.store(matches!(c, Liveness::Alive(_)), Ordering::Relaxed);
     })
     .await?;
+    // The accepting server must be a live server of this rig: its token
+    // arrives with the watch's history, which may take a moment.
+    let deadline = tokio::time::Instant::now() + SERVER_TOKEN_WAIT;
+    while !server_alive.load(Ordering::Relaxed) {
+        if tokio::time::Instant::now() >= deadline {
+            summary.handshake = HandshakeOutcome::Refused;
+            summary.refusal = Some(format!(
+                "refused: the Accept names server {}, but no liveliness token {server_key} is up \
+                 within {:.0} s: not a live server of rig {:?}",
+                accept.server_id,
+                SERVER_TOKEN_WAIT.as_secs_f64(),
+                keys.rig()
+            ));
+            summary.stop_reason = "refused".into();
+            drop(alive_token);
+            let _ = session.close().await;
+            return Ok(summary);
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
     if !wait_for_subscribers(publisher.publisher(), Duration::from_secs(5)).await? {
         warn!("the server's master-state subscriber did not match within 5 s; sending anyway");
     }

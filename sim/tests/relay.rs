@@ -188,9 +188,12 @@ fn udp_clients_get_their_own_replies() {
 }
 
 /// Send `n` numbered datagrams to the relay at `to`, one every `gap`; return
-/// the numbers `rx` received (read while sending: the receive buffer alone
-/// holds only a few hundred).
+/// the numbers `rx` received (read while sending, into a receive buffer as
+/// large as the relay's own: the default holds ~200 small datagrams, 20 ms
+/// at 10 kHz, less than a loaded machine can stall the reader for; seen:
+/// 357 of 10 000 lost at the receiver while the relay forwarded all).
 fn udp_numbers_through(rx: UdpSocket, to: SocketAddr, n: u64, gap: Duration) -> Vec<u64> {
+    teleop_sim::relay::enlarge_receive_buffer(&rx);
     let reader = std::thread::spawn(move || {
         rx.set_read_timeout(Some(Duration::from_millis(500)))
             .unwrap();

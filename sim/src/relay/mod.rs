@@ -31,6 +31,7 @@ mod udp;
 pub use control::{parse_command, ControlCommand};
 pub use impair::{LinkParams, LiveParams};
 pub use stats::{DirStatsSnapshot, RelayStats};
+pub use udp::enlarge_receive_buffer;
 
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};

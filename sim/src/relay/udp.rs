@@ -35,7 +35,9 @@ struct Session {
 /// less than a reader can be preempted for on a loaded machine.
 const RECV_BUFFER_BYTES: libc::c_int = 4 << 20;
 
-fn enlarge_receive_buffer(sock: &UdpSocket) {
+/// Ask for [`RECV_BUFFER_BYTES`] of receive buffer on `sock` (the relay's
+/// sockets, and a test's receiver of 10 kHz traffic).
+pub fn enlarge_receive_buffer(sock: &UdpSocket) {
     #[cfg(target_os = "linux")]
     {
         use std::os::fd::AsRawFd;
