@@ -144,8 +144,8 @@ pub struct PublishCounters {
     /// Messages the codec refused (invalid values): a bug upstream.
     pub invalid: AtomicU64,
     pub put_errors: AtomicU64,
-    /// Messages of a session whose key this site does not hold (before
-    /// the first session, or older than the previous one): not sent.
+    /// Messages of a session that is not the current one (before the first
+    /// session, or one that a new handshake replaced): not sent.
     pub unkeyed: AtomicU64,
 }
 
@@ -156,9 +156,9 @@ pub struct StatePublisher {
     encoder: Encoder,
     counters: Arc<PublishCounters>,
     keys: Arc<SessionKeys>,
-    /// The key of the last message's session: looked up again only when
-    /// the token changes.
-    cached: Option<(u64, Authenticator)>,
+    /// The current session's token and key as of a generation of `keys`:
+    /// looked up again only when a session is installed.
+    cached: Option<(u64, u64, Authenticator)>,
 }
 
 impl StatePublisher {
@@ -195,19 +195,28 @@ impl StatePublisher {
         self.counters.clone()
     }
 
-    /// Encode, tag and put one message. A message of a session without a
-    /// key here is counted (`unkeyed`) and not sent: no one could check it.
+    /// Encode, tag and put one message. A message of any session but the
+    /// current one is counted (`unkeyed`) and not sent.
     pub async fn send<T: Serialize + Validate + StateMessage>(
         &mut self,
         msg: &T,
     ) -> anyhow::Result<()> {
-        let token = msg.session_token();
-        if self.cached.as_ref().is_none_or(|(t, _)| *t != token) {
-            self.cached = self.keys.for_token(token).map(|a| (token, a));
+        // Only the current session's messages go out: once a new session
+        // is keyed, the old one's would reach its new peer as strangers.
+        let generation = self.keys.generation();
+        if self
+            .cached
+            .as_ref()
+            .is_none_or(|(g, _, _)| *g != generation)
+        {
+            self.cached = self.keys.current().map(|k| (generation, k.token, k.auth));
         }
-        let Some((_, auth)) = &self.cached else {
-            self.counters.unkeyed.fetch_add(1, Ordering::Relaxed);
-            return Ok(());
+        let auth = match &self.cached {
+            Some((_, t, auth)) if *t == msg.session_token() => auth,
+            _ => {
+                self.counters.unkeyed.fetch_add(1, Ordering::Relaxed);
+                return Ok(());
+            }
         };
         let bytes = match self.encoder.encode_sealed(msg, auth, T::DOMAIN) {
             Ok(b) => b,
