@@ -187,7 +187,9 @@ impl LinkStats {
     /// (own clock). Returns whether to use it.
     pub fn on_message(&mut self, header: &Header, received_at_s: f64) -> SeqVerdict {
         self.received = self.received.saturating_add(1);
-        let verdict = self.seq.check(header.seq, received_at_s);
+        let verdict = self
+            .seq
+            .check_sent(header.seq, header.sent_at_s, received_at_s);
         if verdict.accepted() {
             if let Some(rtt) = header.rtt_s(received_at_s) {
                 self.rtt.record(rtt);
@@ -384,6 +386,54 @@ mod tests {
         let p95 = h.quantile(0.95).unwrap();
         assert!((p95 / 2e-3 - 1.0).abs() < 0.012, "{p95}");
         assert!(h.quantile(0.5).unwrap() < 1e-9);
+    }
+
+    /// A 1 kHz sender whose sending stalls while its loop goes on (seen
+    /// on a loaded 2-core machine: the client's pump or Zenoh's transmit
+    /// thread descheduled for 100-200 ms): the states written first wait
+    /// in its queue, the later ones are dropped (the pump's full queue,
+    /// Zenoh's congestion drop), and on waking it sends the waiting ones,
+    /// late, then the newest at once. What follows is the real master's
+    /// stream after a gap, and must be taken at once: the newest arrived
+    /// late, so the time since it arrived says nothing of how far the
+    /// sender has counted; its own clock, in the tagged header, does.
+    #[test]
+    fn states_after_the_senders_own_stall_are_taken_at_once() {
+        let header = |seq: u64| Header {
+            seq,
+            sent_at_s: 100.0 + seq as f64 * 1e-3, // stamped when counted
+            sent_at_unix_s: None,
+            echo_peer_sent_at_s: None,
+            echo_hold_s: 0.0,
+        };
+        let mut stats = LinkStats::new();
+        stats.new_session(0.0, 2.0 * 1000.0);
+        for seq in 0..100u64 {
+            let t = seq as f64 * 1e-3 + 2e-4;
+            assert!(stats.on_message(&header(seq), t).accepted());
+        }
+        // Stalled from 0.1 s to 0.3 s: 100..164 waited, 164..300 dropped.
+        let wake = 0.3;
+        for seq in 100..164u64 {
+            assert!(stats.on_message(&header(seq), wake).accepted());
+        }
+        for seq in 300..320u64 {
+            let t = wake + (seq - 300) as f64 * 1e-5;
+            let v = stats.on_message(&header(seq), t);
+            assert!(v.accepted(), "{seq}: {v:?}");
+        }
+        let s = stats.summary(wake + 1e-3);
+        assert_eq!((s.too_far_ahead, s.lost, s.accepted), (0, 136, 184));
+        // A sender that claims to have counted far more than its clock
+        // moved, or whose clock leaps too, is still refused.
+        let mut far = header(320 + 1_000_000);
+        assert_eq!(stats.on_message(&far, wake + 2e-3), SeqVerdict::TooFarAhead);
+        far.sent_at_s += 1e6;
+        assert_eq!(stats.on_message(&far, wake + 2e-3), SeqVerdict::TooFarAhead);
+        let mut max = header(u64::MAX);
+        max.sent_at_s = 1e15;
+        assert_eq!(stats.on_message(&max, wake + 2e-3), SeqVerdict::TooFarAhead);
+        assert!(stats.on_message(&header(320), wake + 3e-3).accepted());
     }
 
     #[test]

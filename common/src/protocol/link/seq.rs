@@ -4,6 +4,13 @@
 //! since then at the rate it may send, plus [`SeqFilter::WINDOW`]. One
 //! packet claiming u64::MAX (or 10^6 ahead) is refused, not followed by a
 //! session in which every real message looks stale.
+//!
+//! "Since then" is the time since the newest arrived, unless the newest
+//! arrived late: a sender whose sending stalled while it went on counting
+//! (its queue holds the first states, drops the later ones) sends the
+//! held ones late, then its newest at once. Its own clock, the
+//! `sent_at_s` of the two messages (in the authenticated header), says
+//! how late, up to [`SeqFilter::MAX_LATENESS_S`].
 
 use super::super::validate::MAX_RATE_HZ;
 
@@ -40,6 +47,8 @@ pub struct SeqFilter {
     newest: Option<u64>,
     /// When the newest was accepted (or the session started) [s].
     newest_at_s: f64,
+    /// The newest's `sent_at_s`, on the sender's clock; NaN: not known.
+    newest_sent_at_s: f64,
     /// Fastest the sender may count [messages/s].
     max_rate_hz: f64,
     /// Bit i set: `newest - i` was received.
@@ -60,6 +69,12 @@ impl Default for SeqFilter {
 
 impl SeqFilter {
     pub const WINDOW: u64 = 64;
+    /// How late the newest may have arrived, as far as the sender's clock
+    /// can widen the bound [s]: a stall of the sender's sending this long
+    /// is followed at once, a longer one after the rest of it has passed
+    /// on the receiver's clock (the watchdog holds the session long
+    /// before); a sender whose seq and clock both leap is still bounded.
+    pub const MAX_LATENESS_S: f64 = 1.0;
 
     /// A filter for a sender of unknown rate (the wire's highest, so the
     /// bound is loose) whose stream starts at time 0.
@@ -67,6 +82,7 @@ impl SeqFilter {
         Self {
             newest: None,
             newest_at_s: 0.0,
+            newest_sent_at_s: f64::NAN,
             max_rate_hz: MAX_RATE_HZ,
             seen: 0,
             accepted: 0,
@@ -83,6 +99,7 @@ impl SeqFilter {
     pub fn reset(&mut self, now_s: f64, max_rate_hz: f64) {
         self.newest = None;
         self.newest_at_s = now_s;
+        self.newest_sent_at_s = f64::NAN;
         self.max_rate_hz = if max_rate_hz.is_finite() && max_rate_hz > 0.0 {
             max_rate_hz.min(MAX_RATE_HZ)
         } else {
@@ -99,7 +116,23 @@ impl SeqFilter {
     /// sequence number may be at `now_s`: [`SeqFilter::WINDOW`] plus what
     /// the sender can have counted since, at its fastest.
     pub fn allowed_ahead(&self, now_s: f64) -> u64 {
-        let dt = (now_s - self.newest_at_s).max(0.0);
+        self.allowed_ahead_sent(now_s, f64::NAN)
+    }
+
+    /// [`SeqFilter::allowed_ahead`] for a message the sender stamped
+    /// `sent_at_s` (its clock; NaN: not known): the sender's time since
+    /// the newest counts where it is the longer, by at most
+    /// [`SeqFilter::MAX_LATENESS_S`] more.
+    pub fn allowed_ahead_sent(&self, now_s: f64, sent_at_s: f64) -> u64 {
+        let rx = (now_s - self.newest_at_s).max(0.0);
+        let late = sent_at_s - self.newest_sent_at_s - rx;
+        // NaN (no clock on either side) adds nothing.
+        let late = if late > 0.0 {
+            late.min(Self::MAX_LATENESS_S)
+        } else {
+            0.0
+        };
+        let dt = rx + late;
         // Bounded far below u64::MAX; NaN (no clock) allows only the window.
         let counted = (self.max_rate_hz * dt).min(1e15);
         Self::WINDOW
@@ -111,20 +144,28 @@ impl SeqFilter {
     }
 
     pub fn check(&mut self, seq: u64, now_s: f64) -> SeqVerdict {
+        self.check_sent(seq, f64::NAN, now_s)
+    }
+
+    /// [`SeqFilter::check`] of a message its sender stamped `sent_at_s`
+    /// (its clock, `Header::sent_at_s`; NaN: not known).
+    pub fn check_sent(&mut self, seq: u64, sent_at_s: f64, now_s: f64) -> SeqVerdict {
         let Some(newest) = self.newest else {
+            // The first of the session: from its start, on this clock.
             if seq >= self.allowed_ahead(now_s) {
                 self.too_far_ahead = self.too_far_ahead.saturating_add(1);
                 return SeqVerdict::TooFarAhead;
             }
             self.newest = Some(seq);
             self.newest_at_s = now_s;
+            self.newest_sent_at_s = sent_at_s;
             self.seen = 1;
             self.accepted = self.accepted.saturating_add(1);
             return SeqVerdict::Accept { gap: 0 };
         };
         if seq > newest {
             let ahead = seq - newest;
-            if ahead > self.allowed_ahead(now_s) {
+            if ahead > self.allowed_ahead_sent(now_s, sent_at_s) {
                 self.too_far_ahead = self.too_far_ahead.saturating_add(1);
                 return SeqVerdict::TooFarAhead;
             }
@@ -135,6 +176,7 @@ impl SeqFilter {
             };
             self.newest = Some(seq);
             self.newest_at_s = now_s;
+            self.newest_sent_at_s = sent_at_s;
             self.accepted = self.accepted.saturating_add(1);
             self.lost = self.lost.saturating_add(ahead - 1);
             return SeqVerdict::Accept { gap: ahead - 1 };
