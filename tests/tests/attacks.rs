@@ -663,6 +663,12 @@ async fn handshakes_under_the_holders_id_and_a_flood_are_refused() {
     );
     let unproven = 3u64;
     // The intruder's token and probe queryable go; the holder's stay.
+    // (Zenoh merges tokens of one key: while the intruder's lived, the
+    // holder's leaving would not show, and the server would hold on its
+    // watchdog instead of PeerLost, and refuse the holder's restart as
+    // Busy until the intruder's token went: a denial of service; in the
+    // secured deployment only the master site's user may declare client
+    // tokens.)
     drop(alive);
     probes.abort();
     tokio::time::sleep(Duration::from_millis(500)).await;
