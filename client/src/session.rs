@@ -73,7 +73,7 @@ pub struct SessionEnd {
 
 /// Results of the work the session hands to tasks (it never waits on them).
 enum Background {
-    Handshake(anyhow::Result<(Outcome, RttMeasurement)>),
+    Handshake(Box<anyhow::Result<(Outcome, RttMeasurement)>>),
     Hold {
         seq: u64,
         reply: anyhow::Result<OperatorCommandReply>,
@@ -326,13 +326,14 @@ impl Session<'_> {
             });
         tokio::spawn(async move {
             let r = handshake(&s, &k, &c, &id, n, clock, proof).await;
-            let _ = tx.send(Background::Handshake(r));
+            let _ = tx.send(Background::Handshake(Box::new(r)));
         });
     }
 
     fn on_background(&mut self, b: Background) {
         match b {
             Background::Handshake(r) => {
+                let r = *r;
                 self.handshaking = false;
                 self.send(UiUpdate::Handshaking(false));
                 match r {

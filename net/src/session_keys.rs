@@ -91,12 +91,12 @@ impl SessionKeys {
     /// The key of session `token`, if it is the current or the previous one.
     pub fn for_token(&self, token: u64) -> Option<Authenticator> {
         let s = self.lock();
-        let found = [&s.current, &s.previous]
-            .into_iter()
-            .flatten()
-            .find(|k| k.token == token)
-            .map(|k| k.auth.clone());
-        found
+        let of = |k: &Option<Keyed>| {
+            k.as_ref()
+                .filter(|k| k.token == token)
+                .map(|k| k.auth.clone())
+        };
+        of(&s.current).or_else(|| of(&s.previous))
     }
 
     /// The current session's token and key.
