@@ -11,6 +11,9 @@ use teleop_client::summary;
 
 fn setup(args: Args, logs: LogRouter) -> anyhow::Result<ClientSetup> {
     args.validate()?;
+    // The Zenoh config as the session will get it: a bad file or a
+    // placeholder password is bad input (exit 2), refused before anything slow.
+    teleop_net::zenoh_opts::check_config(&args.zenoh_args())?;
     // Before anything slow: an unknown device is refused at once.
     let driver = drivers::find(&args.driver)?;
     let dashboard = args.dashboard(

@@ -12,6 +12,9 @@ use tracing::info;
 
 fn setup(args: Args, view: StatusView) -> anyhow::Result<ServerSetup> {
     args.validate()?;
+    // The Zenoh config as the session will get it: a bad file or a
+    // placeholder password is bad input (exit 2), refused before anything slow.
+    teleop_net::zenoh_opts::check_config(&args.zenoh_args())?;
     // Before anything slow: an unknown driver is refused at once.
     let driver = drivers::find(&args.driver)?;
     let (cfg, cfg_name) = args.load_config()?;
