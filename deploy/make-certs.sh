@@ -12,6 +12,8 @@
 #                 on the machine that issues certificates, on neither site.
 #   slave-site/   copy to the slave site (teleop-server), run from inside it:
 #                   slave-site-secure.json5  with this site's own password
+#                   slave-server-via-router.json5  the server's, when a slave-site
+#                                            router runs slave-site-secure.json5
 #                   certs/ca.crt             the CA (checks the master's certificate)
 #                   certs/slave-site.crt     its TLS certificate (subjectAltName = the
 #                   certs/slave-site.key     address above) and private key
@@ -41,7 +43,7 @@ for d in issuer slave-site master-site; do
     exit 2
   fi
 done
-for t in slave-site-secure.json5 master-site-secure.json5; do
+for t in slave-site-secure.json5 slave-server-via-router.json5 master-site-secure.json5; do
   [ -f "$templates/$t" ] || { echo "make-certs.sh: template $templates/$t not found" >&2; exit 2; }
 done
 case "$name" in
@@ -87,11 +89,19 @@ cp issuer/ca.crt master-site/certs/ca.crt
 slave_pw="$(openssl rand -hex 24)"
 master_pw="$(openssl rand -hex 24)"
 printf 'master-site:%s\nslave-site:%s\n' "$master_pw" "$slave_pw" > slave-site/certs/dictionary.txt
-sed "s/change-me-slave-site/$slave_pw/" "$templates/slave-site-secure.json5" \
-  > slave-site/slave-site-secure.json5
-sed "s/change-me-master-site/$master_pw/" "$templates/master-site-secure.json5" \
-  > master-site/master-site-secure.json5
-if grep -q change-me slave-site/slave-site-secure.json5 master-site/master-site-secure.json5; then
+# written <template> <site> <password>: <site>/<template> from
+# deploy/zenoh/<template>, with the site's own password.
+written() {
+  {
+    printf '// Written by deploy/make-certs.sh for %s from deploy/zenoh/%s,\n' "$name" "$1"
+    printf '// with this site'"'"'s own password: keep this file on the %s site only.\n' "${2%-site}"
+    sed "s/change-me-$2/$3/" "$templates/$1"
+  } > "$2/$1"
+}
+written slave-site-secure.json5 slave-site "$slave_pw"
+written slave-server-via-router.json5 slave-site "$slave_pw"
+written master-site-secure.json5 master-site "$master_pw"
+if grep -q change-me slave-site/*.json5 master-site/*.json5; then
   echo "make-certs.sh: a change-me password is left in a generated config" >&2
   exit 1
 fi
@@ -100,5 +110,5 @@ chmod 600 issuer/ca.key slave-site/certs/*.key master-site/certs/*.key \
 chmod 644 issuer/ca.crt slave-site/certs/*.crt master-site/certs/*.crt
 
 echo "issuer/       ca.key ca.crt (keep off both sites)"
-echo "slave-site/   slave-site-secure.json5 certs/{ca.crt,slave-site.crt,slave-site.key,dictionary.txt} (subjectAltName $san)"
+echo "slave-site/   slave-site-secure.json5 slave-server-via-router.json5 certs/{ca.crt,slave-site.crt,slave-site.key,dictionary.txt} (subjectAltName $san)"
 echo "master-site/  master-site-secure.json5 certs/{ca.crt,master-site.crt,master-site.key}"
