@@ -559,6 +559,7 @@ mod tests {
     fn the_secured_templates_carry_the_program_settings_and_are_refused_as_they_are() {
         for (name, user) in [
             ("slave-site-secure.json5", "slave-site"),
+            ("slave-server-via-router.json5", "slave-site"),
             ("master-site-secure.json5", "master-site"),
         ] {
             let text = template(name);
