@@ -487,3 +487,244 @@ pub fn client_with(args: &[&str]) -> Proc {
     all.extend(strings(args));
     Proc::spawn("teleop-client", "teleop-client", &all)
 }
+
+// ---------------------------------------------------------------------------
+// The secured deployment (deploy/make-certs.sh, deploy/zenoh/*-secure.json5)
+
+/// The directories `deploy/make-certs.sh 127.0.0.1` writes, in a fresh
+/// temporary directory (removed on drop): `issuer/` (the CA), `slave-site/`
+/// and `master-site/` (each a site's config and `certs/`, run from inside).
+pub struct Sites {
+    pub root: PathBuf,
+    pub slave: PathBuf,
+    pub master: PathBuf,
+}
+
+/// The repository's root.
+pub fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// Run `deploy/make-certs.sh 127.0.0.1` in a fresh directory named after
+/// `tag` and this process.
+pub fn make_sites(tag: &str) -> Sites {
+    let root = std::env::temp_dir().join(format!("teleop-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let out = Command::new("sh")
+        .arg(repo_root().join("deploy/make-certs.sh"))
+        .arg("127.0.0.1")
+        .current_dir(&root)
+        .output()
+        .expect("running deploy/make-certs.sh (needs sh and openssl)");
+    assert!(
+        out.status.success(),
+        "make-certs.sh failed: {}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    Sites {
+        slave: root.join("slave-site"),
+        master: root.join("master-site"),
+        root,
+    }
+}
+
+impl Sites {
+    /// The password make-certs.sh wrote into `site`'s config
+    /// (`master-site` or `slave-site`).
+    pub fn password(&self, site: &str) -> String {
+        let dir = if site == "master-site" {
+            &self.master
+        } else {
+            &self.slave
+        };
+        let text = std::fs::read_to_string(dir.join(format!("{site}-secure.json5"))).unwrap();
+        let line = text
+            .lines()
+            .find(|l| l.trim_start().starts_with("password:"))
+            .expect("a password line in the generated config");
+        line.split('"')
+            .nth(1)
+            .expect("a quoted password")
+            .to_string()
+    }
+
+    /// The slave site's user/password dictionary.
+    pub fn dictionary(&self) -> PathBuf {
+        self.slave.join("certs/dictionary.txt")
+    }
+
+    /// Add `user:password` to the slave site's dictionary.
+    pub fn add_user(&self, user: &str, password: &str) {
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(self.dictionary())
+            .unwrap();
+        writeln!(f, "{user}:{password}").unwrap();
+    }
+
+    /// A client certificate of the sites' CA with common name `cn`, as
+    /// make-certs.sh issues the master site's: (key, certificate) in
+    /// `root/<cn>/`.
+    pub fn issue_client_cert(&self, cn: &str) -> (PathBuf, PathBuf) {
+        let dir = self.root.join(cn);
+        std::fs::create_dir_all(&dir).unwrap();
+        let (key, csr, crt, ext) = (
+            dir.join(format!("{cn}.key")),
+            dir.join(format!("{cn}.csr")),
+            dir.join(format!("{cn}.crt")),
+            dir.join(format!("{cn}.ext")),
+        );
+        std::fs::write(
+            &ext,
+            "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=clientAuth\n",
+        )
+        .unwrap();
+        let run = |args: &[&std::ffi::OsStr]| {
+            let out = Command::new("openssl").args(args).output().unwrap();
+            assert!(
+                out.status.success(),
+                "openssl {args:?}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        };
+        let subj = format!("/CN={cn}");
+        let os = |s: &str| std::ffi::OsString::from(s);
+        run(&[
+            &os("req"),
+            &os("-newkey"),
+            &os("rsa:2048"),
+            &os("-nodes"),
+            &os("-sha256"),
+            &os("-subj"),
+            &os(&subj),
+            &os("-keyout"),
+            key.as_os_str(),
+            &os("-out"),
+            csr.as_os_str(),
+        ]);
+        let (ca_crt, ca_key) = (
+            self.root.join("issuer/ca.crt"),
+            self.root.join("issuer/ca.key"),
+        );
+        run(&[
+            &os("x509"),
+            &os("-req"),
+            &os("-in"),
+            csr.as_os_str(),
+            &os("-CA"),
+            ca_crt.as_os_str(),
+            &os("-CAkey"),
+            ca_key.as_os_str(),
+            &os("-CAcreateserial"),
+            &os("-CAserial"),
+            dir.join("ca.srl").as_os_str(),
+            &os("-days"),
+            &os("2"),
+            &os("-sha256"),
+            &os("-extfile"),
+            ext.as_os_str(),
+            &os("-out"),
+            crt.as_os_str(),
+        ]);
+        (key, crt)
+    }
+
+    /// A Zenoh JSON5 config (absolute paths) for a session of this test
+    /// process that connects to the slave site over QUIC as `user` with
+    /// `password` and, if given, the client certificate `cert` (key,
+    /// certificate); in `mode` ("client" or "peer"). Written to
+    /// `root/<name>.json5`, whose path is returned.
+    pub fn session_config(
+        &self,
+        name: &str,
+        mode: &str,
+        user: Option<(&str, &str)>,
+        cert: Option<(&std::path::Path, &std::path::Path)>,
+    ) -> PathBuf {
+        let ca = self.master.join("certs/ca.crt");
+        let tls = match cert {
+            Some((key, crt)) => format!(
+                r#"root_ca_certificate: "{}", enable_mtls: true,
+                   connect_private_key: "{}", connect_certificate: "{}""#,
+                ca.display(),
+                key.display(),
+                crt.display()
+            ),
+            None => format!(r#"root_ca_certificate: "{}""#, ca.display()),
+        };
+        let auth = match user {
+            Some((u, p)) => format!(r#"auth: {{ usrpwd: {{ user: "{u}", password: "{p}" }} }},"#),
+            None => String::new(),
+        };
+        let text = format!(
+            r#"{{
+  mode: "{mode}",
+  listen: {{ endpoints: [] }},
+  scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: false }} }},
+  transport: {{
+    link: {{ protocols: ["quic"], tls: {{ {tls} }} }},
+    {auth}
+  }},
+}}"#
+        );
+        let path = self.root.join(format!("{name}.json5"));
+        std::fs::write(&path, text).unwrap();
+        path
+    }
+
+    /// The master site's own certificate (key, certificate).
+    pub fn master_cert(&self) -> (PathBuf, PathBuf) {
+        (
+            self.master.join("certs/master-site.key"),
+            self.master.join("certs/master-site.crt"),
+        )
+    }
+}
+
+impl Drop for Sites {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.root);
+    }
+}
+
+/// Start the secured server in `sites.slave` on `quic/127.0.0.1:<port>`
+/// (rig t, `--json`, wan's gains) with `extra` flags; returns once ready.
+pub fn secured_server(sites: &Sites, port: u16, extra: &[&str]) -> Proc {
+    let mut args = strings(&[
+        "--zenoh-config",
+        "slave-site-secure.json5",
+        "--listen",
+        &format!("quic/127.0.0.1:{port}"),
+        "--rig",
+        "t",
+        "--json",
+        "--preset",
+        "wan",
+    ]);
+    args.extend(strings(extra));
+    let mut p = Proc::spawn_in(Some(&sites.slave), "teleop-server", "teleop-server", &args);
+    p.wait_for_line("ready:", secs(90.0));
+    p
+}
+
+/// Start a client in `sites.master` with the Zenoh config `config` (a path
+/// relative to that directory, or absolute) connecting to
+/// `quic/127.0.0.1:<port>` (rig t, `--json`, wan's gains) with `extra`.
+pub fn secured_client(sites: &Sites, config: &str, port: u16, extra: &[&str]) -> Proc {
+    let mut args = strings(&[
+        "--zenoh-config",
+        config,
+        "--connect",
+        &format!("quic/127.0.0.1:{port}"),
+        "--rig",
+        "t",
+        "--json",
+        "--preset",
+        "wan",
+    ]);
+    args.extend(strings(extra));
+    Proc::spawn_in(Some(&sites.master), "teleop-client", "teleop-client", &args)
+}
