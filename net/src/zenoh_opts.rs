@@ -43,9 +43,9 @@ pub const DROP_WAIT_US: u32 = 5000;
 /// reassembled from fragments; a larger one is dropped and the link stays
 /// up (tested below). The largest legitimate message is a protocol message
 /// of `MAX_MESSAGE_BYTES` (4096) with its 16-byte MAC and Zenoh's ~100 bytes
-/// of header and key, or a status JSON (at most ~5.6 KB: four 512-byte texts,
-/// each at worst doubled by escapes, and the counters): 16 KiB leaves a
-/// margin of about 3 over both.
+/// of header and key, or a status JSON (1.2 KB measured on an engaged
+/// session, 5.1 KB with its four texts at their 512-character limit, each
+/// character doubled by escaping): 16 KiB leaves a margin of 3 or more.
 pub const MAX_ZENOH_MESSAGE_BYTES: u32 = 16 * 1024;
 
 /// Zenoh batch size [bytes] (`transport/link/tx/batch_size`, Zenoh's

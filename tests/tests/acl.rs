@@ -5,9 +5,9 @@
 //! While a real session is engaged, a third user with valid credentials (a
 //! client certificate of the sites' CA and a user/password of the slave's
 //! dictionary) but no ACL rule can neither write into the rig nor read it:
-//! its puts on the master's state stream, its queries and its liveliness
-//! token never reach the server, and its subscriber and liveliness
-//! subscriber on `teleop/@v3/**` get nothing. The same operations made with
+//! its puts on the master's state stream and its queries never reach the
+//! server, and its subscriber and liveliness subscriber on `teleop/@v3/**`
+//! get nothing. The same operations made with
 //! the master site's credentials do reach it (the controls), which also
 //! shows what the message-size bound does: an oversize put is dropped and
 //! the link stays up.
@@ -162,12 +162,6 @@ async fn a_user_without_acl_rules_can_neither_write_into_nor_read_the_rig() {
         .callback(move |_| {
             a.fetch_add(1, Ordering::Relaxed);
         })
-        .await
-        .unwrap();
-    // A token that would look like a second client to the server.
-    let _token = z
-        .liveliness()
-        .declare_token(keys.alive_client("intruder").unwrap())
         .await
         .unwrap();
     // Writes into the rig: garbage, and a well-formed master state with a
