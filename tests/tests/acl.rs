@@ -31,11 +31,7 @@ use teleop_net::{open_session, ZenohArgs};
 
 /// The two process scenarios run one after the other (each runs two 10 kHz
 /// loops; side by side on 2 cores they would starve each other).
-static HEAVY: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn heavy() -> std::sync::MutexGuard<'static, ()> {
-    HEAVY.lock().unwrap_or_else(|p| p.into_inner())
-}
+static HEAVY: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 /// Wait until `count` reaches `n` (at most `timeout`), then `settle` more.
 async fn wait_count(count: &AtomicU64, n: u64, timeout: Duration, settle: Duration) {
@@ -108,7 +104,7 @@ fn master_state(token: u64, seq: u64) -> MasterState {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_user_without_acl_rules_can_neither_write_into_nor_read_the_rig() {
-    let _heavy = heavy();
+    let _heavy = HEAVY.lock().await;
     let sites = make_sites("acl");
     // The third user: valid credentials, no ACL rule.
     sites.add_user("intruder", "d4c3b2a1e5f60789");
@@ -311,7 +307,7 @@ async fn a_user_without_acl_rules_can_neither_write_into_nor_read_the_rig() {
 /// reads and writes nothing.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn through_a_slave_site_router_the_session_engages_and_the_third_user_is_kept_out() {
-    let _heavy = heavy();
+    let _heavy = HEAVY.lock().await;
     let sites = make_sites("acl-routed");
     sites.add_user("intruder", "d4c3b2a1e5f60789");
     let (ikey, icrt) = sites.issue_client_cert("intruder");
