@@ -154,18 +154,23 @@ async fn a_user_without_acl_rules_can_neither_write_into_nor_read_the_rig() {
     );
 
     let port = free_udp_port();
-    let (sites, srv, cli) = tokio::task::spawn_blocking(move || {
+    let (sites, srv, cli, delay_refusals) = tokio::task::spawn_blocking(move || {
         let srv = secured_server(&sites, port, &[]);
         // Long enough for everything below on a loaded machine; stopped
         // with SIGTERM once done.
-        let mut cli = secured_client(
-            &sites,
-            "master-site-secure.json5",
-            port,
-            &["--duration", "120"],
+        let (cli, delay_refusals) = engaged_client(
+            || {
+                secured_client(
+                    &sites,
+                    "master-site-secure.json5",
+                    port,
+                    &["--duration", "120"],
+                )
+            },
+            3,
+            secs(90.0),
         );
-        cli.wait_for_line("ENGAGED", secs(90.0));
-        (sites, srv, cli)
+        (sites, srv, cli, delay_refusals)
     })
     .await
     .unwrap();
@@ -306,7 +311,7 @@ async fn a_user_without_acl_rules_can_neither_write_into_nor_read_the_rig() {
     assert!(s.status.success(), "server: {}\n{}", s.status, s.stderr);
     assert_eq!(cj["handshake"], "accepted", "{cj}");
     assert_eq!(sj["handshakes"]["accepted"], 1, "{sj}");
-    assert_eq!(sj["handshakes"]["refused"], 0, "{sj}");
+    assert_eq!(sj["handshakes"]["refused"], delay_refusals, "{sj}");
     assert_undisturbed(&cj, &sj);
     // Nothing of the intruder's reached the server: of master-state
     // payloads it rejected only the control's small garbage (not the
@@ -350,7 +355,7 @@ async fn through_a_slave_site_router_the_session_engages_and_the_third_user_is_k
     );
     let port = free_udp_port();
     let quic = format!("quic/127.0.0.1:{port}");
-    let (sites, rtr, srv, cli) = tokio::task::spawn_blocking(move || {
+    let (sites, rtr, srv, cli, delay_refusals) = tokio::task::spawn_blocking(move || {
         let mut rtr = Proc::spawn_in(
             Some(&sites.slave),
             "teleop-router",
@@ -380,14 +385,19 @@ async fn through_a_slave_site_router_the_session_engages_and_the_third_user_is_k
             ]),
         );
         srv.wait_for_line("ready:", secs(90.0));
-        let mut cli = secured_client(
-            &sites,
-            "master-site-secure.json5",
-            port,
-            &["--duration", "120"],
+        let (cli, delay_refusals) = engaged_client(
+            || {
+                secured_client(
+                    &sites,
+                    "master-site-secure.json5",
+                    port,
+                    &["--duration", "120"],
+                )
+            },
+            3,
+            secs(90.0),
         );
-        cli.wait_for_line("ENGAGED", secs(90.0));
-        (sites, rtr, srv, cli)
+        (sites, rtr, srv, cli, delay_refusals)
     })
     .await
     .unwrap();
@@ -447,6 +457,7 @@ async fn through_a_slave_site_router_the_session_engages_and_the_third_user_is_k
         "{cj}"
     );
     assert_eq!(sj["handshakes"]["accepted"], 1, "{sj}");
+    assert_eq!(sj["handshakes"]["refused"], delay_refusals, "{sj}");
     assert_undisturbed(&cj, &sj);
     assert_eq!(sj["rejected"]["master_state"], 0, "{sj}");
     assert_eq!(sj["rejected"]["session_queries"], 0, "{sj}");

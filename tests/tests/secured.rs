@@ -55,13 +55,19 @@ fn secured_link_engages_and_keeps_out_clients_without_credentials() {
     }
 
     // The master site's generated config engages, over an encrypted link.
-    let ok = secured_client(
-        &sites,
-        "master-site-secure.json5",
-        port,
-        &["--duration", "2"],
-    )
-    .wait(secs(60.0));
+    let (ok, delay_refusals) = engaged_client(
+        || {
+            secured_client(
+                &sites,
+                "master-site-secure.json5",
+                port,
+                &["--duration", "2"],
+            )
+        },
+        3,
+        secs(90.0),
+    );
+    let ok = ok.wait(secs(60.0));
     let j = ok.json();
     assert!(ok.status.success(), "{j}\n{}", ok.stderr);
     assert_eq!(j["handshake"], "accepted", "{j}");
@@ -87,5 +93,5 @@ fn secured_link_engages_and_keeps_out_clients_without_credentials() {
     let s = srv.wait(secs(30.0)).json();
     // Only the credentialed client ever reached the server.
     assert_eq!(s["handshakes"]["accepted"], 1, "{s}");
-    assert_eq!(s["handshakes"]["refused"], 0, "{s}");
+    assert_eq!(s["handshakes"]["refused"], delay_refusals, "{s}");
 }

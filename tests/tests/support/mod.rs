@@ -728,3 +728,54 @@ pub fn secured_client(sites: &Sites, config: &str, port: u16, extra: &[&str]) ->
     args.extend(strings(extra));
     Proc::spawn_in(Some(&sites.master), "teleop-client", "teleop-client", &args)
 }
+
+/// Start a client with `start` until one engages (prints `ENGAGED`), within
+/// `timeout` each: a handshake the server refuses because the round trip
+/// it measured exceeds what the gains tolerate (on a loaded 2-core machine
+/// the probes' p99 reaches hundreds of ms now and then) is tried again, up
+/// to `attempts` starts in all. Returns the engaged client and how many
+/// such refusals came first; panics on any other end.
+pub fn engaged_client(
+    mut start: impl FnMut() -> Proc,
+    attempts: usize,
+    timeout: Duration,
+) -> (Proc, u64) {
+    let mut refusals = 0;
+    loop {
+        let mut p = start();
+        let t0 = Instant::now();
+        loop {
+            if p.stderr
+                .lock()
+                .unwrap()
+                .iter()
+                .any(|l| l.contains("ENGAGED"))
+            {
+                return (p, refusals);
+            }
+            if let Ok(Some(_)) = p.child.try_wait() {
+                break;
+            }
+            assert!(
+                t0.elapsed() < timeout,
+                "{} did not engage within {timeout:?}:\n{}",
+                p.name,
+                p.stderr_text()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let name = p.name.clone();
+        let ended = p.wait(secs(30.0));
+        let delay_refusal = ended.status.code() == Some(3)
+            && ended.stderr.contains("round-trip delay")
+            && ended.stderr.contains("tolerate");
+        refusals += 1;
+        assert!(
+            delay_refusal && (refusals as usize) < attempts,
+            "{name} ended ({}) without engaging (start {refusals} of {attempts}):\n{}",
+            ended.status,
+            ended.stderr
+        );
+        eprintln!("note: {name}: the handshake was refused for the round trip measured on this loaded machine; starting it again");
+    }
+}
