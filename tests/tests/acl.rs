@@ -314,18 +314,20 @@ async fn a_user_without_acl_rules_can_neither_write_into_nor_read_the_rig() {
     assert_eq!(sj["handshakes"]["refused"], delay_refusals, "{sj}");
     assert_undisturbed(&cj, &sj);
     // Nothing of the intruder's reached the server: of master-state
-    // payloads it rejected only the control's small garbage (not the
-    // intruder's, not the oversize one), and it saw no foreign session
-    // token (the intruder's forged states); no unusable handshake or probe
-    // query either (the intruder's never arrived).
+    // payloads it counted only the control's small garbage, as forged (it
+    // carries no tag; not the intruder's, not the oversize one), none
+    // rejected and none foreign; no unusable handshake or probe query
+    // either (the intruder's never arrived).
     assert_eq!(
-        sj["rejected"]["master_state"], CONTROL_GARBAGE,
-        "master-state payloads rejected: {sj}"
+        sj["rejected"]["master_state_forged"], CONTROL_GARBAGE,
+        "master-state payloads counted forged: {sj}"
     );
+    assert_eq!(sj["rejected"]["master_state"], 0, "{sj}");
     assert_eq!(sj["rejected"]["master_state_foreign"], 0, "{sj}");
     assert_eq!(sj["rejected"]["session_queries"], 0, "{sj}");
     assert_eq!(sj["rejected"]["probe_queries"], 0, "{sj}");
-    assert_eq!(sj["link_to_slave"]["rejected"], CONTROL_GARBAGE, "{sj}");
+    assert_eq!(sj["link_to_slave"]["forged"], CONTROL_GARBAGE, "{sj}");
+    assert_eq!(sj["link_to_slave"]["rejected"], 0, "{sj}");
     assert_eq!(sj["link_to_slave"]["foreign"], 0, "{sj}");
 }
 
