@@ -44,6 +44,7 @@ use teleop_common::protocol::handshake::{evaluate, prove_session, Decision};
 use teleop_common::protocol::*;
 use teleop_net::pubsub::{declare_alive_token, declare_state_publisher_with, decode_status};
 use teleop_net::query::serve_probes;
+use teleop_net::zenoh_opts::MAX_ZENOH_MESSAGE_BYTES;
 use teleop_net::{open_session, ZenohArgs};
 use teleop_sim::record::{read_csv, STATE_ENGAGED};
 use zenoh::qos::CongestionControl;
@@ -528,9 +529,13 @@ async fn forged_replayed_jumped_flipped_and_oversize_master_states_move_nothing(
     }
     let replayed = echoed + old.len() as u64;
 
-    // 9. Oversize payloads: refused on their size before anything else.
-    let oversize = [MAX_FRAME_BYTES + 1, 8 * 1024, 2 * 1024 * 1024];
-    for len in oversize {
+    // 9. Oversize payloads: refused on their size before anything else;
+    // one above Zenoh's own limit never even arrives (every config the
+    // programs build sets `rx.max_message_size`), so nothing counts it.
+    let oversize = [MAX_FRAME_BYTES + 1, 8 * 1024];
+    let above_zenoh = 2 * 1024 * 1024;
+    assert!(above_zenoh > MAX_ZENOH_MESSAGE_BYTES as usize);
+    for len in oversize.into_iter().chain([above_zenoh]) {
         publisher.put(vec![0xA5u8; len]).await.unwrap();
         pause().await;
     }
