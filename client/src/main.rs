@@ -96,6 +96,9 @@ fn main() {
             } else {
                 let _ = summary::print_text(&summary, &mut std::io::stdout());
             }
+            if let Some(p) = &summary.loop_panic {
+                eprintln!("teleop-client: the master loop panicked ({p}); the motor was unpowered");
+            }
             std::process::exit(summary.exit_code());
         }
         Err(e) => {

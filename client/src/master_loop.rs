@@ -15,7 +15,8 @@ use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
 use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use teleop_common::site::figures::MessageRate;
-use teleop_common::site::master::{master_sample, MasterSite};
+use teleop_common::site::master::{master_sample_linked, MasterSite};
+use teleop_common::site::stream_watch::{StreamHealth, StreamWatch, StreamWatchParams};
 use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
@@ -34,8 +35,14 @@ pub struct ClientSnapshot {
     pub session_token: u64,
     pub theta_rad: f64,
     pub operator_force_n: f64,
-    /// Force rendered at the handle, kf Ff(Fe received) [N].
+    /// The received force as the link delivers it, kf Ff(Fe received) [N].
     pub reflected_force_n: f64,
+    /// The force the handle is commanded to render: the reflected force
+    /// times the link gain (DESIGN eq. 10.12) [N].
+    pub rendered_force_n: f64,
+    /// The slave stream of this session is lost (no fresh slave state
+    /// within the watchdog): the force fades out, the handle is only damped.
+    pub link_lost: Option<LinkLost>,
     pub torque_nm: f64,
     /// The last slave state received, if any.
     pub server_state: Option<ServerState>,
@@ -56,6 +63,61 @@ pub struct ClientSnapshot {
     pub finished: bool,
 }
 
+/// When and why the loop declared the slave stream lost.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkLost {
+    /// When [s, loop time].
+    pub at_s: f64,
+    /// Time without a fresh slave state by then [s].
+    pub silent_s: f64,
+    /// The session's watchdog [s].
+    pub watchdog_s: f64,
+}
+
+impl LinkLost {
+    /// What the status and the dashboard say.
+    pub fn why(&self) -> String {
+        format!(
+            "LINK LOST: no slave state for {:.1} ms (watchdog {:.1} ms); force faded out, \
+             handle damped only; press engage for a new session",
+            self.silent_s * 1e3,
+            self.watchdog_s * 1e3
+        )
+    }
+}
+
+/// The session in force, as the async side hands it to the loop thread:
+/// the watchdog is written before the token (Release), read after it
+/// (Acquire), so a new token never comes with an older session's watchdog.
+#[derive(Debug, Default)]
+pub struct SessionCell {
+    token: AtomicU64,
+    watchdog_bits: AtomicU64,
+}
+
+impl SessionCell {
+    pub fn new(token: u64, watchdog_s: f64) -> Self {
+        let c = Self::default();
+        c.set(token, watchdog_s);
+        c
+    }
+
+    /// A new session (from its Accept).
+    pub fn set(&self, token: u64, watchdog_s: f64) {
+        self.watchdog_bits
+            .store(watchdog_s.to_bits(), Ordering::Relaxed);
+        self.token.store(token, Ordering::Release);
+    }
+
+    pub fn token(&self) -> u64 {
+        self.token.load(Ordering::Acquire)
+    }
+
+    pub fn watchdog_s(&self) -> f64 {
+        f64::from_bits(self.watchdog_bits.load(Ordering::Relaxed))
+    }
+}
+
 impl ClientSnapshot {
     /// Average rate of the slave states taken [Hz].
     pub fn slave_rate_hz(&self) -> Option<f64> {
@@ -71,10 +133,10 @@ pub struct MasterIo {
     pub snapshot_tx: LatestWriter<ClientSnapshot>,
     /// Set by the async side: end the loop after this tick.
     pub stop: Arc<AtomicBool>,
-    /// Session token from the newest Accept, set by the async side; a new
-    /// value starts a new session (headers from seq 0, no force of the old
-    /// session rendered).
-    pub token: Arc<AtomicU64>,
+    /// Session token and watchdog from the newest Accept, set by the async
+    /// side; a new token starts a new session (headers from seq 0, no force
+    /// of the old session rendered, the stream watch afresh).
+    pub session: Arc<SessionCell>,
     pub record: Option<RowSink<Row>>,
 }
 
@@ -85,6 +147,9 @@ pub struct MasterLoopParams {
     pub link_every: u64,
     /// End after this many ticks (--duration), if set.
     pub max_ticks: Option<u64>,
+    /// A lost slave stream fades the force out over this [s]
+    /// (`master.link_lost_fade_s`).
+    pub link_lost_fade_s: f64,
 }
 
 pub struct MasterLoop<D: ClientDevice> {
@@ -97,6 +162,7 @@ pub struct MasterLoop<D: ClientDevice> {
     unix_offset_s: Option<f64>,
     token: u64,
     fe_received_n: Option<f64>,
+    watch: StreamWatch,
     t0_s: Option<f64>,
     snap: ClientSnapshot,
 }
@@ -112,6 +178,7 @@ impl<D: ClientDevice> MasterLoop<D> {
             unix_offset_s: None,
             token: 0,
             fe_received_n: None,
+            watch: StreamWatch::default(),
             t0_s: None,
             snap: ClientSnapshot::default(),
         }
@@ -137,21 +204,34 @@ impl<D: ClientDevice> MasterLoop<D> {
         // Nominal sample time, as on the slave: the simulated handle and hand
         // advance one period per tick.
         let dt = tick.period_s;
-        let token = self.io.token.load(Ordering::Relaxed);
+        let token = self.io.session.token();
         if token != self.token {
             // A new session: its streams start afresh.
             self.token = token;
             self.headers.reset();
             self.fe_received_n = None;
+            if token == 0 {
+                self.watch.stop();
+            } else {
+                self.watch.start(
+                    now,
+                    StreamWatchParams {
+                        watchdog_s: self.io.session.watchdog_s(),
+                        fade_s: self.p.link_lost_fade_s,
+                    },
+                );
+            }
             let s = &mut self.snap;
             s.session_token = token;
             s.slave = MessageRate::default();
             s.rtt_s = None;
+            s.link_lost = None;
         }
         if let Some(r) = self.io.slave_rx.take_new() {
             let m = &r.msg;
             if m.session_token == self.token && token != 0 {
                 self.headers.on_peer_message(&m.header, r.received_at_s);
+                self.watch.on_fresh(r.received_at_s);
                 self.fe_received_n = Some(m.force_n);
                 let s = &mut self.snap;
                 s.server_state = Some(m.server_state);
@@ -165,11 +245,20 @@ impl<D: ClientDevice> MasterLoop<D> {
                 }
             }
         }
-        let (_, out, torque) = master_sample(
+        let (health, link_gain) = self.watch.step(now);
+        if let (StreamHealth::Lost { since_s, silent_s }, None) = (health, self.snap.link_lost) {
+            self.snap.link_lost = Some(LinkLost {
+                at_s: since_s - t0,
+                silent_s,
+                watchdog_s: self.watch.params().watchdog_s,
+            });
+        }
+        let (_, out, mut torque) = master_sample_linked(
             &mut self.site,
             &mut self.device,
             now,
             self.fe_received_n,
+            link_gain,
             dt,
         );
 
@@ -191,6 +280,7 @@ impl<D: ClientDevice> MasterLoop<D> {
         s.theta_rad = out.theta_rad;
         s.operator_force_n = out.operator_force_n;
         s.reflected_force_n = out.reflected_force_n;
+        s.rendered_force_n = out.rendered_force_n;
         s.torque_nm = torque;
         s.refused_samples = self.site.refused();
         if s.puncture_felt_s.is_none() {
@@ -198,6 +288,16 @@ impl<D: ClientDevice> MasterLoop<D> {
             s.puncture_felt_s = self.device.puncture_felt_s();
         }
         s.task_done = self.device.task_done();
+        let stop =
+            self.io.stop.load(Ordering::Relaxed) || self.p.max_ticks.is_some_and(|m| s.ticks >= m);
+        if stop {
+            // The handle's safe state before the loop lets go of it; the
+            // last row says so.
+            torque = self.device.write_torque(0.0, dt);
+            s.torque_nm = torque;
+            s.rendered_force_n = 0.0;
+            s.finished = true;
+        }
         if let Some(sink) = &self.io.record {
             sink.push(Row {
                 t_s: t,
@@ -209,16 +309,12 @@ impl<D: ClientDevice> MasterLoop<D> {
                 fe_n: s.slave_force_n,
                 fh_n: Some(out.operator_force_n),
                 kf_fe_received_n: Some(out.reflected_force_n),
+                rendered_force_n: Some(s.rendered_force_n),
                 s_m_per_s: None,
                 pest_n: None,
                 state: s.server_state.map(state_code),
                 true_position_m: None,
             });
-        }
-        let stop =
-            self.io.stop.load(Ordering::Relaxed) || self.p.max_ticks.is_some_and(|m| s.ticks >= m);
-        if stop {
-            s.finished = true;
         }
         if tick.index.is_multiple_of(self.p.link_every) || stop {
             self.io.snapshot_tx.write(*s);
@@ -228,6 +324,27 @@ impl<D: ClientDevice> MasterLoop<D> {
         } else {
             Flow::Continue
         }
+    }
+}
+
+impl<D: ClientDevice> MasterLoop<D> {
+    /// The safe stop after a panic in [`MasterLoop::tick`]: the driver's
+    /// (an unpowered motor), until it says the output is safe.
+    pub fn safe_stop(&mut self, tick: &Tick) -> Flow {
+        if self.device.safe_stop_step(tick.period_s) {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        }
+    }
+}
+
+impl<D: ClientDevice + 'static> teleop_net::rt_loop::LoopBody for MasterLoop<D> {
+    fn tick(&mut self, tick: &Tick) -> Flow {
+        MasterLoop::tick(self, tick)
+    }
+    fn safe_stop(&mut self, tick: &Tick) -> Flow {
+        MasterLoop::safe_stop(self, tick)
     }
 }
 

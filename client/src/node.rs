@@ -16,11 +16,11 @@ use crate::cli::Args;
 use crate::drivers::ClientDevice;
 use crate::handshake::{handshake, no_server, Outcome};
 use crate::logs::LogRouter;
-use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams};
+use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams, SessionCell};
 use crate::session::{self, SessionEnd, SessionIo};
 use crate::summary::{self, ClientSummary, HandshakeOutcome};
 use anyhow::{anyhow, Context};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
@@ -35,7 +35,7 @@ use teleop_net::pubsub::{
 };
 use teleop_net::query::{serve_probes, wait_for_queryable};
 use teleop_net::record::Recorder;
-use teleop_net::rt_loop::{spawn_loop, LoopConfig, LoopHandle};
+use teleop_net::rt_loop::{spawn_guarded_loop, LoopConfig, LoopHandle};
 use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
 use tracing::{info, warn};
@@ -188,7 +188,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let (master_tx, master_rx) = queue(STATE_QUEUE_DEPTH);
     let (snapshot_tx, snapshot_rx) = latest::<ClientSnapshot>();
     let stop = Arc::new(AtomicBool::new(false));
-    let token = Arc::new(AtomicU64::new(accept.session_token));
+    let session_cell = Arc::new(SessionCell::new(accept.session_token, accept.watchdog_s));
     let recorder = match &args.record {
         Some(p) => Some(Recorder::<Row>::create(p, 30_000)?),
         None => None,
@@ -199,7 +199,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         master_tx,
         snapshot_tx,
         stop: stop.clone(),
-        token: token.clone(),
+        session: session_cell.clone(),
         record: recorder.as_ref().map(|r| r.sink()),
     };
     let mut handle = spawn_master_loop(&args, &cfg, device, io, clock)?;
@@ -223,7 +223,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
             timing: timing_rx,
             server_alive,
             session_keys: session_keys.clone(),
-            token,
+            session_cell,
             stop: stop.clone(),
             keyboard,
             dashboard,
@@ -257,6 +257,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     summary.record = teleop_net::record::finish_optional(recorder)?;
     let link = subscriber.summary(clock.now_s());
     drop(subscriber);
+    summary.loop_panic = report.panic.clone();
     summary::ended(
         &mut summary,
         stop_reason,
@@ -286,16 +287,17 @@ fn spawn_master_loop(
     let params = MasterLoopParams {
         link_every: (cfg.master.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64,
         max_ticks: args.duration.map(|d| (d / period_s).round() as u64),
+        link_lost_fade_s: cfg.master.link_lost_fade_s,
     };
-    let mut body =
-        MasterLoop::new(params, site, device, io).with_unix_offset(clock.unix_offset_s());
-    spawn_loop(
+    let body = MasterLoop::new(params, site, device, io).with_unix_offset(clock.unix_offset_s());
+    // A panic in a tick unpowers the motor through the driver.
+    spawn_guarded_loop(
         loop_config(
             LoopConfig::new("master-loop", period_s).with_spin_margin_s(args.spin_us * 1e-6),
             args.rt_priority,
         ),
         clock,
-        move |t| body.tick(t),
+        body,
     )
     .context("cannot start the master loop thread")
 }

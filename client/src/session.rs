@@ -13,10 +13,10 @@ use crate::dashboard::{Dashboard, UiCommand, UiUpdate, FRAME_PERIOD};
 use crate::hand::KeyboardTarget;
 use crate::handshake::{handshake, Outcome, Proof};
 use crate::logs::LogRouter;
-use crate::master_loop::ClientSnapshot;
+use crate::master_loop::{ClientSnapshot, SessionCell};
 use crate::status_line::StatusLine;
 use crate::summary::ClientSummary;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
@@ -52,8 +52,8 @@ pub struct SessionIo {
     pub server_alive: Arc<AtomicBool>,
     /// The sessions' keys (the subscriber and the publisher use them).
     pub session_keys: Arc<SessionKeys>,
-    /// The loop thread's session token (a new handshake changes it).
-    pub token: Arc<AtomicU64>,
+    /// The loop thread's session (a new handshake changes it).
+    pub session_cell: Arc<SessionCell>,
     /// The loop thread's stop flag (set if the dashboard cannot start).
     pub stop: Arc<AtomicBool>,
     pub keyboard: Option<KeyboardTarget>,
@@ -145,6 +145,8 @@ struct Session<'a> {
     /// Counter of this client's session proofs (one per new handshake).
     proof_counter: u64,
     snap: ClientSnapshot,
+    /// When the loop last declared the link lost (loop time), once logged.
+    link_lost_seen: Option<f64>,
     timing: LoopTimingSummary,
     next_status: tokio::time::Instant,
     next_frame: tokio::time::Instant,
@@ -194,6 +196,7 @@ pub async fn run(
         hold_seq: 0,
         proof_counter: 0,
         snap: ClientSnapshot::default(),
+        link_lost_seen: None,
         timing: LoopTimingSummary::default(),
         next_status: tokio::time::Instant::now() + every,
         next_frame: tokio::time::Instant::now(),
@@ -360,7 +363,7 @@ impl Session<'_> {
                             &a.session_key,
                             a.link_rate_hz,
                         );
-                        self.io.token.store(a.session_token, Ordering::Relaxed);
+                        self.io.session_cell.set(a.session_token, a.watchdog_s);
                         self.summary.sessions_accepted += 1;
                         self.summary.accept = Some(a.public());
                         self.current = a;
@@ -404,6 +407,14 @@ impl Session<'_> {
         if let Some(t) = self.io.timing.take_new() {
             self.timing = t.clone();
         }
+        if let Some(l) = self.snap.link_lost {
+            if self.link_lost_seen != Some(l.at_s) {
+                self.link_lost_seen = Some(l.at_s);
+                self.summary.link_losses += 1;
+                self.summary.link_lost = Some(l.why());
+                warn!("{}", l.why());
+            }
+        }
         if handle.is_finished() {
             return Some("duration".to_string());
         }
@@ -436,9 +447,10 @@ impl Session<'_> {
                 side: Side::Client,
                 id: self.io.args.client_id.clone(),
                 time_s: clock.now_s(),
-                state: match self.snap.server_state {
-                    Some(ServerState::Engaged) => PeerState::Engaged,
-                    Some(ServerState::Hold) => PeerState::Hold,
+                state: match (self.snap.link_lost, self.snap.server_state) {
+                    (Some(_), _) => PeerState::LinkLost,
+                    (None, Some(ServerState::Engaged)) => PeerState::Engaged,
+                    (None, Some(ServerState::Hold)) => PeerState::Hold,
                     _ => PeerState::Connecting,
                 },
                 hold_cause: self.snap.hold_cause,
@@ -447,7 +459,7 @@ impl Session<'_> {
                 link,
                 certified_delay_s: Some(self.current.certified_delay_s),
                 driver: Some(self.summary.driver.clone()),
-                message: None,
+                message: self.snap.link_lost.map(|l| l.why()),
             };
             if let Err(e) = publish_status(&self.io.status_pub, &status).await {
                 warn!("status: {e:#}");

@@ -3,7 +3,7 @@
 //! when stdout carries the JSON summary.
 //!
 //! Format (the demo relays lines that start with `[`):
-//! `[  3.20 s] ENGAGED theta 0.831 rad Fh 0.123 N kfFe 0.045 N | xs 28.41 um Fe 0.45 mN | rtt 123 us | loop 10.00 kHz ovr 0 | rx 1000 Hz`
+//! `[  3.20 s] ENGAGED theta 0.831 rad Fh 0.123 N rendered 0.045 N | xs 28.41 um Fe 0.45 mN | rtt 123 us | loop 10.00 kHz ovr 0 | rx 1000 Hz`
 
 use crate::master_loop::ClientSnapshot;
 use std::io::{IsTerminal, Write};
@@ -65,6 +65,7 @@ impl StatusLine {
 /// One status line.
 pub fn format_line(s: &ClientSnapshot, t: &LoopTimingSummary, l: &LinkSummary) -> String {
     let state = match (s.server_state, s.hold_cause) {
+        _ if s.link_lost.is_some() => "LINK LOST".to_string(),
         (Some(ServerState::Engaged), _) => "ENGAGED".to_string(),
         (Some(ServerState::Hold), Some(c)) => format!("HOLD ({c})"),
         (Some(ServerState::Hold), None) => "HOLD".to_string(),
@@ -80,11 +81,11 @@ pub fn format_line(s: &ClientSnapshot, t: &LoopTimingSummary, l: &LinkSummary) -
         .filter(|p| *p > 0.0)
         .map_or("-".to_string(), |p| format!("{:.2} kHz", 1e-3 / p));
     format!(
-        "[{:7.2} s] {state} theta {:.3} rad Fh {:.3} N kfFe {:.3} N | {slave} | rtt {} | loop {rate} ovr {} | rx {}",
+        "[{:7.2} s] {state} theta {:.3} rad Fh {:.3} N rendered {:.3} N | {slave} | rtt {} | loop {rate} ovr {} | rx {}",
         s.t_s,
         s.theta_rad,
         s.operator_force_n,
-        s.reflected_force_n,
+        s.rendered_force_n,
         l.rtt_last_s
             .map_or("-".to_string(), |r| format!("{:.0} us", r * 1e6)),
         t.overruns,

@@ -91,6 +91,13 @@ pub fn print_text(s: &ClientSummary, out: &mut dyn Write) -> io::Result<()> {
         s.master_states_sent,
         opt(s.puncture_felt_s, 1.0, "s")
     )?;
+    if let Some(l) = &s.link_lost {
+        writeln!(
+            out,
+            "  slave stream lost in {} session(s); last: {l}",
+            s.link_losses
+        )?;
+    }
     if let Some(r) = &s.record {
         writeln!(
             out,

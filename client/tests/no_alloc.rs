@@ -7,10 +7,12 @@
 //!
 //!   cargo test -p teleop-client --release --test no_alloc
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use teleop_client::drivers::{self, DriverContext};
-use teleop_client::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams};
+use teleop_client::master_loop::{
+    ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams, SessionCell,
+};
 use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState};
@@ -58,13 +60,17 @@ fn master_tick_does_not_allocate_after_warm_up() {
     let params = MasterLoopParams {
         link_every,
         max_ticks: None,
+        link_lost_fade_s: cfg.master.link_lost_fade_s,
     };
     let io = MasterIo {
         slave_rx,
         master_tx,
         snapshot_tx,
         stop: stop.clone(),
-        token: Arc::new(AtomicU64::new(token)),
+        session: Arc::new(SessionCell::new(
+            token,
+            cfg.watchdog_s(cfg.certified_delay_s(None)),
+        )),
         record: Some(recorder.sink()),
     };
     // With wall-clock stamps, as the live client runs it.

@@ -76,6 +76,25 @@ pub struct MasterConfig {
     pub desired: RotaryImpedance,
     /// The identified motor (jm, bm, km).
     pub plant: RotaryImpedance,
+    /// With the slave stream lost (no fresh slave state within the
+    /// session's watchdog), the rendered force fades out and the handle's
+    /// law blends into damping only over this time [s] (DESIGN eq. 10.12).
+    #[serde(default = "default_link_lost_fade_s")]
+    pub link_lost_fade_s: f64,
+    /// The handle's safe mode: the only torque is this damping on its
+    /// velocity [N m s/rad] (on top of the motor's own).
+    #[serde(default = "default_safe_damping")]
+    pub safe_damping: f64,
+}
+
+fn default_link_lost_fade_s() -> f64 {
+    0.05
+}
+
+/// About twice the paper's motor damping: a released handle stops within
+/// milliseconds, a held one still moves under the hand.
+fn default_safe_damping() -> f64 {
+    0.005
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -304,6 +323,25 @@ impl Config {
         }
         rotary("master.desired", &m.desired)?;
         rotary("master.plant", &m.plant)?;
+        positive("master.link_lost_fade_s", m.link_lost_fade_s)?;
+        if m.link_lost_fade_s > 1.0 {
+            return Err(range(
+                "master.link_lost_fade_s",
+                m.link_lost_fade_s,
+                "must be at most 1 s: the force of a lost link must go quickly",
+            ));
+        }
+        finite("master.safe_damping", m.safe_damping)?;
+        // The sampled damper on the motor's inertia has its pole at
+        // 1 - b / (jm f): keep it well inside the unit circle.
+        if !(0.0..=0.5 * m.plant.inertia * m.rate_hz).contains(&m.safe_damping) {
+            return Err(range(
+                "master.safe_damping",
+                m.safe_damping,
+                "must be >= 0 and <= 0.5 master.plant.inertia master.rate_hz (a sampled damper \
+                 stronger than that rings)",
+            ));
+        }
         let s = &self.slave;
         rate("slave.rate_hz", s.rate_hz)?;
         positive("slave.travel_m", s.travel_m)?;
@@ -523,6 +561,7 @@ impl Config {
         MasterSiteParams {
             controller: self.master_params(),
             velocity_cutoff_hz: self.master.velocity_cutoff_hz,
+            safe_damping_n_m_s_per_rad: self.master.safe_damping,
         }
     }
 

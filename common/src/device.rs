@@ -20,6 +20,9 @@
 //! - a reading that failed is reported as NaN in the affected field (the
 //!   site refuses the sample, counts it, and holds); there is no other fault
 //!   path;
+//! - after a panic in the loop, `safe_stop_step` runs every period until it
+//!   says the output is safe (the default ramps the voltage to 0 V at the
+//!   slew limit, or writes 0 N m);
 //! - dropping the driver leaves its outputs in a safe state (0 V, 0 N m);
 //!   since Drop does not run on `kill -9`, hardware also needs a watchdog or
 //!   enable line that does the same when the process dies.
@@ -48,6 +51,23 @@ pub trait StageDriver: Send {
     fn write_voltage(&mut self, voltage_v: f64, dt_s: f64) -> f64;
     /// Travel of the stage [m], for limits and for % of travel figures.
     fn travel_m(&self) -> f64;
+    /// One period of the safe stop after the loop failed (a panic in a
+    /// tick): the controller's state is not trusted, so the output goes to
+    /// its safe state open loop. `last_voltage_v` is the voltage last
+    /// applied; returns the voltage applied now and whether the output is
+    /// safe. The default ramps to 0 V at `slew_v_per_s` through
+    /// [`StageDriver::write_voltage`]; a driver with an amplifier enable
+    /// line should drop it once there (docs/DRIVERS.md).
+    fn safe_stop_step(&mut self, last_voltage_v: f64, slew_v_per_s: f64, dt_s: f64) -> (f64, bool) {
+        let v = if last_voltage_v.is_finite() {
+            let step = slew_v_per_s * dt_s;
+            last_voltage_v - last_voltage_v.clamp(-step, step)
+        } else {
+            0.0
+        };
+        let applied = self.write_voltage(v, dt_s);
+        (applied, v == 0.0)
+    }
 }
 
 /// What the master site measures each sample.
@@ -74,6 +94,13 @@ pub trait MasterDevice: Send {
     /// simulated operator, so the hand can react to it. Real devices ignore
     /// it: a real hand feels the motor.
     fn reflected_force_hint(&mut self, _force_n: f64) {}
+    /// The safe stop after the loop failed (a panic in a tick): an
+    /// unpowered motor. Returns whether the output is safe; the default
+    /// writes 0 N m once.
+    fn safe_stop_step(&mut self, dt_s: f64) -> bool {
+        self.write_torque(0.0, dt_s);
+        true
+    }
 }
 
 // A boxed driver is a driver: the loops stay generic (`SlaveLoop<D>`,
@@ -92,6 +119,9 @@ impl<T: StageDriver + ?Sized> StageDriver for Box<T> {
     fn travel_m(&self) -> f64 {
         (**self).travel_m()
     }
+    fn safe_stop_step(&mut self, last_voltage_v: f64, slew_v_per_s: f64, dt_s: f64) -> (f64, bool) {
+        (**self).safe_stop_step(last_voltage_v, slew_v_per_s, dt_s)
+    }
 }
 
 impl<T: MasterDevice + ?Sized> MasterDevice for Box<T> {
@@ -106,6 +136,9 @@ impl<T: MasterDevice + ?Sized> MasterDevice for Box<T> {
     }
     fn reflected_force_hint(&mut self, force_n: f64) {
         (**self).reflected_force_hint(force_n)
+    }
+    fn safe_stop_step(&mut self, dt_s: f64) -> bool {
+        (**self).safe_stop_step(dt_s)
     }
 }
 

@@ -30,6 +30,11 @@ pub struct Row {
     pub fh_n: Option<f64>,
     /// Force reflected to the operator, kf * Fe as received and filtered [N].
     pub kf_fe_received_n: Option<f64>,
+    /// The force the handle is commanded to render [N]: kf_fe_received_n
+    /// times the link gain (eq. 10.12), so 0 once a lost slave stream has
+    /// faded out. Master side only; absent in records made before it.
+    #[serde(default)]
+    pub rendered_force_n: Option<f64>,
     /// Sliding variable S [m/s].
     pub s_m_per_s: Option<f64>,
     /// Perturbation estimate Pest [N].

@@ -116,6 +116,9 @@ pub struct ServerSummary {
     pub handshakes: HandshakeCounts,
     pub sessions: Vec<SessionRecord>,
     pub holds: Vec<HoldEvent>,
+    /// Checks that started to trip while holding (DESIGN eq. 10.13).
+    #[serde(default)]
+    pub hold_alarms: u64,
     /// Achieved loop rate: ticks / elapsed [Hz].
     pub slave_rate_hz: Option<f64>,
     pub slave_loop: LoopTimingSummary,
@@ -135,7 +138,26 @@ pub struct ServerSummary {
     pub puncture_time_s: Option<f64>,
     /// The stage reached the safe position and 0 V before the loop ended.
     pub ramped_down: bool,
+    /// The slave loop panicked with this message; its safe stop ramped the
+    /// voltage down (exit status 70).
+    #[serde(default)]
+    pub loop_panic: Option<String>,
     pub record: Option<RecordInfo>,
+}
+
+/// The exit status of a process whose loop panicked (EX_SOFTWARE).
+pub const EXIT_LOOP_PANIC: i32 = 70;
+
+impl ServerSummary {
+    /// The process exit status this summary calls for: 0, or
+    /// [`EXIT_LOOP_PANIC`].
+    pub fn exit_code(&self) -> i32 {
+        if self.loop_panic.is_some() {
+            EXIT_LOOP_PANIC
+        } else {
+            0
+        }
+    }
 }
 
 /// How the client's handshake went.
@@ -188,6 +210,16 @@ pub struct ClientSummary {
     pub puncture_felt_s: Option<f64>,
     pub task_done: bool,
     pub refused_samples: u64,
+    /// Sessions whose slave stream the client lost (DESIGN eq. 10.11).
+    #[serde(default)]
+    pub link_losses: u64,
+    /// The last loss, in words.
+    #[serde(default)]
+    pub link_lost: Option<String>,
+    /// The master loop panicked with this message; its safe stop unpowered
+    /// the motor (exit status 70).
+    #[serde(default)]
+    pub loop_panic: Option<String>,
     pub record: Option<RecordInfo>,
 }
 
@@ -220,6 +252,9 @@ impl ClientSummary {
             puncture_felt_s: None,
             task_done: false,
             refused_samples: 0,
+            link_losses: 0,
+            link_lost: None,
+            loop_panic: None,
             record: None,
         }
     }
@@ -227,6 +262,9 @@ impl ClientSummary {
     /// The process exit status this summary calls for: 0 a session ran,
     /// 3 refused, 4 no server (or the server was lost).
     pub fn exit_code(&self) -> i32 {
+        if self.loop_panic.is_some() {
+            return EXIT_LOOP_PANIC;
+        }
         match self.handshake {
             HandshakeOutcome::Accepted if self.stop_reason == "server lost" => 4,
             HandshakeOutcome::Accepted => 0,

@@ -62,6 +62,9 @@ pub struct RoundTrip {
     pub rtt_s: f64,
     /// When the message that measured it arrived [s].
     pub measured_at_s: f64,
+    /// When the slave sent the message it echoes [s, the slave's clock]:
+    /// the newest slave message the master has heard.
+    pub echo_sent_at_s: f64,
 }
 
 /// The latest fresh round trip from the master's headers. A header counts
@@ -87,6 +90,7 @@ impl RoundTripTracker {
             self.latest = Some(RoundTrip {
                 rtt_s,
                 measured_at_s: received_at_s,
+                echo_sent_at_s: echo,
             });
         }
     }
@@ -223,8 +227,55 @@ pub struct Supervisor {
     excess: ExcessWindow,
     /// Idle and parking: the limits that apply.
     parked: Option<ParkedLimits>,
-    /// Every transition: (time [s], new state, cause).
-    transitions: Vec<(f64, ServerState, Option<HoldCause>)>,
+    /// The limits that still apply in this Hold (eq. 10.13): those of the
+    /// state it came from.
+    hold_limits: ParkedLimits,
+    /// The check tripping at the last Hold sample (eq. 10.13).
+    hold_tripping: Option<HoldCause>,
+    /// Alarms in Hold so far (eq. 10.13).
+    hold_alarms: u64,
+    transitions: TransitionLog,
+}
+
+/// One change of the supervisor's state: (time [s], new state, cause).
+pub type Transition = (f64, ServerState, Option<HoldCause>);
+
+/// The last [`TransitionLog::CAPACITY`] transitions in a fixed ring, and
+/// how many there were: the supervisor runs on the loop thread, which
+/// never allocates, however many sessions come and go. The record on disk
+/// keeps every transition.
+#[derive(Debug, Clone)]
+pub struct TransitionLog {
+    ring: [Transition; TransitionLog::CAPACITY],
+    total: u64,
+}
+
+impl TransitionLog {
+    pub const CAPACITY: usize = 64;
+
+    fn new() -> Self {
+        Self {
+            ring: [(0.0, ServerState::Idle, None); Self::CAPACITY],
+            total: 0,
+        }
+    }
+
+    fn push(&mut self, t: Transition) {
+        self.ring[(self.total % Self::CAPACITY as u64) as usize] = t;
+        self.total = self.total.saturating_add(1);
+    }
+
+    /// Transitions since the start.
+    pub fn total(&self) -> u64 {
+        self.total
+    }
+
+    /// The kept transitions, oldest first.
+    pub fn iter(&self) -> impl Iterator<Item = &Transition> + '_ {
+        let n = self.total.min(Self::CAPACITY as u64) as usize;
+        let first = (self.total - n as u64) as usize;
+        (first..first + n).map(move |k| &self.ring[k % Self::CAPACITY])
+    }
 }
 
 impl Supervisor {
@@ -236,7 +287,14 @@ impl Supervisor {
             engaged_at_s: 0.0,
             excess: ExcessWindow::new(params.delay_excess_window_s, 0.0),
             parked: None,
-            transitions: Vec::with_capacity(16),
+            hold_limits: ParkedLimits {
+                force_limit_n: params.force_limit_n,
+                travel_min_m: params.travel_min_m,
+                travel_max_m: params.travel_max_m,
+            },
+            hold_tripping: None,
+            hold_alarms: 0,
+            transitions: TransitionLog::new(),
         }
     }
 
@@ -249,8 +307,12 @@ impl Supervisor {
     pub fn params(&self) -> &SupervisorParams {
         &self.params
     }
-    pub fn transitions(&self) -> &[(f64, ServerState, Option<HoldCause>)] {
+    pub fn transitions(&self) -> &TransitionLog {
         &self.transitions
+    }
+    /// Checks that started to trip in Hold so far (eq. 10.13).
+    pub fn hold_alarms(&self) -> u64 {
+        self.hold_alarms
     }
     /// The delay-excess window of the session (eq. 10.10).
     pub fn excess(&self) -> &ExcessWindow {
@@ -292,8 +354,9 @@ impl Supervisor {
     /// holds; plain Idle (nothing drives the stage) has nothing to hold.
     pub fn hold(&mut self, now_s: f64, cause: HoldCause) {
         if self.state == ServerState::Engaged || self.is_parked() {
-            self.parked = None;
+            // `set` reads the parked limits, for the Hold's own checks.
             self.set(now_s, ServerState::Hold, Some(cause));
+            self.parked = None;
         }
     }
 
@@ -309,8 +372,8 @@ impl Supervisor {
     pub fn step(&mut self, i: &SupervisorInputs) -> ServerState {
         if let (ServerState::Idle, Some(p)) = (self.state, self.parked) {
             if let Some(c) = local_cause(i, p.force_limit_n, p.travel_min_m, p.travel_max_m) {
-                self.parked = None;
                 self.set(i.now_s, ServerState::Hold, Some(c));
+                self.parked = None;
             }
             return self.state;
         }
@@ -330,6 +393,8 @@ impl Supervisor {
             Some(HoldCause::PeerLost)
         } else if i.now_s - last_rx > p.watchdog_s {
             Some(HoldCause::Watchdog)
+        } else if self.echo_stale(i) {
+            Some(HoldCause::EchoStale)
         } else {
             self.delay_excess(i)
         };
@@ -337,6 +402,48 @@ impl Supervisor {
             self.set(i.now_s, ServerState::Hold, Some(c));
         }
         self.state
+    }
+
+    /// In Hold, the checks on what the slave measures and follows still run
+    /// (eq. 10.13), with the limits of the state the Hold came from. The
+    /// retraction goes on (moving toward the safe position is what the
+    /// checks ask for; a non-finite input already keeps the voltage where
+    /// it is), but a check that starts to trip is an alarm: recorded as a
+    /// transition Hold -> Hold with its cause, which becomes the Hold's
+    /// cause, counted, and returned. Edge-triggered: the check that caused
+    /// the Hold, still tripping, is no new alarm; the same check tripping
+    /// again after it cleared is. Outside Hold: None.
+    pub fn check_in_hold(&mut self, i: &SupervisorInputs) -> Option<HoldCause> {
+        if self.state != ServerState::Hold {
+            return None;
+        }
+        let l = self.hold_limits;
+        let c = local_cause(i, l.force_limit_n, l.travel_min_m, l.travel_max_m);
+        let new = c.filter(|c| self.hold_tripping != Some(*c));
+        self.hold_tripping = c;
+        if let Some(c) = new {
+            self.hold_alarms = self.hold_alarms.saturating_add(1);
+            self.set(i.now_s, ServerState::Hold, Some(c));
+        }
+        new
+    }
+
+    /// Eq. 10.11 at the slave: the newest master message echoes no slave
+    /// message sent within the watchdog time before it arrived (counted
+    /// from engagement while the session has none): the master still
+    /// talks but hears nothing. A master that went silent is the
+    /// watchdog's (10.5), not this.
+    fn echo_stale(&self, i: &SupervisorInputs) -> bool {
+        let Some(rx_s) = i.last_master_rx_s.filter(|&r| r >= self.engaged_at_s) else {
+            return false;
+        };
+        let heard_s = i
+            .round_trip
+            .filter(|m| m.measured_at_s >= self.engaged_at_s)
+            .map_or(self.engaged_at_s, |m| {
+                m.echo_sent_at_s.max(self.engaged_at_s)
+            });
+        rx_s - heard_s > self.params.watchdog_s
     }
 
     /// Eq. 10.6: the window's time above T against the fraction of W.
@@ -349,30 +456,34 @@ impl Supervisor {
     }
 
     /// The delay compared with T is above it (eq. 10.9): the latest fresh
-    /// measurement of this session through the certificate's formula, or
-    /// none for longer than the watchdog (counted from engagement when the
-    /// session has none yet).
+    /// measurement of this session through the certificate's formula. A
+    /// session without one for longer than the watchdog holds on its stale
+    /// echo (10.11) or on the watchdog (10.5): a measurement is never older
+    /// than the echo it measured.
     fn delay_above(&self, i: &SupervisorInputs) -> bool {
         let p = &self.params;
-        let measured = i
-            .round_trip
-            .filter(|m| m.measured_at_s >= self.engaged_at_s);
-        let since_s = measured.map_or(self.engaged_at_s, |m| m.measured_at_s);
-        if i.now_s - since_s > p.watchdog_s {
-            return true;
-        }
-        measured
+        i.round_trip
+            .filter(|m| m.measured_at_s >= self.engaged_at_s)
             .is_some_and(|m| loop_delay_s(m.rtt_s, p.exchange_hold_delay_s) > p.certified_delay_s)
     }
 
     fn set(&mut self, now_s: f64, state: ServerState, cause: Option<HoldCause>) {
+        if state == ServerState::Hold && self.state != ServerState::Hold {
+            // The limits of the state this Hold comes from go on applying.
+            self.hold_limits = match self.parked {
+                Some(p) if self.state == ServerState::Idle => p,
+                _ => ParkedLimits {
+                    force_limit_n: self.params.force_limit_n,
+                    travel_min_m: self.params.travel_min_m,
+                    travel_max_m: self.params.travel_max_m,
+                },
+            };
+            // The check that caused this Hold is no new alarm in it.
+            self.hold_tripping = cause;
+        }
         self.state = state;
         self.cause = cause;
-        // Bounded: a session that flaps forever keeps only its first transitions
-        // here; the record on disk keeps them all.
-        if self.transitions.len() < 1024 {
-            self.transitions.push((now_s, state, cause));
-        }
+        self.transitions.push((now_s, state, cause));
     }
 }
 
@@ -422,6 +533,7 @@ mod tests {
             round_trip: Some(RoundTrip {
                 rtt_s: 0.001,
                 measured_at_s: now_s,
+                echo_sent_at_s: now_s - 0.001,
             }),
             force_n: 0.001,
             position_m: 50e-6,
@@ -491,6 +603,7 @@ mod tests {
             round_trip: Some(RoundTrip {
                 rtt_s,
                 measured_at_s: now_s,
+                echo_sent_at_s: now_s - rtt_s,
             }),
             ..ok_inputs(now_s)
         }
@@ -510,7 +623,9 @@ mod tests {
         None
     }
 
-    const ABOVE_S: f64 = 0.05;
+    // Above T (with the hold) but below the watchdog: the echo stays
+    // fresh (10.11), so only the window decides.
+    const ABOVE_S: f64 = 0.015;
     const BELOW_S: f64 = 0.001;
 
     #[test]
@@ -593,11 +708,11 @@ mod tests {
     }
 
     #[test]
-    fn no_fresh_measurement_counts_as_above_t_after_the_watchdog() {
+    fn a_stale_echo_holds_one_watchdog_after_the_slave_message_it_echoes() {
         let p = params();
-        let need = p.watchdog_s + p.delay_excess_fraction * p.delay_excess_window_s;
-        // Master messages keep arriving (no watchdog) but the last round trip,
-        // a good one, was measured at 0.1 s.
+        // Master messages keep arriving (no watchdog) with good round
+        // trips, but from 0.1 s on they echo the same slave message: the
+        // master hears nothing new (eq. 10.11).
         let mut s = engaged();
         let mut held = None;
         for k in 1..=20_000u64 {
@@ -606,22 +721,23 @@ mod tests {
             i.round_trip = Some(RoundTrip {
                 rtt_s: BELOW_S,
                 measured_at_s: t.min(0.1),
+                echo_sent_at_s: t.min(0.1) - BELOW_S,
             });
             if s.step(&i) == ServerState::Hold {
                 held = Some(t);
                 break;
             }
         }
-        let at = held.expect("a stale round trip never held");
-        assert_eq!(s.cause(), Some(HoldCause::DelayAboveCertified));
-        let expect = 0.1 + need;
+        let at = held.expect("a stale echo never held");
+        assert_eq!(s.cause(), Some(HoldCause::EchoStale));
+        let expect = 0.1 - BELOW_S + p.watchdog_s;
         assert!(
             (expect..expect + 2e-4).contains(&at),
             "held at {at}, expected {expect}"
         );
 
-        // No measurement at all in this session (one from before it does
-        // not count): above T from the watchdog time after engagement.
+        // No echo at all in this session (one from before it does not
+        // count): held one watchdog after engagement.
         let mut s = Supervisor::new(params());
         s.engage(5.0, params());
         let mut held = None;
@@ -631,17 +747,97 @@ mod tests {
             i.round_trip = Some(RoundTrip {
                 rtt_s: BELOW_S,
                 measured_at_s: 4.9,
+                echo_sent_at_s: 4.899,
             });
             if s.step(&i) == ServerState::Hold {
                 held = Some(t - 5.0);
                 break;
             }
         }
-        let at = held.expect("never held without a measurement");
+        let at = held.expect("never held without an echo");
+        assert_eq!(s.cause(), Some(HoldCause::EchoStale));
         assert!(
-            (need..need + 2e-4).contains(&at),
-            "held at {at}, expected {need}"
+            (p.watchdog_s..p.watchdog_s + 2e-4).contains(&at),
+            "held at {at}, expected {}",
+            p.watchdog_s
         );
+    }
+
+    #[test]
+    fn hold_keeps_its_checks_edge_triggered_and_records_each_alarm() {
+        let mut s = engaged();
+        // Held for the force: still above the limit while retracting is
+        // the Hold's own cause, no alarm.
+        let mut i = ok_inputs(1.0);
+        i.force_n = 0.05;
+        assert_eq!(s.step(&i), ServerState::Hold);
+        assert_eq!(s.cause(), Some(HoldCause::ForceLimit));
+        let n = s.transitions().total();
+        for k in 1..100 {
+            let mut j = ok_inputs(1.0 + k as f64 * 1e-4);
+            j.force_n = 0.05;
+            assert_eq!(s.check_in_hold(&j), None);
+        }
+        assert_eq!(s.hold_alarms(), 0);
+        // It clears; then a NaN on the position sensor is an alarm, once.
+        assert_eq!(s.check_in_hold(&ok_inputs(1.02)), None);
+        let mut j = ok_inputs(1.03);
+        j.position_m = f64::NAN;
+        assert_eq!(s.check_in_hold(&j), Some(HoldCause::BadInput));
+        assert_eq!(s.check_in_hold(&j), None);
+        assert_eq!(s.cause(), Some(HoldCause::BadInput));
+        assert_eq!(s.state(), ServerState::Hold);
+        // The force again, after it had cleared: a second alarm.
+        let mut j = ok_inputs(1.04);
+        j.force_n = -0.05;
+        assert_eq!(s.check_in_hold(&j), Some(HoldCause::ForceLimit));
+        assert_eq!(s.hold_alarms(), 2);
+        assert_eq!(s.transitions().total(), n + 2);
+        let last = s.transitions().iter().last().copied().unwrap();
+        assert_eq!(last, (1.04, ServerState::Hold, Some(HoldCause::ForceLimit)));
+        // Engaged, the method checks nothing (step does).
+        s.engage(2.0, params());
+        let mut j = ok_inputs(2.0);
+        j.force_n = 1.0;
+        assert_eq!(s.check_in_hold(&j), None);
+    }
+
+    #[test]
+    fn a_hold_from_parking_keeps_the_parked_travel() {
+        let mut s = Supervisor::new(params());
+        s.park(ParkedLimits {
+            force_limit_n: 0.02,
+            travel_min_m: -1e-6,
+            travel_max_m: 99e-6,
+        });
+        // Parked at 0 m (below the session's 1 um), held by the operator.
+        let mut i = ok_inputs(0.5);
+        i.position_m = 0.0;
+        i.reference_m = 0.0;
+        s.hold(0.5, HoldCause::OperatorRequest);
+        assert_eq!(s.check_in_hold(&i), None, "inside the parked travel");
+        i.position_m = -2e-6;
+        assert_eq!(s.check_in_hold(&i), Some(HoldCause::PositionLimit));
+    }
+
+    #[test]
+    fn the_transition_log_keeps_the_last_ones_without_growing() {
+        let mut s = Supervisor::new(params());
+        for k in 0..1000 {
+            let t = k as f64;
+            s.engage(t, params());
+            s.hold(t + 0.5, HoldCause::OperatorRequest);
+        }
+        let log = s.transitions();
+        assert_eq!(log.total(), 2000);
+        let kept: Vec<_> = log.iter().copied().collect();
+        assert_eq!(kept.len(), TransitionLog::CAPACITY);
+        assert_eq!(
+            kept.last().copied(),
+            Some((999.5, ServerState::Hold, Some(HoldCause::OperatorRequest)))
+        );
+        assert_eq!(kept[0].0, 1000.0 - TransitionLog::CAPACITY as f64 / 2.0);
+        assert!(kept.windows(2).all(|w| w[0].0 <= w[1].0));
     }
 
     /// Time above T over [now - W, now] of a 0/1 signal sampled at `ts`
@@ -729,7 +925,7 @@ mod tests {
         assert_eq!(s.step(&ok_inputs(0.2)), ServerState::Hold);
         s.engage(0.3, params());
         assert_eq!(s.state(), ServerState::Engaged);
-        assert_eq!(s.transitions().len(), 3);
+        assert_eq!(s.transitions().total(), 3);
     }
 
     #[test]
@@ -756,6 +952,7 @@ mod tests {
             round_trip: Some(RoundTrip {
                 rtt_s: 10.0,
                 measured_at_s: 0.0,
+                echo_sent_at_s: -10.0,
             }),
             force_n: 0.0,
             position_m: 0.0,

@@ -243,6 +243,9 @@ pub struct LoopHandle {
 #[derive(Debug, Clone)]
 pub struct LoopReport {
     pub exit: LoopExit,
+    /// The body panicked with this message ([`spawn_guarded_loop`]); the
+    /// loop then ran the body's safe stop.
+    pub panic: Option<String>,
     pub timing: LoopTimingSummary,
     /// Result of the real-time priority request, if one was made.
     pub realtime: Option<Result<(), String>>,
@@ -332,14 +335,9 @@ impl LoopHandle {
 
     fn join_inner(&mut self) -> Result<LoopReport, String> {
         match self.thread.take() {
-            Some(t) => t.join().map_err(|e| {
-                let what = e
-                    .downcast_ref::<&str>()
-                    .map(|s| s.to_string())
-                    .or_else(|| e.downcast_ref::<String>().cloned())
-                    .unwrap_or_else(|| "unknown panic".into());
-                format!("loop thread panicked: {what}")
-            }),
+            Some(t) => t
+                .join()
+                .map_err(|e| format!("loop thread panicked: {}", panic_text(e.as_ref()))),
             None => Err("loop thread already joined".into()),
         }
     }
@@ -390,6 +388,138 @@ where
             summary_tx.write(summary.clone());
             LoopReport {
                 exit,
+                panic: None,
+                timing: summary,
+                realtime: setup.realtime.clone(),
+                setup,
+            }
+        })?;
+    Ok(LoopHandle {
+        stop,
+        thread: Some(thread),
+        timing: summary_rx,
+    })
+}
+
+/// A loop body that knows how to leave its device safe when it fails.
+pub trait LoopBody: Send + 'static {
+    /// One tick (as the closure of [`spawn_loop`]).
+    fn tick(&mut self, tick: &Tick) -> Flow;
+    /// After [`LoopBody::tick`] panicked: one period of bringing the
+    /// device's output to its safe state, through the driver, without
+    /// trusting the state the panic left (the controller's, say). Called
+    /// every period until it returns [`Flow::Stop`], for at most
+    /// [`SAFE_STOP_LIMIT_S`]; a stop request does not cut it short.
+    fn safe_stop(&mut self, tick: &Tick) -> Flow;
+}
+
+/// The longest a safe stop runs after a panic [s].
+pub const SAFE_STOP_LIMIT_S: f64 = 30.0;
+
+/// The panic's message.
+fn panic_text(e: &(dyn std::any::Any + Send)) -> String {
+    e.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| e.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
+}
+
+/// A body whose panic runs its safe stop instead of ending the thread
+/// with the output where the panic left it.
+struct Guarded<B: LoopBody> {
+    body: B,
+    panic: Option<String>,
+    /// The safe stop ended (done, timed out, or panicked itself).
+    stopped: bool,
+    safe_since_s: f64,
+}
+
+impl<B: LoopBody> Guarded<B> {
+    fn tick(&mut self, t: &Tick) -> Flow {
+        use std::panic::{catch_unwind, AssertUnwindSafe};
+        if self.panic.is_none() {
+            match catch_unwind(AssertUnwindSafe(|| self.body.tick(t))) {
+                Ok(flow) => return flow,
+                Err(e) => {
+                    // The failure path: allocating and logging are fine here.
+                    let what = panic_text(e.as_ref());
+                    tracing::error!(
+                        "the loop panicked ({what}); bringing the output to its safe state"
+                    );
+                    self.panic = Some(what);
+                    self.safe_since_s = t.now_s;
+                }
+            }
+        }
+        if self.stopped {
+            return Flow::Stop;
+        }
+        let flow = catch_unwind(AssertUnwindSafe(|| self.body.safe_stop(t))).unwrap_or_else(|e| {
+            tracing::error!("the safe stop panicked too: {}", panic_text(e.as_ref()));
+            Flow::Stop
+        });
+        if flow == Flow::Stop || t.now_s - self.safe_since_s > SAFE_STOP_LIMIT_S {
+            self.stopped = true;
+            return Flow::Stop;
+        }
+        Flow::Continue
+    }
+}
+
+/// [`spawn_loop`] for a [`LoopBody`]: a panic in a tick is caught, logged
+/// and reported ([`LoopReport::panic`]), and the body's safe stop runs
+/// every period until it is done, before the thread ends.
+pub fn spawn_guarded_loop<B: LoopBody>(
+    config: LoopConfig,
+    clock: MonotonicClock,
+    body: B,
+) -> std::io::Result<LoopHandle> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let (mut summary_tx, summary_rx): (LatestWriter<LoopTimingSummary>, _) = latest();
+    let thread_stop = stop.clone();
+    let thread = std::thread::Builder::new()
+        .name(config.name.clone())
+        .spawn(move || {
+            let setup = LoopSetup::apply(&config);
+            let spin = SpinSleepClock {
+                clock,
+                spin_margin_s: config.spin_margin_s,
+            };
+            let mut timing = LoopTiming::new(config.period_s);
+            let every = (config.summary_every_s / config.period_s).round().max(1.0) as u64;
+            let mut guard = Guarded {
+                body,
+                panic: None,
+                stopped: false,
+                safe_since_s: 0.0,
+            };
+            let exit = run_loop(
+                &spin,
+                config.period_s,
+                &thread_stop,
+                &mut timing,
+                every,
+                |t| summary_tx.write(t.summary()),
+                |t| guard.tick(t),
+            );
+            if guard.panic.is_some() && !guard.stopped {
+                // A stop request came during the safe stop: finish it.
+                let never = AtomicBool::new(false);
+                run_loop(
+                    &spin,
+                    config.period_s,
+                    &never,
+                    &mut timing,
+                    0,
+                    |_| {},
+                    |t| guard.tick(t),
+                );
+            }
+            let summary = timing.summary();
+            summary_tx.write(summary.clone());
+            LoopReport {
+                exit,
+                panic: guard.panic,
                 timing: summary,
                 realtime: setup.realtime.clone(),
                 setup,

@@ -400,6 +400,7 @@ async fn probes_and_handshake_queries_are_answered() {
                     slave_rate_hz: 10_000.0,
                     link_rate_hz: r.link_rate_hz,
                     certified_delay_s: r.declared_delay_bound_s,
+                    watchdog_s: 0.01 + r.declared_delay_bound_s,
                     eta_min: 1.1,
                     max_delay_s: Some(0.05),
                     measured_rtt_p99_s: r.measured_rtt_p99_s,

@@ -100,7 +100,12 @@ fn main() {
             } else {
                 let _ = summary::print_text(&summary, &mut std::io::stdout());
             }
-            std::process::exit(0);
+            if let Some(p) = &summary.loop_panic {
+                eprintln!(
+                    "teleop-server: the slave loop panicked ({p}); the stage was ramped down"
+                );
+            }
+            std::process::exit(summary.exit_code());
         }
         Err(e) => {
             eprintln!("teleop-server: error: {e:#}");

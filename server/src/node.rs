@@ -42,7 +42,7 @@ use teleop_net::pubsub::{
     StatePublisher, STATE_QUEUE_DEPTH,
 };
 use teleop_net::record::Recorder;
-use teleop_net::rt_loop::{spawn_loop, LoopConfig, LoopHandle};
+use teleop_net::rt_loop::{spawn_guarded_loop, LoopConfig, LoopHandle};
 use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
 use tracing::{info, warn};
@@ -258,6 +258,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
             timing: report.timing,
             slave_states_sent: sent.sent.load(Ordering::Relaxed),
             record,
+            loop_panic: report.panic.clone(),
         },
     );
     if let Err(e) = session.close().await {
@@ -311,15 +312,16 @@ fn spawn_slave_loop(
             .map_err(|e| anyhow!("hysteresis model: {e}"))?,
     )
     .map_err(|e| anyhow!("slave controller: {e}"))?;
-    let mut body = SlaveLoop::new(params, site, stage, io).with_unix_offset(clock.unix_offset_s());
+    let body = SlaveLoop::new(params, site, stage, io).with_unix_offset(clock.unix_offset_s());
     let period_s = 1.0 / cfg.slave.rate_hz;
-    spawn_loop(
+    // A panic in a tick ramps the stage's voltage down through the driver.
+    spawn_guarded_loop(
         loop_config(
             LoopConfig::new("slave-loop", period_s).with_spin_margin_s(args.spin_us * 1e-6),
             args.rt_priority,
         ),
         clock,
-        move |t| body.tick(t),
+        body,
     )
     .context("cannot start the slave loop thread")
 }

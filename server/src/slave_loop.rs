@@ -97,6 +97,8 @@ pub struct Snapshot {
     pub session: SessionFigures,
     pub sessions: u64,
     pub hold_events: u64,
+    /// Checks that started to trip while holding (DESIGN eq. 10.13).
+    pub hold_alarms: u64,
     /// Samples whose inputs the controller refused (NaN, inf).
     pub refused_samples: u64,
     /// Accepted handshakes whose first master message never came.
@@ -301,6 +303,7 @@ impl<D: ServerStage> SlaveLoop<D> {
                 fe_n: Some(sensors.force_n),
                 fh_n: self.last_master_rx_s.map(|_| self.last_fh_n),
                 kf_fe_received_n: None,
+                rendered_force_n: None,
                 s_m_per_s: Some(self.s_m_per_s),
                 pest_n: Some(self.pest_n),
                 state: Some(state_code(state)),
@@ -322,6 +325,33 @@ impl<D: ServerStage> SlaveLoop<D> {
             });
         }
         flow
+    }
+
+    /// One period of the safe stop after a panic in [`SlaveLoop::tick`]:
+    /// the driver ramps the voltage to 0 V at the slew limit, open loop
+    /// (the site's state is what the panic may have broken); each step is
+    /// recorded.
+    pub fn safe_stop(&mut self, tick: &Tick) -> Flow {
+        let slew = self.p.cfg.slave.amplifier.slew_v_per_s;
+        let (applied, done) = self
+            .stage
+            .safe_stop_step(self.voltage_v, slew, tick.period_s);
+        self.voltage_v = applied;
+        if let Some(sink) = &self.io.record {
+            let t = tick.now_s - self.t0_s.unwrap_or(tick.now_s);
+            sink.push(Row {
+                t_s: t,
+                unix_s: self.unix_offset_s.map(|o| tick.now_s + o),
+                voltage_v: Some(applied),
+                state: Some(state_code(ServerState::Hold)),
+                ..Row::default()
+            });
+        }
+        if done {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        }
     }
 
     /// The handoffs, in this order: an accepted handshake (and the expiry
@@ -489,6 +519,7 @@ impl<D: ServerStage> SlaveLoop<D> {
             session: self.session,
             sessions: self.sessions,
             hold_events: self.holds.count(),
+            hold_alarms: self.site.supervisor().hold_alarms(),
             refused_samples: self.site.refused(),
             expired_engagements: self.expired,
             stale_messages: self.stale,
@@ -511,6 +542,15 @@ impl<D: ServerStage> SlaveLoop<D> {
     /// The voltage applied at the last tick [V].
     pub fn voltage_v(&self) -> f64 {
         self.voltage_v
+    }
+}
+
+impl<D: ServerStage + 'static> teleop_net::rt_loop::LoopBody for SlaveLoop<D> {
+    fn tick(&mut self, tick: &Tick) -> Flow {
+        SlaveLoop::tick(self, tick)
+    }
+    fn safe_stop(&mut self, tick: &Tick) -> Flow {
+        SlaveLoop::safe_stop(self, tick)
     }
 }
 
@@ -820,7 +860,9 @@ mod tests {
             limits: rig.cfg.supervisor_params(t),
             accepted_at_s: rig.now(),
         });
-        // Messages keep coming, but their echoes say the round trip is 2 T.
+        // Messages keep coming, but their echoes say the round trip is 1.5 T:
+        // above T (with the exchange's hold), below the watchdog, so the
+        // echo stays fresh enough (eq. 10.11) and the window decides.
         let mut seq = 0;
         let mut held_after = None;
         for k in 0..20_000u64 {
@@ -830,8 +872,8 @@ mod tests {
                 if k > 1000 {
                     let t0 = rig.now();
                     let mut m = *rig.master_rx_peek();
-                    m.msg.header.echo_peer_sent_at_s = Some(t0 - 2.0 * t);
-                    m.rtt_s = Some(2.0 * t);
+                    m.msg.header.echo_peer_sent_at_s = Some(t0 - 1.5 * t);
+                    m.rtt_s = Some(1.5 * t);
                     m.received_at_s = t0;
                     rig.master_tx.write(m);
                 }
@@ -846,11 +888,11 @@ mod tests {
         assert_eq!(rig.snap().cause, Some(HoldCause::DelayAboveCertified));
         // The first echoes of the longer round trip echo slave messages older
         // than the last one counted: no fresh measurement until they catch
-        // up (2 T later), which counts as above T after the watchdog. So
-        // above T from one watchdog after the change: held f W after that.
+        // up (1.5 T later), and the last one, below T, stands till then. So
+        // above T from 1.5 T after the change: held f W after that.
         let excess_s = (k - 1000) as f64 * 1e-4;
-        let need = rig.cfg.link.delay_excess_fraction * rig.cfg.link.delay_excess_window_s
-            + rig.cfg.watchdog_s(t);
+        let need =
+            rig.cfg.link.delay_excess_fraction * rig.cfg.link.delay_excess_window_s + 1.5 * t;
         assert!(
             excess_s >= need && excess_s < need + 0.002,
             "held after {excess_s} s, expected {need} s"

@@ -273,6 +273,7 @@ mod tests {
             session: SessionFigures::default(),
             sessions: 1,
             hold_events: 0,
+            hold_alarms: 0,
             refused_samples: 0,
             expired_engagements: 0,
             stale_messages: 0,

@@ -25,6 +25,8 @@ pub struct Ending {
     pub timing: LoopTimingSummary,
     pub slave_states_sent: u64,
     pub record: Option<RecordInfo>,
+    /// The loop's panic, if it had one (its safe stop ran).
+    pub loop_panic: Option<String>,
 }
 
 /// The summary from the shared state and the loop's ending.
@@ -37,6 +39,7 @@ pub fn build(sh: &Shared, end: Ending) -> ServerSummary {
         timing,
         slave_states_sent,
         record,
+        loop_panic,
     } = end;
     let last = *lock(&sh.latest);
     let link = sh.subscriber.summary(sh.clock.now_s());
@@ -80,6 +83,8 @@ pub fn build(sh: &Shared, end: Ending) -> ServerSummary {
         peak_force_n: last.and_then(|s| s.session.peak_force_n()),
         puncture_time_s: last.and_then(|s| s.session.puncture_after_engagement_s()),
         ramped_down: fin.as_ref().is_some_and(|f| f.ramped_down),
+        hold_alarms: last.map_or(0, |s| s.hold_alarms),
+        loop_panic,
         record,
     }
 }

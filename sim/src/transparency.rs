@@ -251,6 +251,7 @@ mod tests {
                 unix_s: Some(unix0 + t),
                 master_angle_rad: Some(theta(t)),
                 kf_fe_received_n: Some(KF * fe(t - t2)),
+                rendered_force_n: Some(KF * fe(t - t2)),
                 fh_n: Some(0.2),
                 state: Some(STATE_ENGAGED),
                 ..Row::default()

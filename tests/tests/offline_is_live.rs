@@ -15,9 +15,11 @@
 //!
 //! In process, no network: cargo test -p teleop-tests --release --test offline_is_live
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use teleop_client::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams};
+use teleop_client::master_loop::{
+    ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams, SessionCell,
+};
 use teleop_common::config::Config;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState};
 use teleop_common::record::{STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
@@ -62,7 +64,7 @@ struct Live {
     slave_rx_tx: LatestWriter<Received<SlaveState>>,
     master_out: QueueReader<MasterState>,
     _client_snap_rx: LatestReader<ClientSnapshot>,
-    token: Arc<AtomicU64>,
+    session: Arc<SessionCell>,
     m2s: DelayChannel<MasterState>,
     s2m: DelayChannel<SlaveState>,
     m2s_seen: Option<u64>,
@@ -149,11 +151,12 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
     let (slave_rx_tx, slave_rx) = latest();
     let (master_q_tx, master_out) = queue(STATE_QUEUE_DEPTH);
     let (client_snap_tx, client_snap_rx) = latest();
-    let token = Arc::new(AtomicU64::new(0));
+    let session = Arc::new(SessionCell::new(0, 0.0));
     let client = MasterLoop::new(
         MasterLoopParams {
             link_every: (cfg.master.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64,
             max_ticks: None,
+            link_lost_fade_s: cfg.master.link_lost_fade_s,
         },
         MasterSite::new(cfg.master_site_params()).unwrap(),
         master,
@@ -162,7 +165,7 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
             master_tx: master_q_tx,
             snapshot_tx: client_snap_tx,
             stop: Arc::new(AtomicBool::new(false)),
-            token: token.clone(),
+            session: session.clone(),
             record: None,
         },
     );
@@ -178,7 +181,7 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
         slave_rx_tx,
         master_out,
         _client_snap_rx: client_snap_rx,
-        token,
+        session,
         m2s: DelayChannel::new(ns(t1_s), link_period_ns),
         s2m: DelayChannel::new(ns(t2_s), link_period_ns),
         m2s_seen: None,
@@ -223,7 +226,7 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
 
     // The handshake is accepted now: the client sends for the token, the
     // server engages on its first state.
-    live.token.store(TOKEN, Ordering::Relaxed);
+    live.session.set(TOKEN, cfg.watchdog_s(certified));
     live.cmd_tx.write(EngageCommand {
         token: TOKEN,
         limits: cfg.supervisor_params(certified),

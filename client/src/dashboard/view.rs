@@ -101,6 +101,9 @@ fn opt(v: Option<f64>, scale: f64, decimals: usize, unit: &str) -> String {
 
 /// The server's state and why, in words, with its colour.
 pub fn server_state_text(s: &ClientSnapshot) -> (String, Color) {
+    if let Some(l) = s.link_lost {
+        return (l.why(), Color::Red);
+    }
     match (s.server_state, s.hold_cause) {
         (Some(ServerState::Engaged), _) => ("ENGAGED".into(), Color::Green),
         (Some(ServerState::Hold), Some(c)) => (format!("HOLD: {c}"), Color::Red),
@@ -273,9 +276,10 @@ fn position_plot(f: &mut Frame, area: Rect, v: &ViewState) {
 fn force_plot(f: &mut Frame, area: Rect, v: &ViewState) {
     let s = &v.live.snap;
     let title = format!(
-        " force [N]: operator Fh {}  reflected kf*Fe {} ",
+        " force [N]: operator Fh {}  reflected kf*Fe {}  rendered {} ",
         opt(Some(s.operator_force_n), 1.0, 3, ""),
         opt(Some(s.reflected_force_n), 1.0, 3, ""),
+        opt(Some(s.rendered_force_n), 1.0, 3, ""),
     );
     let h = &v.history;
     plot(
@@ -451,6 +455,7 @@ mod tests {
             slave_rate_hz: 10_000.0,
             link_rate_hz: 1000.0,
             certified_delay_s: 0.0102,
+            watchdog_s: 0.0202,
             eta_min: 1.0123,
             max_delay_s: Some(0.05),
             measured_rtt_p99_s: Some(3e-4),
@@ -577,6 +582,24 @@ mod tests {
         assert!(s.contains("no force is felt"), "{s}");
         // The newest events fit; the oldest scrolled away.
         assert!(s.contains("event 9") && !s.contains("event 0"), "{s}");
+    }
+
+    #[test]
+    fn a_lost_slave_stream_says_link_lost_and_why_above_the_servers_last_state() {
+        let mut v = ViewState::new(info(false));
+        let mut f = frame(4.0, 0.4, ServerState::Engaged, None);
+        f.snap.link_lost = Some(crate::master_loop::LinkLost {
+            at_s: 3.5,
+            silent_s: 0.0203,
+            watchdog_s: 0.0202,
+        });
+        v.push(f);
+        let s = screen(&draw(&v, 160, 32));
+        assert!(
+            s.contains("server: LINK LOST: no slave state for 20.3 ms (watchdog 20.2 ms)"),
+            "{s}"
+        );
+        assert!(!s.contains("server: ENGAGED"), "{s}");
     }
 
     #[test]

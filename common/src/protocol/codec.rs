@@ -261,6 +261,7 @@ mod tests {
             slave_rate_hz: 10_000.0,
             link_rate_hz: 10_000.0,
             certified_delay_s: 0.01,
+            watchdog_s: 0.02,
             eta_min: 1.02,
             max_delay_s: Some(0.012),
             measured_rtt_p99_s: None,

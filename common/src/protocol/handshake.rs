@@ -96,6 +96,9 @@ impl MasterSide {
                 sample_rate_hz: self.master_rate_hz,
             },
             velocity_cutoff_hz: self.velocity_cutoff_hz,
+            // The model is of the linked handle (link gain 1); the safe
+            // mode is cut off from the link (DESIGN §10).
+            safe_damping_n_m_s_per_rad: 0.0,
         }
     }
 
@@ -486,6 +489,7 @@ impl Certificate {
             slave_rate_hz: s.slave_rate_hz,
             link_rate_hz: s.link_rate_hz,
             certified_delay_s: self.certified_delay_s(),
+            watchdog_s: self.watchdog_s(),
             eta_min: self.eta_min(),
             max_delay_s: self.max_delay_s(),
             measured_rtt_p99_s: self.certification.measured_rtt_p99_s,

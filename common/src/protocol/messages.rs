@@ -117,6 +117,10 @@ pub enum HoldCause {
     BadInput,
     /// The device reported a fault.
     DeviceFault,
+    /// The master's messages still arrive but echo no slave message newer
+    /// than the watchdog time: the master no longer hears the slave (a
+    /// one-way outage), and the force it renders is old (DESIGN §10).
+    EchoStale,
 }
 
 impl fmt::Display for HoldCause {
@@ -131,6 +135,9 @@ impl fmt::Display for HoldCause {
             HoldCause::Shutdown => "shutting down",
             HoldCause::BadInput => "unusable input value",
             HoldCause::DeviceFault => "device fault",
+            HoldCause::EchoStale => {
+                "the client hears no slave state (its echo is older than the watchdog time)"
+            }
         })
     }
 }
@@ -407,6 +414,9 @@ pub struct HandshakeAccept {
     /// Round-trip delay T the stability check was passed for [s]; the
     /// server holds if the measured round trip exceeds it.
     pub certified_delay_s: f64,
+    /// The server's watchdog T_wd for this session (eq. 10.7) [s]: the
+    /// client watches the slave stream with the same time.
+    pub watchdog_s: f64,
     /// min over w > 0 of Llewellyn's eta(w) at `certified_delay_s` (>= 1 is stable).
     pub eta_min: f64,
     /// Largest round trip the pair tolerates, the ideal and the as-built
@@ -441,6 +451,7 @@ impl Validate for HandshakeAccept {
             0.0,
             MAX_DELAY_S,
         )?;
+        positive("watchdog_s", self.watchdog_s, MAX_DELAY_S)?;
         finite("eta_min", self.eta_min)?;
         optional("max_delay_s", self.max_delay_s, |f, v| {
             in_range(f, v, 0.0, 1e3)
@@ -462,6 +473,7 @@ pub struct PublicAccept {
     pub slave_rate_hz: f64,
     pub link_rate_hz: f64,
     pub certified_delay_s: f64,
+    pub watchdog_s: f64,
     pub eta_min: f64,
     pub max_delay_s: Option<f64>,
     pub measured_rtt_p99_s: Option<f64>,
@@ -478,6 +490,7 @@ impl HandshakeAccept {
             slave_rate_hz: self.slave_rate_hz,
             link_rate_hz: self.link_rate_hz,
             certified_delay_s: self.certified_delay_s,
+            watchdog_s: self.watchdog_s,
             eta_min: self.eta_min,
             max_delay_s: self.max_delay_s,
             measured_rtt_p99_s: self.measured_rtt_p99_s,
@@ -666,6 +679,10 @@ pub enum PeerState {
     Connecting,
     Engaged,
     Hold,
+    /// The client hears no slave state within the watchdog: the force
+    /// fades out and the handle is only damped (the status's message says
+    /// why).
+    LinkLost,
     Stopped,
 }
 

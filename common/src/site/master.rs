@@ -14,6 +14,8 @@ pub struct MasterSiteParams {
     pub controller: MasterParams,
     /// Cutoff of the filter that estimates theta' from the encoder [Hz].
     pub velocity_cutoff_hz: f64,
+    /// The safe mode's damping on theta' [N m s/rad] (link lost).
+    pub safe_damping_n_m_s_per_rad: f64,
 }
 
 /// What the master sends and applies after one sample.
@@ -34,8 +36,13 @@ pub struct MasterCycleOutputs {
     pub theta_ddot_rad_s2: f64,
     /// Operator force Fh [N].
     pub operator_force_n: f64,
-    /// Force rendered to the operator, kf * Ff(Fe received) [N].
+    /// The received cell force as the link delivers it, kf * Ff(Fe
+    /// received) [N].
     pub reflected_force_n: f64,
+    /// The force the handle is commanded to render [N]: the reflected
+    /// force times the link gain (eq. 10.12; faded out when the slave
+    /// stream is lost), 0 after a refused sample.
+    pub rendered_force_n: f64,
     pub saturated: bool,
     /// The sample's inputs were refused (NaN, inf): torque set to 0.
     pub refused: bool,
@@ -44,6 +51,7 @@ pub struct MasterCycleOutputs {
 pub struct MasterSite {
     ctrl: MasterController,
     velocity: StateVariableFilter,
+    safe_damping_n_m_s_per_rad: f64,
     started: bool,
     refused: u64,
 }
@@ -53,6 +61,7 @@ impl MasterSite {
         Ok(MasterSite {
             ctrl: MasterController::new(p.controller)?,
             velocity: StateVariableFilter::new(p.velocity_cutoff_hz, p.controller.sample_rate_hz)?,
+            safe_damping_n_m_s_per_rad: p.safe_damping_n_m_s_per_rad,
             started: false,
             refused: 0,
         })
@@ -71,6 +80,26 @@ impl MasterSite {
         fe_received_n: Option<f64>,
         dt_s: f64,
     ) -> MasterCycleOutputs {
+        self.step_linked(sensors, fe_received_n, 1.0, dt_s)
+    }
+
+    /// One sample with the link gain g in [0, 1] (eq. 10.12): the torque
+    /// is g times the impedance law's plus (1 - g) times the safe mode's
+    /// (damping only), and the rendered force g times the reflected one.
+    /// g = 1 is [`MasterSite::step`]; g = 0 is the safe mode, whatever the
+    /// link delivers.
+    pub fn step_linked(
+        &mut self,
+        sensors: &MasterSensors,
+        fe_received_n: Option<f64>,
+        link_gain: f64,
+        dt_s: f64,
+    ) -> MasterCycleOutputs {
+        let g = if link_gain.is_finite() {
+            link_gain.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         if !self.started && sensors.angle_rad.is_finite() {
             // Start the estimator at rest at the first angle: no velocity spike.
             self.velocity.reset(sensors.angle_rad);
@@ -89,16 +118,21 @@ impl MasterSite {
             fe_received_n: fe_received_n.unwrap_or(0.0),
         };
         match self.ctrl.step(&inputs, dt_s) {
-            Ok(o) => MasterCycleOutputs {
-                torque_nm: o.torque_nm,
-                theta_rad: sensors.angle_rad,
-                theta_dot_rad_s: est.dx,
-                theta_ddot_rad_s2: est.ddx,
-                operator_force_n: sensors.operator_force_n,
-                reflected_force_n: o.reflected_force_n,
-                saturated: o.saturated,
-                refused: false,
-            },
+            Ok(o) => {
+                let limit = self.ctrl.params().torque_limit_nm;
+                let safe_nm = (-self.safe_damping_n_m_s_per_rad * est.dx).clamp(-limit, limit);
+                MasterCycleOutputs {
+                    torque_nm: g * o.torque_nm + (1.0 - g) * safe_nm,
+                    theta_rad: sensors.angle_rad,
+                    theta_dot_rad_s: est.dx,
+                    theta_ddot_rad_s2: est.ddx,
+                    operator_force_n: sensors.operator_force_n,
+                    reflected_force_n: o.reflected_force_n,
+                    rendered_force_n: g * o.reflected_force_n,
+                    saturated: o.saturated && g > 0.0,
+                    refused: false,
+                }
+            }
             Err(_) => {
                 self.refused += 1;
                 MasterCycleOutputs {
@@ -186,9 +220,23 @@ pub fn master_sample<D: MasterDevice + ?Sized>(
     fe_received_n: Option<f64>,
     dt_s: f64,
 ) -> (MasterSensors, MasterCycleOutputs, f64) {
+    master_sample_linked(site, device, now_s, fe_received_n, 1.0, dt_s)
+}
+
+/// [`master_sample`] with the link gain of [`MasterSite::step_linked`]:
+/// the simulated hand feels the force the handle renders.
+#[inline]
+pub fn master_sample_linked<D: MasterDevice + ?Sized>(
+    site: &mut MasterSite,
+    device: &mut D,
+    now_s: f64,
+    fe_received_n: Option<f64>,
+    link_gain: f64,
+    dt_s: f64,
+) -> (MasterSensors, MasterCycleOutputs, f64) {
     let sensors = device.read(now_s);
-    let out = site.step(&sensors, fe_received_n, dt_s);
-    device.reflected_force_hint(out.reflected_force_n);
+    let out = site.step_linked(&sensors, fe_received_n, link_gain, dt_s);
+    device.reflected_force_hint(out.rendered_force_n);
     let torque = device.write_torque(out.torque_nm, dt_s);
     (sensors, out, torque)
 }

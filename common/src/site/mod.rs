@@ -7,6 +7,8 @@
 //! - [`figures`]: the session figures (tracking, peaks, holds), accumulated
 //!   sample by sample, the same live and offline.
 //! - [`master`]: impedance control (DESIGN §2) with the velocity estimate.
+//! - [`stream_watch`]: the master's watchdog on the slave stream (DESIGN
+//!   §10): the link gain that fades the force out of a silent link.
 //!
 //! Neither waits on anything: what arrives from the network is handed in as
 //! a value that the caller holds between arrivals (sample-and-hold).
@@ -15,3 +17,4 @@ pub mod figures;
 pub mod master;
 pub mod ramp;
 pub mod slave;
+pub mod stream_watch;

@@ -416,7 +416,11 @@ impl<C: Compensator> SlaveSite<C> {
                 }
                 out
             }
-            SlavePhase::Hold => self.ramp_step(i, dt_s),
+            SlavePhase::Hold => {
+                let out = self.ramp_step(i, dt_s);
+                self.check_in_hold(i, &out);
+                out
+            }
             SlavePhase::ShuttingDown { since_s, stage } => {
                 self.shutdown_step(i, dt_s, since_s, stage)
             }
@@ -440,15 +444,13 @@ impl<C: Compensator> SlaveSite<C> {
     }
 
     fn supervise(&mut self, i: &SlaveCycleInputs, out: &SlaveCycleOutputs) -> ServerState {
-        self.supervisor.step(&SupervisorInputs {
-            now_s: i.now_s,
-            last_master_rx_s: i.last_master_rx_s,
-            peer_alive: i.peer_alive,
-            round_trip: i.round_trip,
-            force_n: i.sensors.force_n,
-            position_m: i.sensors.position_m,
-            reference_m: out.reference_m,
-        })
+        self.supervisor.step(&supervisor_inputs(i, out))
+    }
+
+    /// Hold and the shutdown's ramp keep the checks (eq. 10.13): an alarm
+    /// is recorded and counted; the ramp goes on.
+    fn check_in_hold(&mut self, i: &SlaveCycleInputs, out: &SlaveCycleOutputs) {
+        self.supervisor.check_in_hold(&supervisor_inputs(i, out));
     }
 
     fn park_step(&mut self, i: &SlaveCycleInputs, dt_s: f64) -> SlaveCycleOutputs {
@@ -480,7 +482,11 @@ impl<C: Compensator> SlaveSite<C> {
         stage: ShutdownStage,
     ) -> SlaveCycleOutputs {
         let out = match stage {
-            ShutdownStage::ToSafePosition { .. } => self.ramp_step(i, dt_s),
+            ShutdownStage::ToSafePosition { .. } => {
+                let out = self.ramp_step(i, dt_s);
+                self.check_in_hold(i, &out);
+                out
+            }
             ShutdownStage::VoltageToZero => {
                 let step = self.p.controller.slew_v_per_s * dt_s;
                 self.voltage_v -= self.voltage_v.clamp(-step, step);
@@ -612,6 +618,18 @@ impl<C: Compensator> SlaveSite<C> {
     }
 }
 
+fn supervisor_inputs(i: &SlaveCycleInputs, out: &SlaveCycleOutputs) -> SupervisorInputs {
+    SupervisorInputs {
+        now_s: i.now_s,
+        last_master_rx_s: i.last_master_rx_s,
+        peer_alive: i.peer_alive,
+        round_trip: i.round_trip,
+        force_n: i.sensors.force_n,
+        position_m: i.sensors.position_m,
+        reference_m: out.reference_m,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -689,6 +707,7 @@ mod tests {
             round_trip: Some(RoundTrip {
                 rtt_s: 0.001,
                 measured_at_s: now_s,
+                echo_sent_at_s: now_s - 0.001,
             }),
         }
     }

@@ -23,7 +23,7 @@ use teleop_sim::relay::{
 #[derive(clap::Args, Debug)]
 #[command(after_help = "\
 Control on stdin, one command per line (several settings per line apply together):
-  t1 0.2 | t2 0.05 jitter 0.001 | loss 0.1 (UDP) | stats | quit
+  t1 0.2 | t2 0.05 jitter 0.001 | loss 0.1 (UDP) | loss_s2c 1 (one way) | stats | quit
 End of stdin does not stop the relay; quit, SIGINT, SIGTERM or --duration do, after
 printing the final counters. See docs/relay.md.")]
 pub struct Args {
@@ -140,6 +140,7 @@ impl Args {
             t2_s: self.t2,
             jitter_s: self.jitter,
             loss: self.loss,
+            ..LinkParams::default()
         };
         cfg.seed = self.seed;
         cfg.reorder = self.reorder;
@@ -238,9 +239,19 @@ fn text_of(e: &Event) -> String {
 }
 
 fn fmt_params(p: &LinkParams) -> String {
+    use teleop_sim::relay::impair::Dir;
+    let loss = if p.loss_c2s.is_some() || p.loss_s2c.is_some() {
+        format!(
+            "loss c2s {} s2c {}",
+            p.loss_for(Dir::C2s),
+            p.loss_for(Dir::S2c)
+        )
+    } else {
+        format!("loss {}", p.loss)
+    };
     format!(
-        "t1 {} s  t2 {} s  jitter {} s  loss {}",
-        p.t1_s, p.t2_s, p.jitter_s, p.loss
+        "t1 {} s  t2 {} s  jitter {} s  {loss}",
+        p.t1_s, p.t2_s, p.jitter_s
     )
 }
 

@@ -19,6 +19,13 @@ pub struct LinkParams {
     pub jitter_s: f64,
     /// Probability that a UDP datagram is dropped, each direction, 0..=1.
     pub loss: f64,
+    /// The loss client -> server instead of `loss`, if set (a one-way
+    /// outage is `loss_c2s 1`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_c2s: Option<f64>,
+    /// The loss server -> client instead of `loss`, if set.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_s2c: Option<f64>,
 }
 
 impl LinkParams {
@@ -33,10 +40,29 @@ impl LinkParams {
                 return Err(RelayError::BadDelay { flag, value });
             }
         }
-        if !(self.loss.is_finite() && (0.0..=1.0).contains(&self.loss)) {
-            return Err(RelayError::BadLoss(self.loss));
+        for loss in [Some(self.loss), self.loss_c2s, self.loss_s2c]
+            .into_iter()
+            .flatten()
+        {
+            if !(loss.is_finite() && (0.0..=1.0).contains(&loss)) {
+                return Err(RelayError::BadLoss(loss));
+            }
         }
         Ok(())
+    }
+
+    /// The loss that applies to `dir`.
+    pub fn loss_for(&self, dir: Dir) -> f64 {
+        match dir {
+            Dir::C2s => self.loss_c2s,
+            Dir::S2c => self.loss_s2c,
+        }
+        .unwrap_or(self.loss)
+    }
+
+    /// Some direction may drop.
+    pub fn any_loss(&self) -> bool {
+        self.loss_for(Dir::C2s) > 0.0 || self.loss_for(Dir::S2c) > 0.0
     }
 }
 
@@ -47,6 +73,17 @@ pub struct LiveParams {
     t2_s: AtomicU64,
     jitter_s: AtomicU64,
     loss: AtomicU64,
+    /// NaN bits: not set (the direction takes `loss`).
+    loss_c2s: AtomicU64,
+    loss_s2c: AtomicU64,
+}
+
+fn load_opt(a: &AtomicU64) -> Option<f64> {
+    Some(load(a)).filter(|v| !v.is_nan())
+}
+
+fn store_opt(a: &AtomicU64, v: Option<f64>) {
+    store(a, v.unwrap_or(f64::NAN));
 }
 
 fn load(a: &AtomicU64) -> f64 {
@@ -64,6 +101,8 @@ impl LiveParams {
             t2_s: AtomicU64::new(p.t2_s.to_bits()),
             jitter_s: AtomicU64::new(p.jitter_s.to_bits()),
             loss: AtomicU64::new(p.loss.to_bits()),
+            loss_c2s: AtomicU64::new(p.loss_c2s.unwrap_or(f64::NAN).to_bits()),
+            loss_s2c: AtomicU64::new(p.loss_s2c.unwrap_or(f64::NAN).to_bits()),
         }
     }
 
@@ -73,6 +112,8 @@ impl LiveParams {
             t2_s: load(&self.t2_s),
             jitter_s: load(&self.jitter_s),
             loss: load(&self.loss),
+            loss_c2s: load_opt(&self.loss_c2s),
+            loss_s2c: load_opt(&self.loss_s2c),
         }
     }
 
@@ -84,6 +125,8 @@ impl LiveParams {
         store(&self.t2_s, p.t2_s);
         store(&self.jitter_s, p.jitter_s);
         store(&self.loss, p.loss);
+        store_opt(&self.loss_c2s, p.loss_c2s);
+        store_opt(&self.loss_s2c, p.loss_s2c);
         Ok(())
     }
 
@@ -95,7 +138,7 @@ impl LiveParams {
                 Dir::S2c => load(&self.t2_s),
             },
             jitter_s: load(&self.jitter_s),
-            loss: load(&self.loss),
+            loss: self.get().loss_for(dir),
         }
     }
 }

@@ -109,7 +109,7 @@ impl RelayConfig {
     /// Check everything; the message names the field (as its CLI flag).
     pub fn validate(&self) -> Result<(), RelayError> {
         self.params.validate()?;
-        if self.proto == Proto::Tcp && self.params.loss > 0.0 {
+        if self.proto == Proto::Tcp && self.params.any_loss() {
             return Err(RelayError::LossOnTcp);
         }
         if self.proto == Proto::Tcp && self.reorder {
@@ -251,7 +251,7 @@ impl RelayHandle {
     /// Change the settings at run time (checked as the flags are: no loss on
     /// TCP). Items already queued keep their release instants.
     pub fn set_params(&self, p: LinkParams) -> Result<(), RelayError> {
-        if self.proto == Proto::Tcp && p.loss > 0.0 {
+        if self.proto == Proto::Tcp && p.any_loss() {
             return Err(RelayError::LossOnTcp);
         }
         self.shared.live.set(p)

@@ -432,6 +432,7 @@ impl Teleop {
             round_trip: arrival.filter(|_| self.in_session).map(|a| RoundTrip {
                 rtt_s: self.rtt_s,
                 measured_at_s: a as f64 * 1e-9,
+                echo_sent_at_s: a as f64 * 1e-9 - self.rtt_s,
             }),
         };
         let out = self.slave_site.step(&inputs, self.dt_slave_s);
@@ -459,6 +460,7 @@ impl Teleop {
                 fe_n: Some(sensors.force_n),
                 fh_n: Some(self.master_sensors.operator_force_n),
                 kf_fe_received_n: Some(self.master_out.reflected_force_n),
+                rendered_force_n: Some(self.master_out.rendered_force_n),
                 s_m_per_s: Some(out.s_m_per_s),
                 pest_n: Some(out.pest_n),
                 state: Some(state),

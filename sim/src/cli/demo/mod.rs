@@ -165,6 +165,7 @@ impl Args {
             t2_s: self.t2.unwrap_or(0.0),
             jitter_s: self.jitter.unwrap_or(0.0),
             loss: self.loss.unwrap_or(0.0),
+            ..LinkParams::default()
         })
     }
 }
