@@ -30,7 +30,7 @@ pub use scenario::{RunSettings, Scenario, RUN_KEYS, SCENARIO_NAMES};
 pub use summary::Summary;
 pub use teleop::{Parked, Teleop, TeleopSample, TeleopSetup};
 
-use crate::record::{write_csv, Row};
+use crate::record::{record_buffer, write_csv, Row};
 use figures::Scales;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
 use std::path::{Path, PathBuf};
@@ -413,22 +413,14 @@ impl PreparedRun {
             park_s: self.settings.park_s,
         })?;
         let n = (self.settings.duration_s * cfg.slave.rate_hz).round() as usize;
-        let mut rows = Vec::with_capacity(n);
-        let mut clipped = Vec::with_capacity(n);
-        let mut master = Vec::with_capacity(n);
-        let mut f = Figures::default();
         let kf = cfg.scaling.force;
         let watch = clock::Stopwatch::start();
-        for _ in 0..n {
-            let smp = lp.step();
-            accumulate(&mut f, &smp, kf);
-            clipped.push(Clipped {
-                voltage: smp.saturated,
-                torque: smp.master_saturated,
-            });
-            master.push(smp.master_scaled_m);
-            rows.push(smp.row);
-        }
+        let Session {
+            rows,
+            clipped,
+            master,
+            figures: f,
+        } = run_session(&mut lp, n, kf);
         let (wall_s, cpu_s) = watch.elapsed();
         let ramped_down = lp.shut_down();
         let mut s = self.base_summary(fit);
@@ -488,6 +480,38 @@ impl PreparedRun {
             parking_warning,
         })
     }
+}
+
+/// What the session's loop recorded: one entry per slave sample.
+struct Session {
+    rows: Vec<Row>,
+    clipped: Vec<Clipped>,
+    master: Vec<f64>,
+    figures: Figures,
+}
+
+/// The session's `n` slave samples, recorded: what `realtime_factor`
+/// times. Never inlined, so that a profile (perf, callgrind's
+/// `--toggle-collect=*run_session*`) names the loop.
+#[inline(never)]
+fn run_session(lp: &mut Teleop, n: usize, kf: f64) -> Session {
+    let mut s = Session {
+        rows: record_buffer(n),
+        clipped: record_buffer(n),
+        master: record_buffer(n),
+        figures: Figures::default(),
+    };
+    for _ in 0..n {
+        let smp = lp.step();
+        accumulate(&mut s.figures, &smp, kf);
+        s.clipped.push(Clipped {
+            voltage: smp.saturated,
+            torque: smp.master_saturated,
+        });
+        s.master.push(smp.master_scaled_m);
+        s.rows.push(smp.row);
+    }
+    s
 }
 
 /// One teleoperated sample into the figures.

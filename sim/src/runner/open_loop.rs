@@ -236,7 +236,7 @@ pub fn run_feedforward(
     }
     let x0 = comp.predicted_displacement_m();
     let n = (duration_s / dt_s).round() as usize;
-    let mut rows = Vec::with_capacity(n);
+    let mut rows = crate::record::record_buffer(n);
     let mut saturated = 0u64;
     let mut v_last = 0.0f64;
     let step = amp.slew_v_per_s * dt_s;
