@@ -179,26 +179,28 @@ impl PiOperator {
         if !u.is_finite() {
             return self.output;
         }
-        // Four accumulators break the add-latency chain of the sum.
-        let n = self.state.len();
-        let (z, r, w) = (
-            &mut self.state[..n],
-            &self.thresholds[..n],
-            &self.weights[..n],
-        );
+        // Four accumulators break the add-latency chain of the sum; chunks
+        // of four (not indices) so that no bound is checked per play.
         let mut acc = [0.0f64; 4];
-        let full = n - n % 4;
-        for c in (0..full).step_by(4) {
+        let mut z = self.state.chunks_exact_mut(4);
+        let mut r = self.thresholds.chunks_exact(4);
+        let mut w = self.weights.chunks_exact(4);
+        for ((z, r), w) in (&mut z).zip(&mut r).zip(&mut w) {
             for l in 0..4 {
-                let zn = play(z[c + l], u, r[c + l]);
-                z[c + l] = zn;
-                acc[l] += w[c + l] * zn;
+                let zn = play(z[l], u, r[l]);
+                z[l] = zn;
+                acc[l] += w[l] * zn;
             }
         }
-        for i in full..n {
-            let zn = play(z[i], u, r[i]);
-            z[i] = zn;
-            acc[0] += w[i] * zn;
+        for ((z, &r), &w) in z
+            .into_remainder()
+            .iter_mut()
+            .zip(r.remainder())
+            .zip(w.remainder())
+        {
+            let zn = play(*z, u, r);
+            *z = zn;
+            acc[0] += w * zn;
         }
         let y = (acc[0] + acc[1]) + (acc[2] + acc[3]);
         self.output = y;
@@ -326,6 +328,12 @@ impl PiModel {
         let x = self.gamma.step(voltage_v - self.input_offset_v);
         self.output_m = self.finish(x);
         self.output_m
+    }
+
+    /// The displacement [m] for a Gamma output `gamma_m` [m]: dead zones
+    /// and output offset, (3.5) after Gamma.
+    pub(crate) fn output_for_gamma(&self, gamma_m: f64) -> f64 {
+        self.finish(gamma_m)
     }
 
     #[inline]

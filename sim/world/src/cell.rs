@@ -221,6 +221,7 @@ impl Cell {
     }
 
     /// Fe for the tip at `inputs` over the next `dt_s`; updates puncture.
+    #[inline]
     pub fn step(&mut self, inputs: CellInputs, dt_s: f64) -> f64 {
         if !self.p.enabled {
             return 0.0;

@@ -112,6 +112,7 @@ impl StageDriver for SimStage {
         "sim"
     }
 
+    #[inline]
     fn read(&mut self, _t_s: f64) -> StageSensors {
         let s = self.sensors.output();
         StageSensors {
@@ -120,6 +121,7 @@ impl StageDriver for SimStage {
         }
     }
 
+    #[inline]
     fn write_voltage(&mut self, voltage_v: f64, dt_s: f64) -> f64 {
         if !(dt_s > 0.0 && dt_s.is_finite()) {
             let p = self.plant.params();
@@ -278,6 +280,7 @@ impl MasterDevice for SimMaster {
         "sim"
     }
 
+    #[inline]
     fn read(&mut self, _t_s: f64) -> MasterSensors {
         let s = self.sensors.output();
         MasterSensors {
@@ -286,6 +289,7 @@ impl MasterDevice for SimMaster {
         }
     }
 
+    #[inline]
     fn write_torque(&mut self, torque_nm: f64, dt_s: f64) -> f64 {
         // NaN means "no command": a motor without a command is unpowered.
         let torque = if torque_nm.is_nan() {
@@ -337,6 +341,7 @@ impl MasterDevice for SimMaster {
         torque
     }
 
+    #[inline]
     fn reflected_force_hint(&mut self, force_n: f64) {
         if force_n.is_finite() {
             self.hint_n = force_n;

@@ -156,6 +156,7 @@ impl Motor {
     /// Advance by `dt_s` (eq. 1 plus the hand coupling). `dt_s` <= 0 or
     /// non-finite leaves the state untouched; a non-finite drive is treated
     /// as zero torque.
+    #[inline]
     pub fn step(&mut self, inputs: MotorInputs, dt_s: f64) -> MotorState {
         if !(dt_s > 0.0 && dt_s.is_finite()) {
             return self.state;
@@ -228,6 +229,7 @@ impl MasterSensorModel {
     }
 
     /// Sample the true angle and Fh at the end of a step.
+    #[inline]
     pub fn sample(&mut self, angle_rad: f64, hand_force_n: f64, dt_s: f64, rng: &mut ChaCha8Rng) {
         let n: f64 = StandardNormal.sample(rng);
         let f = self.force_lag.step(hand_force_n, dt_s);
@@ -237,6 +239,7 @@ impl MasterSensorModel {
         };
     }
 
+    #[inline]
     pub fn output(&self) -> MasterSample {
         self.last
     }

@@ -331,6 +331,7 @@ impl Operator {
     }
 
     /// The current intent (at the end of the last step).
+    #[inline]
     pub fn intent(&self) -> Intent {
         self.intent
     }
@@ -362,6 +363,7 @@ impl Operator {
 
     /// The hand is on the handle at `t_s` (it lets go at
     /// `release_time_s`, if that is not 0).
+    #[inline]
     pub fn holds_handle(&self, t_s: f64) -> bool {
         self.p.release_time_s == 0.0 || t_s < self.p.release_time_s
     }
@@ -377,6 +379,7 @@ impl Operator {
     }
 
     /// Fh [N] for the handle at (angle, velocity) and the intent `intent`.
+    #[inline]
     pub fn hand_force_n(
         &self,
         lever_arm_m: f64,
@@ -390,6 +393,7 @@ impl Operator {
     }
 
     /// Intent of the time-only tasks at `t_s`; None for injection.
+    #[inline]
     fn analytic_intent(&mut self, t_s: f64) -> Option<Intent> {
         let s = self.start_angle_rad;
         match self.p.task {
@@ -470,6 +474,7 @@ impl Operator {
     }
 
     /// Advance the intent over [t, t + dt]; returns the intent at t + dt.
+    #[inline]
     pub fn step(&mut self, inputs: OperatorInputs, dt_s: f64) -> Intent {
         if !(dt_s > 0.0 && dt_s.is_finite()) {
             return self.intent;

@@ -37,6 +37,7 @@ impl FirstOrderLag {
         }
     }
 
+    #[inline]
     pub fn step(&mut self, u: f64, dt_s: f64) -> f64 {
         if !(self.bandwidth_hz > 0.0 && self.bandwidth_hz.is_finite()) {
             self.y = u;
@@ -87,6 +88,7 @@ impl Adc {
         self.lsb
     }
 
+    #[inline]
     pub fn convert(&self, x: f64) -> f64 {
         if self.lsb == 0.0 {
             return x;
@@ -124,11 +126,13 @@ impl DelayLine {
         }
     }
 
+    #[inline]
     pub fn push(&mut self, x: f64) {
         self.head = (self.head + 1) % self.buf.len();
         self.buf[self.head] = x;
     }
 
+    #[inline]
     pub fn output(&self) -> f64 {
         let n = self.buf.len();
         self.buf[(self.head + n - self.delay) % n]

@@ -347,6 +347,7 @@ impl StagePlant {
 
     /// Advance by `dt_s`; returns the state at the end of the step.
     /// `dt_s` <= 0 or non-finite leaves the state untouched.
+    #[inline]
     pub fn step(&mut self, inputs: StagePlantInputs, dt_s: f64) -> StagePlantState {
         if !(dt_s > 0.0 && dt_s.is_finite()) {
             return self.state;
@@ -464,6 +465,7 @@ impl StageSensorModel {
     }
 
     /// Take one sample of the true position and force at the end of a step.
+    #[inline]
     pub fn sample(&mut self, position_m: f64, force_n: f64, dt_s: f64, rng: &mut ChaCha8Rng) {
         let nx: f64 = StandardNormal.sample(rng);
         let nf: f64 = StandardNormal.sample(rng);
@@ -474,6 +476,7 @@ impl StageSensorModel {
     }
 
     /// The reading the controller sees now (after the delays).
+    #[inline]
     pub fn output(&self) -> StageSample {
         StageSample {
             position_m: self.position_delay.output(),
