@@ -169,9 +169,24 @@ fn draw_panels(
 /// anti-aliasing shades), any other pixel takes its nearest entry.
 fn write_indexed_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> anyhow::Result<()> {
     use std::collections::HashMap;
+    // Runs of one colour (the background, a line) are counted at once: a
+    // hash per pixel was a third of writing a run's figures.
     let mut counts: HashMap<[u8; 3], u64> = HashMap::new();
+    let mut run: Option<([u8; 3], u64)> = None;
     for px in rgb.chunks_exact(3) {
-        *counts.entry([px[0], px[1], px[2]]).or_insert(0) += 1;
+        let c = [px[0], px[1], px[2]];
+        match &mut run {
+            Some((rc, n)) if *rc == c => *n += 1,
+            _ => {
+                if let Some((rc, n)) = run {
+                    *counts.entry(rc).or_insert(0) += n;
+                }
+                run = Some((c, 1));
+            }
+        }
+    }
+    if let Some((rc, n)) = run {
+        *counts.entry(rc).or_insert(0) += n;
     }
     let mut by_count: Vec<([u8; 3], u64)> = counts.into_iter().collect();
     // Most frequent first; ties by colour, so the file is reproducible.
@@ -196,16 +211,21 @@ fn write_indexed_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> anyhow
         best as u8
     };
     let mut indices = Vec::with_capacity((width * height) as usize);
+    let mut last: Option<([u8; 3], u8)> = None;
     for px in rgb.chunks_exact(3) {
         let c = [px[0], px[1], px[2]];
-        let i = match index.get(&c) {
-            Some(&i) => i,
-            None => {
-                let i = nearest(c);
-                index.insert(c, i);
-                i
-            }
+        let i = match last {
+            Some((lc, li)) if lc == c => li,
+            _ => match index.get(&c) {
+                Some(&i) => i,
+                None => {
+                    let i = nearest(c);
+                    index.insert(c, i);
+                    i
+                }
+            },
         };
+        last = Some((c, i));
         indices.push(i);
     }
     let file = std::fs::File::create(path)
