@@ -2,7 +2,7 @@
 //! device, and of the whole teleoperated loop (world, both sites, link).
 //! Budget: world + controllers < 250 ns per step (400x real time).
 
-use criterion::measurement::{Measurement, ValueFormatter};
+use criterion::measurement::{Measurement, ValueFormatter, WallTime};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use std::hint::black_box;
 use teleop_common::config::Config;
@@ -59,8 +59,9 @@ fn benches(c: &mut Criterion) {
     });
 }
 
-/// A teleoperated loop of `scenario` with `preset`, built as `run` builds it.
-fn teleop(scenario: Scenario, preset: &str) -> Teleop {
+/// A teleoperated loop of `scenario` with `preset`, built as `run` builds
+/// it, and the number of slave samples its session lasts.
+fn teleop(scenario: Scenario, preset: &str) -> (Teleop, u64) {
     let p = RunRequest {
         scenario,
         config: Config::preset(preset).unwrap(),
@@ -75,7 +76,7 @@ fn teleop(scenario: Scenario, preset: &str) -> Teleop {
     .prepare()
     .unwrap();
     let (fit, _, _) = p.model_fit().unwrap();
-    Teleop::new(&TeleopSetup {
+    let lp = Teleop::new(&TeleopSetup {
         config: &p.config,
         world: &p.world,
         model: &fit.model,
@@ -84,31 +85,56 @@ fn teleop(scenario: Scenario, preset: &str) -> Teleop {
         start_position_m: p.settings.start_position_m,
         park_s: p.settings.park_s,
     })
-    .unwrap()
+    .unwrap();
+    let steps = (p.settings.duration_s * p.config.slave.rate_hz).round() as u64;
+    (lp, steps)
 }
 
 /// One slave sample of the whole loop (with its master sample and link
 /// events): what `teleop-sim run` does per step, without storing the row.
-/// The needle goes through the whole injection (about 10 s of simulated
-/// time every 100k iterations), then keeps holding at the start.
-fn loop_benches<M: Measurement + 'static>(c: &mut Criterion<M>, suffix: &str) {
+/// Only steps of the scenario's own session are timed: once a loop has
+/// run its duration (the needle through the whole injection) a fresh one
+/// is built, untimed. An earlier version stepped one loop for ever and so
+/// mostly timed the cheap idle hold after its session: 240 ns a step,
+/// while a run paid 2-3 times that.
+fn loop_benches<M: Measurement + 'static>(c: &mut Criterion<M>, suffix: &str, meter: fn() -> M) {
     for (name, scenario, preset) in [
         ("teleop_step_inject_loopback", Scenario::Inject, "loopback"),
         ("teleop_step_inject_delay_wan", Scenario::InjectDelay, "wan"),
+        ("teleop_step_free_loopback", Scenario::Free, "loopback"),
     ] {
-        let mut lp = teleop(scenario, preset);
+        let (mut lp, steps) = teleop(scenario, preset);
+        let mut left = steps;
         c.bench_function(&format!("{name}{suffix}"), |b| {
-            b.iter(|| black_box(lp.step()))
+            b.iter_custom(|iters| {
+                let m = meter();
+                let mut total = m.zero();
+                let mut todo = iters;
+                while todo > 0 {
+                    if left == 0 {
+                        (lp, left) = teleop(scenario, preset);
+                    }
+                    let k = todo.min(left);
+                    let start = m.start();
+                    for _ in 0..k {
+                        black_box(lp.step());
+                    }
+                    total = m.add(&total, &m.end(start));
+                    todo -= k;
+                    left -= k;
+                }
+                total
+            })
         });
     }
 }
 
 fn loop_benches_wall(c: &mut Criterion) {
-    loop_benches(c, "");
+    loop_benches(c, "", || WallTime);
 }
 
 fn loop_benches_cpu(c: &mut Criterion<CpuTime>) {
-    loop_benches(c, "_cpu");
+    loop_benches(c, "_cpu", || CpuTime);
 }
 
 /// The bench thread's CPU time (CLOCK_THREAD_CPUTIME_ID) instead of wall
