@@ -931,3 +931,29 @@ fn crude_teleoperation_punctures_the_cell_and_the_hand_feels_it() {
     );
     assert!(!st.cell.in_contact);
 }
+
+#[test]
+fn random_ramps_reverse_inside_the_range_at_the_given_rate() {
+    let s = Sweep::random_ramps(1.0, 9.0, 10.0, 30, 5).unwrap();
+    assert_eq!(s, Sweep::random_ramps(1.0, 9.0, 10.0, 30, 5).unwrap());
+    assert_ne!(s, Sweep::random_ramps(1.0, 9.0, 10.0, 30, 6).unwrap());
+    let Sweep::Ramps { ref points_v, .. } = s else {
+        panic!("ramps expected");
+    };
+    assert_eq!(points_v.len(), 30);
+    assert!(points_v.iter().all(|p| (1.0..=9.0).contains(p)));
+    // Alternately up and down: every point is a reversal.
+    for (k, w) in points_v.windows(2).enumerate() {
+        assert_eq!(w[1] < w[0], k % 2 == 0, "point {k}");
+    }
+    let v = s.samples(DT).unwrap();
+    assert_eq!(v[0], 0.0);
+    let steepest = v
+        .windows(2)
+        .map(|w| (w[1] - w[0]).abs())
+        .fold(0.0, f64::max);
+    assert!((steepest - 10.0 * DT).abs() < 1e-9, "{steepest}");
+    assert!((v[v.len() - 1] - points_v[29]).abs() < 1e-9);
+    assert!(Sweep::random_ramps(5.0, 5.0, 10.0, 3, 1).is_err());
+    assert!(Sweep::random_ramps(0.0, 10.0, 0.0, 3, 1).is_err());
+}

@@ -5,6 +5,8 @@
 //! 0..2c (c the centre), i.e. 0..10 V by default.
 
 use super::{check_finite, check_non_negative, check_positive, invalid, WorldError};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use std::f64::consts::PI;
 
 /// A voltage sequence v(t) [V at the amplifier input].
@@ -40,6 +42,14 @@ pub enum Sweep {
         period_s: f64,
         cycles: u32,
         lead_in_s: f64,
+    },
+    /// Ramps at `rate_v_per_s` from 0 V through the reversal points
+    /// `points_v` in turn (no other history shape: minor loops of random
+    /// size, nested or not, wherever the points fall). Built by
+    /// [`Sweep::random_ramps`].
+    Ramps {
+        points_v: Vec<f64>,
+        rate_v_per_s: f64,
     },
 }
 
@@ -93,9 +103,58 @@ impl Sweep {
         }
     }
 
+    /// Ramps between `reversals` random reversal points in `low_v..high_v`
+    /// at `rate_v_per_s`, alternately up and down (each point uniform
+    /// between the last one and the end of the range it heads for), from
+    /// 0 V; the same `seed`, the same points.
+    pub fn random_ramps(
+        low_v: f64,
+        high_v: f64,
+        rate_v_per_s: f64,
+        reversals: usize,
+        seed: u64,
+    ) -> Result<Self, WorldError> {
+        check_finite("sweep.low_v", low_v)?;
+        check_finite("sweep.high_v", high_v)?;
+        if low_v >= high_v {
+            return Err(invalid("sweep.high_v", "must be > low_v"));
+        }
+        check_positive("sweep.rate_v_per_s", rate_v_per_s)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut cur = 0.0f64.clamp(low_v, high_v);
+        let mut points_v = Vec::with_capacity(reversals);
+        for k in 0..reversals {
+            let (a, b) = if k % 2 == 0 {
+                (cur, high_v)
+            } else {
+                (low_v, cur)
+            };
+            cur = a + (b - a) * rng.random::<f64>();
+            points_v.push(cur);
+        }
+        let s = Sweep::Ramps {
+            points_v,
+            rate_v_per_s,
+        };
+        s.validate()?;
+        Ok(s)
+    }
+
     /// Length of the sequence [s].
     pub fn duration_s(&self) -> f64 {
         match *self {
+            Sweep::Ramps {
+                ref points_v,
+                rate_v_per_s,
+            } => {
+                let mut prev = 0.0;
+                let mut path_v = 0.0;
+                for &p in points_v {
+                    path_v += (p - prev).abs();
+                    prev = p;
+                }
+                path_v / rate_v_per_s
+            }
             Sweep::DecayingSine {
                 frequency_hz,
                 cycles,
@@ -115,6 +174,23 @@ impl Sweep {
     pub fn voltage_at(&self, t_s: f64) -> f64 {
         let t = t_s.clamp(0.0, self.duration_s());
         match *self {
+            Sweep::Ramps {
+                ref points_v,
+                rate_v_per_s,
+            } => {
+                // Walk the path: volts travelled by t, segment by segment.
+                let mut left_v = t * rate_v_per_s;
+                let mut prev = 0.0;
+                for &p in points_v {
+                    let d = (p - prev).abs();
+                    if left_v <= d {
+                        return prev + (p - prev).signum() * left_v;
+                    }
+                    left_v -= d;
+                    prev = p;
+                }
+                prev
+            }
             Sweep::DecayingSine {
                 center_v,
                 start_amplitude_v,
@@ -163,6 +239,15 @@ impl Sweep {
     /// Check the shape's numbers; the error names the bad field.
     pub fn validate(&self) -> Result<(), WorldError> {
         match *self {
+            Sweep::Ramps {
+                ref points_v,
+                rate_v_per_s,
+            } => {
+                for &p in points_v {
+                    check_finite("sweep.points_v", p)?;
+                }
+                check_positive("sweep.rate_v_per_s", rate_v_per_s)?;
+            }
             Sweep::DecayingSine {
                 center_v,
                 start_amplitude_v,
