@@ -5,8 +5,8 @@
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use teleop_common::hysteresis::{
-    evaluate, identify, warmup_samples, Compensator, DeadZoneParams, HysteresisError,
-    HysteresisModel, IdentifyOptions, PiModel,
+    evaluate, identify, select, warmup_samples, Compensator, DeadZoneParams, HysteresisError,
+    HysteresisModel, IdentifyOptions, PiModel, SelectOptions, WeightConstraint,
 };
 
 const V_LO: f64 = 0.0;
@@ -638,4 +638,102 @@ fn identification_rejects_bad_input_with_the_problem_named() {
         .unwrap_err()
         .to_string()
         .contains("never covers"));
+}
+
+#[test]
+fn weight_constraint_and_ridge_shape_the_fit() {
+    // The truth has a negative weight (w_4): the partial-sum bound (3.13)
+    // lets the fit reproduce it, the classical bound (3.15) cannot.
+    let v = decaying_sweep(400.0);
+    let y = run(&plain_truth(), &v);
+    let fit = |constraint, ridge| {
+        identify(
+            &v,
+            &y,
+            &IdentifyOptions {
+                constraint,
+                ridge,
+                ..IdentifyOptions::default()
+            },
+        )
+        .unwrap()
+    };
+    let sums = fit(WeightConstraint::PartialSums, 0.0);
+    let classical = fit(WeightConstraint::NonNegative, 0.0);
+    assert!(sums.report.rms_pct < 1e-8, "{:?}", sums.report);
+    assert!(sums.model.weights_m_per_v[4] < 0.0);
+    assert!(classical.model.weights_m_per_v.iter().all(|&w| w >= 0.0));
+    assert!(classical.report.rms_pct > 1e-3, "{:?}", classical.report);
+    // The ridge (3.16) shrinks the weights beyond w_0 and costs fit.
+    let ridged = fit(WeightConstraint::PartialSums, 1e-2);
+    let tail = |m: &HysteresisModel| m.weights_m_per_v[1..].iter().map(|w| w * w).sum::<f64>();
+    assert!(tail(&ridged.model) < 0.9 * tail(&sums.model));
+    assert!(ridged.report.rms_pct > sums.report.rms_pct);
+    let bad = IdentifyOptions {
+        ridge: -1.0,
+        ..IdentifyOptions::default()
+    };
+    let e = identify(&v, &y, &bad).unwrap_err();
+    assert!(e.to_string().contains("ridge"), "{e}");
+}
+
+#[test]
+fn cross_validation_finds_the_structure_of_a_pi_truth() {
+    // Data from a 10-play PI with thresholds (3.11) and a little noise:
+    // fewer plays cannot reproduce it, so the cross-validated choice is a
+    // plain model with at least the truth's plays, whose error on a
+    // different history is near the noise.
+    let truth = plain_truth();
+    let v = decaying_sweep(400.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let y: Vec<f64> = run(&truth, &v)
+        .iter()
+        .map(|&x| x + rng.random_range(-1e-3..1e-3) * 1e-4)
+        .collect();
+    let options = SelectOptions {
+        operators: vec![3, 5, 10],
+        ..SelectOptions::default()
+    };
+    let sel = select(&v, &y, &options).unwrap();
+    let c = sel.chosen.candidate;
+    eprintln!("chosen {c:?}, CV {:?}", sel.chosen.cv_rms_pct);
+    assert_eq!(c.operators, 10);
+    assert_eq!(sel.scores.len(), 3 * 3 * 2 * 3);
+    let worst_of_3 = sel
+        .scores
+        .iter()
+        .filter(|s| s.candidate.operators == 3)
+        .filter_map(|s| s.cv_rms_pct)
+        .fold(f64::INFINITY, f64::min);
+    assert!(sel.chosen.cv_rms_pct.unwrap() < 0.5 * worst_of_3);
+    let held_v = random_input(&mut rng, 50_000, V_LO, V_HI);
+    let held = evaluate(&sel.identified.model, &held_v, &run(&truth, &held_v)).unwrap();
+    assert!(held.rms_pct < 0.05, "{held:?}");
+    // Bad choices are refused by name.
+    for (bad, field) in [
+        (
+            SelectOptions {
+                folds: 1,
+                ..SelectOptions::default()
+            },
+            "folds",
+        ),
+        (
+            SelectOptions {
+                operators: vec![0],
+                ..SelectOptions::default()
+            },
+            "operators",
+        ),
+        (
+            SelectOptions {
+                ridges: vec![f64::NAN],
+                ..SelectOptions::default()
+            },
+            "ridges",
+        ),
+    ] {
+        let e = select(&v, &y, &bad).unwrap_err();
+        assert!(e.to_string().contains(field), "{e}");
+    }
 }

@@ -32,7 +32,27 @@ use nalgebra::{DMatrix, DVector};
 use super::error::HysteresisError;
 use super::model::{DeadZoneParams, FitReport, HysteresisModel};
 use super::modified::{DeadZones, MAX_DEAD_ZONES_PER_SIDE};
-use super::pi::{play, MAX_OPERATORS};
+use super::pi::{play, PiModel, MAX_OPERATORS};
+
+/// How the play weights are constrained (DESIGN §3, eq. 3.13).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum WeightConstraint {
+    /// Every partial sum S_i >= eps (3.13): the weakest bound that keeps the
+    /// model invertible; single weights may be negative.
+    PartialSums,
+    /// w_0 >= eps and every other w_i >= 0 (the classical PI, 3.15): a
+    /// stronger bound, and a regulariser: no weights of alternating sign.
+    NonNegative,
+}
+
+impl WeightConstraint {
+    pub fn name(self) -> &'static str {
+        match self {
+            WeightConstraint::PartialSums => "partial_sums",
+            WeightConstraint::NonNegative => "non_negative",
+        }
+    }
+}
 
 /// Choices for [`identify`].
 #[derive(Debug, Clone, PartialEq)]
@@ -52,6 +72,12 @@ pub struct IdentifyOptions {
     /// dead zones, slopes relative to the centre slope lie in
     /// [this, 1/this]. In (0, 1).
     pub min_slope_fraction: f64,
+    /// The bound on the play weights.
+    pub constraint: WeightConstraint,
+    /// Ridge weight lambda >= 0 of the penalty lambda N sum_{i>=1} w_i^2
+    /// (3.16), in normalised units (N fitted samples, mean slope 1): it
+    /// shrinks the weights that the data barely determine.
+    pub ridge: f64,
 }
 
 impl Default for IdentifyOptions {
@@ -62,6 +88,8 @@ impl Default for IdentifyOptions {
             dead_zones_per_side: 3,
             two_sided: true,
             min_slope_fraction: 0.02,
+            constraint: WeightConstraint::PartialSums,
+            ridge: 0.0,
         }
     }
 }
@@ -75,7 +103,10 @@ pub struct Identified {
     pub warmup_samples: usize,
 }
 
-fn check_samples(voltages_v: &[f64], displacements_m: &[f64]) -> Result<(), HysteresisError> {
+pub(crate) fn check_samples(
+    voltages_v: &[f64],
+    displacements_m: &[f64],
+) -> Result<(), HysteresisError> {
     if voltages_v.len() != displacements_m.len() {
         return Err(HysteresisError::Data(format!(
             "{} voltages but {} displacements",
@@ -100,7 +131,7 @@ fn check_samples(voltages_v: &[f64], displacements_m: &[f64]) -> Result<(), Hyst
     Ok(())
 }
 
-fn min_max(xs: &[f64]) -> (f64, f64) {
+pub(crate) fn min_max(xs: &[f64]) -> (f64, f64) {
     xs.iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
             (lo.min(x), hi.max(x))
@@ -162,15 +193,9 @@ pub fn evaluate(
     })
 }
 
-/// Identify a model from one recorded sweep (ideally decaying minor loops
-/// over the whole range; judge it with [`evaluate`] on a different sweep).
-/// Displacement must increase with voltage.
-pub fn identify(
-    voltages_v: &[f64],
-    displacements_m: &[f64],
-    options: &IdentifyOptions,
-) -> Result<Identified, HysteresisError> {
-    check_samples(voltages_v, displacements_m)?;
+/// Check the options' numbers; returns the dead zones per side (0 for a
+/// plain PI).
+pub(crate) fn check_options(options: &IdentifyOptions) -> Result<usize, HysteresisError> {
     let n = options.n_operators;
     if n == 0 || n > MAX_OPERATORS {
         return Err(HysteresisError::invalid(
@@ -178,18 +203,6 @@ pub fn identify(
             format!("is {n} (need 1..={MAX_OPERATORS})"),
         ));
     }
-    let m_side = if options.modified {
-        let m = options.dead_zones_per_side;
-        if m == 0 || m > MAX_DEAD_ZONES_PER_SIDE {
-            return Err(HysteresisError::invalid(
-                "dead_zones_per_side",
-                format!("is {m} (need 1..={MAX_DEAD_ZONES_PER_SIDE})"),
-            ));
-        }
-        m
-    } else {
-        0
-    };
     let eps = options.min_slope_fraction;
     if !(eps > 0.0 && eps < 1.0) {
         return Err(HysteresisError::invalid(
@@ -197,147 +210,300 @@ pub fn identify(
             format!("is {eps} (need 0 < x < 1)"),
         ));
     }
-
-    // Thresholds: centred input, all below the half-span (DESIGN §3 pitfall).
-    let (v_lo, v_hi) = min_max(voltages_v);
-    let span_v = v_hi - v_lo;
-    if span_v <= 1e-12 * v_lo.abs().max(v_hi.abs()) || span_v <= 0.0 {
-        return Err(HysteresisError::Data("voltage range is zero".into()));
-    }
-    let offset_v = 0.5 * (v_lo + v_hi);
-    let half_v = 0.5 * span_v;
-    let thresholds_v: Vec<f64> = (0..n).map(|i| i as f64 * half_v / n as f64).collect();
-    let k0 = warmup_samples(voltages_v, thresholds_v[n - 1])
-        .ok_or_else(|| HysteresisError::Data("input never covers the thresholds".into()))?;
-
-    let lower_side = options.modified && options.two_sided;
-    let n_dz = m_side + if lower_side { m_side } else { 0 };
-    let n_par = n + 1 + n_dz;
-    let rows = voltages_v.len() - k0;
-    let min_rows = (4 * n_par).max(20);
-    if rows < min_rows {
-        return Err(HysteresisError::Data(format!(
-            "{rows} samples after the {k0}-sample warm-up (need at least {min_rows} for {n_par} \
-             parameters)"
-        )));
-    }
-
-    // Normalise: u_n = u / span (range 1), y_n = (y - c) / Y (range 1), so
-    // the mean slope is 1 and `eps` applies as is.
-    let ys = &displacements_m[k0..];
-    let (y_lo, y_hi) = min_max(ys);
-    let range_y = y_hi - y_lo;
-    if range_y <= 1e-12 * y_lo.abs().max(y_hi.abs()) || range_y <= 0.0 {
-        return Err(HysteresisError::Data(
-            "displacement range is zero after the warm-up".into(),
+    if !(options.ridge.is_finite() && options.ridge >= 0.0) {
+        return Err(HysteresisError::invalid(
+            "ridge",
+            format!("is {} (need a finite value >= 0)", options.ridge),
         ));
     }
-    let c = 0.5 * (y_lo + y_hi);
-    if covariance(&voltages_v[k0..], ys) <= 0.0 {
-        return Err(HysteresisError::Data(
-            "displacement does not increase with voltage (a PI model with positive partial \
-             sums cannot fit it)"
-                .into(),
+    if !options.modified {
+        return Ok(0);
+    }
+    let m = options.dead_zones_per_side;
+    if m == 0 || m > MAX_DEAD_ZONES_PER_SIDE {
+        return Err(HysteresisError::invalid(
+            "dead_zones_per_side",
+            format!("is {m} (need 1..={MAX_DEAD_ZONES_PER_SIDE})"),
         ));
     }
+    Ok(m)
+}
 
-    // Dead-zone thresholds of S' in normalised displacement (range -0.5..0.5).
-    let e_upper: Vec<f64> = (1..=m_side)
-        .map(|k| 0.5 * k as f64 / (m_side + 1) as f64)
-        .collect();
-    let e_lower: Vec<f64> = if lower_side {
-        e_upper.iter().map(|e| -e).collect()
-    } else {
-        Vec::new()
-    };
+/// The thresholds of (3.11) for `n` plays over half-span `half_v`.
+pub(crate) fn thresholds_for(n: usize, half_v: f64) -> Vec<f64> {
+    (0..n).map(|i| i as f64 * half_v / n as f64).collect()
+}
 
-    // Design matrix.
-    let mut a = DMatrix::<f64>::zeros(rows, n_par);
-    let mut t = DVector::<f64>::zeros(rows);
-    let mut z = vec![0.0; n];
-    let mut s_up = vec![0.0; m_side + 1];
-    let mut s_lo = vec![0.0; e_lower.len() + 1];
-    for (k, &v) in voltages_v.iter().enumerate() {
-        let u = v - offset_v;
-        for (zi, &r) in z.iter_mut().zip(&thresholds_v) {
-            *zi = play(*zi, u, r);
+/// The normalisation shared by every fit on one data set: centred input
+/// (3.11), u_n = u / span (range 1), y_n = (y - c) / Y (range 1), so that
+/// the mean slope is 1 and `min_slope_fraction` applies as is.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Scaling {
+    pub offset_v: f64,
+    pub half_v: f64,
+    pub span_v: f64,
+    pub c_m: f64,
+    pub range_m: f64,
+}
+
+impl Scaling {
+    /// From the voltages and the displacements from sample `k0` on.
+    pub fn of(
+        voltages_v: &[f64],
+        displacements_m: &[f64],
+        k0: usize,
+    ) -> Result<Scaling, HysteresisError> {
+        let (v_lo, v_hi) = min_max(voltages_v);
+        let span_v = v_hi - v_lo;
+        if span_v <= 1e-12 * v_lo.abs().max(v_hi.abs()) || span_v <= 0.0 {
+            return Err(HysteresisError::Data("voltage range is zero".into()));
         }
-        if k < k0 {
-            continue;
+        let ys = &displacements_m[k0.min(displacements_m.len())..];
+        let (y_lo, y_hi) = min_max(ys);
+        let range_m = y_hi - y_lo;
+        if !(range_m > 1e-12 * y_lo.abs().max(y_hi.abs()) && range_m > 0.0) {
+            return Err(HysteresisError::Data(
+                "displacement range is zero after the warm-up".into(),
+            ));
         }
-        let row = k - k0;
-        for i in 0..n {
-            let next = if i + 1 < n { z[i + 1] } else { 0.0 };
-            a[(row, i)] = (z[i] - next) / span_v;
+        if covariance(&voltages_v[k0..], ys) <= 0.0 {
+            return Err(HysteresisError::Data(
+                "displacement does not increase with voltage (a PI model with positive \
+                 partial sums cannot fit it)"
+                    .into(),
+            ));
         }
-        a[(row, n)] = 1.0;
-        let y_n = (displacements_m[k] - c) / range_y;
-        let mut target = y_n;
-        if options.modified {
-            for (j, &e) in e_upper.iter().enumerate() {
-                s_up[j] = (y_n - e).max(0.0);
+        Ok(Scaling {
+            offset_v: 0.5 * (v_lo + v_hi),
+            half_v: 0.5 * span_v,
+            span_v,
+            c_m: 0.5 * (y_lo + y_hi),
+            range_m,
+        })
+    }
+}
+
+/// The regressors of one model structure (plays, dead zones) on the
+/// samples kept for fitting: every `stride`-th sample from `k0` on. The
+/// plays run over every sample from the start (their state is the input's
+/// history, whatever the parameters), so any subset of the kept rows is a
+/// fair fit or a fair test of the model on those samples.
+#[derive(Debug, Clone)]
+pub(crate) struct Design {
+    pub scaling: Scaling,
+    pub thresholds_v: Vec<f64>,
+    /// Dead-zone thresholds of S' in normalised displacement, upper side
+    /// (ascending) and lower side (descending); empty for a plain PI.
+    pub e_upper: Vec<f64>,
+    pub e_lower: Vec<f64>,
+    /// Play outputs z_i [V, centred input], one row per kept sample.
+    pub z: DMatrix<f64>,
+    /// y_n of each kept sample.
+    pub y_n: Vec<f64>,
+}
+
+impl Design {
+    pub fn new(
+        voltages_v: &[f64],
+        displacements_m: &[f64],
+        scaling: Scaling,
+        n: usize,
+        m_side: usize,
+        two_sided: bool,
+        k0: usize,
+        stride: usize,
+    ) -> Design {
+        let thresholds_v = thresholds_for(n, scaling.half_v);
+        let e_upper: Vec<f64> = (1..=m_side)
+            .map(|k| 0.5 * k as f64 / (m_side + 1) as f64)
+            .collect();
+        let e_lower: Vec<f64> = if m_side > 0 && two_sided {
+            e_upper.iter().map(|e| -e).collect()
+        } else {
+            Vec::new()
+        };
+        let stride = stride.max(1);
+        let rows = (voltages_v.len().saturating_sub(k0)).div_ceil(stride);
+        let mut z_rows = DMatrix::<f64>::zeros(rows, n);
+        let mut y_n = Vec::with_capacity(rows);
+        let mut z = vec![0.0; n];
+        let mut row = 0;
+        for (k, &v) in voltages_v.iter().enumerate() {
+            let u = v - scaling.offset_v;
+            for (zi, &r) in z.iter_mut().zip(&thresholds_v) {
+                *zi = play(*zi, u, r);
             }
-            for (j, &e) in e_lower.iter().enumerate() {
-                s_lo[j] = (y_n - e).min(0.0);
+            if k < k0 || (k - k0) % stride != 0 {
+                continue;
             }
-            // sum_k g'_k s_k = sum_k P_k (s_k - s_{k+1}) - P_0 s_1, P_0 = 1.
-            for j in 0..m_side {
-                a[(row, n + 1 + j)] = -(s_up[j] - s_up[j + 1]);
+            for i in 0..n {
+                z_rows[(row, i)] = z[i];
             }
-            for j in 0..e_lower.len() {
-                a[(row, n + 1 + m_side + j)] = -(s_lo[j] - s_lo[j + 1]);
-            }
-            target -= s_up[0] + s_lo[0];
+            y_n.push((displacements_m[k] - scaling.c_m) / scaling.range_m);
+            row += 1;
         }
-        t[row] = target;
+        Design {
+            scaling,
+            thresholds_v,
+            e_upper,
+            e_lower,
+            z: z_rows,
+            y_n,
+        }
     }
 
-    let mut bounds = vec![(eps, f64::INFINITY); n];
-    bounds.push((f64::NEG_INFINITY, f64::INFINITY));
-    bounds.extend(std::iter::repeat_n((eps, 1.0 / eps), n_dz));
-    let mut names: Vec<String> = (0..n).map(|i| format!("play operator {i}")).collect();
-    names.push(if options.modified {
-        "dead-zone centre".into()
-    } else {
-        "output offset".into()
-    });
-    names.extend((0..n_dz).map(|j| format!("dead zone {j}")));
-
-    let x = bounded_least_squares(a, t, &bounds, &names)?;
-
-    // Back to physical units.
-    let to_phys = range_y / span_v;
-    let mut weights = Vec::with_capacity(n);
-    for i in 0..n {
-        let prev = if i == 0 { 0.0 } else { x[i - 1] };
-        weights.push((x[i] - prev) * to_phys);
+    pub fn rows(&self) -> usize {
+        self.y_n.len()
     }
-    let mut model = if options.modified {
-        let b_m = x[n] * range_y;
+
+    fn n(&self) -> usize {
+        self.thresholds_v.len()
+    }
+
+    fn modified(&self) -> bool {
+        !self.e_upper.is_empty()
+    }
+
+    /// Parameters: the plays' (partial sums or weights), the offset or the
+    /// dead-zone centre, the dead-zone slopes.
+    pub fn n_par(&self) -> usize {
+        self.n() + 1 + self.e_upper.len() + self.e_lower.len()
+    }
+
+    /// Fit on the kept rows `rows` (indices into the design): the
+    /// bound-constrained least squares of (3.12)-(3.16).
+    pub fn fit(
+        &self,
+        rows: &[usize],
+        constraint: WeightConstraint,
+        ridge: f64,
+        eps: f64,
+    ) -> Result<DVector<f64>, HysteresisError> {
+        let (n, m_up, m_lo) = (self.n(), self.e_upper.len(), self.e_lower.len());
+        let n_par = self.n_par();
+        let ridge_rows = if ridge > 0.0 { n - 1 } else { 0 };
+        let mut a = DMatrix::<f64>::zeros(rows.len() + ridge_rows, n_par);
+        let mut t = DVector::<f64>::zeros(rows.len() + ridge_rows);
+        let span = self.scaling.span_v;
+        let mut s_up = vec![0.0; m_up + 1];
+        let mut s_lo = vec![0.0; m_lo + 1];
+        for (row, &k) in rows.iter().enumerate() {
+            for i in 0..n {
+                a[(row, i)] = match constraint {
+                    // (3.12): sum_i w_i z_i = sum_i S_i (z_i - z_{i+1}).
+                    WeightConstraint::PartialSums => {
+                        let next = if i + 1 < n { self.z[(k, i + 1)] } else { 0.0 };
+                        (self.z[(k, i)] - next) / span
+                    }
+                    WeightConstraint::NonNegative => self.z[(k, i)] / span,
+                };
+            }
+            a[(row, n)] = 1.0;
+            let y_n = self.y_n[k];
+            let mut target = y_n;
+            if self.modified() {
+                for (j, &e) in self.e_upper.iter().enumerate() {
+                    s_up[j] = (y_n - e).max(0.0);
+                }
+                for (j, &e) in self.e_lower.iter().enumerate() {
+                    s_lo[j] = (y_n - e).min(0.0);
+                }
+                // sum_k g'_k s_k = sum_k P_k (s_k - s_{k+1}) - P_0 s_1, P_0 = 1.
+                for j in 0..m_up {
+                    a[(row, n + 1 + j)] = -(s_up[j] - s_up[j + 1]);
+                }
+                for j in 0..m_lo {
+                    a[(row, n + 1 + m_up + j)] = -(s_lo[j] - s_lo[j + 1]);
+                }
+                target -= s_up[0] + s_lo[0];
+            }
+            t[row] = target;
+        }
+        // (3.16) as extra rows: sqrt(lambda N) w_i = 0 for i >= 1, with
+        // w_i = S_i - S_{i-1} in the partial-sum parameters.
+        if ridge_rows > 0 {
+            let g = (ridge * rows.len() as f64).sqrt();
+            for i in 1..n {
+                let r = rows.len() + i - 1;
+                a[(r, i)] = g;
+                if constraint == WeightConstraint::PartialSums {
+                    a[(r, i - 1)] = -g;
+                }
+            }
+        }
+        let mut bounds = match constraint {
+            WeightConstraint::PartialSums => vec![(eps, f64::INFINITY); n],
+            WeightConstraint::NonNegative => {
+                let mut b = vec![(0.0, f64::INFINITY); n];
+                b[0] = (eps, f64::INFINITY);
+                b
+            }
+        };
+        bounds.push((f64::NEG_INFINITY, f64::INFINITY));
+        bounds.extend(std::iter::repeat_n((eps, 1.0 / eps), m_up + m_lo));
+        let mut names: Vec<String> = (0..n).map(|i| format!("play operator {i}")).collect();
+        names.push(if self.modified() {
+            "dead-zone centre".into()
+        } else {
+            "output offset".into()
+        });
+        names.extend((0..m_up + m_lo).map(|j| format!("dead zone {j}")));
+        bounded_least_squares(a, t, &bounds, &names)
+    }
+
+    /// The model of fitted parameters `x`, in physical units.
+    pub fn model(
+        &self,
+        x: &DVector<f64>,
+        constraint: WeightConstraint,
+    ) -> Result<HysteresisModel, HysteresisError> {
+        let n = self.n();
+        let sc = &self.scaling;
+        let to_phys = sc.range_m / sc.span_v;
+        let weights: Vec<f64> = (0..n)
+            .map(|i| match constraint {
+                WeightConstraint::PartialSums => {
+                    let prev = if i == 0 { 0.0 } else { x[i - 1] };
+                    (x[i] - prev) * to_phys
+                }
+                WeightConstraint::NonNegative => x[i] * to_phys,
+            })
+            .collect();
+        if !self.modified() {
+            return HysteresisModel::plain(
+                sc.offset_v,
+                sc.c_m + x[n] * sc.range_m,
+                self.thresholds_v.clone(),
+                weights,
+            );
+        }
+        let m_side = self.e_upper.len();
+        let b_m = x[n] * sc.range_m;
+        let n_dz = m_side + self.e_lower.len();
         let mut thr = Vec::with_capacity(n_dz);
         let mut w = Vec::with_capacity(n_dz);
         // Lower side, outermost first, then upper side: ascending thresholds.
-        for j in (0..e_lower.len()).rev() {
+        for j in (0..self.e_lower.len()).rev() {
             let p_prev = if j == 0 {
                 1.0
             } else {
                 x[n + 1 + m_side + j - 1]
             };
-            thr.push(e_lower[j] * range_y);
+            thr.push(self.e_lower[j] * sc.range_m);
             w.push(x[n + 1 + m_side + j] - p_prev);
         }
         for j in 0..m_side {
             let p_prev = if j == 0 { 1.0 } else { x[n + 1 + j - 1] };
-            thr.push(e_upper[j] * range_y);
+            thr.push(self.e_upper[j] * sc.range_m);
             w.push(x[n + 1 + j] - p_prev);
         }
         // S' maps y - c to Gamma output: Gamma = S'(y - c), centre value -b.
         let s_inv = DeadZones::new(0.0, -b_m, 1.0, &thr, &w)?;
         let s = s_inv.inverse()?;
         HysteresisModel::modified(
-            offset_v,
-            c,
-            thresholds_v,
+            sc.offset_v,
+            sc.c_m,
+            self.thresholds_v.clone(),
             weights,
             DeadZoneParams {
                 centre_m: s.input_centre_m(),
@@ -345,10 +511,71 @@ pub fn identify(
                 thresholds_m: s.thresholds_m(),
                 weights: s.weights(),
             },
-        )?
-    } else {
-        HysteresisModel::plain(offset_v, c + x[n] * range_y, thresholds_v, weights)?
-    };
+        )
+    }
+
+    /// Squared errors [m^2] of `model` (built from this design) on the
+    /// kept rows `rows`, and the largest |error| [m]: the model's output
+    /// from the plays' states, what running it over the input gives.
+    pub fn errors(&self, model: &PiModel, rows: &[usize]) -> (f64, f64) {
+        let w = model.gamma().weights();
+        let sc = &self.scaling;
+        let (mut sum_sq, mut max_abs) = (0.0f64, 0.0f64);
+        for &k in rows {
+            let gamma: f64 = (0..w.len()).map(|i| w[i] * self.z[(k, i)]).sum();
+            let x = model.output_for_gamma(gamma);
+            let e = x - (sc.c_m + self.y_n[k] * sc.range_m);
+            sum_sq += e * e;
+            max_abs = max_abs.max(e.abs());
+        }
+        (sum_sq, max_abs)
+    }
+}
+
+/// Identify a model from one recorded sweep (ideally decaying minor loops
+/// over the whole range; judge it with [`evaluate`] on a different sweep,
+/// or let [`select`](super::select::select) choose the options by
+/// cross-validation). Displacement must increase with voltage.
+pub fn identify(
+    voltages_v: &[f64],
+    displacements_m: &[f64],
+    options: &IdentifyOptions,
+) -> Result<Identified, HysteresisError> {
+    check_samples(voltages_v, displacements_m)?;
+    let m_side = check_options(options)?;
+    let n = options.n_operators;
+    let (v_lo, v_hi) = min_max(voltages_v);
+    let thresholds_v = thresholds_for(n, 0.5 * (v_hi - v_lo));
+    let k0 = warmup_samples(voltages_v, thresholds_v[n - 1])
+        .ok_or_else(|| HysteresisError::Data("input never covers the thresholds".into()))?;
+    let scaling = Scaling::of(voltages_v, displacements_m, k0)?;
+    let design = Design::new(
+        voltages_v,
+        displacements_m,
+        scaling,
+        n,
+        m_side,
+        options.two_sided,
+        k0,
+        1,
+    );
+    let n_par = design.n_par();
+    let min_rows = (4 * n_par).max(20);
+    if design.rows() < min_rows {
+        return Err(HysteresisError::Data(format!(
+            "{} samples after the {k0}-sample warm-up (need at least {min_rows} for {n_par} \
+             parameters)",
+            design.rows()
+        )));
+    }
+    let all: Vec<usize> = (0..design.rows()).collect();
+    let x = design.fit(
+        &all,
+        options.constraint,
+        options.ridge,
+        options.min_slope_fraction,
+    )?;
+    let mut model = design.model(&x, options.constraint)?;
     let report = evaluate(&model, voltages_v, displacements_m)?;
     model.fit = Some(report);
     Ok(Identified {
@@ -486,7 +713,11 @@ fn clarabel_qp(
         .map_err(|e| HysteresisError::Solver(e.to_string()))?;
     solver.solve();
     match solver.solution.status {
-        SolverStatus::Solved | SolverStatus::AlmostSolved => {}
+        // InsufficientProgress: the tolerances above are tighter than an
+        // ill-conditioned problem allows (a cross-validation fold that barely
+        // excites a play); the iterate is still near the optimum, and the
+        // active-set polish that follows makes it exact or keeps it.
+        SolverStatus::Solved | SolverStatus::AlmostSolved | SolverStatus::InsufficientProgress => {}
         s => return Err(HysteresisError::Solver(format!("Clarabel stopped: {s:?}"))),
     }
     let x = DVector::from_vec(solver.solution.x.clone());

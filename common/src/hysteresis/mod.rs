@@ -7,6 +7,8 @@
 //! - [`model`]: the serialisable model file [`HysteresisModel`] (TOML text).
 //! - [`compensator`]: [`PiCompensator`], the slave's inverse feedforward.
 //! - [`identify`]: constrained least-squares identification and [`evaluate`].
+//! - [`select`]: the model's structure chosen by cross-validation on the
+//!   training data.
 
 pub mod compensator;
 pub mod error;
@@ -14,13 +16,17 @@ pub mod identify;
 pub mod model;
 pub mod modified;
 pub mod pi;
+pub mod select;
 
 pub use compensator::PiCompensator;
 pub use error::HysteresisError;
-pub use identify::{evaluate, identify, warmup_samples, Identified, IdentifyOptions};
+pub use identify::{
+    evaluate, identify, warmup_samples, Identified, IdentifyOptions, WeightConstraint,
+};
 pub use model::{DeadZoneParams, FitReport, HysteresisModel, ModelKind, MODEL_FORMAT_VERSION};
 pub use modified::{DeadZones, MAX_DEAD_ZONES_PER_SIDE};
 pub use pi::{play, PiInverse, PiModel, PiOperator, MAX_OPERATORS};
+pub use select::{select, Candidate, CvScore, SelectOptions, Selection};
 
 /// Inverse-hysteresis feedforward as the slave controller sees it: given the
 /// displacement wanted now, the amplifier voltage that produces it.
