@@ -33,7 +33,9 @@ use crate::runner::metrics::ErrorStats;
 use crate::runner::summary::pct_of_samples;
 use crate::runner::{PreparedRun, RunError, RunOutput, RunRequest, Scenario};
 use serde::Serialize;
+use std::sync::Mutex;
 use teleop_common::config::Config;
+use teleop_common::protocol::handshake::Certification;
 use teleop_common::protocol::messages::HoldCause;
 use teleop_common::stability::as_built::AsBuiltCheck;
 use teleop_common::stability::{check_stability, StabilityReport};
@@ -752,6 +754,9 @@ pub struct Lab {
     stability: StabilityReport,
     as_built: AsBuiltCheck,
     rule: Rule,
+    /// The handshake's certificate per round trip run (by its bits): every
+    /// case has the lab's config, so two are enough for the whole grid.
+    certificates: Mutex<Vec<(u64, Certification)>>,
 }
 
 impl Lab {
@@ -839,6 +844,7 @@ impl Lab {
             stability,
             as_built,
             rule: Rule::default(),
+            certificates: Mutex::new(Vec::new()),
         };
         // Every case must leave a quiet part to judge.
         if let Some(d) = lab.request.duration_s {
@@ -1023,7 +1029,10 @@ impl Lab {
         let Some(fit) = &self.fit else {
             return Err(input("model", "not identified"));
         };
-        match prepared.execute_with(fit) {
+        match self
+            .certificate(&prepared, round_trip_s)
+            .and_then(|c| prepared.execute_certified(fit, &c))
+        {
             Ok(out) => Ok(self.judge(t, round_trip_s, &e, duration_s, windows, &out)),
             Err(RunError::NotParked { why, cause }) => {
                 let (k, b) = t.grip();
@@ -1170,6 +1179,21 @@ impl Lab {
             windows,
             channels,
         }
+    }
+
+    /// The certificate of a case's run, computed once per round trip.
+    fn certificate(&self, run: &PreparedRun, round_trip_s: f64) -> Result<Certification, RunError> {
+        let key = round_trip_s.to_bits();
+        let mut cache = self
+            .certificates
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some((_, c)) = cache.iter().find(|(k, _)| *k == key) {
+            return Ok(c.clone());
+        }
+        let c = run.certificate()?;
+        cache.push((key, c.clone()));
+        Ok(c)
     }
 
     /// Every case in order, one at a time; `each` sees each report as it

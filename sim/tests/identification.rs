@@ -18,7 +18,8 @@ use clarabel::solver::{
     DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, SupportedConeT,
 };
 use teleop_common::hysteresis::{
-    play, select, warmup_samples, HysteresisModel, SelectOptions, Selection,
+    identify, play, select, warmup_samples, HysteresisModel, IdentifyOptions, SelectOptions,
+    Selection,
 };
 use teleop_sim::runner::identification::{record_sweep, SweepRecord};
 use teleop_world::{StageParams, Sweep, WorldParams};
@@ -152,6 +153,9 @@ struct Pair {
     chosen: Selection,
     identify_pct: f64,
     plain_pct: f64,
+    /// `identify`'s fixed choice before the cross-validation (5 plays,
+    /// partial-sum bound), printed for comparison only.
+    fixed_pct: f64,
 }
 
 fn pairs(stage: StageParams) -> Vec<Pair> {
@@ -175,6 +179,16 @@ fn pairs(stage: StageParams) -> Vec<Pair> {
         )
         .unwrap();
         let plain = nnls_pi(train, 5);
+        let fixed = identify(
+            &train.voltage_v,
+            &train.position_m,
+            &IdentifyOptions {
+                n_operators: 5,
+                ..IdentifyOptions::default()
+            },
+        )
+        .unwrap()
+        .model;
         for (j, test) in recs.iter().enumerate() {
             // A different shape: the other draw of ramps is the same shape.
             if j == i || (i == 2 && j == 3) {
@@ -187,6 +201,7 @@ fn pairs(stage: StageParams) -> Vec<Pair> {
                 chosen: chosen.clone(),
                 identify_pct,
                 plain_pct,
+                fixed_pct,
             });
         }
     }
@@ -194,7 +209,7 @@ fn pairs(stage: StageParams) -> Vec<Pair> {
         let c = p.chosen.chosen.candidate;
         eprintln!(
             "{:>15} -> {:<26} identify {:.3}% ({} plays, {} dead zones/side, {}, ridge {:e}; \
-             CV {:.3}%), plain NNLS 5 {:.3}%",
+             CV {:.3}%), plain NNLS 5 {:.3}%, fixed 5 plays {:.3}%",
             p.train,
             p.test,
             p.identify_pct,
@@ -203,7 +218,8 @@ fn pairs(stage: StageParams) -> Vec<Pair> {
             c.constraint.name(),
             c.ridge,
             p.chosen.chosen.cv_rms_pct.unwrap(),
-            p.plain_pct
+            p.plain_pct,
+            p.fixed_pct
         );
     }
     out

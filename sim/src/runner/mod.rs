@@ -38,6 +38,7 @@ use summary::{pct_of_peak, pct_of_samples, Figures, HoldSummary, StabilitySummar
 use teleop_common::config::{Config, ConfigError};
 use teleop_common::control::ControlError;
 use teleop_common::hysteresis::{HysteresisError, HysteresisModel, IdentifyOptions};
+use teleop_common::protocol::handshake::Certification;
 use teleop_common::stability::StabilityError;
 use teleop_world::{WorldError, WorldParams};
 
@@ -279,7 +280,44 @@ impl PreparedRun {
     /// [`model_fit`]: PreparedRun::model_fit
     pub fn execute_with(&self, fit: &ModelFit) -> Result<RunOutput, RunError> {
         if self.scenario.is_teleoperated() {
-            self.execute_teleop(fit)
+            self.execute_teleop(fit, &self.certificate()?)
+        } else {
+            self.execute_open_loop(fit)
+        }
+    }
+
+    /// The handshake's certificate for T1 + T2 as the measured round trip
+    /// (`teleop_common::protocol::handshake`): the T a live server would
+    /// certify, and its check. It depends on the config and the round trip
+    /// only; the termination lab, a hundred runs of one config at two round
+    /// trips, spent 70% of its time recomputing it, so it computes it once
+    /// per round trip and runs each case with [`execute_certified`].
+    ///
+    /// [`execute_certified`]: PreparedRun::execute_certified
+    pub fn certificate(&self) -> Result<Certification, RunError> {
+        Ok(self.config.pair().certify(Some(self.t1_s + self.t2_s))?)
+    }
+
+    /// [`execute_with`](PreparedRun::execute_with) with the certificate
+    /// [`certificate`](PreparedRun::certificate) gave for a run of the same
+    /// config; one made for another round trip is refused.
+    pub fn execute_certified(
+        &self,
+        fit: &ModelFit,
+        certificate: &Certification,
+    ) -> Result<RunOutput, RunError> {
+        let round_trip = self.t1_s + self.t2_s;
+        if certificate.measured_rtt_p99_s != Some(round_trip) {
+            return Err(RunError::Setting {
+                key: "--t1/--t2".into(),
+                why: format!(
+                    "the certificate given is for a round trip of {:?} s, the run's is {round_trip} s",
+                    certificate.measured_rtt_p99_s
+                ),
+            });
+        }
+        if self.scenario.is_teleoperated() {
+            self.execute_teleop(fit, certificate)
         } else {
             self.execute_open_loop(fit)
         }
@@ -375,14 +413,11 @@ impl PreparedRun {
         })
     }
 
-    fn execute_teleop(&self, fit: &ModelFit) -> Result<RunOutput, RunError> {
+    fn execute_teleop(&self, fit: &ModelFit, cert: &Certification) -> Result<RunOutput, RunError> {
         let cfg = &self.config;
-        // The handshake's own model, with T1 + T2 as the measured round trip:
-        // the T a live server would certify, and its check.
-        let pair = cfg.pair();
-        let hold_s = pair.exchange_hold_delay_s();
+        let hold_s = cfg.pair().exchange_hold_delay_s();
         let round_trip = self.t1_s + self.t2_s;
-        let cert = pair.certify(Some(round_trip))?;
+        let cert = cert.clone();
         let certified = cert.passes();
         let tolerated_delay_s = cert.max_delay_s;
         let certified_delay_s = cert.certified_delay_s;
