@@ -64,12 +64,13 @@ fn nnls_pi(train: &SweepRecord, n: usize) -> HysteresisModel {
             }
         }
     }
+    // The upper triangle (Clarabel takes P upper triangular).
     let (mut pi, mut pj, mut pv) = (vec![], vec![], vec![]);
-    for j in 0..p {
-        for i in 0..=j {
+    for (i, h_row) in h.iter().enumerate() {
+        for (j, &hij) in h_row.iter().enumerate().skip(i) {
             pi.push(i);
             pj.push(j);
-            pv.push(h[i][j]);
+            pv.push(hij);
         }
     }
     let pm = CscMatrix::new_from_triplets(p, p, pi, pj, pv);
@@ -195,6 +196,7 @@ fn pairs(stage: StageParams) -> Vec<Pair> {
                 continue;
             }
             let [identify_pct, plain_pct] = held_out_rms([&chosen.identified.model, &plain], test);
+            let [fixed_pct, _] = held_out_rms([&fixed, &plain], test);
             out.push(Pair {
                 train: shapes[i].0,
                 test: shapes[j].0,

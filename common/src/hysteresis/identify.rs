@@ -283,6 +283,13 @@ impl Scaling {
     }
 }
 
+/// Which samples a [`Design`] keeps: every `stride`-th from `k0` on.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct KeptRows {
+    pub k0: usize,
+    pub stride: usize,
+}
+
 /// The regressors of one model structure (plays, dead zones) on the
 /// samples kept for fitting: every `stride`-th sample from `k0` on. The
 /// plays run over every sample from the start (their state is the input's
@@ -310,8 +317,7 @@ impl Design {
         n: usize,
         m_side: usize,
         two_sided: bool,
-        k0: usize,
-        stride: usize,
+        kept: KeptRows,
     ) -> Design {
         let thresholds_v = thresholds_for(n, scaling.half_v);
         let e_upper: Vec<f64> = (1..=m_side)
@@ -322,7 +328,7 @@ impl Design {
         } else {
             Vec::new()
         };
-        let stride = stride.max(1);
+        let (k0, stride) = (kept.k0, kept.stride.max(1));
         let rows = (voltages_v.len().saturating_sub(k0)).div_ceil(stride);
         let mut z_rows = DMatrix::<f64>::zeros(rows, n);
         let mut y_n = Vec::with_capacity(rows);
@@ -333,7 +339,7 @@ impl Design {
             for (zi, &r) in z.iter_mut().zip(&thresholds_v) {
                 *zi = play(*zi, u, r);
             }
-            if k < k0 || (k - k0) % stride != 0 {
+            if k < k0 || !(k - k0).is_multiple_of(stride) {
                 continue;
             }
             for i in 0..n {
@@ -556,8 +562,7 @@ pub fn identify(
         n,
         m_side,
         options.two_sided,
-        k0,
-        1,
+        KeptRows { k0, stride: 1 },
     );
     let n_par = design.n_par();
     let min_rows = (4 * n_par).max(20);

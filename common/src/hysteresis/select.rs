@@ -22,7 +22,7 @@ use serde::Serialize;
 use super::error::HysteresisError;
 use super::identify::{
     check_options, check_samples, identify, min_max, thresholds_for, warmup_samples, Design,
-    Identified, IdentifyOptions, Scaling, WeightConstraint,
+    Identified, IdentifyOptions, KeptRows, Scaling, WeightConstraint,
 };
 use super::modified::MAX_DEAD_ZONES_PER_SIDE;
 use super::pi::MAX_OPERATORS;
@@ -218,8 +218,7 @@ pub fn select(
                 n,
                 m,
                 options.two_sided,
-                k0,
-                stride,
+                KeptRows { k0, stride },
             );
             let rows = design.rows();
             let block = |j: usize| (j * rows / folds)..((j + 1) * rows / folds);
