@@ -30,7 +30,7 @@ pub use scenario::{RunSettings, Scenario, RUN_KEYS, SCENARIO_NAMES};
 pub use summary::Summary;
 pub use teleop::{Parked, Teleop, TeleopSample, TeleopSetup};
 
-use crate::record::{write_csv, Row};
+use crate::record::{record_buffer, write_csv, Row};
 use figures::Scales;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
 use std::path::{Path, PathBuf};
@@ -38,6 +38,7 @@ use summary::{pct_of_peak, pct_of_samples, Figures, HoldSummary, StabilitySummar
 use teleop_common::config::{Config, ConfigError};
 use teleop_common::control::ControlError;
 use teleop_common::hysteresis::{HysteresisError, HysteresisModel, IdentifyOptions};
+use teleop_common::protocol::handshake::Certification;
 use teleop_common::stability::StabilityError;
 use teleop_world::{WorldError, WorldParams};
 
@@ -279,7 +280,44 @@ impl PreparedRun {
     /// [`model_fit`]: PreparedRun::model_fit
     pub fn execute_with(&self, fit: &ModelFit) -> Result<RunOutput, RunError> {
         if self.scenario.is_teleoperated() {
-            self.execute_teleop(fit)
+            self.execute_teleop(fit, &self.certificate()?)
+        } else {
+            self.execute_open_loop(fit)
+        }
+    }
+
+    /// The handshake's certificate for T1 + T2 as the measured round trip
+    /// (`teleop_common::protocol::handshake`): the T a live server would
+    /// certify, and its check. It depends on the config and the round trip
+    /// only; the termination lab, a hundred runs of one config at two round
+    /// trips, spent 70% of its time recomputing it, so it computes it once
+    /// per round trip and runs each case with [`execute_certified`].
+    ///
+    /// [`execute_certified`]: PreparedRun::execute_certified
+    pub fn certificate(&self) -> Result<Certification, RunError> {
+        Ok(self.config.pair().certify(Some(self.t1_s + self.t2_s))?)
+    }
+
+    /// [`execute_with`](PreparedRun::execute_with) with the certificate
+    /// [`certificate`](PreparedRun::certificate) gave for a run of the same
+    /// config; one made for another round trip is refused.
+    pub fn execute_certified(
+        &self,
+        fit: &ModelFit,
+        certificate: &Certification,
+    ) -> Result<RunOutput, RunError> {
+        let round_trip = self.t1_s + self.t2_s;
+        if certificate.measured_rtt_p99_s != Some(round_trip) {
+            return Err(RunError::Setting {
+                key: "--t1/--t2".into(),
+                why: format!(
+                    "the certificate given is for a round trip of {:?} s, the run's is {round_trip} s",
+                    certificate.measured_rtt_p99_s
+                ),
+            });
+        }
+        if self.scenario.is_teleoperated() {
+            self.execute_teleop(fit, certificate)
         } else {
             self.execute_open_loop(fit)
         }
@@ -375,14 +413,11 @@ impl PreparedRun {
         })
     }
 
-    fn execute_teleop(&self, fit: &ModelFit) -> Result<RunOutput, RunError> {
+    fn execute_teleop(&self, fit: &ModelFit, cert: &Certification) -> Result<RunOutput, RunError> {
         let cfg = &self.config;
-        // The handshake's own model, with T1 + T2 as the measured round trip:
-        // the T a live server would certify, and its check.
-        let pair = cfg.pair();
-        let hold_s = pair.exchange_hold_delay_s();
+        let hold_s = cfg.pair().exchange_hold_delay_s();
         let round_trip = self.t1_s + self.t2_s;
-        let cert = pair.certify(Some(round_trip))?;
+        let cert = cert.clone();
         let certified = cert.passes();
         let tolerated_delay_s = cert.max_delay_s;
         let certified_delay_s = cert.certified_delay_s;
@@ -413,22 +448,14 @@ impl PreparedRun {
             park_s: self.settings.park_s,
         })?;
         let n = (self.settings.duration_s * cfg.slave.rate_hz).round() as usize;
-        let mut rows = Vec::with_capacity(n);
-        let mut clipped = Vec::with_capacity(n);
-        let mut master = Vec::with_capacity(n);
-        let mut f = Figures::default();
         let kf = cfg.scaling.force;
         let watch = clock::Stopwatch::start();
-        for _ in 0..n {
-            let smp = lp.step();
-            accumulate(&mut f, &smp, kf);
-            clipped.push(Clipped {
-                voltage: smp.saturated,
-                torque: smp.master_saturated,
-            });
-            master.push(smp.master_scaled_m);
-            rows.push(smp.row);
-        }
+        let Session {
+            rows,
+            clipped,
+            master,
+            figures: f,
+        } = run_session(&mut lp, n, kf);
         let (wall_s, cpu_s) = watch.elapsed();
         let ramped_down = lp.shut_down();
         let mut s = self.base_summary(fit);
@@ -488,6 +515,38 @@ impl PreparedRun {
             parking_warning,
         })
     }
+}
+
+/// What the session's loop recorded: one entry per slave sample.
+struct Session {
+    rows: Vec<Row>,
+    clipped: Vec<Clipped>,
+    master: Vec<f64>,
+    figures: Figures,
+}
+
+/// The session's `n` slave samples, recorded: what `realtime_factor`
+/// times. Never inlined, so that a profile (perf, callgrind's
+/// `--toggle-collect=*run_session*`) names the loop.
+#[inline(never)]
+fn run_session(lp: &mut Teleop, n: usize, kf: f64) -> Session {
+    let mut s = Session {
+        rows: record_buffer(n),
+        clipped: record_buffer(n),
+        master: record_buffer(n),
+        figures: Figures::default(),
+    };
+    for _ in 0..n {
+        let smp = lp.step();
+        accumulate(&mut s.figures, &smp, kf);
+        s.clipped.push(Clipped {
+            voltage: smp.saturated,
+            torque: smp.master_saturated,
+        });
+        s.master.push(smp.master_scaled_m);
+        s.rows.push(smp.row);
+    }
+    s
 }
 
 /// One teleoperated sample into the figures.
