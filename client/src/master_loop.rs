@@ -198,7 +198,7 @@ impl<D: ClientDevice> MasterLoop<D> {
             s.puncture_felt_s = self.device.puncture_felt_s();
         }
         s.task_done = self.device.task_done();
-        if let Some(sink) = &self.io.record {
+        if let Some(sink) = &mut self.io.record {
             sink.push(Row {
                 t_s: t,
                 unix_s: self.unix_offset_s.map(|o| now + o),

@@ -34,7 +34,7 @@ use teleop_net::pubsub::{
     watch_liveliness, Liveness, StatePublisher, STATE_QUEUE_DEPTH,
 };
 use teleop_net::query::{serve_probes, wait_for_queryable};
-use teleop_net::record::Recorder;
+use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
 use teleop_net::rt_loop::{spawn_loop, LoopConfig, LoopHandle};
 use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
@@ -189,9 +189,12 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let (snapshot_tx, snapshot_rx) = latest::<ClientSnapshot>();
     let stop = Arc::new(AtomicBool::new(false));
     let token = Arc::new(AtomicU64::new(accept.session_token));
-    let recorder = match &args.record {
-        Some(p) => Some(Recorder::<Row>::create(p, 30_000)?),
-        None => None,
+    let (recorder, record) = match &args.record {
+        Some(p) => {
+            let (r, sink) = Recorder::<Row>::create(p, RECORD_QUEUE_ROWS, &cfg.record)?;
+            (Some(r), Some(sink))
+        }
+        None => (None, None),
     };
     let keyboard = device.keyboard_target();
     let io = MasterIo {
@@ -200,11 +203,13 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         snapshot_tx,
         stop: stop.clone(),
         token: token.clone(),
-        record: recorder.as_ref().map(|r| r.sink()),
+        record,
     };
     let mut handle = spawn_master_loop(&args, &cfg, device, io, clock)?;
     let timing_rx = std::mem::replace(&mut handle.timing, latest().1);
-    let pump = tokio::spawn(publisher.pump_queue(master_rx));
+    let pump = publisher
+        .spawn_pump_queue(master_rx, 1.0 / cfg.link.rate_hz)
+        .context("cannot start the master-state publisher")?;
 
     let SessionEnd {
         stop_reason,
@@ -228,6 +233,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
             keyboard,
             dashboard,
             logs,
+            record: recorder.as_ref().map(|r| r.health()),
         },
         &subscriber,
         &handle,
@@ -237,6 +243,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     .await?;
     info!("stopping ({stop_reason})");
     stop.store(true, Ordering::Relaxed);
+    tokio::spawn(impatient_ctrl_c());
     let report = tokio::task::spawn_blocking(move || handle.join())
         .await
         .map_err(|e| anyhow!("joining the master loop: {e}"))?
@@ -247,14 +254,12 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     if let Some(s) = snapshots.take_new() {
         snap = *s;
     }
-    if tokio::time::timeout(Duration::from_secs(2), pump)
-        .await
-        .is_err()
-    {
+    if pump.finish(Duration::from_secs(2)).await.is_none() {
         warn!("the master-state publisher did not finish within 2 s");
     }
     probes.abort();
-    summary.record = teleop_net::record::finish_optional(recorder)?;
+    // Whatever became of the record, the summary is written.
+    summary.record = teleop_net::record::finish_optional(recorder);
     let link = subscriber.summary(clock.now_s());
     drop(subscriber);
     summary::ended(
@@ -269,6 +274,23 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         warn!("closing the zenoh session: {e}");
     }
     Ok(summary)
+}
+
+/// Ctrl-C while the client stops (the loop's last ticks, the record, the
+/// summary): the second says so, the third exits at once, without the
+/// summary (the record is whole up to its writer's last poll).
+async fn impatient_ctrl_c() {
+    for presses in 2.. {
+        if tokio::signal::ctrl_c().await.is_err() {
+            return;
+        }
+        if presses == 2 {
+            warn!("Ctrl-C again: still stopping; a third Ctrl-C exits at once");
+        } else {
+            eprintln!("teleop-client: third Ctrl-C, exiting at once");
+            std::process::exit(130);
+        }
+    }
 }
 
 /// The master controller and its loop thread (which ends by itself after

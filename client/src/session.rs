@@ -60,6 +60,8 @@ pub struct SessionIo {
     /// Run the dashboard (else the status line).
     pub dashboard: bool,
     pub logs: LogRouter,
+    /// The record's writer (`--record`), for the status.
+    pub record: Option<teleop_net::record::RecordHealth>,
 }
 
 /// How the session ended.
@@ -448,6 +450,7 @@ impl Session<'_> {
                 certified_delay_s: Some(self.current.certified_delay_s),
                 driver: Some(self.summary.driver.clone()),
                 message: None,
+                recording: self.io.record.as_ref().and_then(|r| r.status_text()),
             };
             if let Err(e) = publish_status(&self.io.status_pub, &status).await {
                 warn!("status: {e:#}");

@@ -7,7 +7,7 @@ use crate::master_loop::ClientSnapshot;
 use std::io::{self, Write};
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
 pub use teleop_common::report::{ClientSummary, HandshakeOutcome, RecordInfo};
-use teleop_net::summary_text::{link_line, loop_line, opt};
+use teleop_net::summary_text::{link_line, loop_line, opt, record_line};
 
 /// The session's end into the summary: the loop's last snapshot and
 /// timing, the slave-state stream as the subscriber saw it.
@@ -92,13 +92,7 @@ pub fn print_text(s: &ClientSummary, out: &mut dyn Write) -> io::Result<()> {
         opt(s.puncture_felt_s, 1.0, "s")
     )?;
     if let Some(r) = &s.record {
-        writeln!(
-            out,
-            "  record: {} ({} rows, {} dropped)",
-            r.path.display(),
-            r.rows_written,
-            r.rows_dropped
-        )?;
+        writeln!(out, "{}", record_line(r))?;
     }
     Ok(())
 }

@@ -2,8 +2,11 @@
 //! global allocator counts the allocations made *on the loop's thread*
 //! while many ticks of the real `MasterLoop::tick` run on the simulated
 //! handle and hand, opened through the driver registry as the client opens
-//! them (a `Box<dyn ClientDevice>`), with slave states arriving at the link rate and
-//! records pushed, then with the slave silent, and the last tick.
+//! them (a `Box<dyn ClientDevice>`), across 20 sessions (a new token each, as
+//! a re-engagement sets it), each with slave states arriving at the link
+//! rate, then a Hold (the server's states saying so, or the slave silent,
+//! in turn), records pushed, and the last tick. The first session is the
+//! warm-up.
 //!
 //!   cargo test -p teleop-client --release --test no_alloc
 
@@ -19,7 +22,7 @@ use teleop_common::site::master::MasterSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
 use teleop_net::handoff::{latest, queue, LatestWriter};
 use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
-use teleop_net::record::Recorder;
+use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
 use teleop_net::rt_loop::{Flow, Tick};
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -52,8 +55,9 @@ fn master_tick_does_not_allocate_after_warm_up() {
     let stop = Arc::new(AtomicBool::new(false));
     let path =
         std::env::temp_dir().join(format!("teleop-no-alloc-client-{}.csv", std::process::id()));
-    let recorder = Recorder::<Row>::create(&path, 1 << 17).unwrap();
-    let token = 0x99;
+    let (recorder, record) =
+        Recorder::<Row>::create(&path, RECORD_QUEUE_ROWS, &cfg.record).unwrap();
+    let token = Arc::new(AtomicU64::new(0x99));
     let link_every = (cfg.master.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64;
     let params = MasterLoopParams {
         link_every,
@@ -64,8 +68,8 @@ fn master_tick_does_not_allocate_after_warm_up() {
         master_tx,
         snapshot_tx,
         stop: stop.clone(),
-        token: Arc::new(AtomicU64::new(token)),
-        record: Some(recorder.sink()),
+        token: token.clone(),
+        record: Some(record),
     };
     // With wall-clock stamps, as the live client runs it.
     let mut lp = MasterLoop::new(params, site, device, io).with_unix_offset(Some(1.8e9));
@@ -84,7 +88,11 @@ fn master_tick_does_not_allocate_after_warm_up() {
         flow
     };
     let mut h = HeaderBuilder::new();
-    let mut slave = |tx: &mut LatestWriter<Received<SlaveState>>, t: f64, i: u64| {
+    let mut slave = |tx: &mut LatestWriter<Received<SlaveState>>,
+                     token: u64,
+                     state: ServerState,
+                     t: f64,
+                     i: u64| {
         let msg = SlaveState {
             header: h.next(t),
             session_token: token,
@@ -94,7 +102,7 @@ fn master_tick_does_not_allocate_after_warm_up() {
             voltage_v: 40.0,
             sliding_s: 0.0,
             pest_n: 0.0,
-            server_state: ServerState::Engaged,
+            server_state: state,
             hold_cause: None,
         };
         tx.write(Received {
@@ -103,54 +111,86 @@ fn master_tick_does_not_allocate_after_warm_up() {
             rtt_s: Some(300e-6),
         });
     };
-    // Warm-up.
-    for i in 0..5000u64 {
-        if i.is_multiple_of(link_every) {
-            slave(&mut slave_tx, k as f64 * period, i);
+    // 20 sessions of 0.3 s engaged and 0.1 s held; session 0 is the warm-up.
+    let sessions = 20u64;
+    let (mut with_slave, mut held) = (0, 0);
+    for n in 0..sessions {
+        let session_token = 0x99 + n;
+        token.store(session_token, Ordering::Relaxed);
+        for i in 0..3000u64 {
+            if i.is_multiple_of(link_every) {
+                slave(
+                    &mut slave_tx,
+                    session_token,
+                    ServerState::Engaged,
+                    k as f64 * period,
+                    i,
+                );
+            }
+            let a = allocations_in(|| {
+                tick(&mut lp, &mut k);
+            });
+            with_slave += if n > 0 { a } else { 0 };
+            while master_rx.pop().is_some() {}
+            snap_rx.take_new();
         }
-        tick(&mut lp, &mut k);
-        while master_rx.pop().is_some() {}
-        snap_rx.take_new();
-    }
-    // Measured: 3 s with slave states, then 2 s with the slave silent.
-    let mut with_slave = 0;
-    for i in 0..30_000u64 {
-        if i.is_multiple_of(link_every) {
-            slave(&mut slave_tx, k as f64 * period, i);
+        let s = *lp.snapshot();
+        assert_eq!(
+            s.server_state,
+            Some(ServerState::Engaged),
+            "session {n}: {s:?}"
+        );
+        // Even sessions: the server says Hold; odd ones: the slave goes silent.
+        let says_hold = n % 2 == 0;
+        for i in 0..1000u64 {
+            if says_hold && i.is_multiple_of(link_every) {
+                slave(
+                    &mut slave_tx,
+                    session_token,
+                    ServerState::Hold,
+                    k as f64 * period,
+                    i,
+                );
+            }
+            let a = allocations_in(|| {
+                tick(&mut lp, &mut k);
+            });
+            held += if n > 0 { a } else { 0 };
+            while master_rx.pop().is_some() {}
+            snap_rx.take_new();
         }
-        with_slave += allocations_in(|| {
-            tick(&mut lp, &mut k);
-        });
-        while master_rx.pop().is_some() {}
-        snap_rx.take_new();
+        if says_hold {
+            assert_eq!(
+                lp.snapshot().server_state,
+                Some(ServerState::Hold),
+                "session {n}"
+            );
+        }
     }
     let s = *lp.snapshot();
     assert!(s.slave.messages > 3000, "{s:?}");
-    assert_eq!(s.server_state, Some(ServerState::Engaged));
-    let mut silent = 0;
-    for _ in 0..20_000u64 {
-        silent += allocations_in(|| {
-            tick(&mut lp, &mut k);
-        });
-    }
     stop.store(true, Ordering::Relaxed);
     let mut flow = Flow::Continue;
     let last = allocations_in(|| flow = tick(&mut lp, &mut k));
     assert_eq!(flow, Flow::Stop);
     assert!(lp.snapshot().finished);
     drop(lp);
-    let summary = recorder.finish().unwrap();
+    let summary = recorder.finish();
     std::fs::remove_file(&path).ok();
     println!(
-        "allocations: with slave states {with_slave} in 30000 ticks, slave silent {silent} in \
-         20000, last tick {last}; rows written {}, dropped {}",
+        "allocations: engaged {with_slave} in 19 x 3000 ticks, held {held} in 19 x 1000, \
+         last tick {last}; rows written {}, dropped {}",
         summary.rows_written, summary.rows_dropped
     );
     assert_eq!(
         with_slave, 0,
         "the tick allocated with slave states arriving"
     );
-    assert_eq!(silent, 0, "the tick allocated with the slave silent");
+    assert_eq!(
+        held, 0,
+        "the tick allocated in a Hold or with the slave silent"
+    );
     assert_eq!(last, 0, "the last tick allocated");
+    assert_eq!(summary.error, None);
     assert!(summary.rows_written > 50_000);
 }

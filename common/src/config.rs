@@ -206,6 +206,43 @@ fn default_max_client_delay_s() -> f64 {
     1.0
 }
 
+/// How the sites write their records (`--record`): a bounded batch per
+/// write and a bounded time to the disk, so that a crash loses little and
+/// never leaves a torn row (net/src/record.rs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordConfig {
+    /// Most rows the writer serialises into one write [rows]: bounds the
+    /// writer's buffer and the time it spends between two writes.
+    #[serde(default = "default_batch_rows")]
+    pub batch_rows: usize,
+    /// Longest time between two fsyncs of the record [s]: what a power cut
+    /// can lose (a killed process loses only the rows of the writer's last
+    /// poll, 10 ms, whatever this is).
+    #[serde(default = "default_fsync_interval_s")]
+    pub fsync_interval_s: f64,
+}
+
+/// Default of `record.batch_rows`: 0.1 s of a 10 kHz loop, about 20 KB.
+fn default_batch_rows() -> usize {
+    1000
+}
+
+/// Default of `record.fsync_interval_s`: rows on the disk within 100 ms of
+/// their sample with the writer's 10 ms poll and an fsync's own time.
+fn default_fsync_interval_s() -> f64 {
+    0.05
+}
+
+impl Default for RecordConfig {
+    fn default() -> Self {
+        Self {
+            batch_rows: default_batch_rows(),
+            fsync_interval_s: default_fsync_interval_s(),
+        }
+    }
+}
+
 /// Everything the control system needs, loaded once.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -216,11 +253,20 @@ pub struct Config {
     pub scaling: ScalingConfig,
     pub filters: FiltersConfig,
     pub link: LinkConfig,
+    /// The records' batching and syncing; optional in a file (defaults).
+    #[serde(default)]
+    pub record: RecordConfig,
     /// Parameters of the simulated world (stage truth, cell, operator);
     /// validated by teleop-sim, which owns their meaning.
     #[serde(default, skip_serializing_if = "toml::Table::is_empty")]
     pub world: toml::Table,
 }
+
+/// Largest `record.batch_rows`: 10 s of a 10 kHz loop in one write.
+const MAX_BATCH_ROWS: usize = 100_000;
+/// Largest `record.fsync_interval_s` [s]: beyond it a power cut would lose
+/// more than a short experiment.
+const MAX_FSYNC_INTERVAL_S: f64 = 10.0;
 
 /// The built-in presets, in the order they are listed.
 pub const PRESET_NAMES: [&str; 3] = ["paper", "loopback", "wan"];
@@ -415,6 +461,24 @@ impl Config {
                 "link.delay_excess_fraction",
                 l.delay_excess_fraction,
                 "must be >= 0 and < 1 (0: any time above T holds)",
+            ));
+        }
+        let r = &self.record;
+        if !(1..=MAX_BATCH_ROWS).contains(&r.batch_rows) {
+            return Err(range(
+                "record.batch_rows",
+                r.batch_rows as f64,
+                &format!("must be between 1 and {MAX_BATCH_ROWS} rows"),
+            ));
+        }
+        if !(r.fsync_interval_s.is_finite()
+            && r.fsync_interval_s > 0.0
+            && r.fsync_interval_s <= MAX_FSYNC_INTERVAL_S)
+        {
+            return Err(range(
+                "record.fsync_interval_s",
+                r.fsync_interval_s,
+                &format!("must be > 0 and at most {MAX_FSYNC_INTERVAL_S} s"),
             ));
         }
         Ok(())
@@ -825,6 +889,39 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("gama"), "{err}");
+    }
+
+    #[test]
+    fn the_record_section_is_optional_and_its_keys_are_checked_by_name() {
+        // A file written before the section existed still loads, with the
+        // defaults the preset states.
+        let paper = preset_text("paper").unwrap();
+        let (before, _) = paper.split_once("[record]").unwrap();
+        let old = Config::from_toml_str(before).unwrap();
+        assert_eq!(old.record, RecordConfig::default());
+        assert_eq!(Config::preset("paper").unwrap().record, old.record);
+        let lb = Config::preset("loopback").unwrap();
+        for (set, key) in [
+            ("record.batch_rows=0", "record.batch_rows"),
+            ("record.fsync_interval_s=0", "record.fsync_interval_s"),
+            ("record.fsync_interval_s=60", "record.fsync_interval_s"),
+        ] {
+            let err = lb
+                .with_overrides(&[set.to_string()])
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(key), "{set}: {err}");
+        }
+        let ok = lb
+            .with_overrides(&[
+                "record.batch_rows=50".into(),
+                "record.fsync_interval_s=0.01".into(),
+            ])
+            .unwrap();
+        assert_eq!(
+            (ok.record.batch_rows, ok.record.fsync_interval_s),
+            (50, 0.01)
+        );
     }
 
     #[test]

@@ -18,8 +18,17 @@ use std::path::PathBuf;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RecordInfo {
     pub path: PathBuf,
+    /// Rows in the file, every one whole.
     pub rows_written: u64,
+    /// Rows lost because the writer fell behind the loop (queue full).
     pub rows_dropped: u64,
+    /// Rows the loop produced after the recording stopped on an error.
+    #[serde(default)]
+    pub rows_unrecorded: u64,
+    /// Why the recording stopped before the end (a full disk, a file-size
+    /// limit); the control went on without it.
+    #[serde(default)]
+    pub error: Option<String>,
 }
 
 /// Where the server's hysteresis model came from.
@@ -248,6 +257,8 @@ mod tests {
             path: "c.csv".into(),
             rows_written: 3,
             rows_dropped: 0,
+            rows_unrecorded: 2,
+            error: Some("cannot write c.csv: no space left on device".into()),
         });
         let text = serde_json::to_string(&s).unwrap();
         assert!(text.contains("\"handshake\":\"no_server\""), "{text}");

@@ -15,12 +15,14 @@
 //!   publishers: express, RealTime, Drop.
 //! - `raw-default`: the same with zenoh's default QoS (express off, Data).
 //! - `project`: `Encoder` + `StatePublisher::send`; `declare_state_subscriber`
-//!   (decode, validate, sequence filter, latest-value handoff); the pong task
-//!   wakes on the handoff, builds a SlaveState with `HeaderBuilder` and sends
-//!   it the same way; the ping task wakes on its handoff.
+//!   (decode, validate, sequence filter, latest-value handoff); the pong
+//!   looks at the handoff every 100 us as a 10 kHz loop does, builds a
+//!   SlaveState with `HeaderBuilder` and sends it the same way; the ping
+//!   looks at its handoff as often.
 //! - `project-pump`: as `project`, but the pong replies the way the loops
-//!   do: it writes the reply into a handoff and `StatePublisher::pump` sends
-//!   it (one more thread hop).
+//!   do: it pushes the reply into a queue that
+//!   `StatePublisher::spawn_pump_queue` sends, polling at the presets'
+//!   1 kHz link rate (one more thread hop).
 //!
 //! Round trip = ping task clock after the reply is in its hands minus before
 //! the put.
@@ -38,7 +40,7 @@ use teleop_common::protocol::auth::{SessionKey, TAG_BYTES};
 use teleop_common::protocol::codec::encode_to_vec;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState};
-use teleop_net::handoff::latest;
+use teleop_net::handoff::{queue, LatestReader};
 use teleop_net::pubsub::{declare_state_subscriber, wait_for_subscribers, StatePublisher};
 use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
@@ -52,6 +54,11 @@ fn bench_keys() -> Arc<SessionKeys> {
 }
 
 const REPLY_TIMEOUT: Duration = Duration::from_millis(200);
+/// The loops read their handoffs once a tick (10 kHz): the bench's readers
+/// look as often, on the real clock.
+const LOOP_PERIOD: Duration = Duration::from_micros(100);
+/// The pump's poll: the presets' link period.
+const PUMP_POLL_S: f64 = 1e-3;
 const KEY_QUIT: &str = "bench/rtt/quit";
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -242,18 +249,21 @@ async fn ping(port: u16, n: usize, rounds: usize, warmup: usize) {
                         let t0 = clock.now_s();
                         let m = master_state(&mut header, t0, k);
                         p.send(&m).await.expect("state send");
+                        let deadline = std::time::Instant::now() + REPLY_TIMEOUT;
                         loop {
-                            match tokio::time::timeout(REPLY_TIMEOUT, rx.changed()).await {
-                                Ok(true) => {
-                                    if let Some(r) = rx.take_new() {
-                                        if r.msg.header.echo_peer_sent_at_s == Some(t0) {
-                                            break Some(clock.now_s() - t0);
-                                        }
-                                    }
-                                }
-                                Ok(false) => panic!("state subscriber closed"),
-                                Err(_) => break None,
+                            if rx
+                                .take_new()
+                                .is_some_and(|r| r.msg.header.echo_peer_sent_at_s == Some(t0))
+                            {
+                                break Some(clock.now_s() - t0);
                             }
+                            if std::time::Instant::now() >= deadline {
+                                break None;
+                            }
+                            // As a loop: blocking this task's worker is
+                            // what a loop thread would do; zenoh runs on
+                            // its own threads.
+                            std::thread::sleep(LOOP_PERIOD);
                         }
                     }
                 };
@@ -376,39 +386,55 @@ async fn pong(port: u16) {
     .await
     .expect("state subscriber");
 
-    // project: wake on the handoff, reply with StatePublisher::send.
-    let t_direct = tokio::spawn(async move {
+    // project: look at the handoff as a loop does, reply with
+    // StatePublisher::send.
+    let quit_flag = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let quitting = quit_flag.clone();
+    let t_direct = std::thread::spawn(move || {
         let mut publisher = direct;
         let mut h = HeaderBuilder::new().with_unix_offset(Some(1.8e9)); // wall stamps, as the live sites send them
-        while rx_direct.changed().await {
-            let Some(r) = rx_direct.take_new().copied() else {
-                continue;
-            };
+        poll_like_a_loop(&mut rx_direct, &quitting, |r| {
             h.on_peer_message(&r.msg.header, r.received_at_s);
             let reply = slave_state(&mut h, clock.now_s(), &r.msg);
-            let _ = publisher.send(&reply).await;
-        }
+            let _ = publisher.send_now(&reply);
+        });
     });
-    // project-pump: wake on the handoff, write the reply into a handoff that
-    // StatePublisher::pump sends (the loops' path).
-    let (mut tx, pump_rx) = latest::<SlaveState>();
-    let t_pump_sender = tokio::spawn(pumped.pump(pump_rx));
-    let t_pump = tokio::spawn(async move {
+    // project-pump: look at the handoff as a loop does, push the reply into
+    // a queue that the pump thread sends (the loops' path).
+    let (mut tx, pump_rx) = queue::<SlaveState>(64);
+    let pump = pumped
+        .spawn_pump_queue(pump_rx, PUMP_POLL_S)
+        .expect("pump thread");
+    let quitting = quit_flag.clone();
+    let t_pump = std::thread::spawn(move || {
         let mut h = HeaderBuilder::new().with_unix_offset(Some(1.8e9)); // wall stamps, as the live sites send them
-        while rx_pump.changed().await {
-            let Some(r) = rx_pump.take_new().copied() else {
-                continue;
-            };
+        poll_like_a_loop(&mut rx_pump, &quitting, |r| {
             h.on_peer_message(&r.msg.header, r.received_at_s);
-            tx.write(slave_state(&mut h, clock.now_s(), &r.msg));
-        }
+            tx.push(slave_state(&mut h, clock.now_s(), &r.msg));
+        });
     });
 
     let quit = session.declare_subscriber(KEY_QUIT).await.expect("quit");
     let _ = quit.recv_async().await;
-    t_direct.abort();
-    t_pump.abort();
-    t_pump_sender.abort();
+    quit_flag.store(true, std::sync::atomic::Ordering::Relaxed);
+    let _ = t_direct.join();
+    let _ = t_pump.join();
+    let _ = pump.finish(Duration::from_secs(2)).await;
     drop((sub_direct, sub_pump, keep));
     let _ = session.close().await;
+}
+
+/// Hand every fresh message of `rx` to `f`, looking every [`LOOP_PERIOD`]
+/// until `quit`.
+fn poll_like_a_loop<T: Copy + Send>(
+    rx: &mut LatestReader<T>,
+    quit: &std::sync::atomic::AtomicBool,
+    mut f: impl FnMut(T),
+) {
+    while !quit.load(std::sync::atomic::Ordering::Relaxed) {
+        if let Some(r) = rx.take_new().copied() {
+            f(r);
+        }
+        std::thread::sleep(LOOP_PERIOD);
+    }
 }

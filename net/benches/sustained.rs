@@ -6,7 +6,7 @@
 //! and the client do): every tick it takes the newest peer state from its
 //! `declare_state_subscriber` handoff, builds the next state with
 //! `HeaderBuilder` (seq +1 per tick) and writes it into a handoff that
-//! `StatePublisher::pump` encodes and puts. This binary is the master side
+//! `StatePublisher::spawn_pump` encodes and puts. This binary is the master side
 //! (listens on tcp/127.0.0.1:<port>); it re-executes itself as the slave
 //! side (connects). RSS comes from /proc/self/statm once a second.
 //!
@@ -290,13 +290,15 @@ async fn side(
                     .unwrap(),
                 "the peer never subscribed"
             );
+            // The pump polls at the stream's rate: one state per loop tick.
             let (mut tx, pump) = if o.use_queue {
                 let (w, r) = queue::<$out>(o.queue_depth);
-                (Tx::Queue(w), tokio::spawn(publisher.pump_queue(r)))
+                (Tx::Queue(w), publisher.spawn_pump_queue(r, cfg.period_s))
             } else {
                 let (w, r) = latest::<$out>();
-                (Tx::Latest(w), tokio::spawn(publisher.pump(r)))
+                (Tx::Latest(w), publisher.spawn_pump(r, cfg.period_s))
             };
+            let pump = pump.expect("pump thread");
             let mut h = HeaderBuilder::new().with_unix_offset(Some(1.8e9)); // wall stamps, as the live sites send them
             let mut end_s = None;
             let handle = spawn_loop(cfg, clock, move |t| {
@@ -325,7 +327,7 @@ async fn side(
             }
             let report = handle.join().expect("loop");
             // The loop's writer is gone: the pump ends.
-            let pumped = pump.await.expect("pump");
+            let pumped = pump.finish(Duration::from_secs(10)).await.expect("pump");
             // Let the peer's last messages arrive.
             tokio::time::sleep(Duration::from_millis(700)).await;
             let link = sub.summary(clock.now_s());

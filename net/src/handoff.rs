@@ -18,11 +18,17 @@
 //! `Clone`). A zenoh callback may run on several threads at once, so that
 //! side wraps its writer in a mutex *on the async side*; the loop side never
 //! touches that lock.
+//!
+//! A write wakes no one: a reader that waits looks again every tick of a
+//! timer it owns (`changed`, or the publisher pumps' own poll at the link
+//! rate, net/src/pubsub.rs). Waking a reader would take a lock and a
+//! system call on the writing thread, a loop thread at SCHED_FIFO
+//! (docs/DESIGN.md, handoffs).
 
 use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::sync::Arc;
-use tokio::sync::Notify;
+use tokio::time::Interval;
 
 const INDEX_MASK: u8 = 0b011;
 const FRESH: u8 = 0b100;
@@ -34,7 +40,6 @@ struct Shared<T> {
     writes: AtomicU64,
     overwritten: AtomicU64,
     writer_gone: AtomicBool,
-    notify: Notify,
 }
 
 // SAFETY: a slot is only accessed by the side that currently owns its index;
@@ -70,7 +75,6 @@ pub fn latest<T: Send>() -> (LatestWriter<T>, LatestReader<T>) {
         writes: AtomicU64::new(0),
         overwritten: AtomicU64::new(0),
         writer_gone: AtomicBool::new(false),
-        notify: Notify::new(),
     });
     (
         LatestWriter {
@@ -86,9 +90,8 @@ pub fn latest<T: Send>() -> (LatestWriter<T>, LatestReader<T>) {
 }
 
 impl<T: Send> LatestWriter<T> {
-    /// Publish `value` as the latest. Wait-free; wakes an async reader
-    /// waiting in [`LatestReader::changed`] (an atomic operation when no
-    /// one waits).
+    /// Publish `value` as the latest. Wait-free: atomics only, no lock,
+    /// no system call, no wake-up.
     pub fn write(&mut self, value: T) {
         // SAFETY: the writer owns slot `self.index` (see `Shared`).
         unsafe { *self.shared.slots[self.index as usize].get() = Some(value) };
@@ -98,7 +101,6 @@ impl<T: Send> LatestWriter<T> {
             self.shared.overwritten.fetch_add(1, Ordering::Relaxed);
         }
         self.shared.writes.fetch_add(1, Ordering::Relaxed);
-        self.shared.notify.notify_one();
     }
 
     /// Values written so far.
@@ -110,7 +112,6 @@ impl<T: Send> LatestWriter<T> {
 impl<T> Drop for LatestWriter<T> {
     fn drop(&mut self) {
         self.shared.writer_gone.store(true, Ordering::Release);
-        self.shared.notify.notify_one();
     }
 }
 
@@ -150,18 +151,19 @@ impl<T: Send> LatestReader<T> {
     }
 
     /// Wait until a new value is available (then read it with
-    /// [`LatestReader::latest`]). Returns `false` once the writer is gone
-    /// and nothing new is left.
-    pub async fn changed(&mut self) -> bool {
+    /// [`LatestReader::latest`]), looking at every tick of `poll`. Returns
+    /// `false` once the writer is gone and nothing new is left.
+    pub async fn changed(&mut self, poll: &mut Interval) -> bool {
         loop {
-            let notified = self.shared.notify.notified();
+            // Gone first: a value written before the drop is still seen.
+            let gone = self.writer_gone();
             if self.has_new() {
                 return true;
             }
-            if self.shared.writer_gone.load(Ordering::Acquire) {
-                return self.has_new();
+            if gone {
+                return false;
             }
-            notified.await;
+            poll.tick().await;
         }
     }
 
@@ -196,10 +198,31 @@ struct QueueShared<T> {
     head: std::sync::atomic::AtomicUsize,
     /// Next slot to write (written by the writer only).
     tail: std::sync::atomic::AtomicUsize,
+    counts: Arc<QueueCounters>,
+    writer_gone: AtomicBool,
+}
+
+#[derive(Default)]
+struct QueueCounters {
     pushed: AtomicU64,
     dropped: AtomicU64,
-    writer_gone: AtomicBool,
-    notify: Notify,
+}
+
+/// A [`queue`]'s counters, readable by whoever holds this, after either
+/// end is gone.
+#[derive(Clone)]
+pub struct QueueCounts(Arc<QueueCounters>);
+
+impl QueueCounts {
+    /// Values pushed (including dropped ones).
+    pub fn pushed(&self) -> u64 {
+        self.0.pushed.load(Ordering::Relaxed)
+    }
+
+    /// Values the writer dropped because the queue was full.
+    pub fn dropped(&self) -> u64 {
+        self.0.dropped.load(Ordering::Relaxed)
+    }
 }
 
 // SAFETY: slot `i` is written only by the writer while `tail <= i < head +
@@ -245,10 +268,8 @@ pub fn queue<T: Send>(capacity: usize) -> (QueueWriter<T>, QueueReader<T>) {
         mask: cap - 1,
         head: std::sync::atomic::AtomicUsize::new(0),
         tail: std::sync::atomic::AtomicUsize::new(0),
-        pushed: AtomicU64::new(0),
-        dropped: AtomicU64::new(0),
+        counts: Arc::default(),
         writer_gone: AtomicBool::new(false),
-        notify: Notify::new(),
     });
     (
         QueueWriter {
@@ -260,34 +281,32 @@ pub fn queue<T: Send>(capacity: usize) -> (QueueWriter<T>, QueueReader<T>) {
 
 impl<T: Send> QueueWriter<T> {
     /// Append `value`; `false` (and counted in `dropped`) if the queue is
-    /// full. Wait-free, no allocation; wakes an async reader.
+    /// full. Wait-free: atomics only, no allocation, no lock, no system
+    /// call, no wake-up.
     pub fn push(&mut self, value: T) -> bool {
         let q = &*self.shared;
         let t = q.tail.load(Ordering::Relaxed);
         let h = q.head.load(Ordering::Acquire);
-        q.pushed.fetch_add(1, Ordering::Relaxed);
+        q.counts.pushed.fetch_add(1, Ordering::Relaxed);
         if t.wrapping_sub(h) > q.mask {
-            q.dropped.fetch_add(1, Ordering::Relaxed);
-            q.notify.notify_one();
+            q.counts.dropped.fetch_add(1, Ordering::Relaxed);
             return false;
         }
         // SAFETY: slot t is free (t - h < capacity) and only the writer writes.
         unsafe { (*q.slots[t & q.mask].get()).write(value) };
         q.tail.store(t.wrapping_add(1), Ordering::Release);
-        q.notify.notify_one();
         true
     }
 
     /// Values pushed so far (including dropped ones).
     pub fn pushed(&self) -> u64 {
-        self.shared.pushed.load(Ordering::Relaxed)
+        self.shared.counts.pushed.load(Ordering::Relaxed)
     }
 }
 
 impl<T> Drop for QueueWriter<T> {
     fn drop(&mut self) {
         self.shared.writer_gone.store(true, Ordering::Release);
-        self.shared.notify.notify_one();
     }
 }
 
@@ -319,29 +338,40 @@ impl<T: Send> QueueReader<T> {
         self.len() == 0
     }
 
-    /// Wait until a value is waiting. Returns `false` once the writer is
-    /// gone and nothing is left.
-    pub async fn changed(&mut self) -> bool {
+    /// Wait until a value is waiting, looking at every tick of `poll`.
+    /// Returns `false` once the writer is gone and nothing is left.
+    pub async fn changed(&mut self, poll: &mut Interval) -> bool {
         loop {
-            let notified = self.shared.notify.notified();
+            // Gone first: a value pushed before the drop is still seen.
+            let gone = self.writer_gone();
             if !self.is_empty() {
                 return true;
             }
-            if self.shared.writer_gone.load(Ordering::Acquire) {
-                return !self.is_empty();
+            if gone {
+                return false;
             }
-            notified.await;
+            poll.tick().await;
         }
+    }
+
+    /// Whether the writer was dropped (values may still be waiting).
+    pub fn writer_gone(&self) -> bool {
+        self.shared.writer_gone.load(Ordering::Acquire)
+    }
+
+    /// The counters, to read after this reader has moved on.
+    pub fn counts(&self) -> QueueCounts {
+        QueueCounts(self.shared.counts.clone())
     }
 
     /// Values pushed so far, by the writer (including dropped ones).
     pub fn pushed(&self) -> u64 {
-        self.shared.pushed.load(Ordering::Relaxed)
+        self.shared.counts.pushed.load(Ordering::Relaxed)
     }
 
     /// Values the writer dropped because the queue was full.
     pub fn dropped(&self) -> u64 {
-        self.shared.dropped.load(Ordering::Relaxed)
+        self.shared.counts.dropped.load(Ordering::Relaxed)
     }
 
     /// Capacity [values].
@@ -411,7 +441,7 @@ mod tests {
     }
 
     #[test]
-    fn async_queue_reader_sees_every_value_and_ends_with_the_writer() {
+    fn a_polling_queue_reader_sees_every_value_and_ends_with_the_writer() {
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .enable_all()
@@ -420,7 +450,8 @@ mod tests {
         let (mut w, mut r) = queue::<u64>(4096);
         let seen = rt.spawn(async move {
             let mut seen = Vec::new();
-            while r.changed().await {
+            let mut poll = tokio::time::interval(std::time::Duration::from_millis(1));
+            while r.changed(&mut poll).await {
                 while let Some(v) = r.pop() {
                     seen.push(v);
                 }
@@ -499,7 +530,7 @@ mod tests {
     }
 
     #[test]
-    fn async_reader_wakes_on_writes_and_ends_with_the_writer() {
+    fn a_polling_reader_sees_the_writes_and_ends_with_the_writer() {
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .enable_all()
@@ -508,7 +539,8 @@ mod tests {
         let (mut w, mut r) = latest::<u64>();
         let seen = rt.spawn(async move {
             let mut seen = Vec::new();
-            while r.changed().await {
+            let mut poll = tokio::time::interval(std::time::Duration::from_millis(1));
+            while r.changed(&mut poll).await {
                 seen.push(*r.latest().unwrap());
             }
             seen

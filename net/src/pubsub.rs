@@ -11,6 +11,7 @@
 //!   writer, so [`wait_for_subscribers`] must succeed before engaging.
 
 use crate::handoff::{latest, LatestReader, LatestWriter, QueueReader};
+use crate::rt_loop::sleep_until_monotonic_ns;
 use crate::session_keys::{Keyed, SessionKeys};
 use anyhow::{anyhow, Context};
 use serde::de::DeserializeOwned;
@@ -27,7 +28,7 @@ use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::SampleKind;
-use zenoh::Session;
+use zenoh::{Session, Wait};
 
 /// A state message as the loop gets it from the handoff.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -54,7 +55,7 @@ pub async fn declare_state_publisher(
 /// A state publisher (express, real-time priority) with the given
 /// congestion control. `Block` makes the *sender* wait for a free batch
 /// instead of zenoh dropping the message: only for a stream sent by
-/// [`StatePublisher::pump_queue`], whose queue absorbs the wait so that the
+/// [`StatePublisher::spawn_pump_queue`], whose queue absorbs the wait so that the
 /// loop never waits (docs/PERFORMANCE.md, sustained).
 pub async fn declare_state_publisher_with(
     session: &Session,
@@ -201,6 +202,15 @@ impl StatePublisher {
         &mut self,
         msg: &T,
     ) -> anyhow::Result<()> {
+        // Zenoh's put is synchronous (its future is a ready one).
+        self.send_now(msg)
+    }
+
+    /// [`StatePublisher::send`] from a plain thread (a pump's).
+    pub fn send_now<T: Serialize + Validate + StateMessage>(
+        &mut self,
+        msg: &T,
+    ) -> anyhow::Result<()> {
         // Only the current session's messages go out: once a new session
         // is keyed, the old one's would reach its new peer as strangers.
         let generation = self.keys.generation();
@@ -225,7 +235,7 @@ impl StatePublisher {
                 return Err(anyhow!("refusing to send an invalid message: {e}"));
             }
         };
-        match self.publisher.put(bytes).await {
+        match self.publisher.put(bytes).wait() {
             Ok(()) => {
                 self.counters.sent.fetch_add(1, Ordering::Relaxed);
                 Ok(())
@@ -237,36 +247,129 @@ impl StatePublisher {
         }
     }
 
-    /// Send every new value the loop writes into `reader`, until the loop's
-    /// writer is dropped. Values the loop writes faster than this task
-    /// sends are superseded, never queued (`reader.overwritten()`).
-    /// Errors are counted and logged at most once a second.
-    pub async fn pump<T>(mut self, mut reader: LatestReader<T>) -> PumpReport
+    /// Send every new value the loop writes into `reader` from a thread
+    /// of its own that looks every `poll_s` (the link period), until the
+    /// loop's writer is dropped. Values the loop writes faster than that
+    /// are superseded, never queued (`superseded`).
+    pub fn spawn_pump<T>(self, reader: LatestReader<T>, poll_s: f64) -> std::io::Result<Pump>
     where
-        T: Serialize + Validate + StateMessage + Clone + Send,
+        T: Serialize + Validate + StateMessage + Clone + Send + 'static,
     {
-        let mut last_log = std::time::Instant::now() - Duration::from_secs(2);
-        while reader.changed().await {
-            let Some(msg) = reader.latest().cloned() else {
-                continue;
-            };
-            if let Err(e) = self.send(&msg).await {
-                if last_log.elapsed() >= Duration::from_secs(1) {
-                    tracing::warn!("{e:#}");
-                    last_log = std::time::Instant::now();
+        self.spawn(Latest(reader), poll_s)
+    }
+
+    fn spawn<S: PumpSource + Send + 'static>(
+        mut self,
+        mut source: S,
+        poll_s: f64,
+    ) -> std::io::Result<Pump> {
+        let name = format!("pump {}", self.publisher.key_expr());
+        let thread = std::thread::Builder::new()
+            .name("state-pump".into())
+            .spawn(move || {
+                let period_ns = (poll_s.max(1e-6) * 1e9) as i128;
+                let mut next_ns = crate::clock::monotonic_ns();
+                let mut last_log = std::time::Instant::now() - Duration::from_secs(2);
+                loop {
+                    // Gone first: what was written before the drop is sent.
+                    let gone = source.writer_gone();
+                    if let Some(e) = source.drain(&mut self) {
+                        if last_log.elapsed() >= Duration::from_secs(1) {
+                            tracing::warn!("{name}: {e:#}");
+                            last_log = std::time::Instant::now();
+                        }
+                    }
+                    if gone {
+                        break;
+                    }
+                    // Absolute deadlines at the link rate; a late wake-up
+                    // skips the periods it missed rather than polling in a
+                    // burst.
+                    next_ns += period_ns;
+                    let now_ns = crate::clock::monotonic_ns();
+                    if next_ns <= now_ns {
+                        next_ns = now_ns + period_ns;
+                    }
+                    sleep_until_monotonic_ns(next_ns);
                 }
+                let (written, superseded) = source.counts();
+                PumpReport {
+                    written,
+                    superseded,
+                    sent: self.counters.sent.load(Ordering::Relaxed),
+                }
+            })?;
+        Ok(Pump { thread })
+    }
+}
+
+/// A loop's outgoing handoff, as a pump drains it.
+trait PumpSource {
+    /// Send every value waiting, in order; the last error, if any.
+    fn drain(&mut self, p: &mut StatePublisher) -> Option<anyhow::Error>;
+    fn writer_gone(&self) -> bool;
+    /// (written, superseded or dropped)
+    fn counts(&self) -> (u64, u64);
+}
+
+struct Latest<T>(LatestReader<T>);
+
+impl<T: Serialize + Validate + StateMessage + Clone + Send> PumpSource for Latest<T> {
+    fn drain(&mut self, p: &mut StatePublisher) -> Option<anyhow::Error> {
+        let msg = self.0.take_new()?.clone();
+        p.send_now(&msg).err()
+    }
+    fn writer_gone(&self) -> bool {
+        self.0.writer_gone()
+    }
+    fn counts(&self) -> (u64, u64) {
+        (self.0.writes(), self.0.overwritten())
+    }
+}
+
+struct Queued<T>(QueueReader<T>);
+
+impl<T: Serialize + Validate + StateMessage + Send> PumpSource for Queued<T> {
+    fn drain(&mut self, p: &mut StatePublisher) -> Option<anyhow::Error> {
+        let mut last = None;
+        while let Some(msg) = self.0.pop() {
+            if let Err(e) = p.send_now(&msg) {
+                last = Some(e);
             }
         }
-        PumpReport {
-            written: reader.writes(),
-            superseded: reader.overwritten(),
-            sent: self.counters.sent.load(Ordering::Relaxed),
+        last
+    }
+    fn writer_gone(&self) -> bool {
+        self.0.writer_gone()
+    }
+    fn counts(&self) -> (u64, u64) {
+        (self.0.pushed(), self.0.dropped())
+    }
+}
+
+/// A running pump thread ([`StatePublisher::spawn_pump_queue`]).
+pub struct Pump {
+    thread: std::thread::JoinHandle<PumpReport>,
+}
+
+impl Pump {
+    /// Wait (asynchronously) up to `timeout` for the pump to end, which it
+    /// does once the loop's writer is gone and what it wrote is sent.
+    /// `None` if it did not end in time or panicked.
+    pub async fn finish(self, timeout: Duration) -> Option<PumpReport> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        while !self.thread.is_finished() {
+            if tokio::time::Instant::now() >= deadline {
+                return None;
+            }
+            tokio::time::sleep(Duration::from_millis(2)).await;
         }
+        self.thread.join().ok()
     }
 }
 
 /// Depth of the queue between a loop and its state publisher
-/// ([`StatePublisher::pump_queue`]): 64 states, 64 ms at the presets' 1 kHz
+/// ([`StatePublisher::spawn_pump_queue`]): 64 states, 64 ms at the presets' 1 kHz
 /// link. A pump task that the machine stalls for up to that long sends the
 /// states written meanwhile instead of losing them (the latest-value
 /// handoff lost one per late wake-up: 0.6-2.6 % at 10 kHz, PERFORMANCE.md
@@ -275,37 +378,26 @@ impl StatePublisher {
 pub const STATE_QUEUE_DEPTH: usize = 64;
 
 impl StatePublisher {
-    /// Send every value the loop pushes into `reader`, in order, until the
-    /// loop's writer is dropped. Unlike [`StatePublisher::pump`], a wake-up
-    /// that comes a few loop periods late sends the values written in the
-    /// meantime instead of superseding them: use it for a stream sent at the
-    /// loop rate (10 kHz), where every late wake-up of the pump would
-    /// otherwise be a sequence gap. `superseded` counts the values dropped
-    /// because the queue was full.
-    pub async fn pump_queue<T>(mut self, mut reader: QueueReader<T>) -> PumpReport
+    /// Send every value the loop pushes into `reader`, in order, from a
+    /// thread of its own that looks every `poll_s` (the link period), until
+    /// the loop's writer is dropped. Unlike [`StatePublisher::spawn_pump`],
+    /// a look that comes a few loop periods late sends the values written
+    /// in the meantime instead of superseding them: use it for a stream sent
+    /// at the loop rate (10 kHz), where every late look would otherwise be a
+    /// sequence gap. `superseded` counts the values dropped because the
+    /// queue was full.
+    ///
+    /// The pump polls rather than being woken: a wake-up would cost the
+    /// loop thread a lock and a system call per message (DESIGN, handoffs).
+    pub fn spawn_pump_queue<T>(self, reader: QueueReader<T>, poll_s: f64) -> std::io::Result<Pump>
     where
-        T: Serialize + Validate + StateMessage + Send,
+        T: Serialize + Validate + StateMessage + Send + 'static,
     {
-        let mut last_log = std::time::Instant::now() - Duration::from_secs(2);
-        while reader.changed().await {
-            while let Some(msg) = reader.pop() {
-                if let Err(e) = self.send(&msg).await {
-                    if last_log.elapsed() >= Duration::from_secs(1) {
-                        tracing::warn!("{e:#}");
-                        last_log = std::time::Instant::now();
-                    }
-                }
-            }
-        }
-        PumpReport {
-            written: reader.pushed(),
-            superseded: reader.dropped(),
-            sent: self.counters.sent.load(Ordering::Relaxed),
-        }
+        self.spawn(Queued(reader), poll_s)
     }
 }
 
-/// What a [`StatePublisher::pump`] (or [`StatePublisher::pump_queue`]) did: of the `written` values, `superseded`
+/// What a [`StatePublisher::spawn_pump`] (or [`StatePublisher::spawn_pump_queue`]) did: of the `written` values, `superseded`
 /// were replaced by a newer one before the pump got to them (a sequence gap
 /// the receiver counts as lost without any network loss), `sent` were put.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -2,10 +2,29 @@
 //! timing and an incoming state stream, in the same words on both sides.
 
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
+use teleop_common::report::RecordInfo;
 
 /// `x * scale` with one decimal and its unit, or `-`.
 pub fn opt(v: Option<f64>, scale: f64, unit: &str) -> String {
     v.map_or("-".to_string(), |x| format!("{:.1} {unit}", x * scale))
+}
+
+/// `  record: <path> (<rows> rows, <dropped> dropped)`, and on a second
+/// line, loud, why the recording stopped if it did.
+pub fn record_line(r: &RecordInfo) -> String {
+    let line = format!(
+        "  record: {} ({} rows, {} dropped)",
+        r.path.display(),
+        r.rows_written,
+        r.rows_dropped
+    );
+    match &r.error {
+        Some(e) => format!(
+            "{line}\n  RECORD INCOMPLETE: {e}; {} rows after it not recorded",
+            r.rows_unrecorded
+        ),
+        None => line,
+    }
 }
 
 /// `  <name> loop: <rate> at <ticks> ticks; period p50 .. max; overruns`.

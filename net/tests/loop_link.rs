@@ -1,5 +1,5 @@
 //! The whole path as the server and the client will run it: a loop thread
-//! on each side writes its state into a handoff, a pump task publishes it,
+//! on each side writes its state into a handoff, a pump thread publishes it,
 //! the peer's subscriber callback hands the newest message to the peer's
 //! loop thread, which echoes its header. Nothing here asserts timing (the
 //! machine is shared); it asserts that the path works and prints figures.
@@ -77,8 +77,8 @@ async fn two_loop_threads_exchange_state_at_link_rate() {
     let (mut cli_out, cli_out_rx) = latest::<MasterState>();
     let srv_sent = srv_pub.counters();
     let cli_sent = cli_pub.counters();
-    let srv_pump = tokio::spawn(srv_pub.pump(srv_out_rx));
-    let cli_pump = tokio::spawn(cli_pub.pump(cli_out_rx));
+    let srv_pump = srv_pub.spawn_pump(srv_out_rx, 1.0 / rate_hz).unwrap();
+    let cli_pump = cli_pub.spawn_pump(cli_out_rx, 1.0 / rate_hz).unwrap();
 
     // Server loop: follow the newest master state, echo it.
     let ticks = (rate_hz * run_s) as u64;
@@ -163,8 +163,8 @@ async fn two_loop_threads_exchange_state_at_link_rate() {
         .unwrap()
         .unwrap();
     // Loops ended: their writers are gone, so the pumps end.
-    let srv_pumped = srv_pump.await.unwrap();
-    let cli_pumped = cli_pump.await.unwrap();
+    let srv_pumped = srv_pump.finish(Duration::from_secs(10)).await.unwrap();
+    let cli_pumped = cli_pump.finish(Duration::from_secs(10)).await.unwrap();
     println!("pumps: client {cli_pumped:?}, server {srv_pumped:?}");
     tokio::time::sleep(Duration::from_millis(50)).await;
 

@@ -116,7 +116,9 @@ async fn state_streams_round_trip_through_the_handoff() {
     let echo = tokio::spawn(async move {
         let mut hb = HeaderBuilder::new();
         let mut answered = 0u64;
-        while srv_in.changed().await {
+        // The loop reads its handoff every tick; this echo looks every 1 ms.
+        let mut poll = tokio::time::interval(Duration::from_millis(1));
+        while srv_in.changed(&mut poll).await {
             let r = *srv_in.latest().unwrap();
             hb.on_peer_message(&r.msg.header, r.received_at_s);
             let reply = slave(hb.next(clock.now_s()), token, r.msg.theta_rad * 1e-5);
@@ -132,6 +134,7 @@ async fn state_streams_round_trip_through_the_handoff() {
     let n = 2000;
     let mut hb = HeaderBuilder::new();
     let mut rtts = SampleWindow::new(n);
+    let mut poll = tokio::time::interval(Duration::from_millis(1));
     for k in 0..n {
         let theta = 0.001 * (k + 1) as f64;
         cli_pub
@@ -141,7 +144,7 @@ async fn state_streams_round_trip_through_the_handoff() {
         // Wait for the echo of this very message (one in flight at a time).
         let got = tokio::time::timeout(Duration::from_secs(2), async {
             loop {
-                assert!(cli_in.changed().await);
+                assert!(cli_in.changed(&mut poll).await);
                 let r = *cli_in.latest().unwrap();
                 if (r.msg.position_m - theta * 1e-5).abs() < 1e-15 {
                     break r;
@@ -520,6 +523,7 @@ async fn matching_times_out_without_subscriber_and_status_travels_as_json() {
         certified_delay_s: None,
         driver: Some("sim".into()),
         message: None,
+        recording: None,
     };
     publish_status(&publisher, &status).await.unwrap();
     eventually("status", Duration::from_secs(5), || {

@@ -10,6 +10,7 @@ use std::sync::atomic::AtomicBool;
 use teleop_common::protocol::link::{LoopTiming, LoopTimingSummary};
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
 use teleop_net::handoff::{latest, queue};
+use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
 use teleop_net::rt_loop::{run_loop, Flow, LoopClock};
 
 #[global_allocator]
@@ -88,4 +89,40 @@ fn the_runner_and_the_handoffs_do_not_allocate_per_tick() {
         counted, 0,
         "run_loop + handoffs allocated {counted} times in 50000 ticks"
     );
+}
+
+#[derive(serde::Serialize)]
+struct Row {
+    t_s: f64,
+    position_m: f64,
+}
+
+#[test]
+fn a_record_row_push_does_not_allocate() {
+    let path = std::env::temp_dir().join(format!("teleop-net-no-alloc-{}.csv", std::process::id()));
+    let cfg = teleop_common::config::RecordConfig::default();
+    let (recorder, mut sink) = Recorder::<Row>::create(&path, RECORD_QUEUE_ROWS, &cfg).unwrap();
+    // 5 s of a 10 kHz loop's rows, 10 at a time per 1 ms: the writer keeps up.
+    let mut pushed = 0u64;
+    let mut allocations = 0;
+    for k in 0..5000u64 {
+        allocations += allocations_in(|| {
+            for j in 0..10 {
+                let t_s = (k * 10 + j) as f64 * 1e-4;
+                pushed += u64::from(sink.push(Row {
+                    t_s,
+                    position_m: 1e-6,
+                }));
+            }
+        });
+        std::thread::sleep(std::time::Duration::from_micros(100));
+    }
+    let info = recorder.finish();
+    std::fs::remove_file(&path).ok();
+    assert_eq!(
+        allocations, 0,
+        "pushing {pushed} rows allocated {allocations} times"
+    );
+    assert_eq!(info.rows_written + info.rows_dropped, 50_000, "{info:?}");
+    assert_eq!(info.rows_written, pushed);
 }

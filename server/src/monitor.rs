@@ -157,5 +157,6 @@ pub fn build_status(sh: &Shared, timing: &LoopTimingSummary, over: Option<PeerSt
         certified_delay_s: *lock(&sh.certified_delay_s),
         driver: Some(sh.driver.clone()),
         message: Some(message),
+        recording: sh.record.get().and_then(|r| r.status_text()),
     }
 }

@@ -7,8 +7,9 @@
 //!   validates, filters by session token and sequence number, and writes the
 //!   newest message into a handoff the loop reads; liveliness changes set the
 //!   loop's `peer_alive` flag ([`crate::handshake_task::watch_clients`]);
-//! - tokio tasks: the publisher pump (the loop's SlaveState handoff ->
-//!   Zenoh), the handshake, probe and command queryables
+//! - the publisher pump's thread (the loop's SlaveState queue -> Zenoh,
+//!   polled at the link rate) and the record's writer thread;
+//! - tokio tasks: the handshake, probe and command queryables
 //!   ([`crate::handshake_task`]), the monitor (snapshots -> logs, status
 //!   view, status JSON: [`crate::monitor`]).
 //!
@@ -41,7 +42,7 @@ use teleop_net::pubsub::{
     declare_alive_token, declare_state_subscriber, declare_status_publisher, publish_status,
     StatePublisher, STATE_QUEUE_DEPTH,
 };
-use teleop_net::record::Recorder;
+use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
 use teleop_net::rt_loop::{spawn_loop, LoopConfig, LoopHandle};
 use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
@@ -161,9 +162,13 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let (hold_tx, operator) = latest();
     let (snapshot_tx, mut snapshot_rx) = latest();
     let (final_tx, mut final_rx) = latest::<FinalReport>();
-    let recorder = match &args.record {
-        Some(p) => Some(Recorder::<Row>::create(p, 30_000)?),
-        None => None,
+    let (recorder, record) = match &args.record {
+        Some(p) => {
+            let (r, sink) = Recorder::<Row>::create(p, RECORD_QUEUE_ROWS, &cfg.record)?;
+            let _ = shared.record.set(r.health());
+            (Some(r), Some(sink))
+        }
+        None => (None, None),
     };
     let io = LoopIo {
         master_rx,
@@ -173,11 +178,13 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         snapshot_tx,
         final_tx,
         flags: flags.clone(),
-        record: recorder.as_ref().map(|r| r.sink()),
+        record,
     };
     let mut handle = spawn_slave_loop(&args, &cfg, &model, stage, io, clock)?;
     let timing_rx = std::mem::replace(&mut handle.timing, latest().1);
-    let pump = tokio::spawn(publisher.pump_queue(slave_rx));
+    let pump = publisher
+        .spawn_pump_queue(slave_rx, 1.0 / cfg.link.rate_hz)
+        .context("cannot start the slave-state publisher")?;
     wait_until_parked(&shared, &mut snapshot_rx, &handle).await?;
 
     // Queryables.
@@ -218,13 +225,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     };
     info!("stopping ({stop_reason}): holding, ramping the stage down");
     flags.shutdown.store(true, Ordering::Relaxed);
-    // A second Ctrl-C during the ramp aborts at once.
-    tokio::spawn(async {
-        if tokio::signal::ctrl_c().await.is_ok() {
-            eprintln!("teleop-server: second Ctrl-C, exiting without ramping down");
-            std::process::exit(130);
-        }
-    });
+    tokio::spawn(impatient_ctrl_c());
     let report = tokio::task::spawn_blocking(move || handle.join())
         .await
         .map_err(|e| anyhow!("joining the slave loop: {e}"))?
@@ -232,13 +233,11 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     hs_task.abort();
     probe_task.abort();
     command_task.abort();
-    if tokio::time::timeout(Duration::from_secs(2), pump)
-        .await
-        .is_err()
-    {
+    if pump.finish(Duration::from_secs(2)).await.is_none() {
         warn!("the slave-state publisher did not finish within 2 s");
     }
-    let record = teleop_net::record::finish_optional(recorder)?;
+    // Whatever became of the record, the summary is written.
+    let record = teleop_net::record::finish_optional(recorder);
     let fin = final_rx.latest().cloned();
     if let Some(f) = &fin {
         *lock(&shared.latest) = Some(f.last);
@@ -265,6 +264,24 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     }
     view.finish();
     Ok(summary)
+}
+
+/// Ctrl-C while the stage ramps down: the second only says what is going
+/// on (the ramp protects the cell and the needle, and it ends within
+/// `shutdown_timeout_s`); the third exits at once, without the ramp or the
+/// summary (the record is whole up to its writer's last poll).
+async fn impatient_ctrl_c() {
+    for presses in 2.. {
+        if tokio::signal::ctrl_c().await.is_err() {
+            return;
+        }
+        if presses == 2 {
+            warn!("Ctrl-C again: still ramping the stage down; a third Ctrl-C exits at once without ramping");
+        } else {
+            eprintln!("teleop-server: third Ctrl-C, exiting without ramping the stage down");
+            std::process::exit(130);
+        }
+    }
 }
 
 /// How long the server asks the network for another server of its rig.

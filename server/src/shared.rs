@@ -6,12 +6,13 @@ use crate::cli::Args;
 use crate::slave_loop::{EngageCommand, LoopFlags, Snapshot};
 use std::collections::HashSet;
 use std::sync::atomic::AtomicU64;
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 use teleop_common::config::Config;
 use teleop_common::protocol::{Keys, MasterState};
 use teleop_common::report::{HandshakeCounts, SessionRecord};
 use teleop_net::handoff::LatestWriter;
 use teleop_net::pubsub::StateSubscriber;
+use teleop_net::record::RecordHealth;
 use teleop_net::session_keys::SessionKeys;
 use teleop_net::MonotonicClock;
 
@@ -63,6 +64,8 @@ pub struct Shared {
     /// The loop's engage handoff: the handshakes run concurrently, one at a
     /// time writes it.
     pub engage_tx: Mutex<Option<LatestWriter<EngageCommand>>>,
+    /// The record's writer (`--record`), for the status.
+    pub record: OnceLock<RecordHealth>,
 }
 
 impl Shared {
@@ -101,6 +104,7 @@ impl Shared {
             session_keys,
             server_id,
             engage_tx: Mutex::new(None),
+            record: OnceLock::new(),
         }
     }
 }

@@ -290,7 +290,7 @@ impl<D: ServerStage> SlaveLoop<D> {
         if tick.index.is_multiple_of(self.p.link_every) {
             self.publish(now, &sensors, state, cause);
         }
-        if let Some(sink) = &self.io.record {
+        if let Some(sink) = &mut self.io.record {
             sink.push(Row {
                 t_s: t,
                 unix_s: self.unix_offset_s.map(|o| now + o),

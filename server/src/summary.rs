@@ -10,7 +10,7 @@ use teleop_common::protocol::link::LoopTimingSummary;
 pub use teleop_common::report::{
     HandshakeCounts, ModelOrigin, RecordInfo, Rejected, ServerSummary, SessionRecord,
 };
-use teleop_net::summary_text::{link_line, loop_line, opt};
+use teleop_net::summary_text::{link_line, loop_line, opt, record_line};
 
 /// What the wiring hands over at the end, beside the shared state (whose
 /// `latest` holds the loop's last snapshot by then).
@@ -145,13 +145,7 @@ pub fn print_text(s: &ServerSummary, out: &mut dyn Write) -> io::Result<()> {
         s.rejected.refused_samples
     )?;
     if let Some(r) = &s.record {
-        writeln!(
-            out,
-            "  record: {} ({} rows, {} dropped)",
-            r.path.display(),
-            r.rows_written,
-            r.rows_dropped
-        )?;
+        writeln!(out, "{}", record_line(r))?;
     }
     writeln!(
         out,

@@ -2,9 +2,11 @@
 //! global allocator counts the allocations made *on the loop's thread*
 //! while many ticks of the real `SlaveLoop::tick` run on the simulated
 //! stage, opened through the driver registry as the server opens it (a
-//! `Box<dyn ServerStage>`) — parking, a session with master messages at the link rate,
-//! records pushed, a Hold on the watchdog, and the shutdown ramp (the final
-//! tick excepted: it hands over the report, a `Vec` clone, once).
+//! `Box<dyn ServerStage>`) — parking, 20 sessions with master messages at
+//! the link rate, each ended by a Hold (on the watchdog or the operator's
+//! request, in turn) and followed by a re-engagement, records pushed, and
+//! the shutdown ramp (the final tick excepted: it hands over the report, a
+//! `Vec` clone, once). The first session is the warm-up.
 //!
 //!   cargo test -p teleop-server --release --test no_alloc
 
@@ -18,7 +20,7 @@ use teleop_common::site::slave::SlaveSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
 use teleop_net::handoff::{latest, queue};
 use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
-use teleop_net::record::Recorder;
+use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
 use teleop_net::rt_loop::{Flow, Tick};
 use teleop_server::drivers::{self, DriverContext};
 use teleop_server::slave_loop::{
@@ -53,14 +55,14 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     .unwrap();
     let (mut master_tx, master_rx) = latest::<Received<MasterState>>();
     let (mut cmd_tx, commands) = latest::<EngageCommand>();
-    // Kept alive (no operator hold in this run).
-    let (_operator_tx, operator) = latest::<OperatorHold>();
+    let (mut operator_tx, operator) = latest::<OperatorHold>();
     let (slave_tx, mut slave_rx) = queue::<SlaveState>(STATE_QUEUE_DEPTH);
     let (snapshot_tx, mut snap_rx) = latest::<Snapshot>();
     let (final_tx, mut final_rx) = latest::<FinalReport>();
     let flags = Arc::new(LoopFlags::default());
     let path = std::env::temp_dir().join(format!("teleop-no-alloc-{}.csv", std::process::id()));
-    let recorder = Recorder::<Row>::create(&path, 1 << 17).unwrap();
+    let (recorder, record) =
+        Recorder::<Row>::create(&path, RECORD_QUEUE_ROWS, &cfg.record).unwrap();
     let io = LoopIo {
         master_rx,
         commands,
@@ -69,7 +71,7 @@ fn slave_tick_does_not_allocate_after_warm_up() {
         snapshot_tx,
         final_tx,
         flags: flags.clone(),
-        record: Some(recorder.sink()),
+        record: Some(record),
     };
     let params = SlaveLoopParams::new(cfg.clone());
     let link_every = params.link_every;
@@ -94,79 +96,90 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     for _ in 0..3000 {
         tick(&mut lp, &mut k);
     }
-    let token = 0x77;
     flags.peer_alive.store(true, Ordering::Relaxed);
-    cmd_tx.write(EngageCommand {
-        token,
-        limits: cfg.supervisor_params(cfg.certified_delay_s(None)),
-        accepted_at_s: k as f64 * period,
-    });
     let mut h = HeaderBuilder::new();
-    let mut seq = 0u64;
-    let mut send =
-        |tx: &mut teleop_net::handoff::LatestWriter<Received<MasterState>>, t: f64, theta: f64| {
-            // Each message echoes a slave message sent 300 us before: a
-            // fresh round trip, as a live master's would be.
-            let slave = Header {
-                seq: 0,
-                sent_at_s: t - 300e-6,
-                sent_at_unix_s: None,
-                echo_peer_sent_at_s: None,
-                echo_hold_s: 0.0,
-            };
-            h.on_peer_message(&slave, t);
-            let msg = MasterState {
-                header: h.next(t),
-                session_token: token,
-                theta_rad: theta,
-                theta_dot_rad_s: 0.3,
-                theta_ddot_rad_s2: 0.0,
-                operator_force_n: 0.01,
-            };
-            seq += 1;
-            tx.write(Received {
-                msg,
-                received_at_s: t,
-                rtt_s: Some(300e-6),
-            });
+    let mut send = |tx: &mut teleop_net::handoff::LatestWriter<Received<MasterState>>,
+                    token: u64,
+                    t: f64,
+                    theta: f64| {
+        // Each message echoes a slave message sent 300 us before: a
+        // fresh round trip, as a live master's would be.
+        let slave = Header {
+            seq: 0,
+            sent_at_s: t - 300e-6,
+            sent_at_unix_s: None,
+            echo_peer_sent_at_s: None,
+            echo_hold_s: 0.0,
         };
-    // Engage and run a while (warm-up of the session path).
-    for i in 0..2000u64 {
-        let t = k as f64 * period;
-        if i.is_multiple_of(link_every) {
-            send(&mut master_tx, t, 0.3 * i as f64 * period);
-        }
-        tick(&mut lp, &mut k);
-    }
-    assert_eq!(lp.last_snapshot().unwrap().state, ServerState::Engaged);
-
-    // Measured: 3 s of session, master messages at the link rate, the
-    // async side draining the outgoing handoffs as the node does.
-    let mut session_allocs = 0;
-    for i in 0..30_000u64 {
-        let t = k as f64 * period;
-        if i.is_multiple_of(link_every) {
-            send(&mut master_tx, t, 0.3 * (2000 + i) as f64 * period);
-        }
-        session_allocs += allocations_in(|| {
-            tick(&mut lp, &mut k);
+        h.on_peer_message(&slave, t);
+        let msg = MasterState {
+            header: h.next(t),
+            session_token: token,
+            theta_rad: theta,
+            theta_dot_rad_s: 0.3,
+            theta_ddot_rad_s2: 0.0,
+            operator_force_n: 0.01,
+        };
+        tx.write(Received {
+            msg,
+            received_at_s: t,
+            rtt_s: Some(300e-6),
         });
-        while slave_rx.pop().is_some() {}
-        snap_rx.take_new();
-    }
-    let s = *lp.last_snapshot().unwrap();
-    assert_eq!(s.state, ServerState::Engaged);
-    assert!(s.session.master.messages > 3000, "{s:?}");
+    };
 
-    // The master goes silent: Hold on the watchdog (one hold event, pushed
-    // into the preallocated list), then shutdown until the last tick.
-    let mut hold_allocs = 0;
-    for _ in 0..20_000 {
-        hold_allocs += allocations_in(|| {
-            tick(&mut lp, &mut k);
+    // 20 sessions: engage, 0.3 s of master messages at the link rate (the
+    // async side draining the outgoing handoffs as the node does), then a
+    // Hold, 0.1 s of it, and the next session engages from the Hold.
+    // Session 0 is the warm-up of every path.
+    let sessions = 20u64;
+    let (mut session_allocs, mut hold_allocs) = (0, 0);
+    let mut master_messages = 0;
+    for n in 0..sessions {
+        let token = 0x77 + n;
+        cmd_tx.write(EngageCommand {
+            token,
+            limits: cfg.supervisor_params(cfg.certified_delay_s(None)),
+            accepted_at_s: k as f64 * period,
         });
+        for i in 0..3000u64 {
+            let t = k as f64 * period;
+            if i.is_multiple_of(link_every) {
+                send(&mut master_tx, token, t, 0.3 * i as f64 * period);
+            }
+            let a = allocations_in(|| {
+                tick(&mut lp, &mut k);
+            });
+            session_allocs += if n > 0 { a } else { 0 };
+            while slave_rx.pop().is_some() {}
+            snap_rx.take_new();
+        }
+        let s = *lp.last_snapshot().unwrap();
+        assert_eq!(s.state, ServerState::Engaged, "session {n}: {s:?}");
+        assert_eq!(s.token, Some(token), "session {n}");
+        master_messages += s.session.master.messages;
+        // Even sessions end on the watchdog (the master goes silent), odd
+        // ones on the operator's request (the master goes on).
+        let operator_hold = n % 2 == 1;
+        if operator_hold {
+            operator_tx.write(OperatorHold { token });
+        }
+        for i in 0..1000u64 {
+            let t = k as f64 * period;
+            if operator_hold && i.is_multiple_of(link_every) {
+                send(&mut master_tx, token, t, 0.3);
+            }
+            let a = allocations_in(|| {
+                tick(&mut lp, &mut k);
+            });
+            hold_allocs += if n > 0 { a } else { 0 };
+            while slave_rx.pop().is_some() {}
+            snap_rx.take_new();
+        }
+        let s = *lp.last_snapshot().unwrap();
+        assert_eq!(s.state, ServerState::Hold, "session {n}: {s:?}");
     }
-    assert_eq!(lp.last_snapshot().unwrap().state, ServerState::Hold);
+    assert!(master_messages > sessions * 200, "{master_messages}");
+
     flags.shutdown.store(true, Ordering::Relaxed);
     let mut stop_allocs = 0;
     let mut ticks_to_stop = 0;
@@ -183,15 +196,16 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     let fin = final_rx.latest().unwrap().clone();
     assert!(fin.ramped_down);
     drop(lp);
-    let summary = recorder.finish().unwrap();
+    let summary = recorder.finish();
     std::fs::remove_file(&path).ok();
     println!(
-        "allocations: session {session_allocs} in 30000 ticks, hold {hold_allocs} in 20000, \
-         shutdown {stop_allocs} in {ticks_to_stop}; rows written {}, dropped {}",
+        "allocations: engaged {session_allocs} in 19 x 3000 ticks, hold {hold_allocs} in \
+         19 x 1000, shutdown {stop_allocs} in {ticks_to_stop}; rows written {}, dropped {}",
         summary.rows_written, summary.rows_dropped
     );
     assert_eq!(session_allocs, 0, "the tick allocated while engaged");
     assert_eq!(hold_allocs, 0, "the tick allocated while holding");
     assert_eq!(stop_allocs, 0, "the tick allocated while stopping");
+    assert_eq!(summary.error, None);
     assert!(summary.rows_written > 50_000);
 }

@@ -310,6 +310,7 @@ mod tests {
             certified_delay_s: Some(0.01),
             driver: Some("sim".into()),
             message: Some("ok".into()),
+            recording: None,
         }
     }
 
@@ -339,6 +340,20 @@ mod tests {
         // A driver name is text like any other: no control characters.
         let bad = Status {
             driver: Some("sim\n".into()),
+            ..status()
+        };
+        assert!(bad.validate().is_err());
+        // Likewise `recording`, added the same way.
+        let mut v = serde_json::to_value(status()).unwrap();
+        v.as_object_mut().unwrap().remove("recording");
+        assert_eq!(serde_json::from_value::<Status>(v).unwrap(), status());
+        let stopped = Status {
+            recording: Some("recording stopped: no space left on device".into()),
+            ..status()
+        };
+        assert!(stopped.validate().is_ok());
+        let bad = Status {
+            recording: Some("x".repeat(crate::protocol::messages::MAX_TEXT_LEN + 1)),
             ..status()
         };
         assert!(bad.validate().is_err());

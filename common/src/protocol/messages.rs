@@ -693,6 +693,10 @@ pub struct Status {
     #[serde(default)]
     pub driver: Option<String>,
     pub message: Option<String>,
+    /// Why the sender's record (`--record`) stopped, if it did (a full
+    /// disk): the control goes on without it. Added like `driver`.
+    #[serde(default)]
+    pub recording: Option<String>,
 }
 
 impl Validate for Status {
@@ -712,6 +716,9 @@ impl Validate for Status {
         }
         if let Some(m) = &self.message {
             text("message", m, MAX_TEXT_LEN)?;
+        }
+        if let Some(r) = &self.recording {
+            text("recording", r, MAX_TEXT_LEN)?;
         }
         Ok(())
     }
