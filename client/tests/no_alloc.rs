@@ -22,7 +22,7 @@ use teleop_common::site::master::MasterSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
 use teleop_net::handoff::{latest, queue, LatestWriter};
 use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
-use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
+use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{Flow, Tick};
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -55,8 +55,8 @@ fn master_tick_does_not_allocate_after_warm_up() {
     let stop = Arc::new(AtomicBool::new(false));
     let path =
         std::env::temp_dir().join(format!("teleop-no-alloc-client-{}.csv", std::process::id()));
-    let (recorder, record) =
-        Recorder::<Row>::create(&path, RECORD_QUEUE_ROWS, &cfg.record).unwrap();
+    // Ticks here run far faster than 10 kHz: a ring for all the rows.
+    let (recorder, record) = Recorder::<Row>::create(&path, 1 << 17, &cfg.record).unwrap();
     let token = Arc::new(AtomicU64::new(0x99));
     let link_every = (cfg.master.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64;
     let params = MasterLoopParams {
@@ -167,8 +167,9 @@ fn master_tick_does_not_allocate_after_warm_up() {
             );
         }
     }
+    // The count restarts with each session: the last one's 300.
     let s = *lp.snapshot();
-    assert!(s.slave.messages > 3000, "{s:?}");
+    assert!(s.slave.messages > 250, "{s:?}");
     stop.store(true, Ordering::Relaxed);
     let mut flow = Flow::Continue;
     let last = allocations_in(|| flow = tick(&mut lp, &mut k));

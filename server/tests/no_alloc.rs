@@ -20,7 +20,7 @@ use teleop_common::site::slave::SlaveSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
 use teleop_net::handoff::{latest, queue};
 use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
-use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
+use teleop_net::record::Recorder;
 use teleop_net::rt_loop::{Flow, Tick};
 use teleop_server::drivers::{self, DriverContext};
 use teleop_server::slave_loop::{
@@ -61,8 +61,8 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     let (final_tx, mut final_rx) = latest::<FinalReport>();
     let flags = Arc::new(LoopFlags::default());
     let path = std::env::temp_dir().join(format!("teleop-no-alloc-{}.csv", std::process::id()));
-    let (recorder, record) =
-        Recorder::<Row>::create(&path, RECORD_QUEUE_ROWS, &cfg.record).unwrap();
+    // Ticks here run far faster than 10 kHz: a ring for all the rows.
+    let (recorder, record) = Recorder::<Row>::create(&path, 1 << 17, &cfg.record).unwrap();
     let io = LoopIo {
         master_rx,
         commands,

@@ -9,7 +9,7 @@
 mod support;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use support::*;
-use teleop_common::protocol::{PeerState, Side, Status};
+use teleop_common::protocol::{Keys, PeerState, Side, Status};
 use teleop_net::open_session;
 use teleop_net::pubsub::declare_status_subscriber;
 use teleop_net::zenoh_opts::ZenohArgs;
@@ -200,13 +200,15 @@ async fn a_full_disk_stops_the_record_with_a_clear_error_and_the_control_goes_on
         .unwrap();
     let statuses = std::sync::Arc::new(std::sync::Mutex::new(Vec::<Status>::new()));
     let st = statuses.clone();
-    let _status_sub = declare_status_subscriber(&z, "t/status/*", move |_, s| {
-        if s.side == Side::Server {
-            st.lock().unwrap().push(s)
-        }
-    })
-    .await
-    .unwrap();
+    let keys = Keys::new("t").unwrap();
+    let _status_sub =
+        declare_status_subscriber(&z, &format!("{}/status/*", keys.prefix()), move |_, s| {
+            if s.side == Side::Server {
+                st.lock().unwrap().push(s)
+            }
+        })
+        .await
+        .unwrap();
     tokio::time::sleep(secs(1.0)).await;
     disk.fill(srv.pid(), &record);
     let mut srv = srv;
@@ -231,7 +233,8 @@ async fn a_full_disk_stops_the_record_with_a_clear_error_and_the_control_goes_on
         }
         assert!(
             t0.elapsed() < secs(10.0),
-            "no server status with the recording's error within 10 s"
+            "no server status with the recording's error within 10 s ({} server statuses seen)",
+            statuses.lock().unwrap().len()
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
     };
