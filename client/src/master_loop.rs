@@ -298,7 +298,7 @@ impl<D: ClientDevice> MasterLoop<D> {
             s.rendered_force_n = 0.0;
             s.finished = true;
         }
-        if let Some(sink) = &self.io.record {
+        if let Some(sink) = &mut self.io.record {
             sink.push(Row {
                 t_s: t,
                 unix_s: self.unix_offset_s.map(|o| now + o),
