@@ -14,22 +14,23 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 /// The system allocator, counting allocations on opted-in threads.
 pub struct CountingAllocator;
 
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
 thread_local! {
     /// Whether allocations of this thread are counted.
     static COUNT_HERE: Cell<bool> = const { Cell::new(false) };
+    /// This thread's counted allocations: per thread, so a test that
+    /// allocates on purpose on another thread of the same test binary
+    /// (they run in parallel) never shows in this one's count.
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
 }
 
 fn note() {
     // try_with: the allocator also runs while thread-locals are torn down.
     if COUNT_HERE.try_with(|c| c.get()).unwrap_or(false) {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        let _ = ALLOCS.try_with(|n| n.set(n.get() + 1));
     }
 }
 
@@ -56,9 +57,9 @@ unsafe impl GlobalAlloc for CountingAllocator {
 /// Allocations (alloc, alloc_zeroed, realloc) made by `f` on this thread;
 /// meaningful only where [`CountingAllocator`] is the global allocator.
 pub fn allocations_in(f: impl FnOnce()) -> u64 {
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = ALLOCS.with(|n| n.get());
     COUNT_HERE.with(|c| c.set(true));
     f();
     COUNT_HERE.with(|c| c.set(false));
-    ALLOCS.load(Ordering::Relaxed) - before
+    ALLOCS.with(|n| n.get()) - before
 }

@@ -337,7 +337,7 @@ impl<D: ServerStage> SlaveLoop<D> {
             .stage
             .safe_stop_step(self.voltage_v, slew, tick.period_s);
         self.voltage_v = applied;
-        if let Some(sink) = &self.io.record {
+        if let Some(sink) = &mut self.io.record {
             let t = tick.now_s - self.t0_s.unwrap_or(tick.now_s);
             sink.push(Row {
                 t_s: t,

@@ -80,7 +80,7 @@ fn a_panic_in_a_tick_ramps_the_voltage_to_zero_within_the_slew_limit() {
     let (snapshot_tx, _snap_rx) = latest();
     let (final_tx, _final_rx) = latest();
     let path = std::env::temp_dir().join(format!("teleop-panic-{}.csv", std::process::id()));
-    let recorder = Recorder::<Row>::create(&path, 1 << 16).unwrap();
+    let (recorder, record) = Recorder::<Row>::create(&path, 1 << 16, &cfg.record).unwrap();
     let io = LoopIo {
         master_rx,
         commands,
@@ -89,7 +89,7 @@ fn a_panic_in_a_tick_ramps_the_voltage_to_zero_within_the_slew_limit() {
         snapshot_tx,
         final_tx,
         flags: Arc::new(LoopFlags::default()),
-        record: Some(recorder.sink()),
+        record: Some(record),
     };
     let body = SlaveLoop::new(SlaveLoopParams::new(cfg.clone()), site, Box::new(stage), io);
     let period_s = 1.0 / cfg.slave.rate_hz;
@@ -129,7 +129,7 @@ fn a_panic_in_a_tick_ramps_the_voltage_to_zero_within_the_slew_limit() {
         ramp.len()
     );
     // Every step of the ramp is in the record, after the last regular row.
-    let info = recorder.finish().unwrap();
+    let info = recorder.finish();
     assert_eq!(info.rows_dropped, 0);
     let text = std::fs::read_to_string(&path).unwrap();
     let last_line = text.lines().last().unwrap();

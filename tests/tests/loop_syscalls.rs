@@ -25,7 +25,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use teleop_client::drivers as client_drivers;
-use teleop_client::master_loop::{MasterIo, MasterLoop, MasterLoopParams};
+use teleop_client::master_loop::{MasterIo, MasterLoop, MasterLoopParams, SessionCell};
 use teleop_common::config::Config;
 use teleop_common::protocol::{MasterState, ServerState, SlaveState, StateMessage};
 use teleop_common::record::Row;
@@ -292,12 +292,16 @@ fn probe_both_loops() {
         master_tx,
         snapshot_tx: client_snapshot_tx,
         stop: stop_master.clone(),
-        token: Arc::new(AtomicU64::new(token)),
+        session: Arc::new(SessionCell::new(
+            token,
+            cfg.watchdog_s(cfg.certified_delay_s(None)),
+        )),
         record: Some(master_sink),
     };
     let mp = MasterLoopParams {
         link_every: (cfg.master.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64,
         max_ticks: None,
+        link_lost_fade_s: cfg.master.link_lost_fade_s,
     };
     let mut master = MasterLoop::new(
         mp,
