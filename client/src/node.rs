@@ -208,7 +208,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let mut handle = spawn_master_loop(&args, &cfg, device, io, clock)?;
     let timing_rx = std::mem::replace(&mut handle.timing, latest().1);
     let pump = publisher
-        .spawn_pump_queue(master_rx, 1.0 / cfg.link.rate_hz)
+        .spawn_pump_queue(master_rx, teleop_net::pubsub::pump_poll_s(cfg.link.rate_hz))
         .context("cannot start the master-state publisher")?;
 
     let SessionEnd {

@@ -21,8 +21,9 @@
 //!   looks at its handoff as often.
 //! - `project-pump`: as `project`, but the pong replies the way the loops
 //!   do: it pushes the reply into a queue that
-//!   `StatePublisher::spawn_pump_queue` sends, polling at the presets'
-//!   1 kHz link rate (one more thread hop).
+//!   `StatePublisher::spawn_pump_queue` sends, polling as the live pumps
+//!   do at the presets' 1 kHz link (`pump_poll_s`: every 100 us; one more
+//!   thread hop).
 //!
 //! Round trip = ping task clock after the reply is in its hands minus before
 //! the put.
@@ -57,8 +58,8 @@ const REPLY_TIMEOUT: Duration = Duration::from_millis(200);
 /// The loops read their handoffs once a tick (10 kHz): the bench's readers
 /// look as often, on the real clock.
 const LOOP_PERIOD: Duration = Duration::from_micros(100);
-/// The pump's poll: the presets' link period.
-const PUMP_POLL_S: f64 = 1e-3;
+/// The presets' link rate: the pump polls as the live sites' pumps do.
+const LINK_RATE_HZ: f64 = 1000.0;
 const KEY_QUIT: &str = "bench/rtt/quit";
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -403,7 +404,7 @@ async fn pong(port: u16) {
     // a queue that the pump thread sends (the loops' path).
     let (mut tx, pump_rx) = queue::<SlaveState>(64);
     let pump = pumped
-        .spawn_pump_queue(pump_rx, PUMP_POLL_S)
+        .spawn_pump_queue(pump_rx, teleop_net::pubsub::pump_poll_s(LINK_RATE_HZ))
         .expect("pump thread");
     let quitting = quit_flag.clone();
     let t_pump = std::thread::spawn(move || {

@@ -397,6 +397,15 @@ impl StatePublisher {
     }
 }
 
+/// How often a pump looks at its queue [s]: a tenth of a link period, at
+/// least 100 us. The pump is not phase-locked to the loop that fills the
+/// queue, so it adds up to this to each direction's one-way delay (the
+/// round trip the certificate measures includes it); polling at the link
+/// period itself would add up to a whole period (40 ms at a 25 Hz link).
+pub fn pump_poll_s(link_rate_hz: f64) -> f64 {
+    (0.1 / link_rate_hz).max(100e-6)
+}
+
 /// What a [`StatePublisher::spawn_pump`] (or [`StatePublisher::spawn_pump_queue`]) did: of the `written` values, `superseded`
 /// were replaced by a newer one before the pump got to them (a sequence gap
 /// the receiver counts as lost without any network loss), `sent` were put.

@@ -183,7 +183,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let mut handle = spawn_slave_loop(&args, &cfg, &model, stage, io, clock)?;
     let timing_rx = std::mem::replace(&mut handle.timing, latest().1);
     let pump = publisher
-        .spawn_pump_queue(slave_rx, 1.0 / cfg.link.rate_hz)
+        .spawn_pump_queue(slave_rx, teleop_net::pubsub::pump_poll_s(cfg.link.rate_hz))
         .context("cannot start the slave-state publisher")?;
     wait_until_parked(&shared, &mut snapshot_rx, &handle).await?;
 

@@ -5,8 +5,11 @@
 //!
 //! The `wan` gains, not `loopback`: what is tested is the supervisor's rule,
 //! and loopback's 20 ms watchdog leaves no margin for a loaded 2-core
-//! machine (seen: a Watchdog hold right after engagement). The forward step
-//! (0.3 s) stays inside wan's 0.51 s watchdog, so the one cause is the delay.
+//! machine (seen: a Watchdog hold right after engagement). The server's
+//! watchdog is set to 1.5 s: a round trip of 0.8 s is above wan's 0.51 s
+//! watchdog, where the stale-echo rule (DESIGN eq. 10.11) would hold first;
+//! with 1.5 s neither it nor the forward step's gap (0.3 s) trips, so the
+//! one cause is the delay.
 
 mod support;
 use support::*;
@@ -14,7 +17,11 @@ use support::*;
 #[test]
 fn raising_the_delay_mid_run_puts_the_server_in_hold() {
     let port = free_port();
-    let srv = server_on("tcp", port, &["--preset", "wan"]);
+    let srv = server_on(
+        "tcp",
+        port,
+        &["--preset", "wan", "--set", "link.watchdog_s=1.5"],
+    );
     let mut relay = Relay::start("tcp", port, &[]);
     let mut cli = client_on("tcp", relay.port, &["--preset", "wan", "--duration", "6"]);
     cli.wait_for_line("ENGAGED", secs(60.0));

@@ -136,7 +136,7 @@ impl fmt::Display for HoldCause {
             HoldCause::BadInput => "unusable input value",
             HoldCause::DeviceFault => "device fault",
             HoldCause::EchoStale => {
-                "the client hears no slave state (its echo is older than the watchdog time)"
+                "the client's echo is older than the watchdog time: it hears the slave late or not at all"
             }
         })
     }
