@@ -13,6 +13,7 @@ pub mod clock;
 pub mod config;
 pub mod control;
 pub mod device;
+pub mod fmt;
 pub mod hysteresis;
 pub mod protocol;
 pub mod record;
