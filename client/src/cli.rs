@@ -79,7 +79,7 @@ pub struct Args {
     #[arg(long, value_enum, default_value = "auto")]
     pub ui: Ui,
     /// End the session after this many seconds of engagement.
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, allow_negative_numbers = true, value_name = "SECONDS")]
     pub duration: Option<f64>,
     /// Write one CSV row per loop sample (the simulator's record format).
     #[arg(long, value_name = "FILE")]
@@ -89,25 +89,43 @@ pub struct Args {
     #[arg(long)]
     pub json: bool,
     /// Busy-wait this long before each loop deadline [us]; 0 = sleep only.
-    #[arg(long, value_name = "US", default_value_t = 10.0)]
+    #[arg(
+        long,
+        allow_negative_numbers = true,
+        value_name = "US",
+        default_value_t = 10.0
+    )]
     pub spin_us: f64,
-    /// Run the loop thread SCHED_FIFO at this priority (1-99; needs
-    /// CAP_SYS_NICE or an rtprio limit). Falls back to normal scheduling,
-    /// with a warning, when refused.
-    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(i32).range(1..=99))]
+    /// Run the loop thread SCHED_FIFO at this priority (1-99; 0 = normal
+    /// scheduling, as without the flag; needs CAP_SYS_NICE or an rtprio
+    /// limit). Falls back to normal scheduling, with a warning, when refused.
+    #[arg(long, allow_negative_numbers = true, value_name = "PRIORITY", value_parser = clap::value_parser!(i32).range(0..=99))]
     pub rt_priority: Option<i32>,
     /// Round-trip probes sent to the server before the handshake.
     /// Up to N, one at a time: the first 20 always, the rest within 1 s.
     /// With 100 the p99 that enters the certificate is the second largest
     /// round trip, so one stall of the machine does not refuse the session.
-    #[arg(long, value_name = "N", default_value_t = 100)]
+    #[arg(
+        long,
+        allow_negative_numbers = true,
+        value_name = "N",
+        default_value_t = 100
+    )]
     pub probes: usize,
     /// Print a status line (and publish the status) this often [s].
-    #[arg(long, value_name = "SECONDS", default_value_t = 0.5)]
+    #[arg(
+        long,
+        allow_negative_numbers = true,
+        value_name = "SECONDS",
+        default_value_t = 0.5
+    )]
     pub status_every: f64,
-    /// Wait this long for the server's session queryable [s].
-    #[arg(long, value_name = "SECONDS", default_value_t = 10.0)]
-    pub wait_server: f64,
+    /// Wait this long for the server's session queryable [s] [default: 10].
+    /// Without this flag a --connect endpoint that refuses the connection
+    /// (nothing listens there) ends the wait at once (exit 4); with it the
+    /// client waits for a server to start.
+    #[arg(long, allow_negative_numbers = true, value_name = "SECONDS")]
+    pub wait_server: Option<f64>,
 }
 
 impl Args {
@@ -166,8 +184,10 @@ impl Args {
                 self.status_every
             );
         }
-        if !(self.wait_server.is_finite() && self.wait_server > 0.0) {
-            anyhow::bail!("--wait-server {}: must be > 0", self.wait_server);
+        if let Some(w) = self.wait_server {
+            if !(w.is_finite() && w > 0.0 && w <= 3600.0) {
+                anyhow::bail!("--wait-server {w}: must be > 0 s and at most 3600 s");
+            }
         }
         if self.probes == 0 || self.probes > 1000 {
             anyhow::bail!("--probes {}: must be between 1 and 1000", self.probes);

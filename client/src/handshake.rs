@@ -9,9 +9,16 @@ use teleop_common::config::Config;
 use teleop_common::protocol::auth::Authenticator;
 use teleop_common::protocol::handshake::prove_session;
 use teleop_common::protocol::{HandshakeReply, Keys};
-use teleop_net::query::{measure_rtt, request_all_retrying, RttMeasurement};
+use teleop_net::query::{measure_rtt, request_all_retrying, wait_for_queryable, RttMeasurement};
+use teleop_net::reach::{links_up, refused_tcp_endpoints, with_progress};
 use teleop_net::MonotonicClock;
 use tracing::info;
+
+/// How long the client waits for a server without `--wait-server` [s].
+pub const DEFAULT_WAIT_SERVER_S: f64 = 10.0;
+
+/// How often a long wait says what it waits for.
+const PROGRESS_EVERY: Duration = Duration::from_secs(2);
 
 /// How long one handshake query waits for its reply on a fast link; a
 /// slow one adds [`attempt_timeout`]'s share for the server's probes.
@@ -80,13 +87,17 @@ pub async fn handshake(
     )
     .await
     .context("probing the server")?;
-    let rtt = measure_rtt(
-        session,
-        &keys.probe,
-        clock,
-        probes,
-        Duration::from_millis(2),
-        Duration::from_secs(2),
+    let rtt = with_progress(
+        &format!("measuring the round trip to the server (up to {probes} probes, one at a time)"),
+        PROGRESS_EVERY,
+        measure_rtt(
+            session,
+            &keys.probe,
+            clock,
+            probes,
+            Duration::from_millis(2),
+            Duration::from_secs(2),
+        ),
     )
     .await
     .context("measuring the round trip to the server")?;
@@ -107,12 +118,21 @@ pub async fn handshake(
     // answers: `attempt_timeout` covers that with margin, and three
     // attempts keep a lost query or reply on UDP from ending the session
     // before it starts.
-    let mut answers = request_all_retrying::<_, HandshakeReply>(
-        session,
-        &keys.session,
-        &req,
-        attempt_timeout(rtt.p99_s),
-        HANDSHAKE_ATTEMPTS,
+    let timeout = attempt_timeout(rtt.p99_s);
+    let mut answers = with_progress(
+        &format!(
+            "handshake sent; the server probes the round trip back and checks the pair's \
+             stability (up to {:.0} s per attempt)",
+            timeout.as_secs_f64()
+        ),
+        PROGRESS_EVERY,
+        request_all_retrying::<_, HandshakeReply>(
+            session,
+            &keys.session,
+            &req,
+            timeout,
+            HANDSHAKE_ATTEMPTS,
+        ),
     )
     .await
     .context("handshake")?;
@@ -142,14 +162,77 @@ fn ambiguous(keys: &Keys, answers: &[anyhow::Result<HandshakeReply>]) -> String 
     )
 }
 
+/// Waits for the server's session queryable, saying every 2 s what it
+/// waits for. Gives up at once when nothing listens at any of the
+/// `--connect` endpoints (connection refused: no server will answer)
+/// unless `wait_when_refused` (an explicit `--wait-server`), else after
+/// `wait`. None: the server is there; Some: why not, in words.
+pub async fn find_server(
+    session: &zenoh::Session,
+    keys: &Keys,
+    connect: &[String],
+    wait: Duration,
+    wait_when_refused: bool,
+) -> anyhow::Result<Option<String>> {
+    let start = std::time::Instant::now();
+    let mut next_note = PROGRESS_EVERY;
+    // The first look is short: a refused endpoint is known at once.
+    let mut slice = Duration::from_millis(300);
+    loop {
+        let left = wait.saturating_sub(start.elapsed());
+        if wait_for_queryable(session, &keys.session, slice.min(left)).await? {
+            return Ok(None);
+        }
+        let links = links_up(session).await;
+        let refused = match links {
+            0 => refused_tcp_endpoints(connect).await,
+            _ => None,
+        };
+        if let (Some(r), false) = (&refused, wait_when_refused) {
+            return Ok(Some(format!(
+                "no server: {r}. Is teleop-server running, listening there (its --listen)? \
+                 Start it first, or give --wait-server S to wait for one"
+            )));
+        }
+        let elapsed = start.elapsed();
+        if elapsed >= wait {
+            return Ok(Some(no_server(keys, wait, links, refused.as_deref())));
+        }
+        if elapsed >= next_note {
+            info!(
+                "waiting for the server of rig {:?} ({}): {:.0} of {:.0} s",
+                keys.rig(),
+                waiting_for(links, refused.as_deref()),
+                elapsed.as_secs_f64(),
+                wait.as_secs_f64()
+            );
+            next_note += PROGRESS_EVERY;
+        }
+        slice = Duration::from_secs(1);
+    }
+}
+
+/// What the client is waiting for, in words.
+fn waiting_for(links: usize, refused: Option<&str>) -> String {
+    match (links, refused) {
+        (0, Some(r)) => format!("no Zenoh link up: {r}"),
+        (0, None) => "no Zenoh link up yet".to_string(),
+        (n, _) => format!(
+            "linked to {n} Zenoh node{}, none serves this rig's session key",
+            if n == 1 { "" } else { "s" }
+        ),
+    }
+}
+
 /// Why no handshake happened: nobody answered on the session key.
-pub fn no_server(keys: &Keys, waited: Duration) -> String {
+pub fn no_server(keys: &Keys, waited: Duration, links: usize, refused: Option<&str>) -> String {
     format!(
-        "no server answered on {} within {:.1} s: is teleop-server running for rig {:?}, \
+        "no server answered on {} within {:.1} s ({}): is teleop-server running for rig {:?}, \
          and does --connect reach it (with a secured Zenoh config: does the CA accept the \
          server's certificate, and the server this user and password)?",
         keys.session,
         waited.as_secs_f64(),
+        waiting_for(links, refused),
         keys.rig()
     )
 }

@@ -8,6 +8,9 @@ use teleop_client::logs::LogRouter;
 use teleop_client::node::{self, ClientSetup};
 use teleop_client::script::parse_script;
 use teleop_client::summary;
+use teleop_common::record::Row;
+use teleop_common::report::exit;
+use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
 
 fn setup(args: Args, logs: LogRouter) -> anyhow::Result<ClientSetup> {
     args.validate()?;
@@ -29,6 +32,12 @@ fn setup(args: Args, logs: LogRouter) -> anyhow::Result<ClientSetup> {
         }
         None => None,
     };
+    // Opened here, before the handshake: a record that cannot be written is
+    // bad input (exit 2), found before a server engages this client.
+    let record = match &args.record {
+        Some(p) => Some(Recorder::<Row>::create(p, RECORD_QUEUE_ROWS, &cfg.record)?),
+        None => None,
+    };
     let device = driver.open(&DriverContext {
         cfg: &cfg,
         script: script.as_deref(),
@@ -41,26 +50,20 @@ fn setup(args: Args, logs: LogRouter) -> anyhow::Result<ClientSetup> {
         device,
         dashboard,
         logs,
+        record,
     })
 }
 
 fn main() {
     let logs = LogRouter::new();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
-        )
-        .with_ansi(std::io::stderr().is_terminal())
-        .with_writer(logs.clone())
-        .init();
+    teleop_net::logging::init(logs.clone(), std::io::stderr().is_terminal());
     let args = Args::parse();
     let json = args.json;
     let setup = match setup(args, logs) {
         Ok(s) => s,
         Err(e) => {
-            eprintln!("teleop-client: error: {e:#}");
-            std::process::exit(2);
+            eprintln!("teleop-client: error: {}", error_text(&e));
+            std::process::exit(exit::BAD_INPUT);
         }
     };
     let runtime = match tokio::runtime::Builder::new_multi_thread()
@@ -71,7 +74,7 @@ fn main() {
         Ok(r) => r,
         Err(e) => {
             eprintln!("teleop-client: cannot start the async runtime: {e}");
-            std::process::exit(1);
+            std::process::exit(exit::FAILURE);
         }
     };
     let result = runtime.block_on(node::run(setup));
@@ -102,8 +105,13 @@ fn main() {
             std::process::exit(summary.exit_code());
         }
         Err(e) => {
-            eprintln!("teleop-client: error: {e:#}");
-            std::process::exit(1);
+            eprintln!("teleop-client: error: {}", error_text(&e));
+            std::process::exit(teleop_net::exit_code_of(&e));
         }
     }
+}
+
+/// An error for a person: its chain, without Zenoh's source locations.
+fn error_text(e: &anyhow::Error) -> String {
+    teleop_net::zenoh_opts::without_source_paths(&format!("{e:#}"))
 }

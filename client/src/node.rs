@@ -14,7 +14,7 @@
 
 use crate::cli::Args;
 use crate::drivers::ClientDevice;
-use crate::handshake::{handshake, no_server, Outcome};
+use crate::handshake::{find_server, handshake, Outcome, DEFAULT_WAIT_SERVER_S};
 use crate::logs::LogRouter;
 use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams, SessionCell};
 use crate::session::{self, SessionEnd, SessionIo};
@@ -25,7 +25,7 @@ use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
 use teleop_common::device::MasterDevice;
-use teleop_common::protocol::{HandshakeReply, Keys, SlaveState};
+use teleop_common::protocol::{HandshakeReply, Keys, Refusal, SlaveState};
 use teleop_common::record::Row;
 use teleop_common::site::master::MasterSite;
 use teleop_net::handoff::{latest, queue};
@@ -33,8 +33,8 @@ use teleop_net::pubsub::{
     declare_alive_token, declare_state_subscriber, declare_status_publisher, wait_for_subscribers,
     watch_liveliness, Liveness, StatePublisher, STATE_QUEUE_DEPTH,
 };
-use teleop_net::query::{serve_probes, wait_for_queryable};
-use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
+use teleop_net::query::serve_probes;
+use teleop_net::record::{Recorder, RowSink};
 use teleop_net::rt_loop::{spawn_guarded_loop, LoopConfig, LoopHandle};
 use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
@@ -54,6 +54,8 @@ pub struct ClientSetup {
     pub dashboard: bool,
     /// Where log lines go; the dashboard captures them while it runs.
     pub logs: LogRouter,
+    /// `--record`'s recorder, already open, and the loop's end of it.
+    pub record: Option<(Recorder<Row>, RowSink<Row>)>,
 }
 
 /// Run the client: handshake, session, summary.
@@ -65,7 +67,12 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         device,
         dashboard,
         logs,
+        record,
     } = setup;
+    let (recorder, record) = match record {
+        Some((r, sink)) => (Some(r), Some(sink)),
+        None => (None, None),
+    };
     let mut summary = ClientSummary::new(&args.client_id, &args.rig, &cfg_name, device.name());
     let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
     let clock = MonotonicClock::new();
@@ -99,10 +106,12 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let status_pub = declare_status_publisher(&session, &keys.status_client).await?;
 
     // Find the server, measure, handshake.
-    let wait = Duration::from_secs_f64(args.wait_server);
-    if !wait_for_queryable(&session, &keys.session, wait).await? {
-        summary.refusal = Some(no_server(&keys, wait));
+    let wait = Duration::from_secs_f64(args.wait_server.unwrap_or(DEFAULT_WAIT_SERVER_S));
+    let explicit_wait = args.wait_server.is_some();
+    if let Some(why) = find_server(&session, &keys, &zargs.connect, wait, explicit_wait).await? {
+        summary.refusal = Some(why);
         summary.stop_reason = "no server".into();
+        summary.record = teleop_net::record::finish_optional(recorder);
         let _ = session.close().await;
         return Ok(summary);
     }
@@ -120,7 +129,12 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     summary.probe_rtt_p99_s = rtt.p99_s;
     let refusal = match outcome {
         Outcome::Reply(HandshakeReply::Accept(a)) => Ok(a),
-        Outcome::Reply(HandshakeReply::Refuse(r)) => Err(r.to_string()),
+        Outcome::Reply(HandshakeReply::Refuse(r)) => {
+            if let Refusal::ConfigMismatch { differences } = &r {
+                summary.config_differences = differences.clone();
+            }
+            Err(r.to_string())
+        }
         Outcome::Ambiguous(why) => Err(why),
     };
     let accept = match refusal {
@@ -128,6 +142,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
             summary.handshake = HandshakeOutcome::Refused;
             summary.refusal = Some(why);
             summary.stop_reason = "refused".into();
+            summary.record = teleop_net::record::finish_optional(recorder);
             drop(alive_token);
             let _ = session.close().await;
             return Ok(summary);
@@ -174,6 +189,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
                 keys.rig()
             ));
             summary.stop_reason = "refused".into();
+            summary.record = teleop_net::record::finish_optional(recorder);
             drop(alive_token);
             let _ = session.close().await;
             return Ok(summary);
@@ -189,13 +205,6 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let (snapshot_tx, snapshot_rx) = latest::<ClientSnapshot>();
     let stop = Arc::new(AtomicBool::new(false));
     let session_cell = Arc::new(SessionCell::new(accept.session_token, accept.watchdog_s));
-    let (recorder, record) = match &args.record {
-        Some(p) => {
-            let (r, sink) = Recorder::<Row>::create(p, RECORD_QUEUE_ROWS, &cfg.record)?;
-            (Some(r), Some(sink))
-        }
-        None => (None, None),
-    };
     let keyboard = device.keyboard_target();
     let io = MasterIo {
         slave_rx,
@@ -289,7 +298,7 @@ async fn impatient_ctrl_c() {
             warn!("Ctrl-C again: still stopping; a third Ctrl-C exits at once");
         } else {
             eprintln!("teleop-client: third Ctrl-C, exiting at once");
-            std::process::exit(130);
+            std::process::exit(teleop_common::report::exit::INTERRUPTED);
         }
     }
 }
@@ -314,20 +323,11 @@ fn spawn_master_loop(
     let body = MasterLoop::new(params, site, device, io).with_unix_offset(clock.unix_offset_s());
     // A panic in a tick unpowers the motor through the driver.
     spawn_guarded_loop(
-        loop_config(
-            LoopConfig::new("master-loop", period_s).with_spin_margin_s(args.spin_us * 1e-6),
-            args.rt_priority,
-        ),
+        LoopConfig::new("master-loop", period_s)
+            .with_spin_margin_s(args.spin_us * 1e-6)
+            .with_rt_priority_flag(args.rt_priority),
         clock,
         body,
     )
     .context("cannot start the master loop thread")
-}
-
-/// The loop thread's scheduling: SCHED_FIFO when asked for.
-fn loop_config(c: LoopConfig, rt_priority: Option<i32>) -> LoopConfig {
-    match rt_priority {
-        Some(p) => c.with_realtime_priority(p),
-        None => c,
-    }
 }

@@ -6,6 +6,7 @@
 use crate::master_loop::ClientSnapshot;
 use std::io::{self, Write};
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
+use teleop_common::protocol::{HoldCause, ServerState};
 pub use teleop_common::report::{ClientSummary, HandshakeOutcome, RecordInfo};
 use teleop_net::summary_text::{link_line, loop_line, opt, record_line};
 
@@ -32,6 +33,25 @@ pub fn ended(
     s.puncture_felt_s = snap.puncture_felt_s;
     s.task_done = snap.task_done;
     s.refused_samples = snap.refused_samples;
+    s.ended_held = ended_held(snap);
+}
+
+/// Whether the last session ended held by a fault or with its link lost,
+/// in words: then the task did not run on a following stage, and the exit
+/// status says so (5). A hold the operator asked for, or the stop's own,
+/// is not a fault.
+pub fn ended_held(snap: &ClientSnapshot) -> Option<String> {
+    if let Some(lost) = &snap.link_lost {
+        return Some(format!("LINK LOST: {}", lost.why()));
+    }
+    match (snap.server_state, snap.hold_cause) {
+        (Some(ServerState::Hold), Some(HoldCause::OperatorRequest | HoldCause::Shutdown)) => None,
+        (Some(ServerState::Hold), cause) => Some(format!(
+            "the server held the stage: {}",
+            cause.map_or_else(|| "cause unknown".to_string(), |c| c.to_string())
+        )),
+        _ => None,
+    }
 }
 
 /// The summary as text, for a person.
@@ -53,7 +73,9 @@ pub fn print_text(s: &ClientSummary, out: &mut dyn Write) -> io::Result<()> {
         (HandshakeOutcome::Refused, _) => writeln!(
             out,
             "  handshake: REFUSED: {}",
-            s.refusal.as_deref().unwrap_or("?")
+            s.refusal
+                .as_deref()
+                .map_or("?", |r| r.strip_prefix("refused: ").unwrap_or(r))
         )?,
         _ => writeln!(
             out,
@@ -100,6 +122,12 @@ pub fn print_text(s: &ClientSummary, out: &mut dyn Write) -> io::Result<()> {
     }
     if let Some(r) = &s.record {
         writeln!(out, "{}", record_line(r))?;
+    }
+    if let Some(h) = &s.ended_held {
+        writeln!(
+            out,
+            "  the session ENDED HELD ({h}): the task did not run on a following stage (exit 5)"
+        )?;
     }
     Ok(())
 }

@@ -789,7 +789,12 @@ fn set_dotted(doc: &mut toml::Table, key: &str, value: &str, create: bool) -> Re
 fn range(key: &str, value: f64, why: &str) -> ConfigError {
     ConfigError::OutOfRange {
         key: key.to_string(),
-        value: value.to_string(),
+        // Six digits: enough to recognise what was written, never 300.
+        value: crate::fmt::Sig {
+            x: value,
+            digits: 6,
+        }
+        .to_string(),
         why: why.to_string(),
     }
 }

@@ -72,6 +72,13 @@ mod tests {
         assert_eq!(num(-0.00001).to_string(), "-1e-5");
         assert_eq!(num(f64::NAN).to_string(), "NaN");
         assert_eq!(num(f64::INFINITY).to_string(), "inf");
-        assert_eq!(Sig { x: 2.5e-6, digits: 2 }.to_string(), "2.5e-6");
+        assert_eq!(
+            Sig {
+                x: 2.5e-6,
+                digits: 2
+            }
+            .to_string(),
+            "2.5e-6"
+        );
     }
 }

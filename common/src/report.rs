@@ -8,6 +8,7 @@
 
 use crate::hysteresis::FitReport;
 use crate::protocol::link::{LinkSummary, LoopTimingSummary};
+use crate::protocol::messages::ConfigDifference;
 use crate::protocol::{HoldCause, PublicAccept};
 use serde::{Deserialize, Serialize};
 
@@ -154,8 +155,57 @@ pub struct ServerSummary {
     pub record: Option<RecordInfo>,
 }
 
+/// The exit statuses of every binary (the README's table): a script can
+/// tell what happened without reading the text.
+pub mod exit {
+    /// It ran and did what was asked.
+    pub const OK: i32 = 0;
+    /// A failure at run time that is not the input's: a Zenoh session that
+    /// broke, a thread that could not start; `terminations`: an accepted
+    /// case that is not bounded.
+    pub const FAILURE: i32 = 1;
+    /// Bad input: an option, a config, a file, an address; nothing moved.
+    pub const BAD_INPUT: i32 = 2;
+    /// Refused: the handshake (or `stability`: not absolutely stable;
+    /// `terminations`: the certificate refuses T).
+    pub const REFUSED: i32 = 3;
+    /// No peer: no server answered, or the server was lost.
+    pub const NO_PEER: i32 = 4;
+    /// The session ran, but ended held by a fault (watchdog, limits, a
+    /// stale echo, a lost link): the task did not run on a following stage.
+    pub const HELD: i32 = 5;
+    /// A loop panicked; its safe stop ran (EX_SOFTWARE).
+    pub const LOOP_PANIC: i32 = 70;
+    /// The third Ctrl-C: out at once, without the summary.
+    pub const INTERRUPTED: i32 = 130;
+}
+
+/// An error that calls for its own exit status (see [`exit`]); the
+/// binaries look for it in an error's chain.
+#[derive(Debug, thiserror::Error)]
+#[error("{message}")]
+pub struct ExitError {
+    pub code: i32,
+    pub message: String,
+}
+
+impl ExitError {
+    pub fn bad_input(message: impl Into<String>) -> Self {
+        ExitError {
+            code: exit::BAD_INPUT,
+            message: message.into(),
+        }
+    }
+    pub fn no_peer(message: impl Into<String>) -> Self {
+        ExitError {
+            code: exit::NO_PEER,
+            message: message.into(),
+        }
+    }
+}
+
 /// The exit status of a process whose loop panicked (EX_SOFTWARE).
-pub const EXIT_LOOP_PANIC: i32 = 70;
+pub const EXIT_LOOP_PANIC: i32 = exit::LOOP_PANIC;
 
 impl ServerSummary {
     /// The process exit status this summary calls for: 0, or
@@ -190,6 +240,10 @@ pub struct ClientSummary {
     pub handshake: HandshakeOutcome,
     /// The refusal (or why no server answered), in words.
     pub refusal: Option<String>,
+    /// A refusal for configs that differ: each key, the client's value and
+    /// the server's.
+    #[serde(default)]
+    pub config_differences: Vec<ConfigDifference>,
     /// The last accepted session, without its key.
     pub accept: Option<PublicAccept>,
     /// Round trip the client's probes measured before the handshake [s].
@@ -225,6 +279,10 @@ pub struct ClientSummary {
     /// The last loss, in words.
     #[serde(default)]
     pub link_lost: Option<String>,
+    /// The last session ended held by a fault or with its link lost, in
+    /// words (exit status 5); None if it ended engaged or held on request.
+    #[serde(default)]
+    pub ended_held: Option<String>,
     /// The master loop panicked with this message; its safe stop unpowered
     /// the motor (exit status 70).
     #[serde(default)]
@@ -242,6 +300,7 @@ impl ClientSummary {
             driver: driver.to_string(),
             handshake: HandshakeOutcome::NoServer,
             refusal: None,
+            config_differences: Vec::new(),
             accept: None,
             probe_rtt_p50_s: None,
             probe_rtt_p99_s: None,
@@ -263,22 +322,26 @@ impl ClientSummary {
             refused_samples: 0,
             link_losses: 0,
             link_lost: None,
+            ended_held: None,
             loop_panic: None,
             record: None,
         }
     }
 
-    /// The process exit status this summary calls for: 0 a session ran,
-    /// 3 refused, 4 no server (or the server was lost).
+    /// The process exit status this summary calls for ([`exit`]): 0 a
+    /// session ran and ended engaged (or held on request), 3 refused, 4 no
+    /// server (or the server was lost), 5 the session ended held by a
+    /// fault or with its link lost, 70 the loop panicked.
     pub fn exit_code(&self) -> i32 {
         if self.loop_panic.is_some() {
-            return EXIT_LOOP_PANIC;
+            return exit::LOOP_PANIC;
         }
         match self.handshake {
-            HandshakeOutcome::Accepted if self.stop_reason == "server lost" => 4,
-            HandshakeOutcome::Accepted => 0,
-            HandshakeOutcome::Refused => 3,
-            HandshakeOutcome::NoServer => 4,
+            HandshakeOutcome::Accepted if self.stop_reason == "server lost" => exit::NO_PEER,
+            HandshakeOutcome::Accepted if self.ended_held.is_some() => exit::HELD,
+            HandshakeOutcome::Accepted => exit::OK,
+            HandshakeOutcome::Refused => exit::REFUSED,
+            HandshakeOutcome::NoServer => exit::NO_PEER,
         }
     }
 }
@@ -311,10 +374,16 @@ mod tests {
         s.handshake = HandshakeOutcome::Accepted;
         s.stop_reason = "duration".into();
         assert_eq!(s.exit_code(), 0);
+        s.ended_held = Some("held: no fresh message from the peer within the watchdog time".into());
+        assert_eq!(s.exit_code(), 5);
         s.stop_reason = "server lost".into();
         assert_eq!(s.exit_code(), 4);
         s.handshake = HandshakeOutcome::Refused;
         assert_eq!(s.exit_code(), 3);
+        s.handshake = HandshakeOutcome::NoServer;
+        assert_eq!(s.exit_code(), 4);
+        s.loop_panic = Some("boom".into());
+        assert_eq!(s.exit_code(), 70);
     }
 
     #[test]

@@ -225,6 +225,15 @@ impl LoopConfig {
         self
     }
 
+    /// `--rt-priority` as every binary reads it: 1-99 SCHED_FIFO at that
+    /// priority; 0 or absent, normal scheduling.
+    pub fn with_rt_priority_flag(self, rt_priority: Option<i32>) -> Self {
+        match rt_priority {
+            Some(p) if p > 0 => self.with_realtime_priority(p),
+            _ => self,
+        }
+    }
+
     pub fn with_spin_margin_s(mut self, spin_margin_s: f64) -> Self {
         self.spin_margin_s = spin_margin_s;
         self

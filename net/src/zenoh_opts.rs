@@ -21,6 +21,7 @@ use anyhow::{anyhow, bail};
 use clap::{Args, ValueEnum};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
+use teleop_common::report::{exit, ExitError};
 use zenoh::config::EndPoint;
 
 /// Default listen endpoint without a config file: loopback, any free port.
@@ -322,11 +323,62 @@ pub async fn open_session(args: &ZenohArgs) -> anyhow::Result<zenoh::Session> {
     let config = build_config(args, env.as_deref())?;
     let what = describe(args);
     zenoh::open(config).await.map_err(|e| {
-        anyhow!(
-            "cannot open the Zenoh session ({what}): {e} \
-                 (check the endpoints: is the listen port free, is the peer or router up?)"
-        )
+        let why = without_source_paths(&e.to_string());
+        let message = format!(
+            "cannot open the Zenoh session ({what}): {why} (check the endpoints: is the \
+             listen address one of this machine's and its port free, is the router up?)"
+        );
+        // A listener that cannot be bound is bad input; in client mode the
+        // session fails when no router answers: no peer.
+        let code = if why.to_ascii_lowercase().contains("listen") {
+            exit::BAD_INPUT
+        } else if args.mode == Some(ZenohMode::Client) {
+            exit::NO_PEER
+        } else {
+            exit::FAILURE
+        };
+        anyhow::Error::new(ExitError { code, message })
     })
+}
+
+/// `text` without the source locations Zenoh's errors carry (` at
+/// /root/.cargo/registry/src/.../unicast.rs:123.`): they name a file of a
+/// dependency on the machine that built the binary, nothing a user can act on.
+pub fn without_source_paths(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut rest = text;
+    while let Some(i) = rest.find(" at ") {
+        let after = &rest[i + 4..];
+        let token_end = after.find(char::is_whitespace).unwrap_or(after.len());
+        let token = &after[..token_end];
+        // `<path>.rs:<line>` then what ends the sentence ("." ".;" ".]").
+        let location_end = token.find(".rs:").map(|at| {
+            let digits = token[at + 4..]
+                .bytes()
+                .take_while(u8::is_ascii_digit)
+                .count();
+            (at + 4 + digits, digits)
+        });
+        match location_end {
+            Some((end, digits)) if digits > 0 && !token[..end].contains('`') => {
+                out.push_str(&rest[..i]);
+                let tail = &token[end..];
+                // Zenoh's own full stop goes when more punctuation follows.
+                let tail = match tail.strip_prefix('.') {
+                    Some(t) if !t.is_empty() => t,
+                    _ => tail,
+                };
+                out.push_str(tail);
+                rest = &after[token_end..];
+            }
+            _ => {
+                out.push_str(&rest[..i + 4]);
+                rest = after;
+            }
+        }
+    }
+    out.push_str(rest);
+    out
 }
 
 /// Short description of the session for errors and logs.
@@ -347,6 +399,25 @@ pub fn describe(args: &ZenohArgs) -> String {
 mod tests {
     use super::*;
     use clap::Parser;
+
+    #[test]
+    fn source_locations_are_cut_from_zenoh_errors() {
+        let e = "Can not create a new TCP listener bound to tcp/10.9.9.9:7447: \
+                 Cannot assign requested address (os error 99) at \
+                 /root/.cargo/registry/src/index.crates.io-1949cf8c6b5b557f/zenoh-link-tcp-1.10.2/src/unicast.rs:386. \
+                 - Caused by x at /a/b.rs:12.";
+        let clean = without_source_paths(e);
+        assert!(!clean.contains(".rs:"), "{clean}");
+        assert!(!clean.contains("registry"), "{clean}");
+        assert!(clean.contains("(os error 99). - Caused by x"), "{clean}");
+        let e = "garbage at /r/zenoh-protocol/src/core/endpoint.rs:615.; expected tcp/";
+        assert_eq!(without_source_paths(e), "garbage; expected tcp/");
+        let e = "[x (os error 99) at /r/tcp.rs:61.] at /r/unicast.rs:338.";
+        assert_eq!(without_source_paths(e), "[x (os error 99)].");
+        // Nothing else is touched.
+        let plain = "connect at tcp/127.0.0.1:7447 failed at once";
+        assert_eq!(without_source_paths(plain), plain);
+    }
     use std::time::Duration;
 
     #[derive(Parser)]

@@ -55,7 +55,7 @@ pub struct Args {
     #[arg(long, value_name = "FILE")]
     pub record: Option<PathBuf>,
     /// Stop after this many seconds (as if Ctrl-C had been pressed).
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, allow_negative_numbers = true, value_name = "SECONDS")]
     pub duration: Option<f64>,
     /// Print the exit summary as one JSON object on stdout.
     #[arg(long)]
@@ -63,22 +63,37 @@ pub struct Args {
     /// Busy-wait this long before each loop deadline [us]; 0 = sleep only.
     /// Spinning buys timing accuracy with CPU that Zenoh may need on a
     /// machine with few cores.
-    #[arg(long, value_name = "US", default_value_t = 10.0)]
+    #[arg(
+        long,
+        allow_negative_numbers = true,
+        value_name = "US",
+        default_value_t = 10.0
+    )]
     pub spin_us: f64,
-    /// Run the loop thread SCHED_FIFO at this priority (1-99; needs
-    /// CAP_SYS_NICE or an rtprio limit). Falls back to normal scheduling,
-    /// with a warning, when refused.
-    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(i32).range(1..=99))]
+    /// Run the loop thread SCHED_FIFO at this priority (1-99; 0 = normal
+    /// scheduling, as without the flag; needs CAP_SYS_NICE or an rtprio
+    /// limit). Falls back to normal scheduling, with a warning, when refused.
+    #[arg(long, allow_negative_numbers = true, value_name = "PRIORITY", value_parser = clap::value_parser!(i32).range(0..=99))]
     pub rt_priority: Option<i32>,
     /// Round-trip probes the server sends to a client at the handshake.
     /// Up to N, one at a time: the first 20 always, the rest within 1 s.
     /// With 100 the p99 that enters the certificate is the second largest
     /// round trip, so one stall of the machine does not refuse the session.
-    #[arg(long, value_name = "N", default_value_t = 100)]
+    #[arg(
+        long,
+        allow_negative_numbers = true,
+        value_name = "N",
+        default_value_t = 100
+    )]
     pub probes: usize,
     /// Publish the status on teleop/@v3/<rig>/status/server (and refresh
     /// the status view) this often [s].
-    #[arg(long, value_name = "SECONDS", default_value_t = 0.5)]
+    #[arg(
+        long,
+        allow_negative_numbers = true,
+        value_name = "SECONDS",
+        default_value_t = 0.5
+    )]
     pub status_every: f64,
     /// Status view on stderr: auto = a few lines redrawn in place on a
     /// terminal, one plain `status:` line per refresh otherwise; live,

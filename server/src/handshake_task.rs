@@ -349,6 +349,9 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         }
     }
     let slave = sh.cfg.slave_side();
+    if let Err(r) = handshake::check_same_config(&sh.cfg.master_side(), req) {
+        return refuse(r);
+    }
     if let Err(r) = handshake::check_scaling(&slave, req) {
         return refuse(r);
     }

@@ -2,6 +2,9 @@
 
 use clap::Parser;
 use std::io::IsTerminal;
+use teleop_common::record::Row;
+use teleop_common::report::exit;
+use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
 use teleop_server::cli::Args;
 use teleop_server::drivers::{self, DriverContext};
 use teleop_server::model;
@@ -18,6 +21,12 @@ fn setup(args: Args, view: StatusView) -> anyhow::Result<ServerSetup> {
     // Before anything slow: an unknown driver is refused at once.
     let driver = drivers::find(&args.driver)?;
     let (cfg, cfg_name) = args.load_config()?;
+    // Opened before anything slow: a record that cannot be written is bad
+    // input (exit 2).
+    let record = match &args.record {
+        Some(p) => Some(Recorder::<Row>::create(p, RECORD_QUEUE_ROWS, &cfg.record)?),
+        None => None,
+    };
     let ctx = DriverContext { cfg: &cfg };
     let (model, model_origin) = match (&args.model, driver.identify) {
         (Some(path), _) => (
@@ -52,6 +61,7 @@ fn setup(args: Args, view: StatusView) -> anyhow::Result<ServerSetup> {
         model_origin,
         stage,
         view,
+        record,
     })
 }
 
@@ -60,20 +70,13 @@ fn main() {
     let args = Args::parse();
     let tty = std::io::stderr().is_terminal();
     let view = StatusView::new(args.view.resolve(tty));
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
-        )
-        .with_ansi(tty)
-        .with_writer(view.clone())
-        .init();
+    teleop_net::logging::init(view.clone(), tty);
     let json = args.json;
     let setup = match setup(args, view) {
         Ok(s) => s,
         Err(e) => {
-            eprintln!("teleop-server: error: {e:#}");
-            std::process::exit(2);
+            eprintln!("teleop-server: error: {}", error_text(&e));
+            std::process::exit(exit::BAD_INPUT);
         }
     };
     let runtime = match tokio::runtime::Builder::new_multi_thread()
@@ -84,7 +87,7 @@ fn main() {
         Ok(r) => r,
         Err(e) => {
             eprintln!("teleop-server: cannot start the async runtime: {e}");
-            std::process::exit(1);
+            std::process::exit(exit::FAILURE);
         }
     };
     match runtime.block_on(node::run(setup)) {
@@ -108,8 +111,13 @@ fn main() {
             std::process::exit(summary.exit_code());
         }
         Err(e) => {
-            eprintln!("teleop-server: error: {e:#}");
-            std::process::exit(1);
+            eprintln!("teleop-server: error: {}", error_text(&e));
+            std::process::exit(teleop_net::exit_code_of(&e));
         }
     }
+}
+
+/// An error for a person: its chain, without Zenoh's source locations.
+fn error_text(e: &anyhow::Error) -> String {
+    teleop_net::zenoh_opts::without_source_paths(&format!("{e:#}"))
 }

@@ -42,7 +42,7 @@ use teleop_net::pubsub::{
     declare_alive_token, declare_state_subscriber, declare_status_publisher, publish_status,
     StatePublisher, STATE_QUEUE_DEPTH,
 };
-use teleop_net::record::{Recorder, RECORD_QUEUE_ROWS};
+use teleop_net::record::{Recorder, RowSink};
 use teleop_net::rt_loop::{spawn_guarded_loop, LoopConfig, LoopHandle};
 use teleop_net::session_keys::SessionKeys;
 use teleop_net::{open_session, MonotonicClock};
@@ -59,6 +59,8 @@ pub struct ServerSetup {
     pub stage: Box<dyn ServerStage>,
     /// The status view on stderr (also the log writer).
     pub view: StatusView,
+    /// `--record`'s recorder, already open, and the loop's end of it.
+    pub record: Option<(Recorder<Row>, RowSink<Row>)>,
 }
 
 /// Waits for Ctrl-C, SIGTERM or the duration; returns which.
@@ -101,6 +103,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         model_origin,
         stage,
         view,
+        record,
     } = setup;
     let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
     let driver = stage.name().to_string();
@@ -162,9 +165,8 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let (hold_tx, operator) = latest();
     let (snapshot_tx, mut snapshot_rx) = latest();
     let (final_tx, mut final_rx) = latest::<FinalReport>();
-    let (recorder, record) = match &args.record {
-        Some(p) => {
-            let (r, sink) = Recorder::<Row>::create(p, RECORD_QUEUE_ROWS, &cfg.record)?;
+    let (recorder, record) = match record {
+        Some((r, sink)) => {
             let _ = shared.record.set(r.health());
             (Some(r), Some(sink))
         }
@@ -280,7 +282,7 @@ async fn impatient_ctrl_c() {
             warn!("Ctrl-C again: still ramping the stage down; a third Ctrl-C exits at once without ramping");
         } else {
             eprintln!("teleop-server: third Ctrl-C, exiting without ramping the stage down");
-            std::process::exit(130);
+            std::process::exit(teleop_common::report::exit::INTERRUPTED);
         }
     }
 }
@@ -333,20 +335,11 @@ fn spawn_slave_loop(
     let period_s = 1.0 / cfg.slave.rate_hz;
     // A panic in a tick ramps the stage's voltage down through the driver.
     spawn_guarded_loop(
-        loop_config(
-            LoopConfig::new("slave-loop", period_s).with_spin_margin_s(args.spin_us * 1e-6),
-            args.rt_priority,
-        ),
+        LoopConfig::new("slave-loop", period_s)
+            .with_spin_margin_s(args.spin_us * 1e-6)
+            .with_rt_priority_flag(args.rt_priority),
         clock,
         body,
     )
     .context("cannot start the slave loop thread")
-}
-
-/// The loop thread's scheduling: SCHED_FIFO when asked for.
-fn loop_config(c: LoopConfig, rt_priority: Option<i32>) -> LoopConfig {
-    match rt_priority {
-        Some(p) => c.with_realtime_priority(p),
-        None => c,
-    }
 }

@@ -32,6 +32,7 @@ fn raising_the_delay_mid_run_puts_the_server_in_hold() {
     assert_eq!(c["handshake"], "accepted", "{c}");
     assert_eq!(c["server_state_final"], "hold", "{c}\n{}", cli.stderr);
     assert_eq!(c["server_hold_cause_final"], "DelayAboveCertified", "{c}");
+    assert_eq!(cli.status.code(), Some(5), "{c}\n{}", cli.stderr);
     srv.terminate();
     let s = srv.wait(secs(30.0)).json();
     let holds = s["holds"].as_array().expect("holds");

@@ -146,6 +146,14 @@ fn a_silent_slave_stream_fades_the_force_out_and_the_server_holds_on_the_stale_e
     // The client: one loss, said so in its summary, its log and its status.
     assert_eq!(cj["handshake"], "accepted", "{cj}\n{}", c.stderr);
     assert_eq!(cj["link_losses"], 1, "{cj}");
+    // A session that ends with its link lost says so in its exit status.
+    assert_eq!(c.status.code(), Some(5), "{cj}\n{}", c.stderr);
+    assert!(
+        cj["ended_held"]
+            .as_str()
+            .is_some_and(|h| h.contains("LINK LOST")),
+        "{cj}"
+    );
     let why = cj["link_lost"].as_str().unwrap();
     assert!(
         why.contains("LINK LOST") && why.contains("watchdog"),
@@ -197,6 +205,14 @@ fn a_silent_master_stream_holds_the_server_and_the_client_shows_the_hold() {
     assert_eq!(cj["link_losses"], 0, "{cj}");
     assert_eq!(cj["server_state_final"], "hold", "{cj}");
     assert_eq!(cj["server_hold_cause_final"], "Watchdog", "{cj}");
+    // It ended held by a fault: exit 5, and the summary says why.
+    assert_eq!(c.status.code(), Some(5), "{cj}\n{}", c.stderr);
+    assert!(
+        cj["ended_held"]
+            .as_str()
+            .is_some_and(|h| h.contains("watchdog")),
+        "{cj}"
+    );
     let hold = &sj["holds"][0];
     assert_eq!(hold["cause"], "Watchdog", "{sj}");
     let t = sj["sessions"][0]["certified_delay_s"].as_f64().unwrap();

@@ -21,8 +21,8 @@
 use super::auth::{Authenticator, SessionKey};
 use super::codec::{encode_to_vec, CodecError};
 use super::messages::{
-    HandshakeAccept, HandshakeRequest, MasterImpedance, MasterPlant, Refusal, SessionProof,
-    SlaveImpedance, MAX_SUGGESTIONS, MAX_TEXT_LEN, PROTOCOL_VERSION,
+    ConfigDifference, HandshakeAccept, HandshakeRequest, MasterImpedance, MasterPlant, Refusal,
+    SessionProof, SlaveImpedance, MAX_SUGGESTIONS, MAX_TEXT_LEN, PROTOCOL_VERSION,
 };
 use crate::control::filter::FilterSpec;
 use crate::control::master::MasterParams;
@@ -506,6 +506,73 @@ pub fn check_version(client_version: u16) -> Result<(), Refusal> {
             server: PROTOCOL_VERSION,
             client: client_version,
         })
+    }
+}
+
+impl MasterSide {
+    /// Each value of this side that a site's config sets and both sites
+    /// read, by its config key. The declared bound and the link rate are
+    /// left out: the pair combines those by design (eq. 9.1: the larger
+    /// bound, the slower rate).
+    fn config_values(&self) -> [(&'static str, f64); 13] {
+        let (i, p) = (&self.impedance, &self.plant);
+        [
+            ("master.desired.inertia", i.inertia_kg_m2),
+            ("master.desired.damping", i.damping_n_m_s_per_rad),
+            ("master.desired.stiffness", i.stiffness_n_m_per_rad),
+            ("master.lever_arm", i.lever_arm_m),
+            ("master.plant.inertia", p.inertia_kg_m2),
+            ("master.plant.damping", p.damping_n_m_s_per_rad),
+            ("master.plant.stiffness", p.stiffness_n_m_per_rad),
+            ("master.velocity_cutoff_hz", self.velocity_cutoff_hz),
+            ("master.rate_hz", self.master_rate_hz),
+            ("scaling.position", self.position_scale_m_per_rad),
+            ("scaling.force", self.force_scale),
+            ("filters.force.order", f64::from(self.force_filter.order)),
+            // The cutoff of a pass-through filter means nothing.
+            (
+                "filters.force.cutoff_hz",
+                if self.force_filter.order == 0 {
+                    0.0
+                } else {
+                    self.force_filter.cutoff_hz
+                },
+            ),
+        ]
+    }
+}
+
+/// The keys where the master side a request states differs from the one
+/// the server's own config describes (`expected`), each side's value.
+pub fn config_differences(expected: &MasterSide, req: &HandshakeRequest) -> Vec<ConfigDifference> {
+    let client = MasterSide::from_request(req).config_values();
+    expected
+        .config_values()
+        .iter()
+        .zip(client.iter())
+        .filter(|((_, server), (_, client))| !same_value(*server, *client))
+        .map(|((key, server), (_, client))| ConfigDifference {
+            key: (*key).to_string(),
+            client: *client,
+            server: *server,
+        })
+        .collect()
+}
+
+/// Equal as two decimal files that say the same number are.
+fn same_value(a: f64, b: f64) -> bool {
+    a == b || (a - b).abs() <= SCALE_REL_TOL * a.abs().max(b.abs())
+}
+
+/// Both sites must load the same config (DESIGN §9): a request whose master
+/// side is not the one the server's config describes is refused with the
+/// keys that differ, before the round trip is probed or anything checked.
+pub fn check_same_config(expected: &MasterSide, req: &HandshakeRequest) -> Result<(), Refusal> {
+    let differences = config_differences(expected, req);
+    if differences.is_empty() {
+        Ok(())
+    } else {
+        Err(Refusal::ConfigMismatch { differences })
     }
 }
 

@@ -15,6 +15,7 @@ use super::auth::{Domain, SessionKey, TAG_BYTES};
 use super::keys::validate_name;
 use super::validate::{finite, in_range, optional, positive, text, Validate, ValidationError};
 use crate::control::filter::FilterSpec;
+use crate::fmt::Sig;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
@@ -525,6 +526,25 @@ pub enum Refusal {
         suggestions: Vec<String>,
     },
     BadRequest(String),
+    /// The client's config and the server's differ in keys both sites read
+    /// (DESIGN §9): named before any stability verdict, which would
+    /// otherwise blame a gain for a file that was not the one meant.
+    ConfigMismatch {
+        differences: Vec<ConfigDifference>,
+    },
+}
+
+/// Most differences a [`Refusal::ConfigMismatch`] carries (the master side
+/// has 14 keys).
+pub const MAX_CONFIG_DIFFERENCES: usize = 16;
+
+/// One config key the two sites load with different values.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ConfigDifference {
+    /// The config key, as `--set` and the TOML files spell it.
+    pub key: String,
+    pub client: f64,
+    pub server: f64,
 }
 
 impl Validate for Refusal {
@@ -564,6 +584,25 @@ impl Validate for Refusal {
                 Ok(())
             }
             Refusal::BadRequest(why) => text("bad_request", why, MAX_TEXT_LEN),
+            Refusal::ConfigMismatch { differences } => {
+                if differences.is_empty() || differences.len() > MAX_CONFIG_DIFFERENCES {
+                    return Err(ValidationError::new(
+                        "differences",
+                        format!(
+                            "has {} entries, 1 to {MAX_CONFIG_DIFFERENCES} allowed",
+                            differences.len()
+                        ),
+                    ));
+                }
+                for (i, d) in differences.iter().enumerate() {
+                    if let Err(e) = validate_name("config key", &d.key) {
+                        return Err(ValidationError::new("differences", e.to_string()));
+                    }
+                    finite(&format!("differences[{i}].client"), d.client)?;
+                    finite(&format!("differences[{i}].server"), d.server)?;
+                }
+                Ok(())
+            }
         }
     }
 }
@@ -616,6 +655,33 @@ impl fmt::Display for Refusal {
                 Ok(())
             }
             Refusal::BadRequest(why) => write!(f, "refused: bad request: {why}"),
+            Refusal::ConfigMismatch { differences } => {
+                let n = differences.len();
+                write!(
+                    f,
+                    "refused: the two sites load different configs: {n} key{} differ{} \
+                     (client / server):",
+                    if n == 1 { "" } else { "s" },
+                    if n == 1 { "s" } else { "" },
+                )?;
+                for d in differences {
+                    let (c, s) = (
+                        Sig {
+                            x: d.client,
+                            digits: 6,
+                        },
+                        Sig {
+                            x: d.server,
+                            digits: 6,
+                        },
+                    );
+                    write!(f, "\n  - {}: {c} / {s}", d.key)?;
+                }
+                f.write_str(
+                    "\nload the same config or preset, with the same --set, on both sides \
+                     (no stability check was made)",
+                )
+            }
         }
     }
 }

@@ -253,6 +253,8 @@ fn describe(
     lo: f64,
     hi: f64,
 ) -> Suggestion {
+    // T as a person reads it (0.2022, not 0.20220000000000002).
+    let t_s = crate::fmt::num(delay_s);
     let unit = if unit.is_empty() {
         String::new()
     } else {
@@ -262,21 +264,21 @@ fn describe(
         Found::Headroom(v, true) => (
             Some(v),
             format!(
-                "passes now at every T up to {delay_s} s; {what} that still passes (the rest fixed): \
+                "passes now at every T up to {t_s} s; {what} that still passes (the rest fixed): \
                  {v:.6e}{unit}"
             ),
         ),
         Found::Headroom(v, false) => (
             Some(v),
             format!(
-                "passes now at every T up to {delay_s} s and still passes at the search limit \
+                "passes now at every T up to {t_s} s and still passes at the search limit \
                  {v:.6e}{unit}"
             ),
         ),
         Found::Needed(v, dir) => (
             Some(v),
             format!(
-                "fails at some T up to {delay_s} s; {what} that passes: {} to {v:.6e}{unit} \
+                "fails at some T up to {t_s} s; {what} that passes: {} to {v:.6e}{unit} \
                  (the rest fixed)",
                 if dir == Dir::Up { "raise" } else { "lower" }
             ),
@@ -284,7 +286,7 @@ fn describe(
         Found::Nothing => (
             None,
             format!(
-                "fails at some T up to {delay_s} s and no value in [{lo:.3e}, {hi:.3e}]{unit} \
+                "fails at some T up to {t_s} s and no value in [{lo:.3e}, {hi:.3e}]{unit} \
                  passes with the rest fixed: change another parameter"
             ),
         ),
@@ -320,6 +322,7 @@ fn cutoff_window(
 /// high and the high-frequency tail fails, too low and the lag fails at low
 /// frequency.
 fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, StabilityError> {
+    let t_s = crate::fmt::num(delay_s);
     let key = "filters.force.cutoff_hz";
     let order = p.force_filter.order;
     let current = p.force_filter.cutoff_hz;
@@ -333,7 +336,7 @@ fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stab
         (
             Some(low),
             format!(
-                "passes now at every T up to {delay_s} s; lowest force-filter cutoff that still passes \
+                "passes now at every T up to {t_s} s; lowest force-filter cutoff that still passes \
                  (order {order} kept, the rest fixed): {low:.6e} Hz; cutoffs from {low:.6e} \
                  to {high:.6e} Hz pass"
             ),
@@ -344,7 +347,7 @@ fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stab
         (
             Some(at),
             format!(
-                "fails at some T up to {delay_s} s; lower the force-filter cutoff (order {order} kept, \
+                "fails at some T up to {t_s} s; lower the force-filter cutoff (order {order} kept, \
                  the rest fixed) to at most {at:.6e} Hz, the highest that passes (least \
                  lag); it passes down to {low:.6e} Hz"
             ),
@@ -354,7 +357,7 @@ fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stab
         (
             Some(at),
             format!(
-                "fails at some T up to {delay_s} s; the filter lags too much: raise the force-filter \
+                "fails at some T up to {t_s} s; the filter lags too much: raise the force-filter \
                  cutoff (order {order} kept, the rest fixed) to at least {at:.6e} Hz"
             ),
         )
@@ -362,7 +365,7 @@ fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stab
         (
             None,
             format!(
-                "fails at some T up to {delay_s} s and no force-filter cutoff in [{lo:.3e}, {hi:.3e}] \
+                "fails at some T up to {t_s} s and no force-filter cutoff in [{lo:.3e}, {hi:.3e}] \
                  Hz passes (order {order} kept, the rest fixed): change another parameter"
             ),
         )
@@ -377,6 +380,7 @@ fn kept_order_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stab
 }
 
 fn force_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, StabilityError> {
+    let t_s = crate::fmt::num(delay_s);
     let key = "filters.force.cutoff_hz";
     let (lo, hi) = CUTOFF_RANGE_HZ;
     if p.force_filter.order > 0 {
@@ -421,7 +425,7 @@ fn force_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stability
             current: p.force_filter.cutoff_hz,
             required: Some(c),
             note: format!(
-                "force filter is off; at every T up to {delay_s} s a filter of order {order} with \
+                "force filter is off; at every T up to {t_s} s a filter of order {order} with \
                  cutoff {c:.6e} Hz passes (highest passing cutoff, least lag); tried {tried}"
             ),
             requires_also: vec![Setting {
@@ -435,7 +439,7 @@ fn force_cutoff(p: &TwoPortParams, delay_s: f64) -> Result<Suggestion, Stability
             required: None,
             note: format!(
                 "force filter is off; no order-1 or order-2 force filter with cutoff in \
-                 [{lo}, {hi}] Hz passes at every T up to {delay_s} s with the rest fixed"
+                 [{lo}, {hi}] Hz passes at every T up to {t_s} s with the rest fixed"
             ),
             requires_also: Vec::new(),
         },
@@ -547,8 +551,10 @@ pub fn design_gain_set(
     }
     let Some((_, mut coarse)) = best else {
         return Err(StabilityError::NoPassingValue(format!(
-            "no gain set found for T = {t_design} s with handle damping {} N s/m and kf {}",
-            goal.handle_damping_ns_per_m, goal.force_scale
+            "no gain set found for T = {} s with handle damping {} N s/m and kf {}",
+            crate::fmt::num(t_design),
+            crate::fmt::num(goal.handle_damping_ns_per_m),
+            crate::fmt::num(goal.force_scale)
         )));
     };
     // Fine: +-1/4 octave around the coarse optimum in b̄s and cutoff.

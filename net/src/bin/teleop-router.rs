@@ -10,6 +10,8 @@
 //! Runs until SIGINT or SIGTERM, or for `--duration` seconds.
 
 use clap::Parser;
+use std::io::IsTerminal;
+use teleop_common::report::exit;
 use teleop_net::{open_session, ZenohArgs, ZenohMode};
 
 #[derive(Parser, Debug)]
@@ -22,18 +24,12 @@ struct Cli {
     #[command(flatten)]
     zenoh: ZenohArgs,
     /// Stop after this many seconds (default: run until a signal).
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, allow_negative_numbers = true, value_name = "SECONDS")]
     duration: Option<f64>,
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    teleop_net::logging::init(std::io::stderr, std::io::stderr().is_terminal());
     let mut cli = Cli::parse();
     if let Some(m) = cli.zenoh.mode.filter(|m| *m != ZenohMode::Router) {
         eprintln!(
@@ -60,8 +56,13 @@ fn main() {
         let session = match open_session(&cli.zenoh).await {
             Ok(s) => s,
             Err(e) => {
-                eprintln!("teleop-router: error: {e:#}");
-                return 2;
+                let text = teleop_net::zenoh_opts::without_source_paths(&format!("{e:#}"));
+                eprintln!("teleop-router: error: {text}");
+                // A router that cannot listen or connect: its input is wrong.
+                return match teleop_net::exit_code_of(&e) {
+                    exit::FAILURE => exit::BAD_INPUT,
+                    code => code,
+                };
             }
         };
         eprintln!(
