@@ -5,8 +5,9 @@
 //! [`Scales`] (the offline runner knows kp, kf and the engagement offset)
 //! the master's scaled position and the scaled cell force are drawn too.
 
-use crate::plot::{plot_panels, Panel, Series};
+use crate::plot::{plot_charts, Chart, Panel, Series, YAxis, SERVER_STATES};
 use crate::record::Row;
+use crate::runner::identification::SweepRecord;
 use std::path::{Path, PathBuf};
 
 /// What turns master and slave quantities into each other's units.
@@ -47,14 +48,68 @@ fn keep(v: Vec<Series>) -> Vec<Series> {
     v.into_iter().filter(|s| !s.points.is_empty()).collect()
 }
 
-fn panel(title: &str, x: &str, y: &str, s: Vec<Series>) -> Option<Panel> {
+fn panel(title: &str, x: &str, y: &str, s: Vec<Series>) -> Option<Chart> {
+    axis_panel(title, x, y, s, YAxis::Full)
+}
+
+fn axis_panel(title: &str, x: &str, y: &str, s: Vec<Series>, axis: YAxis) -> Option<Chart> {
     let s = keep(s);
-    (!s.is_empty()).then(|| Panel {
-        title: title.into(),
-        x_label: x.into(),
-        y_label: y.into(),
-        series: s,
+    (!s.is_empty()).then(|| {
+        Panel {
+            title: title.into(),
+            x_label: x.into(),
+            y_label: y.into(),
+            series: s,
+        }
+        .with_y_axis(axis)
     })
+}
+
+/// The same points, drawn as what the others should follow.
+fn reference(s: Series) -> Series {
+    Series::reference(s.label, s.points)
+}
+
+fn master_undelayed(rows: &[Row], m: &[f64]) -> Series {
+    Series::reference(
+        "master kp*theta (undelayed)",
+        rows.iter().zip(m).map(|(r, &x)| (r.t_s, x * 1e6)).collect(),
+    )
+}
+
+fn slave_reference(rows: &[Row]) -> Series {
+    reference(series(
+        "slave reference (as received)",
+        rows,
+        |r| r.slave_reference_m,
+        1e6,
+        t,
+    ))
+}
+
+/// The operator's force, the force rendered at the handle, and (with
+/// scales) the slave's scaled force they should follow.
+fn handle_forces(rows: &[Row], scales: Option<Scales>) -> Vec<Series> {
+    let mut v = vec![
+        series("Fh, operator (handle load cell)", rows, |r| r.fh_n, 1.0, t),
+        series(
+            "kf*Fe as received and rendered",
+            rows,
+            |r| r.kf_fe_received_n,
+            1.0,
+            t,
+        ),
+    ];
+    if let Some(sc) = scales {
+        v.push(reference(series(
+            "kf*Fe at the slave (undelayed)",
+            rows,
+            |r| r.fe_n,
+            sc.kf,
+            t,
+        )));
+    }
+    v
 }
 
 /// Position tracking (Figs 8, 10): positions [um] and the error [nm].
@@ -65,14 +120,22 @@ pub fn position_figure(
     scales: Option<Scales>,
     master: MasterTrace,
 ) -> anyhow::Result<bool> {
-    let mut top = Vec::new();
+    // The noisy sensor first, the true position over it, the references
+    // (dashed) on top of both.
+    let mut top = vec![
+        series(
+            "slave position (sensor)",
+            rows,
+            |r| r.slave_position_m,
+            1e6,
+            t,
+        ),
+        series("slave position (true)", rows, |r| r.true_position_m, 1e6, t),
+    ];
     if let Some(m) = master {
-        top.push(Series::new(
-            "master kp*theta (undelayed)",
-            rows.iter().zip(m).map(|(r, &x)| (r.t_s, x * 1e6)).collect(),
-        ));
+        top.push(master_undelayed(rows, m));
     } else if let Some(sc) = scales {
-        top.push(series(
+        top.push(reference(series(
             "master kp*theta (encoder)",
             rows,
             |r| {
@@ -81,37 +144,10 @@ pub fn position_figure(
             },
             1e6,
             t,
-        ));
+        )));
     }
-    top.push(series(
-        "slave reference (as received)",
-        rows,
-        |r| r.slave_reference_m,
-        1e6,
-        t,
-    ));
-    top.push(series(
-        "slave position (true)",
-        rows,
-        |r| r.true_position_m,
-        1e6,
-        t,
-    ));
-    top.push(series(
-        "slave position (sensor)",
-        rows,
-        |r| r.slave_position_m,
-        1e6,
-        t,
-    ));
+    top.push(slave_reference(rows));
     let err = vec![
-        series(
-            "true - reference",
-            rows,
-            |r| Some(r.true_position_m? - r.slave_reference_m?),
-            1e9,
-            t,
-        ),
         series(
             "sensor - reference",
             rows,
@@ -119,8 +155,15 @@ pub fn position_figure(
             1e9,
             t,
         ),
+        series(
+            "true - reference",
+            rows,
+            |r| Some(r.true_position_m? - r.slave_reference_m?),
+            1e9,
+            t,
+        ),
     ];
-    let panels: Vec<Panel> = [
+    let panels: Vec<Chart> = [
         panel("Position tracking", "t [s]", "position [um]", top),
         panel("Tracking error", "t [s]", "error [nm]", err),
     ]
@@ -138,27 +181,9 @@ pub fn force_figure(
     rows: &[Row],
     scales: Option<Scales>,
 ) -> anyhow::Result<bool> {
-    let mut top = vec![
-        series("Fh, operator (handle load cell)", rows, |r| r.fh_n, 1.0, t),
-        series(
-            "kf*Fe as received and rendered",
-            rows,
-            |r| r.kf_fe_received_n,
-            1.0,
-            t,
-        ),
-    ];
-    if let Some(sc) = scales {
-        top.push(series(
-            "kf*Fe at the slave (undelayed)",
-            rows,
-            |r| r.fe_n,
-            sc.kf,
-            t,
-        ));
-    }
+    let top = handle_forces(rows, scales);
     let bottom = vec![series("Fe, needle load cell", rows, |r| r.fe_n, 1e3, t)];
-    let panels: Vec<Panel> = [
+    let panels: Vec<Chart> = [
         panel("Force tracking", "t [s]", "force at the handle [N]", top),
         panel("Cell force", "t [s]", "Fe [mN]", bottom),
     ]
@@ -172,7 +197,7 @@ pub fn force_figure(
 /// and position against the reference (what compensation leaves).
 pub fn hysteresis_figure(path: &Path, title: &str, rows: &[Row]) -> anyhow::Result<bool> {
     let pos = |r: &Row| r.true_position_m.or(r.slave_position_m);
-    let panels: Vec<Panel> = [
+    let panels: Vec<Chart> = [
         panel(
             "Position against amplifier voltage: the hysteresis before compensation",
             "voltage [V]",
@@ -187,13 +212,13 @@ pub fn hysteresis_figure(path: &Path, title: &str, rows: &[Row]) -> anyhow::Resu
                 series("stage", rows, pos, 1e6, |r| {
                     r.slave_reference_m.map(|x| x * 1e6)
                 }),
-                series(
+                reference(series(
                     "ideal",
                     rows,
                     |r| r.slave_reference_m,
                     1e6,
                     |r| r.slave_reference_m.map(|x| x * 1e6),
-                ),
+                )),
             ],
         ),
     ]
@@ -212,45 +237,19 @@ pub fn teleop_figure(
     scales: Scales,
     master: MasterTrace,
 ) -> anyhow::Result<bool> {
-    let mut pos = Vec::new();
-    if let Some(m) = master {
-        pos.push(Series::new(
-            "master kp*theta (undelayed)",
-            rows.iter().zip(m).map(|(r, &x)| (r.t_s, x * 1e6)).collect(),
-        ));
-    }
-    pos.push(series(
-        "slave reference (as received)",
-        rows,
-        |r| r.slave_reference_m,
-        1e6,
-        t,
-    ));
-    pos.push(series(
+    let mut pos = vec![series(
         "slave position (true)",
         rows,
         |r| r.true_position_m,
         1e6,
         t,
-    ));
-    let force = vec![
-        series("Fh, operator (handle load cell)", rows, |r| r.fh_n, 1.0, t),
-        series(
-            "kf*Fe as received and rendered",
-            rows,
-            |r| r.kf_fe_received_n,
-            1.0,
-            t,
-        ),
-        series(
-            "kf*Fe at the slave (undelayed)",
-            rows,
-            |r| r.fe_n,
-            scales.kf,
-            t,
-        ),
-    ];
-    let panels: Vec<Panel> = [
+    )];
+    if let Some(m) = master {
+        pos.push(master_undelayed(rows, m));
+    }
+    pos.push(slave_reference(rows));
+    let force = handle_forces(rows, Some(scales));
+    let panels: Vec<Chart> = [
         panel(
             "Master-slave position tracking",
             "t [s]",
@@ -272,30 +271,35 @@ pub fn teleop_figure(
 
 /// S, Pest and the voltage over time.
 pub fn controller_figure(path: &Path, title: &str, rows: &[Row]) -> anyhow::Result<bool> {
-    let panels: Vec<Panel> = [
+    let panels: Vec<Chart> = [
         panel(
             "Amplifier input",
             "t [s]",
             "voltage [V]",
             vec![series("v", rows, |r| r.voltage_v, 1.0, t)],
         ),
-        panel(
+        // S spikes by orders of magnitude at engagement and at a
+        // puncture: the robust axis keeps the rest readable.
+        axis_panel(
             "Sliding variable",
             "t [s]",
             "S [um/s]",
             vec![series("S", rows, |r| r.s_m_per_s, 1e6, t)],
+            YAxis::Robust,
         ),
-        panel(
+        axis_panel(
             "Perturbation estimate",
             "t [s]",
             "Pest [N]",
             vec![series("Pest", rows, |r| r.pest_n, 1.0, t)],
+            YAxis::Robust,
         ),
-        panel(
+        axis_panel(
             "Server state",
             "t [s]",
-            "0 idle, 1 engaged, 2 hold",
+            "state",
             vec![series("state", rows, |r| r.state.map(f64::from), 1.0, t)],
+            YAxis::States(SERVER_STATES),
         ),
     ]
     .into_iter()
@@ -304,11 +308,56 @@ pub fn controller_figure(path: &Path, title: &str, rows: &[Row]) -> anyhow::Resu
     draw(path, title, &panels)
 }
 
-fn draw(path: &Path, title: &str, panels: &[Panel]) -> anyhow::Result<bool> {
+/// An identification sweep (train.csv, test.csv): voltage and position
+/// over time, then the hysteresis loop they make.
+pub fn sweep_figure(path: &Path, title: &str, sweep: &SweepRecord) -> anyhow::Result<bool> {
+    let over_time = |v: &[f64], scale: f64| -> Vec<(f64, f64)> {
+        sweep
+            .time_s
+            .iter()
+            .zip(v)
+            .map(|(&t, &y)| (t, y * scale))
+            .collect()
+    };
+    let panels: Vec<Chart> = [
+        panel(
+            "Amplifier voltage",
+            "t [s]",
+            "voltage [V]",
+            vec![Series::new("v", over_time(&sweep.voltage_v, 1.0))],
+        ),
+        panel(
+            "Stage position (strain gauge)",
+            "t [s]",
+            "position [um]",
+            vec![Series::new("x", over_time(&sweep.position_m, 1e6))],
+        ),
+        panel(
+            "Position against voltage: the hysteresis loop",
+            "voltage [V]",
+            "position [um]",
+            vec![Series::new(
+                "stage",
+                sweep
+                    .voltage_v
+                    .iter()
+                    .zip(&sweep.position_m)
+                    .map(|(&v, &x)| (v, x * 1e6))
+                    .collect(),
+            )],
+        ),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    draw(path, title, &panels)
+}
+
+fn draw(path: &Path, title: &str, panels: &[Chart]) -> anyhow::Result<bool> {
     if panels.is_empty() {
         return Ok(false);
     }
-    plot_panels(path, title, panels)?;
+    plot_charts(path, title, panels)?;
     Ok(true)
 }
 

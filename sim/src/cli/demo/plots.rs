@@ -1,4 +1,6 @@
-//! The demo's figures: position tracking and forces against session time.
+//! The demo's figures: position tracking and forces against session time,
+//! every panel of a figure on one time range (`plot_panels` shares it
+//! between panels of one x label).
 
 use std::path::{Path, PathBuf};
 use teleop_sim::plot::{plot_panels, Panel, Series};
@@ -31,14 +33,16 @@ pub fn write_plots(
                 title: "stage position".into(),
                 x_label: "session time [s]".into(),
                 y_label: "position [um]".into(),
+                // The reference last and dashed: the noisy position
+                // would hide it.
                 series: vec![
-                    Series::new(
-                        "reference xr (from the master)",
-                        series(&srv, t0, |r| um(r.slave_reference_m)),
-                    ),
                     Series::new(
                         "position xs (strain gauge)",
                         series(&srv, t0, |r| um(r.slave_position_m)),
+                    ),
+                    Series::reference(
+                        "reference xr (from the master)",
+                        series(&srv, t0, |r| um(r.slave_reference_m)),
                     ),
                 ],
             },
