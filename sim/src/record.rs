@@ -5,20 +5,148 @@ use std::path::Path;
 
 pub use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 
-/// Read a record back (for `teleop-sim plot`), with an error naming the line.
+/// The header of an identification sweep (train.csv, test.csv).
+pub const SWEEP_COLUMNS: [&str; 3] = ["time_s", "voltage_v", "position_m"];
+
+/// The columns of a record, in [`Row`]'s order: its serialized header, so
+/// that the list cannot drift from the schema.
+pub fn record_columns() -> anyhow::Result<Vec<String>> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.serialize(Row::default())?;
+    let bytes = w.into_inner().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let text = String::from_utf8(bytes)?;
+    Ok(text
+        .lines()
+        .next()
+        .unwrap_or("")
+        .split(',')
+        .map(str::to_string)
+        .collect())
+}
+
+/// What a CSV file is, by its header.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum CsvKind {
+    /// A record: has `t_s`.
+    Record,
+    /// An identification sweep: has time_s, voltage_v and position_m.
+    Sweep,
+    /// Neither; the header it has.
+    Other(Vec<String>),
+}
+
+fn open(path: &Path) -> anyhow::Result<csv::Reader<std::fs::File>> {
+    csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .map_err(|e| anyhow::anyhow!("cannot open {}: {e}", path.display()))
+}
+
+fn header(path: &Path, rdr: &mut csv::Reader<std::fs::File>) -> anyhow::Result<Vec<String>> {
+    Ok(rdr
+        .headers()
+        .map_err(|e| anyhow::anyhow!("{}: line 1: {e}", path.display()))?
+        .iter()
+        .map(str::to_string)
+        .collect())
+}
+
+fn kind_of(header: &[String]) -> CsvKind {
+    let has = |c: &str| header.iter().any(|h| h == c);
+    if has("t_s") {
+        CsvKind::Record
+    } else if SWEEP_COLUMNS.iter().all(|c| has(c)) {
+        CsvKind::Sweep
+    } else {
+        CsvKind::Other(header.to_vec())
+    }
+}
+
+/// What `path` holds, by its header line.
+pub fn csv_kind(path: &Path) -> anyhow::Result<CsvKind> {
+    let mut rdr = open(path)?;
+    Ok(kind_of(&header(path, &mut rdr)?))
+}
+
+/// Why a header is not a record's: what it looks like instead, what a
+/// record has.
+fn not_a_record(path: &Path, header: &[String], columns: &[String]) -> anyhow::Error {
+    let found = if header.iter().all(|h| h.is_empty()) {
+        "an empty header".to_string()
+    } else {
+        format!("the header `{}`", header.join(","))
+    };
+    let what = match kind_of(header) {
+        CsvKind::Sweep => format!(
+            "this looks like an identification sweep ({}), not a record; `teleop-sim plot` draws a sweep, `teleop-sim identify` fits one",
+            SWEEP_COLUMNS.join(",")
+        ),
+        _ => "this is not a record".to_string(),
+    };
+    anyhow::anyhow!(
+        "{}: line 1: {what}: a record (run.csv, server.csv, client.csv) has a column t_s and any of {}; found {found}",
+        path.display(),
+        columns[1..].join(",")
+    )
+}
+
+/// Read a record back (for `teleop-sim plot`). Columns may come in any
+/// order and a record may lack any of them but `t_s` (an older or a
+/// hand-cut file); a column it lacks reads as empty. Errors name the file,
+/// the line and the column.
 pub fn read_csv(path: &Path) -> anyhow::Result<Vec<Row>> {
-    let mut rdr = csv::Reader::from_path(path)
-        .map_err(|e| anyhow::anyhow!("cannot open record {}: {e}", path.display()))?;
+    let name = path.display();
+    let mut rdr = open(path)?;
+    let header = header(path, &mut rdr)?;
+    let columns = record_columns()?;
+    if kind_of(&header) != CsvKind::Record {
+        return Err(not_a_record(path, &header, &columns));
+    }
+    let known = columns.iter().skip(1).any(|c| header.contains(c));
+    if !known {
+        anyhow::bail!(
+            "{name}: line 1: a record with t_s and nothing else known: expected any of {}; found the header `{}`",
+            columns[1..].join(","),
+            header.join(",")
+        );
+    }
+    // Where each of Row's columns is in this file.
+    let at: Vec<Option<usize>> = columns
+        .iter()
+        .map(|c| header.iter().position(|h| h == c))
+        .collect();
+    let canonical = csv::StringRecord::from(columns.clone());
     let mut rows = Vec::new();
-    for (i, r) in rdr.deserialize().enumerate() {
-        let row: Row = r.map_err(|e| {
-            anyhow::anyhow!(
-                "{}: row {} is not a teleop record row: {e}",
-                path.display(),
-                i + 2
-            )
+    for r in rdr.records() {
+        let r = r.map_err(|e| {
+            let line = e.position().map_or(0, |p| p.line());
+            anyhow::anyhow!("{name}: line {line}: {e}")
         })?;
-        rows.push(row);
+        let line = r.position().map_or(0, |p| p.line());
+        let row: csv::StringRecord = at
+            .iter()
+            .map(|i| i.and_then(|i| r.get(i)).unwrap_or(""))
+            .collect();
+        let parsed: Row = row.deserialize(Some(&canonical)).map_err(|e| {
+            let field = match e.kind() {
+                csv::ErrorKind::Deserialize { err, .. } => err.field(),
+                _ => None,
+            };
+            match field.map(|f| f as usize) {
+                Some(f) if f < columns.len() => {
+                    let col = &columns[f];
+                    let cell = row.get(f).unwrap_or("");
+                    let want = match col.as_str() {
+                        "t_s" => "a number (every row needs a time)",
+                        "state" => "a state code (0 idle, 1 engaged, 2 hold) or empty",
+                        _ => "a number or empty",
+                    };
+                    anyhow::anyhow!("{name}: line {line}: {col} `{cell}` is not {want}")
+                }
+                _ => anyhow::anyhow!("{name}: line {line}: not a record row: {e}"),
+            }
+        })?;
+        rows.push(parsed);
     }
     Ok(rows)
 }
