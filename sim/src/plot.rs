@@ -247,7 +247,11 @@ pub fn state_label(v: f64, states: &[(i64, &str)]) -> String {
 /// [lo, hi] widened by `frac` of its span at each end; a point becomes a
 /// span around it so that the ticks do not all print the same number.
 fn padded(lo: f64, hi: f64, frac: f64) -> (f64, f64) {
-    if !(lo <= hi) {
+    // No data (lo = inf, hi = -inf) or a NaN: a unit range.
+    if lo
+        .partial_cmp(&hi)
+        .is_none_or(|o| o == std::cmp::Ordering::Greater)
+    {
         return (0.0, 1.0);
     }
     let span = hi - lo;

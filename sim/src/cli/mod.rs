@@ -38,7 +38,8 @@ pub enum Command {
     Run(run::Args),
     /// Fit the PI hysteresis model to recorded sweeps and write the model file.
     Identify(identify::Args),
-    /// Plot a record (run.csv, server.csv, client.csv) again.
+    /// Plot a record (run.csv, server.csv, client.csv) or an identification
+    /// sweep (train.csv, test.csv) again.
     Plot(plot::Args),
     /// Run teleop-server and teleop-client as two processes over Zenoh on
     /// loopback: the injection scenario, a live status line, a summary, plots.
