@@ -81,7 +81,10 @@ fn not_a_record(path: &Path, header: &[String], columns: &[String]) -> anyhow::E
             "this looks like an identification sweep ({}), not a record; `teleop-sim plot` draws a sweep, `teleop-sim identify` fits one",
             SWEEP_COLUMNS.join(",")
         ),
-        _ => "this is not a record".to_string(),
+        _ => format!(
+            "this is neither a record nor an identification sweep (a sweep has {})",
+            SWEEP_COLUMNS.join(",")
+        ),
     };
     anyhow::anyhow!(
         "{}: line 1: {what}: a record (run.csv, server.csv, client.csv) has a column t_s and any of {}; found {found}",

@@ -57,6 +57,10 @@ fn a_file_that_is_neither_says_which_columns_it_wanted() {
     let e = text(&o.stderr);
     assert!(e.contains("line 1"), "{e}");
     assert!(e.contains("t_s"), "{e}");
+    assert!(
+        e.contains("time_s,voltage_v,position_m"),
+        "names a sweep's columns: {e}"
+    );
     assert!(e.contains("`time,volts`"), "names what it found: {e}");
     assert!(!e.contains("missing field"), "{e}");
     assert!(
