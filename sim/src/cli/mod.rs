@@ -54,6 +54,11 @@ pub enum Command {
     Terminations(terminations::Args),
 }
 
+/// The preset every subcommand uses without --config or --preset, unless
+/// its help says otherwise (`delay-effects` and `run --scenario
+/// inject-delay` need `wan`'s tolerance of 0.5 s of round trip).
+pub const DEFAULT_PRESET: &str = "loopback";
+
 /// Where the control configuration comes from: a file or a preset.
 #[derive(clap::Args, Debug, Clone)]
 #[group(required = false, multiple = false)]
@@ -61,26 +66,54 @@ pub struct ConfigSource {
     /// A TOML config file (see `teleop-sim preset paper` for every key).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// A built-in preset: paper, loopback or wan.
+    /// A built-in preset: paper, loopback or wan [default: loopback, when
+    /// --config is not given either].
     #[arg(long, value_name = "NAME")]
     pub preset: Option<String>,
 }
 
 impl ConfigSource {
     /// Load once; `default_preset` applies when neither flag is given.
-    pub fn load(&self, default_preset: Option<&str>) -> anyhow::Result<Config> {
-        match (&self.config, &self.preset, default_preset) {
-            (Some(path), _, _) => {
+    pub fn load(&self, default_preset: &str) -> anyhow::Result<Config> {
+        match (&self.config, &self.preset) {
+            (Some(path), _) => {
                 let text = std::fs::read_to_string(path)
                     .map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
                 Config::from_toml_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
             }
-            (None, Some(name), _) => Ok(Config::preset(name)?),
-            (None, None, Some(name)) => Ok(Config::preset(name)?),
-            (None, None, None) => anyhow::bail!("give --config FILE or --preset NAME"),
+            (None, Some(name)) => Ok(Config::preset(name)?),
+            (None, None) => Ok(Config::preset(default_preset)?),
+        }
+    }
+
+    /// The config's name for a summary ("preset NAME" or the file) and the
+    /// preset's name, when it is one.
+    pub fn label(&self, default_preset: &str) -> (String, Option<String>) {
+        match (&self.config, &self.preset) {
+            (Some(p), _) => (p.display().to_string(), None),
+            (None, Some(n)) => (format!("preset {n}"), Some(n.clone())),
+            (None, None) => (
+                format!("preset {default_preset}"),
+                Some(default_preset.to_string()),
+            ),
         }
     }
 }
+
+/// Help text for `--preset` where the default is not [`DEFAULT_PRESET`]
+/// (set with `#[command(mut_arg("preset", ...))]`).
+pub fn preset_help(default: &str, why: &str) -> String {
+    format!(
+        "A built-in preset: paper, loopback or wan [default: {default}, when --config is not given \
+         either: {why}]"
+    )
+}
+
+/// A run-time failure that is not bad input (a process or a file failed):
+/// exit status 1, where every other error is 2.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Failure(pub String);
 
 pub fn run(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {

@@ -2,28 +2,32 @@
 //! (see docs/SIMULATION.md), into `--out DIR`: run.csv, summary.json,
 //! model.toml, PNG figures (and train.csv/test.csv for `sweep`).
 
-use super::ConfigSource;
+use super::{preset_help, ConfigSource};
 use std::io::Write;
 use std::path::PathBuf;
+use teleop_common::fmt::num;
 use teleop_common::hysteresis::HysteresisModel;
 use teleop_sim::runner::{RunRequest, Scenario, Summary, SCENARIO_NAMES};
 
 #[derive(clap::Args, Debug)]
+#[command(mut_arg("preset", |a| a.help(preset_help(
+    "loopback",
+    "wan for --scenario inject-delay, the preset certified for its 0.4 s of round trip",
+))))]
 pub struct Args {
     /// sweep, feedforward, free, inject or inject-delay.
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(SCENARIO_NAMES))]
     pub scenario: String,
-    /// Default: the `wan` preset for inject-delay, `loopback` otherwise.
     #[command(flatten)]
     pub source: ConfigSource,
     /// Master -> slave delay [s] (default 0; 0.3 for inject-delay).
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub t1: Option<f64>,
     /// Slave -> master delay [s] (default 0; 0.1 for inject-delay).
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub t2: Option<f64>,
-    /// Seed of all sensor noise (default 1).
-    #[arg(long)]
+    /// Seed of all sensor noise, 0 or more (default 1).
+    #[arg(long, allow_negative_numbers = true)]
     pub seed: Option<u64>,
     /// KEY=VALUE: a config key (smcpe.gamma=300), a world key
     /// (world.cell.puncture_force_n=2e-3) or a run key (run.duration_s=5).
@@ -45,12 +49,8 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     let scenario = Scenario::from_name(&a.scenario)
         .ok_or_else(|| anyhow::anyhow!("unknown scenario `{}`", a.scenario))?;
     let default = scenario.default_preset();
-    let config = a.source.load(Some(default))?;
-    let (label, preset) = match (&a.source.config, &a.source.preset) {
-        (Some(p), _) => (p.display().to_string(), None),
-        (None, Some(n)) => (format!("preset {n}"), Some(n.clone())),
-        (None, None) => (format!("preset {default}"), Some(default.to_string())),
-    };
+    let config = a.source.load(default)?;
+    let (label, preset) = a.source.label(default);
     let model = match &a.model {
         Some(p) => {
             let text = std::fs::read_to_string(p)
@@ -99,22 +99,39 @@ fn print_text(s: &Summary, files: &[PathBuf], out: &mut dyn Write) -> std::io::R
         s.scenario,
         s.config,
         s.seed,
-        s.t1_s,
-        s.t2_s,
+        num(s.t1_s),
+        num(s.t2_s),
         s.steps,
         s.realtime_factor,
         s.realtime_factor_cpu
     )?;
-    writeln!(
-        out,
-        "tracking: RMS {:.1} nm ({:.3}% of travel), max {:.1} nm ({:.3}%)",
-        s.tracking_rms_nm, s.tracking_rms_pct_travel, s.tracking_max_nm, s.tracking_max_pct_travel
-    )?;
+    if s.tracking_rms_nm.is_finite() {
+        writeln!(
+            out,
+            "tracking (true position - reference): RMS {:.1} nm ({:.3}% of travel), max {:.1} nm ({:.3}%)",
+            s.tracking_rms_nm, s.tracking_rms_pct_travel, s.tracking_max_nm, s.tracking_max_pct_travel
+        )?;
+    } else {
+        writeln!(out, "tracking: no engaged sample in this run")?;
+    }
     if let Some(w) = s.hysteresis_width_pct_travel {
         writeln!(out, "loop width: {w:.2}% of travel")?;
     }
-    if let (Some(p), Some(r)) = (s.force_tracking_rms_pct, s.force_reflection_rms_pct) {
-        writeln!(out, "force tracking (Fh - rendered kf Fe): RMS {p:.1}% of peak; reflection (rendered - kf Fe at the cell): RMS {r:.1}%")?;
+    match (s.force_tracking_rms_pct, s.force_reflection_rms_pct) {
+        (None, None) if s.stability.is_some() => {
+            writeln!(out, "force: no contact with the cell in this run")?
+        }
+        (None, None) => {}
+        (p, r) => {
+            let pct = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}%"));
+            writeln!(
+                out,
+                "force reflection (rendered - kf Fe at the slave): RMS {} of kf peak Fe; \
+                 force tracking (Fh - rendered, the handle's own impedance and noise): RMS {} of peak rendered",
+                pct(r),
+                pct(p)
+            )?;
+        }
     }
     match s.puncture_time_s {
         Some(t) => writeln!(

@@ -2,19 +2,34 @@
 //! two-port at every round-trip delay up to one (DESIGN §5, eq. 5.15), ideal
 //! and as built (§12), with what to change if it fails.
 
-use super::ConfigSource;
+use super::{ConfigSource, DEFAULT_PRESET};
 use serde::Serialize;
 use std::io::Write;
+use teleop_common::fmt::num;
 use teleop_common::stability::as_built::{AsBuiltCheck, LEFT_OUT};
 use teleop_common::stability::{check_stability, suggest, StabilityReport, Suggestion};
 
+/// Exit status when the gains do not pass at T (the project's "refused").
+pub const EXIT_NOT_STABLE: i32 = 3;
+
 #[derive(clap::Args, Debug)]
+#[command(after_long_help = "\
+Exit status:
+  0  absolutely stable at every round trip in [0, T], the ideal two-port and
+     the loops as built (what a handshake certifies)
+  2  bad input (unknown preset, bad --set, negative --delay, ...)
+  3  NOT absolutely stable at some round trip in [0, T], ideal or as built
+     (the report, and what to change, still print)")]
 pub struct Args {
     #[command(flatten)]
     pub source: ConfigSource,
+    /// Config override, KEY=VALUE (repeatable), as for `run` and `demo`
+    /// (smcpe.gamma=300, master.bm=4e4); unknown keys are refused.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
     /// Round-trip delay T1 + T2 to check [s], as given. Default: the config's
     /// link.delay_bound_s.
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub delay: Option<f64>,
     /// Print one JSON document on stdout (the text goes to stderr).
     #[arg(long)]
@@ -40,10 +55,13 @@ struct Output<'a> {
 }
 
 pub fn run(a: Args) -> anyhow::Result<i32> {
-    let cfg = a.source.load(None)?;
+    let cfg = a.source.load(DEFAULT_PRESET)?.with_overrides(&a.set)?;
     let delay_s = a.delay.unwrap_or(cfg.link.delay_bound_s);
     if !(delay_s.is_finite() && delay_s >= 0.0) {
-        anyhow::bail!("--delay {delay_s}: must be a finite number of seconds >= 0");
+        anyhow::bail!(
+            "--delay {}: must be a finite number of seconds >= 0",
+            num(delay_s)
+        );
     }
     let tp = cfg.two_port();
     let report = check_stability(&tp, delay_s)?;
@@ -64,7 +82,16 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     } else {
         print_text(&out, &cfg, &mut std::io::stdout())?;
     }
-    Ok(0)
+    Ok(exit_code(out.certified))
+}
+
+/// 0 when the gains pass at T (ideal and as built), else [`EXIT_NOT_STABLE`].
+fn exit_code(certified: bool) -> i32 {
+    if certified {
+        0
+    } else {
+        EXIT_NOT_STABLE
+    }
 }
 
 fn print_text(
@@ -73,7 +100,7 @@ fn print_text(
     out: &mut dyn Write,
 ) -> std::io::Result<()> {
     let r = o.report;
-    writeln!(out, "round-trip delay T = {} s", r.delay_s)?;
+    writeln!(out, "round-trip delay T = {} s", num(r.delay_s))?;
     writeln!(
         out,
         "absolutely stable at every round trip in [0, T]: {}",
@@ -164,7 +191,7 @@ fn print_text(
             out,
             "each alone, the rest fixed, for every round trip up to T = {} s (the ideal two-port: \
              check the loops as built again after a change):",
-            r.delay_s
+            num(r.delay_s)
         )?;
         for s in &o.suggestions {
             let req = s
@@ -178,9 +205,30 @@ fn print_text(
                 s.parameter, s.current, s.note
             )?;
             for also in &s.requires_also {
-                writeln!(out, "  {:<28} with {} = {}", "", also.key, also.value)?;
+                writeln!(out, "  {:<28} with {} = {}", "", also.key, num(also.value))?;
             }
         }
     }
+    writeln!(
+        out,
+        "exit {}: {}",
+        exit_code(o.certified),
+        if o.certified {
+            "absolutely stable at every round trip in [0, T], ideal and as built"
+        } else {
+            "NOT absolutely stable at every round trip in [0, T] (ideal or as built): a handshake would refuse"
+        }
+    )?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_a_pass_exits_0() {
+        assert_eq!(exit_code(true), 0);
+        assert_eq!(exit_code(false), EXIT_NOT_STABLE);
+    }
 }

@@ -4,7 +4,7 @@
 //! certified T, and whether each response stays bounded. This file only
 //! wires the flags to the library and prints.
 
-use super::ConfigSource;
+use super::{ConfigSource, DEFAULT_PRESET};
 use std::io::Write;
 use teleop_sim::terminations::{
     CaseReport, Environment, Grid, Lab, LabReport, LabRequest, DEFAULT_DAMPING_N_S_PER_M,
@@ -65,12 +65,8 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<i32> {
-    let config = a.source.load(None)?;
-    let (label, preset) = match (&a.source.config, &a.source.preset) {
-        (Some(p), _) => (p.display().to_string(), None),
-        (None, Some(n)) => (format!("preset {n}"), Some(n.clone())),
-        (None, None) => unreachable!("load refuses neither --config nor --preset"),
-    };
+    let config = a.source.load(DEFAULT_PRESET)?;
+    let (label, preset) = a.source.label(DEFAULT_PRESET);
     let environments = match &a.env {
         Some(names) => names
             .iter()
