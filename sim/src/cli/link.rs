@@ -16,6 +16,7 @@ use serde::Serialize;
 use std::io::{BufRead, Write};
 use std::net::{SocketAddr, ToSocketAddrs};
 use std::time::Duration;
+use teleop_common::fmt::num;
 use teleop_sim::relay::{
     self, parse_command, ControlCommand, LinkParams, Proto, RelayConfig, RelayHandle, RelayStats,
 };
@@ -27,15 +28,18 @@ Control on stdin, one command per line (several settings per line apply together
 End of stdin does not stop the relay; quit, SIGINT, SIGTERM or --duration do, after
 printing the final counters. See docs/relay.md.")]
 pub struct Args {
-    /// Transport to relay (Zenoh's `tcp/` or `udp/` locators).
+    /// Transport to relay (Zenoh's `tcp/` or `udp/` locators) [default: the
+    /// one --listen or --target names].
     #[arg(long, value_enum)]
-    pub proto: Proto,
-    /// Where clients connect: HOST:PORT (port 0: any free port, printed).
-    #[arg(long, value_name = "ADDR", value_parser = parse_addr)]
-    pub listen: SocketAddr,
-    /// The server to forward to: HOST:PORT.
-    #[arg(long, value_name = "ADDR", value_parser = parse_addr)]
-    pub target: SocketAddr,
+    pub proto: Option<Proto>,
+    /// Where clients connect: tcp/HOST:PORT, udp/HOST:PORT (as teleop-server
+    /// --listen takes it) or HOST:PORT (port 0: any free port, printed).
+    #[arg(long, value_name = "ADDR", value_parser = parse_locator)]
+    pub listen: Locator,
+    /// The server to forward to: tcp/HOST:PORT, udp/HOST:PORT (as
+    /// teleop-client --connect takes it) or HOST:PORT.
+    #[arg(long, value_name = "ADDR", value_parser = parse_locator)]
+    pub target: Locator,
     /// Delay of what arrives on the listen side, client -> server
     /// (master -> slave) [s].
     #[arg(
@@ -118,23 +122,72 @@ pub struct Args {
     pub udp_idle: f64,
 }
 
-fn parse_addr(s: &str) -> Result<SocketAddr, String> {
-    s.to_socket_addrs()
-        .map_err(|e| format!("`{s}`: {e} (expected HOST:PORT)"))?
+/// An address as Zenoh's locators write it, `tcp/HOST:PORT` or
+/// `udp/HOST:PORT`, or plain `HOST:PORT` (no protocol said).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Locator {
+    pub proto: Option<Proto>,
+    pub addr: SocketAddr,
+}
+
+fn parse_locator(s: &str) -> Result<Locator, String> {
+    let (proto, host_port) = match s.split_once('/') {
+        Some(("tcp", rest)) => (Some(Proto::Tcp), rest),
+        Some(("udp", rest)) => (Some(Proto::Udp), rest),
+        Some((other, _)) => {
+            return Err(format!(
+                "`{s}`: unknown protocol `{other}` (expected tcp/HOST:PORT, udp/HOST:PORT or HOST:PORT)"
+            ))
+        }
+        None => (None, s),
+    };
+    let addr = host_port
+        .to_socket_addrs()
+        .map_err(|e| format!("`{s}`: {e} (expected tcp/HOST:PORT, udp/HOST:PORT or HOST:PORT)"))?
         .next()
-        .ok_or_else(|| format!("`{s}`: no address"))
+        .ok_or_else(|| format!("`{s}`: no address"))?;
+    Ok(Locator { proto, addr })
+}
+
+/// The protocol of the relay: --proto, or the one the addresses name;
+/// every one given must agree.
+fn resolve_proto(
+    proto: Option<Proto>,
+    listen: &Locator,
+    target: &Locator,
+) -> anyhow::Result<Proto> {
+    let named = [
+        ("--proto", proto),
+        ("--listen", listen.proto),
+        ("--target", target.proto),
+    ];
+    let mut chosen: Option<(&str, Proto)> = None;
+    for (flag, p) in named {
+        let Some(p) = p else { continue };
+        match chosen {
+            None => chosen = Some((flag, p)),
+            Some((first, q)) if q != p => anyhow::bail!(
+                "{flag} says {p} where {first} says {q}: the relay carries one protocol"
+            ),
+            Some(_) => {}
+        }
+    }
+    chosen.map(|(_, p)| p).ok_or_else(|| {
+        anyhow::anyhow!("no protocol: give --proto tcp|udp or write --listen tcp/HOST:PORT")
+    })
 }
 
 fn seconds(flag: &str, v: f64) -> anyhow::Result<Option<Duration>> {
     if !(v.is_finite() && v >= 0.0) {
-        anyhow::bail!("{flag} {v}: must be a finite number of seconds >= 0");
+        anyhow::bail!("{flag} {}: must be a finite number of seconds >= 0", num(v));
     }
     Ok((v > 0.0).then(|| Duration::from_secs_f64(v)))
 }
 
 impl Args {
     fn config(&self) -> anyhow::Result<RelayConfig> {
-        let mut cfg = RelayConfig::new(self.proto, self.listen, self.target);
+        let proto = resolve_proto(self.proto, &self.listen, &self.target)?;
+        let mut cfg = RelayConfig::new(proto, self.listen.addr, self.target.addr);
         cfg.params = LinkParams {
             t1_s: self.t1,
             t2_s: self.t2,
@@ -228,7 +281,7 @@ fn text_of(e: &Event) -> String {
             seed,
             params,
         } => format!(
-            "listening: {proto} {listen} -> {target}  {}  seed {seed}",
+            "listening: {proto}/{listen} -> {proto}/{target}  {}  seed {seed}",
             fmt_params(params)
         ),
         Event::Set { params } => format!("set: {}", fmt_params(params)),
@@ -243,15 +296,17 @@ fn fmt_params(p: &LinkParams) -> String {
     let loss = if p.loss_c2s.is_some() || p.loss_s2c.is_some() {
         format!(
             "loss c2s {} s2c {}",
-            p.loss_for(Dir::C2s),
-            p.loss_for(Dir::S2c)
+            num(p.loss_for(Dir::C2s)),
+            num(p.loss_for(Dir::S2c))
         )
     } else {
-        format!("loss {}", p.loss)
+        format!("loss {}", num(p.loss))
     };
     format!(
         "t1 {} s  t2 {} s  jitter {} s  {loss}",
-        p.t1_s, p.t2_s, p.jitter_s
+        num(p.t1_s),
+        num(p.t2_s),
+        num(p.jitter_s)
     )
 }
 
@@ -376,18 +431,62 @@ fn apply(relay: &RelayHandle, out: &Printer, line: &str) -> bool {
                 Ok(()) => out.emit(&Event::Set {
                     params: relay.params(),
                 }),
+                // Once, as an event: text on stdout (stderr with --json)
+                // or a JSON line.
                 Err(e) => {
                     let message = format!("control `{}`: {e}", line.trim());
-                    eprintln!("teleop-sim link: {message}");
                     out.emit(&Event::Error { message: &message });
                 }
             }
         }
         Err(e) => {
             let message = format!("control: {e}");
-            eprintln!("teleop-sim link: {message}");
             out.emit(&Event::Error { message: &message });
         }
     }
     false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn locators_take_the_protocol_or_none() {
+        let l = parse_locator("tcp/127.0.0.1:18401").unwrap();
+        assert_eq!(l.proto, Some(Proto::Tcp));
+        assert_eq!(l.addr, "127.0.0.1:18401".parse().unwrap());
+        assert_eq!(
+            parse_locator("udp/127.0.0.1:0").unwrap().proto,
+            Some(Proto::Udp)
+        );
+        assert_eq!(parse_locator("127.0.0.1:7447").unwrap().proto, None);
+        let e = parse_locator("quic/127.0.0.1:1").unwrap_err();
+        assert!(e.contains("unknown protocol `quic`"), "{e}");
+        assert!(parse_locator("tcp/nowhere").is_err());
+    }
+
+    #[test]
+    fn the_protocols_given_must_agree() {
+        let tcp = parse_locator("tcp/127.0.0.1:1").unwrap();
+        let udp = parse_locator("udp/127.0.0.1:2").unwrap();
+        let plain = parse_locator("127.0.0.1:3").unwrap();
+        assert_eq!(resolve_proto(None, &tcp, &plain).unwrap(), Proto::Tcp);
+        assert_eq!(
+            resolve_proto(Some(Proto::Udp), &plain, &plain).unwrap(),
+            Proto::Udp
+        );
+        let e = resolve_proto(Some(Proto::Udp), &tcp, &plain)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "--listen says tcp where --proto says udp: the relay carries one protocol"
+        );
+        assert!(resolve_proto(None, &tcp, &udp).is_err());
+        assert!(resolve_proto(None, &plain, &plain)
+            .unwrap_err()
+            .to_string()
+            .contains("give --proto"));
+    }
 }
