@@ -78,8 +78,10 @@ pub fn write_sweep_csv(path: &Path, rec: &SweepRecord) -> anyhow::Result<()> {
 }
 
 /// Read a sweep CSV: a header naming `time_s`, `voltage_v`, `position_m`
-/// (in any order, other columns ignored), then numbers. Errors name the
-/// file and the line.
+/// (in any order, other columns ignored), then numbers, `time_s` finite,
+/// not negative and increasing row by row: hysteresis depends on the order of the
+/// samples, so shuffled, reversed or repeated rows are refused, not fitted.
+/// Errors name the file, the line and the values, as written.
 pub fn read_sweep_csv(path: &Path) -> anyhow::Result<SweepRecord> {
     let name = path.display();
     let mut rdr = csv::ReaderBuilder::new()
@@ -100,6 +102,8 @@ pub fn read_sweep_csv(path: &Path) -> anyhow::Result<SweepRecord> {
     };
     let (ct, cv, cx) = (col("time_s")?, col("voltage_v")?, col("position_m")?);
     let mut rec = SweepRecord::default();
+    // The previous row's line and time_s as written, for the order check.
+    let mut previous: Option<(u64, String)> = None;
     for r in rdr.records() {
         let r = r.map_err(|e| {
             let line = e.position().map_or(0, |p| p.line());
@@ -115,7 +119,20 @@ pub fn read_sweep_csv(path: &Path) -> anyhow::Result<SweepRecord> {
                     anyhow::anyhow!("{name}: line {line}: {what} `{s}` is not a finite number")
                 })
         };
-        rec.time_s.push(field(ct, "time_s")?);
+        let t = field(ct, "time_s")?;
+        let t_text = r.get(ct).unwrap_or("").to_string();
+        if t < 0.0 {
+            anyhow::bail!("{name}: line {line}: time_s {t_text} is negative");
+        }
+        if let (Some(&last), Some((last_line, last_text))) = (rec.time_s.last(), &previous) {
+            if t <= last {
+                anyhow::bail!(
+                    "{name}: line {line}: time_s {t_text} does not increase (line {last_line} has {last_text})"
+                );
+            }
+        }
+        previous = Some((line, t_text));
+        rec.time_s.push(t);
         rec.voltage_v.push(field(cv, "voltage_v")?);
         rec.position_m.push(field(cx, "position_m")?);
     }
@@ -209,4 +226,52 @@ pub fn judge_model(
     let test_fit = evaluate(&model, &test.voltage_v, &test.position_m)?;
     let report = report_of(&model, source, model.fit, test_fit);
     Ok(ModelFit { model, report })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `text` as a file of its own, read back as a sweep.
+    fn read(tag: &str, text: &str) -> anyhow::Result<SweepRecord> {
+        let path =
+            std::env::temp_dir().join(format!("teleop-sweep-{tag}-{}.csv", std::process::id()));
+        std::fs::write(&path, text).unwrap();
+        let r = read_sweep_csv(&path);
+        std::fs::remove_file(&path).ok();
+        r
+    }
+
+    #[test]
+    fn time_must_be_finite_non_negative_and_increasing() {
+        let head = "time_s,voltage_v,position_m\n";
+        let ok = read("ok", &format!("{head}0,0,0\n0.1,1,1e-6\n0.2,2,2e-6\n")).unwrap();
+        assert_eq!(ok.time_s, vec![0.0, 0.1, 0.2]);
+        for (tag, rows, want) in [
+            (
+                "back",
+                "0,0,0\n0.4,1,1e-6\n0.3,2,2e-6\n",
+                "line 4: time_s 0.3 does not increase (line 3 has 0.4)",
+            ),
+            (
+                "dup",
+                "0,0,0\n0.1,1,1e-6\n0.1,2,2e-6\n",
+                "line 4: time_s 0.1 does not increase (line 3 has 0.1)",
+            ),
+            (
+                "neg",
+                "-1,0,0\n0.1,1,1e-6\n",
+                "line 2: time_s -1 is negative",
+            ),
+            (
+                "nan",
+                "0,0,0\nNaN,1,1e-6\n",
+                "line 3: time_s `NaN` is not a finite number",
+            ),
+        ] {
+            let e = read(tag, &format!("{head}{rows}")).unwrap_err().to_string();
+            assert!(e.contains(want), "{tag}: {e}");
+            assert!(e.contains(".csv: line"), "{tag}: names the file: {e}");
+        }
+    }
 }
