@@ -11,12 +11,13 @@
 //! text goes to stderr.
 
 use super::demo::{self, DemoSummary, Transparency};
-use super::ConfigSource;
+use super::{preset_help, ConfigSource};
 use anyhow::{bail, Context};
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
+use teleop_common::fmt::num;
 use teleop_common::protocol::HoldCause;
 use teleop_sim::plot::{plot_panels, Panel, Series};
 use teleop_sim::record::read_csv;
@@ -51,7 +52,10 @@ impl std::str::FromStr for Case {
             if x.is_finite() && (0.0..=10.0).contains(&x) {
                 Ok(x)
             } else {
-                Err(format!("{text:?}: {what} {v} must be within 0..=10 s"))
+                Err(format!(
+                    "{text:?}: {what} {}: must be within 0..=10 s",
+                    v.trim()
+                ))
             }
         };
         Ok(Case {
@@ -103,17 +107,31 @@ const DEFAULT_CASES: [Case; 5] = [
     },
 ];
 
+/// Without --config or --preset: `wan`, not the other commands' `loopback`,
+/// whose 10 ms certified round trip refuses the 100 and 400 ms cases.
+pub const DEFAULT_PRESET: &str = "wan";
+
 #[derive(clap::Args, Debug)]
+#[command(mut_arg("preset", |a| a.help(preset_help(
+    DEFAULT_PRESET,
+    "certified for 0.5 s of round trip; loopback's 10 ms would refuse the 100 and 400 ms cases",
+))))]
 pub struct Args {
-    /// Gains for every case [default: wan, certified for 0.5 s of round trip].
+    /// Gains for every case.
     #[command(flatten)]
     pub source: ConfigSource,
     /// A case T1_S:T2_S[:JITTER_S] (repeatable) [default: 0, 10, 100, 400 ms
     /// of round trip, and 100 ms with +-10 ms jitter].
     #[arg(long = "case", value_name = "T1_S:T2_S[:JITTER_S]")]
     pub cases: Vec<Case>,
-    /// Length of each session [s].
-    #[arg(long, default_value_t = 15.0, value_name = "SECONDS")]
+    /// Length of each session [s], > 0 and at most 3600 (the injection
+    /// takes about 10 s: a shorter session ends before the puncture).
+    #[arg(
+        long,
+        default_value_t = 15.0,
+        value_name = "SECONDS",
+        allow_negative_numbers = true
+    )]
     pub duration: f64,
     /// Output directory.
     #[arg(long, default_value = "delay-effects-out", value_name = "DIR")]
@@ -121,7 +139,8 @@ pub struct Args {
     /// Zenoh transport and relay protocol.
     #[arg(long, value_enum, default_value_t = Proto::Tcp)]
     pub link_proto: Proto,
-    /// SCHED_FIFO priority of both loops (0: normal scheduling).
+    /// SCHED_FIFO priority of both loops, 1-99 (0: normal scheduling, no
+    /// --rt-priority passed to the binaries).
     #[arg(long, value_name = "PRIORITY", default_value_t = 50,
           value_parser = clap::value_parser!(i32).range(0..=99))]
     pub rt_priority: i32,
@@ -165,6 +184,8 @@ impl Outcome {
     }
 }
 
+/// A table cell: the figure, or "-" where it does not apply (the event it
+/// needs did not happen, or the session was refused).
 fn cell(v: Option<f64>, scale: f64, digits: usize) -> String {
     v.map_or("-".into(), |x| format!("{:.*}", digits, x * scale))
 }
@@ -172,7 +193,7 @@ fn cell(v: Option<f64>, scale: f64, digits: usize) -> String {
 /// Table columns: header, unit, value.
 type Column = (&'static str, fn(&Outcome) -> String);
 
-const COLUMNS: [Column; 12] = [
+const COLUMNS: [Column; 13] = [
     ("case", |o| o.case.label()),
     ("RTT measured [ms]", |o| {
         cell(o.summary.delays.rtt_measured_s, 1e3, 1)
@@ -190,11 +211,14 @@ const COLUMNS: [Column; 12] = [
     ("master-slave position error rms [um]", |o| {
         cell(o.tr(|t| t.metrics.position_error_rms_m), 1e6, 2)
     }),
-    ("slave tracking rms [nm]", |o| {
-        cell(o.summary.tracking_rms_nm, 1.0, 0)
+    ("slave tracking (gauge) rms [nm]", |o| {
+        cell(o.summary.tracking_measured_rms_nm, 1.0, 0)
     }),
-    ("handle force error rms [% of peak]", |o| {
-        cell(o.tr(|t| t.force_error_rms_pct), 1.0, 1)
+    ("force reflection rms [% of kf peak Fe]", |o| {
+        cell(o.tr(|t| t.force_reflection_rms_pct), 1.0, 1)
+    }),
+    ("force tracking rms [% of peak rendered]", |o| {
+        cell(o.tr(|t| t.force_tracking_rms_pct), 1.0, 1)
     }),
     ("felt puncture lag [ms]", |o| {
         cell(o.tr(|t| t.metrics.felt_puncture_lag_s), 1e3, 1)
@@ -240,7 +264,9 @@ fn markdown(outcomes: &[Outcome], preset: &str, duration_s: f64) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "Delay effects: {preset} gains, {duration_s} s injection sessions, loopback through the relay\n"
+        "Delay effects: {preset} gains, {} s injection sessions, loopback through the relay \
+         (\"-\": the figure's event, contact or puncture, did not happen)\n",
+        num(duration_s)
     );
     let _ = writeln!(
         s,
@@ -275,9 +301,11 @@ fn csv(outcomes: &[Outcome]) -> anyhow::Result<String> {
         "certified_delay_s",
         "position_error_rms_m",
         "position_error_max_m",
-        "slave_tracking_rms_m",
-        "force_error_rms_n",
-        "force_error_rms_pct",
+        "tracking_measured_rms_m",
+        "force_reflection_rms_n",
+        "force_reflection_rms_pct",
+        "force_tracking_rms_n",
+        "force_tracking_rms_pct",
         "felt_puncture_lag_s",
         "felt_peak_ratio",
         "overshoot_after_puncture_m",
@@ -296,9 +324,11 @@ fn csv(outcomes: &[Outcome]) -> anyhow::Result<String> {
             o2s(o.summary.certified_delay_s),
             o2s(o.tr(|t| t.metrics.position_error_rms_m)),
             o2s(o.tr(|t| t.metrics.position_error_max_m)),
-            o2s(o.summary.tracking_rms_nm.map(|x| x * 1e-9)),
-            o2s(o.tr(|t| t.metrics.force_error_rms_n)),
-            o2s(o.tr(|t| t.force_error_rms_pct)),
+            o2s(o.summary.tracking_measured_rms_nm.map(|x| x * 1e-9)),
+            o2s(o.tr(|t| t.metrics.force_reflection_rms_n)),
+            o2s(o.tr(|t| t.force_reflection_rms_pct)),
+            o2s(o.tr(|t| t.metrics.force_tracking_rms_n)),
+            o2s(o.tr(|t| t.force_tracking_rms_pct)),
             o2s(o.tr(|t| t.metrics.felt_puncture_lag_s)),
             o2s(o.tr(|t| t.metrics.felt_peak_ratio)),
             o2s(o.tr(|t| t.metrics.overshoot_after_puncture_m)),
@@ -383,8 +413,8 @@ fn plot(path: &Path, outcomes: &[Outcome], preset: &str) -> anyhow::Result<()> {
                         versus(|t| t.metrics.felt_puncture_lag_s, 1e3),
                     ),
                     Series::new(
-                        "handle force error rms [% of peak]",
-                        versus(|t| t.force_error_rms_pct, 1.0),
+                        "force reflection rms [% of kf peak Fe]",
+                        versus(|t| t.force_reflection_rms_pct, 1.0),
                     ),
                 ],
             },
@@ -401,14 +431,15 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
     let preset = match (&a.source.config, &a.source.preset) {
         (Some(p), _) => p.display().to_string(),
         (None, Some(p)) => p.clone(),
-        (None, None) => "wan".into(),
+        (None, None) => DEFAULT_PRESET.into(),
     };
     let source = ConfigSource {
         config: a.source.config.clone(),
         preset: a.source.config.is_none().then(|| preset.clone()),
     };
-    // A bad config is reported before any session starts.
-    source.load(None)?;
+    // Bad input is reported before any session starts.
+    source.load(DEFAULT_PRESET)?;
+    demo::check_duration(a.duration)?;
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
     // The text for a person: stdout, or stderr when stdout carries the JSON.
@@ -424,9 +455,9 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
             i + 1,
             cases.len(),
             case.label(),
-            case.t1_s,
-            case.t2_s,
-            case.jitter_s
+            num(case.t1_s),
+            num(case.t2_s),
+            num(case.jitter_s)
         );
         let d = demo::Args {
             source: source.clone(),

@@ -31,10 +31,11 @@ pub use summary::Summary;
 pub use teleop::{Parked, Teleop, TeleopSample, TeleopSetup};
 
 use crate::record::{record_buffer, write_csv, Row};
+use crate::transparency::pct_of_peak;
 use figures::Scales;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
 use std::path::{Path, PathBuf};
-use summary::{pct_of_peak, pct_of_samples, Figures, HoldSummary, StabilitySummary};
+use summary::{pct_of_samples, Figures, HoldSummary, StabilitySummary};
 use teleop_common::config::{Config, ConfigError};
 use teleop_common::control::ControlError;
 use teleop_common::hysteresis::{HysteresisError, HysteresisModel, IdentifyOptions};
@@ -483,7 +484,9 @@ impl PreparedRun {
             s.force_reflection_rms_pct = pct_of_peak(f.reflection.rms(), f.peak_scaled_cell_n);
         }
         s.puncture_time_s = lp.punctured_at_s();
-        s.puncture_felt_s = lp.master().truth().puncture_felt_s;
+        // The simulated hand's drop detector also fires on a fade or a
+        // hold: without a puncture it felt none.
+        s.puncture_felt_s = s.puncture_time_s.and(lp.master().truth().puncture_felt_s);
         s.master_torque_saturated_pct = Some(pct_of_samples(f.master_saturated, f.samples));
         s.engaged_pct = Some(pct_of_samples(f.engaged, f.samples));
         s.hold = lp.hold().map(|(t_s, cause)| HoldSummary { t_s, cause });
@@ -574,9 +577,17 @@ fn accumulate(f: &mut Figures, s: &TeleopSample, kf: f64) {
         r.kf_fe_received_n.unwrap_or(f64::NAN),
     );
     f.force.push(fh - rendered);
-    f.reflection.push(rendered - kf * s.cell_force_n);
-    f.peak_rendered_n = f.peak_rendered_n.max(rendered.abs());
-    f.peak_scaled_cell_n = f.peak_scaled_cell_n.max((kf * s.cell_force_n).abs());
+    // The needle load cell's reading, not the true force: what a live
+    // session has, so that `force_reflection_*` means one thing offline and
+    // live (`teleop_sim::transparency`).
+    let fe = r.fe_n.unwrap_or(f64::NAN);
+    f.reflection.push(rendered - kf * fe);
+    if rendered.is_finite() {
+        f.peak_rendered_n = f.peak_rendered_n.max(rendered.abs());
+    }
+    if fe.is_finite() {
+        f.peak_scaled_cell_n = f.peak_scaled_cell_n.max((kf * fe).abs());
+    }
 }
 
 impl RunOutput {

@@ -1,5 +1,6 @@
 //! summary.json: the figures of one run. Definitions (also in
-//! docs/SIMULATION.md):
+//! docs/SIMULATION.md "Figures", where each name means one thing in every
+//! command):
 //!
 //! - tracking error = true needle position - the reference the slave
 //!   followed at that sample (kp (theta + offset) as received, i.e. delayed
@@ -7,15 +8,19 @@
 //!   desired position). Counted over engaged samples (teleoperated) or
 //!   after the first cycle (open loop). `tracking_measured_*` uses the
 //!   strain gauge instead (what the controller sees: 1 nm noise, one sample
-//!   late). `tracking_vs_master_rms_nm` compares with the master's
-//!   undelayed kp (theta_true + offset) instead.
-//! - force tracking error = Fh (handle load cell) - kf Fe as received and
-//!   rendered (what the master's impedance adds, b̄m theta' + j̄m theta''
-//!   over Lm, and noise), RMS over engaged samples as % of the peak
-//!   |kf Fe| rendered; `force_reflection_rms_pct` compares the rendered
-//!   kf Fe with kf times the true cell force at the same instant (what T2,
-//!   the exchange, Ff and the load cell's noise do), as % of its peak. Both
-//!   null without contact.
+//!   late; the live server's and the demo's `tracking_measured_rms_nm`).
+//!   `tracking_vs_master_rms_nm` compares with the master's undelayed
+//!   kp (theta_true + offset) instead.
+//! - force tracking (`force_tracking_rms_pct`) = Fh (handle load cell) -
+//!   kf Ff(Fe received) rendered, the same master sample (what the master's
+//!   impedance adds, b̄m theta' + j̄m theta'' over Lm, and noise), RMS over
+//!   engaged samples as % of the peak |rendered|; `force_reflection_rms_pct`
+//!   = rendered - kf Fe as the needle load cell read it at the slave, the
+//!   same instant (what T2, the exchange and Ff do), RMS over engaged
+//!   samples as % of kf times the peak reading. Both null without contact
+//!   (the true cell force never above 0). The demo's figures of the same
+//!   names are the same definitions on wall time (`teleop_sim::transparency`).
+//! - puncture_time_s, puncture_felt_s: null without a puncture.
 //! - peak_force_n: the largest true cell force.
 //! - voltage_saturated_pct: samples whose command the amplifier range or the
 //!   slew limit clipped; master_torque_saturated_pct the same for the
@@ -82,10 +87,16 @@ pub struct Summary {
     pub tracking_max_pct_travel: f64,
     pub tracking_measured_rms_nm: f64,
     pub tracking_vs_master_rms_nm: Option<f64>,
+    /// RMS of Fh - rendered over engaged samples, % of the peak |rendered|;
+    /// None without contact.
     pub force_tracking_rms_pct: Option<f64>,
+    /// RMS of rendered - kf Fe (needle load cell) over engaged samples, %
+    /// of kf times the peak |Fe|; None without contact.
     pub force_reflection_rms_pct: Option<f64>,
+    /// When the membrane broke (run time) [s]; None: no puncture.
     pub puncture_time_s: Option<f64>,
-    /// When the simulated hand felt it (run time) [s].
+    /// When the simulated hand felt it (run time) [s]; None without a
+    /// puncture.
     pub puncture_felt_s: Option<f64>,
     pub peak_force_n: f64,
     pub voltage_saturated_pct: f64,
@@ -140,9 +151,4 @@ pub fn pct_of_samples(count: u64, samples: u64) -> f64 {
     } else {
         0.0
     }
-}
-
-/// x / peak in %, or None when there was no force to speak of.
-pub fn pct_of_peak(rms: f64, peak: f64) -> Option<f64> {
-    (peak > 0.0 && rms.is_finite()).then(|| 100.0 * rms / peak)
 }

@@ -20,8 +20,10 @@
 //! of the messages (one host: one clock), and the summary sets them beside the
 //! configured ones.
 //!
-//! Exit status: 0 when the handshake was accepted and the session ran, 3
-//! when it was refused (after the summary), 1 when a process failed.
+//! Exit status (after the summary): the client's when it is not 0, so a
+//! script can tell what happened: 3 refused, 4 no server, 5 the session
+//! ended in a hold, 70 a loop panicked (the server's loop too); 1 when a
+//! process failed otherwise; 2 bad input; 0 the session ran.
 
 mod plots;
 mod procs;
@@ -29,7 +31,7 @@ mod report;
 
 pub use report::{print_text, DemoSummary, Transparency};
 
-use super::ConfigSource;
+use super::{ConfigSource, Failure, DEFAULT_PRESET};
 use anyhow::{anyhow, bail, Context};
 use procs::{Binaries, Site, Watch};
 use report::{AppliedStep, LinkReport, Parts};
@@ -39,8 +41,10 @@ use std::process::Command;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use teleop_common::config::Config;
-use teleop_common::report::{ClientSummary, HandshakeOutcome, ServerSummary};
+use teleop_common::fmt::num;
+use teleop_common::report::{ClientSummary, HandshakeOutcome, ServerSummary, EXIT_LOOP_PANIC};
 use teleop_sim::relay::{self, LinkParams, Proto, RelayConfig, RelayHandle};
+use teleop_sim::transparency::Events;
 
 /// How far a measured one-way delay may be from the configured one and
 /// still agree: 5 % of the configured delay or 1 ms, whichever is larger.
@@ -79,7 +83,10 @@ impl std::str::FromStr for DelayStep {
             if x.is_finite() && (0.0..=60.0).contains(&x) {
                 Ok(x)
             } else {
-                Err(format!("{text:?}: {what} {v} must be within 0..=60 s"))
+                Err(format!(
+                    "{text:?}: {what} {}: must be within 0..=60 s",
+                    v.trim()
+                ))
             }
         };
         Ok(DelayStep {
@@ -90,12 +97,30 @@ impl std::str::FromStr for DelayStep {
     }
 }
 
+/// The longest session `--duration` takes [s].
+pub const MAX_DURATION_S: f64 = 3600.0;
+
 #[derive(clap::Args, Debug)]
+#[command(after_long_help = "\
+Exit status (after the summary; the client's, when it is not 0):
+  0   the handshake was accepted and the session ran
+  1   a process failed otherwise (no summary, killed)
+  2   bad input (unknown preset, bad --set, --duration 0, ...)
+  3   the handshake was refused
+  4   no server answered, or the server was lost
+  5   the session ended in a hold (a fault held the slave)
+  70  a loop panicked (the client's or the server's)")]
 pub struct Args {
     #[command(flatten)]
     pub source: ConfigSource,
-    /// Length of the session [s] (the injection takes about 10 s).
-    #[arg(long, default_value_t = 15.0, value_name = "SECONDS")]
+    /// Length of the session [s], > 0 and at most 3600 (the injection
+    /// takes about 10 s: a shorter session ends before the puncture).
+    #[arg(
+        long,
+        default_value_t = 15.0,
+        value_name = "SECONDS",
+        allow_negative_numbers = true
+    )]
     pub duration: f64,
     /// Directory for the records (server.csv, client.csv), the logs and the plots.
     #[arg(long, default_value = "demo-out", value_name = "DIR")]
@@ -113,10 +138,10 @@ pub struct Args {
     #[arg(long)]
     pub allow_unstable: bool,
     /// Busy-wait before each loop deadline [us], both loops [default: the binaries'].
-    #[arg(long, value_name = "US")]
+    #[arg(long, value_name = "US", allow_negative_numbers = true)]
     pub spin_us: Option<f64>,
-    /// Run both loop threads SCHED_FIFO at this priority (1-99; 0 = normal
-    /// scheduling). Without the privilege (CAP_SYS_NICE or an rtprio limit)
+    /// Run both loop threads SCHED_FIFO at this priority (1-99; 0: normal
+    /// scheduling, no --rt-priority passed to the binaries). Without the privilege (CAP_SYS_NICE or an rtprio limit)
     /// the binaries warn in their logs and run normally. On a 2-core VM it
     /// cut overruns about three-fold at 10 kHz.
     #[arg(long, value_name = "PRIORITY", default_value_t = 50,
@@ -127,16 +152,16 @@ pub struct Args {
     pub bin_dir: Option<PathBuf>,
     /// One-way delay master -> slave added by the relay [s]. Any of the
     /// link flags puts the relay between the client and the server.
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub t1: Option<f64>,
     /// One-way delay slave -> master added by the relay [s].
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub t2: Option<f64>,
     /// Half-width of the relay's uniform jitter, both directions [s].
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub jitter: Option<f64>,
     /// Relay drop probability per datagram, each direction (UDP only).
-    #[arg(long, value_name = "FRACTION")]
+    #[arg(long, value_name = "FRACTION", allow_negative_numbers = true)]
     pub loss: Option<f64>,
     /// Zenoh transport between the sites, and the relay's protocol.
     #[arg(long, value_enum, default_value_t = Proto::Tcp)]
@@ -211,10 +236,10 @@ pub fn session(a: &Args) -> anyhow::Result<(i32, DemoSummary)> {
 
     // The sites' summaries.
     let c: ClientSummary = procs::read_summary(&client.output()).map_err(|e| {
-        anyhow!(
+        Failure(format!(
             "teleop-client ended ({client_status}) without a summary: {e}\n{}",
             client.tail(20)
-        )
+        ))
     })?;
     let s: Option<ServerSummary> = match procs::read_summary(&server.output()) {
         Ok(s) => Some(s),
@@ -249,21 +274,41 @@ pub fn session(a: &Args) -> anyhow::Result<(i32, DemoSummary)> {
         plots: plots.iter().map(|p| p.display().to_string()).collect(),
         transparency,
     });
-    let code = match (accepted, client_status.success()) {
-        (true, true) => 0,
-        (true, false) => 1,
-        (false, _) => 3,
-    };
+    let code = exit_code(accepted, client_status.code(), server_status.code());
     Ok((code, summary))
+}
+
+/// The demo's exit status from the handshake and the two processes'
+/// statuses (None: killed by a signal): the client's when it is not 0 (3
+/// refused, 4 no server, 5 ended in a hold, 70 a loop panicked), else the
+/// server's panic, else 0; 1 for a client that did not exit by itself.
+pub fn exit_code(accepted: bool, client: Option<i32>, server: Option<i32>) -> i32 {
+    match client {
+        Some(0) if !accepted => 3,
+        Some(0) if server == Some(EXIT_LOOP_PANIC) => EXIT_LOOP_PANIC,
+        Some(0) => 0,
+        Some(c) => c,
+        None => 1,
+    }
+}
+
+/// `--duration` of a session: > 0 and at most [`MAX_DURATION_S`].
+pub fn check_duration(duration_s: f64) -> anyhow::Result<()> {
+    if !(duration_s.is_finite() && duration_s > 0.0 && duration_s <= MAX_DURATION_S) {
+        bail!(
+            "--duration {}: must be > 0 s and at most {} s",
+            num(duration_s),
+            num(MAX_DURATION_S)
+        );
+    }
+    Ok(())
 }
 
 /// Check the arguments before anything starts: the config (loaded once
 /// here, so a bad one is reported first), the relay's settings, the steps.
 fn check(a: &Args) -> anyhow::Result<(Config, Option<LinkParams>)> {
-    if !(a.duration.is_finite() && a.duration > 0.0 && a.duration <= 3600.0) {
-        bail!("--duration {}: must be between 0 and 3600 s", a.duration);
-    }
-    let cfg = a.source.load(Some("loopback"))?.with_overrides(&a.set)?;
+    check_duration(a.duration)?;
+    let cfg = a.source.load(DEFAULT_PRESET)?.with_overrides(&a.set)?;
     let link = a.link_params();
     if let Some(p) = &link {
         let mut c = RelayConfig::new(
@@ -277,8 +322,8 @@ fn check(a: &Args) -> anyhow::Result<(Config, Option<LinkParams>)> {
             if st.at_s >= a.duration {
                 bail!(
                     "--delay-step at {} s: after the end of the {} s session",
-                    st.at_s,
-                    a.duration
+                    num(st.at_s),
+                    num(a.duration)
                 );
             }
         }
@@ -313,7 +358,7 @@ impl Plan {
             }
             (None, p) => {
                 common.push("--preset".into());
-                common.push(p.clone().unwrap_or_else(|| "loopback".into()));
+                common.push(p.clone().unwrap_or_else(|| DEFAULT_PRESET.into()));
             }
         }
         let preset_label = common[3].clone();
@@ -374,17 +419,24 @@ fn start_server(a: &Args, bins: &Binaries, plan: &Plan) -> anyhow::Result<Site> 
             return Ok(server);
         }
         if let Some(st) = server.child.try_wait()? {
-            bail!(
+            let why = format!(
                 "teleop-server exited before it was ready ({st}):\n{}",
                 server.tail(20)
             );
+            // Its 2 is bad input (the flags the demo passed on); anything
+            // else is a failure to run.
+            if st.code() == Some(2) {
+                bail!(why);
+            }
+            return Err(Failure(why).into());
         }
         if start.elapsed() > Duration::from_secs(60) {
             let _ = server.child.kill();
-            bail!(
+            return Err(Failure(format!(
                 "teleop-server was not ready within 60 s:\n{}",
                 server.tail(20)
-            );
+            ))
+            .into());
         }
     }
 }
@@ -403,10 +455,10 @@ fn start_relay(a: &Args, p: LinkParams, port: u16, endpoint: &str) -> anyhow::Re
     eprintln!(
         "demo: relay on {} -> {endpoint}: t1 {} s, t2 {} s, jitter {} s, loss {}",
         h.local_addr(),
-        p.t1_s,
-        p.t2_s,
-        p.jitter_s,
-        p.loss
+        num(p.t1_s),
+        num(p.t2_s),
+        num(p.jitter_s),
+        num(p.loss)
     );
     Ok(h)
 }
@@ -439,7 +491,7 @@ fn start_client(
     )?;
     eprintln!(
         "demo: teleop-client connecting, {} s of the injection task; log in {}",
-        a.duration,
+        num(a.duration),
         client.log.display()
     );
     Ok((client, status_rx))
@@ -477,7 +529,8 @@ fn follow_client(
                         }
                         eprintln!(
                             "demo: at {at:.2} s the relay's delays are now t1 {} s, t2 {} s",
-                            st.t1_s, st.t2_s
+                            num(st.t1_s),
+                            num(st.t2_s)
                         );
                         applied.push(AppliedStep {
                             at_s: at,
@@ -485,7 +538,7 @@ fn follow_client(
                             t2_s: st.t2_s,
                         });
                     }
-                    Err(e) => eprintln!("demo: delay step at {} s refused: {e}", st.at_s),
+                    Err(e) => eprintln!("demo: delay step at {} s refused: {e}", num(st.at_s)),
                 }
             }
         }
@@ -534,13 +587,51 @@ fn figures(
         eprintln!("demo: plots not written: {e:#}");
         Vec::new()
     });
+    let events = Events {
+        punctured: s.is_some_and(|s| s.puncture_time_s.is_some()),
+    };
     let transparency = report::transparency_of(
         &plan.server_csv,
         &plan.client_csv,
         cfg.scaling.position,
         cfg.scaling.force,
+        events,
     )
     .map_err(|e| eprintln!("demo: transparency not computed: {e:#}"))
     .ok();
     (plots, transparency)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_exit_status_is_the_clients_when_it_is_not_0() {
+        assert_eq!(exit_code(true, Some(0), Some(0)), 0);
+        for c in [3, 4, 5, EXIT_LOOP_PANIC] {
+            assert_eq!(exit_code(true, Some(c), Some(0)), c);
+        }
+        // A refusal is 3 whatever the client said.
+        assert_eq!(exit_code(false, Some(0), Some(0)), 3);
+        assert_eq!(exit_code(false, Some(3), Some(0)), 3);
+        // The server's loop panicked while the client ended well.
+        assert_eq!(
+            exit_code(true, Some(0), Some(EXIT_LOOP_PANIC)),
+            EXIT_LOOP_PANIC
+        );
+        // Killed (the demo's deadline or a signal).
+        assert_eq!(exit_code(true, None, Some(0)), 1);
+    }
+
+    #[test]
+    fn durations_are_refused_with_their_bounds() {
+        for d in [0.0, -5.0, 3601.0, f64::NAN] {
+            let e = check_duration(d).unwrap_err().to_string();
+            assert!(e.contains("must be > 0 s and at most 3600 s"), "{e}");
+            assert!(!e.contains("between"), "{e}");
+        }
+        assert!(check_duration(0.5).is_ok());
+        assert!(check_duration(3600.0).is_ok());
+    }
 }

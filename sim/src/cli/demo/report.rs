@@ -10,7 +10,7 @@ use teleop_common::protocol::link::LoopTimingSummary;
 use teleop_common::report::{ClientSummary, HandshakeOutcome, HoldEvent, ServerSummary};
 use teleop_sim::record::read_csv;
 use teleop_sim::relay::{LinkParams, Proto, RelayStats};
-use teleop_sim::transparency::{session_metrics, SessionMetrics};
+use teleop_sim::transparency::{session_metrics, Events, SessionMetrics};
 
 /// Accepted, or not (refused, or no server answered).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -64,13 +64,19 @@ pub struct DelayFigures {
     pub relay: Option<RelayStats>,
 }
 
-/// Position and force tracking and the operator's feel, from the records.
+/// Position and force tracking and the operator's feel, from the records
+/// (definitions: docs/SIMULATION.md "Figures"). None where the event a
+/// figure needs (contact, puncture) did not happen.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Transparency {
     #[serde(flatten)]
     pub metrics: SessionMetrics,
-    /// `force_error_rms_n` in percent of the scaled peak force.
-    pub force_error_rms_pct: Option<f64>,
+    /// `force_reflection_rms_n` in % of kf times the peak cell force: the
+    /// same definition as `teleop-sim run`'s `force_reflection_rms_pct`.
+    pub force_reflection_rms_pct: Option<f64>,
+    /// `force_tracking_rms_n` in % of the peak rendered force: the same
+    /// definition as `teleop-sim run`'s `force_tracking_rms_pct`.
+    pub force_tracking_rms_pct: Option<f64>,
 }
 
 /// The demo's summary. Server figures are None when the server left no
@@ -100,10 +106,18 @@ pub struct DemoSummary {
     pub master_overruns: Option<u64>,
     pub slave_missed_ticks: Option<u64>,
     pub master_missed_ticks: Option<u64>,
-    pub tracking_rms_nm: Option<f64>,
+    /// The server's: RMS of the strain gauge - the reference while engaged
+    /// (`run`'s `tracking_measured_rms_nm`; the live server has no true
+    /// position) [nm].
+    pub tracking_measured_rms_nm: Option<f64>,
     pub server_engaged_at_s: Option<f64>,
-    pub peak_force_n: Option<f64>,
+    /// The server's: largest |Fe| the needle load cell read while engaged
+    /// (not `run`'s `peak_force_n`, the largest true cell force) [N].
+    pub peak_measured_force_n: Option<f64>,
+    /// The membrane broke this long after engagement [s]; None: no puncture.
     pub puncture_time_s: Option<f64>,
+    /// When the simulated hand felt it [s, the client's time]; None
+    /// without a puncture.
     pub puncture_felt_s: Option<f64>,
     /// The server's state as the client last saw it, at the end of the
     /// session (the server then holds, and stops when the demo ends it).
@@ -124,18 +138,32 @@ impl DemoSummary {
 }
 
 /// Position and force tracking and the operator's feel, from the records
-/// (`teleop_sim::transparency`).
+/// (`teleop_sim::transparency`); `events`: what the server says happened.
 pub fn transparency_of(
     server_csv: &Path,
     client_csv: &Path,
     kp: f64,
     kf: f64,
+    events: Events,
 ) -> anyhow::Result<Transparency> {
-    let metrics = session_metrics(&read_csv(server_csv)?, &read_csv(client_csv)?, kp, kf)?;
-    Ok(Transparency {
-        metrics,
-        force_error_rms_pct: metrics.force_error_rms_pct(),
-    })
+    let metrics = session_metrics(
+        &read_csv(server_csv)?,
+        &read_csv(client_csv)?,
+        kp,
+        kf,
+        events,
+    )?;
+    Ok(Transparency::of(metrics))
+}
+
+impl Transparency {
+    pub fn of(metrics: SessionMetrics) -> Transparency {
+        Transparency {
+            metrics,
+            force_reflection_rms_pct: metrics.force_reflection_rms_pct(),
+            force_tracking_rms_pct: metrics.force_tracking_rms_pct(),
+        }
+    }
 }
 
 fn delay_figures(l: LinkReport, c: &ClientSummary, s: Option<&ServerSummary>) -> DelayFigures {
@@ -223,11 +251,11 @@ pub fn summarise(p: Parts) -> DemoSummary {
         master_overruns: master_loop.map(|t| t.overruns),
         slave_missed_ticks: slave_loop.map(|t| t.missed_ticks),
         master_missed_ticks: master_loop.map(|t| t.missed_ticks),
-        tracking_rms_nm: s.and_then(|s| s.tracking_rms_nm),
+        tracking_measured_rms_nm: s.and_then(|s| s.tracking_rms_nm),
         server_engaged_at_s: s.and_then(|s| s.engaged_at_s),
-        peak_force_n: s.and_then(|s| s.peak_force_n),
+        peak_measured_force_n: s.and_then(|s| s.peak_force_n),
         puncture_time_s: s.and_then(|s| s.puncture_time_s),
-        puncture_felt_s: c.puncture_felt_s,
+        puncture_felt_s: felt_puncture(s.map(|s| s.puncture_time_s), c.puncture_felt_s),
         server_state_final: c.server_state_final.clone(),
         server_holds: s.map(|s| s.holds.clone()),
         server_ramped_down: s.map(|s| s.ramped_down),
@@ -235,6 +263,19 @@ pub fn summarise(p: Parts) -> DemoSummary {
         plots: p.plots,
         delays: delay_figures(p.link, c, s),
         transparency: p.transparency,
+    }
+}
+
+/// The client's felt puncture, unless the server (when it left a summary:
+/// `Some`) says the membrane did not break: the simulated hand's drop
+/// detector also fires on a fade or a hold, which is no puncture.
+fn felt_puncture(
+    server_puncture_s: Option<Option<f64>>,
+    client_felt_s: Option<f64>,
+) -> Option<f64> {
+    match server_puncture_s {
+        Some(None) => None,
+        _ => client_felt_s,
     }
 }
 
@@ -251,9 +292,55 @@ fn count(v: Option<u64>) -> String {
     v.map_or("-".to_string(), |n| n.to_string())
 }
 
+/// The transparency figures as text: each only where its event happened.
+fn print_transparency(t: &Transparency, out: &mut dyn Write) -> io::Result<()> {
+    let m = &t.metrics;
+    let pct = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1} %"));
+    writeln!(
+        out,
+        "  master-slave position error rms {} (max {})",
+        num(m.position_error_rms_m, 1e6, "um", 3),
+        num(m.position_error_max_m, 1e6, "um", 3),
+    )?;
+    if m.force_reflection_rms_n.is_none() && m.force_tracking_rms_n.is_none() {
+        writeln!(out, "  force: no contact with the cell in this run")?;
+    } else {
+        writeln!(
+            out,
+            "  force reflection (rendered - kf Fe at the slave) rms {} ({} of kf peak Fe); \
+             force tracking (Fh - rendered) rms {} ({} of peak rendered)",
+            num(m.force_reflection_rms_n, 1e3, "mN", 2),
+            pct(t.force_reflection_rms_pct),
+            num(m.force_tracking_rms_n, 1e3, "mN", 2),
+            pct(t.force_tracking_rms_pct),
+        )?;
+    }
+    if m.felt_peak_ratio.is_none()
+        && m.felt_puncture_lag_s.is_none()
+        && m.overshoot_after_puncture_m.is_none()
+    {
+        writeln!(out, "  feel: no puncture in this run")?;
+    } else {
+        writeln!(
+            out,
+            "  feel: the puncture reached the hand {} late, at {} of the peak force; the needle went on {} after it",
+            num(m.felt_puncture_lag_s, 1e3, "ms", 1),
+            m.felt_peak_ratio
+                .map_or("-".into(), |x| format!("{:.0} %", 100.0 * x)),
+            num(m.overshoot_after_puncture_m, 1e6, "um", 3),
+        )?;
+    }
+    Ok(())
+}
+
 /// The summary as text, for a person.
 pub fn print_text(v: &DemoSummary, out: &mut dyn Write) -> io::Result<()> {
-    writeln!(out, "demo summary ({}, {:?} s)", v.config, v.duration_s)?;
+    writeln!(
+        out,
+        "demo summary ({}, {} s)",
+        v.config,
+        teleop_common::fmt::num(v.duration_s)
+    )?;
     if !v.accepted() {
         return writeln!(
             out,
@@ -288,12 +375,12 @@ pub fn print_text(v: &DemoSummary, out: &mut dyn Write) -> io::Result<()> {
     let d = &v.delays;
     writeln!(
         out,
-        "  delays ({}): configured t1 {} t2 {} (jitter {}, loss {:?}); measured t1 {} t2 {}, round trip {}{}",
+        "  delays ({}): configured t1 {} t2 {} (jitter {}, loss {}); measured t1 {} t2 {}, round trip {}{}",
         d.link_proto,
         num(Some(d.t1_configured_s), 1e3, "ms", 3),
         num(Some(d.t2_configured_s), 1e3, "ms", 3),
         num(Some(d.jitter_configured_s), 1e3, "ms", 3),
-        d.loss_configured,
+        teleop_common::fmt::num(d.loss_configured),
         num(d.t1_measured_s, 1e3, "ms", 3),
         num(d.t2_measured_s, 1e3, "ms", 3),
         num(d.rtt_measured_s, 1e3, "ms", 3),
@@ -306,8 +393,10 @@ pub fn print_text(v: &DemoSummary, out: &mut dyn Write) -> io::Result<()> {
     for st in &d.delay_steps {
         writeln!(
             out,
-            "  delay step at {:.2} s: t1 {:?} s, t2 {:?} s",
-            st.at_s, st.t1_s, st.t2_s
+            "  delay step at {:.2} s: t1 {} s, t2 {} s",
+            st.at_s,
+            teleop_common::fmt::num(st.t1_s),
+            teleop_common::fmt::num(st.t2_s)
         )?;
     }
     for h in v.server_holds.iter().flatten() {
@@ -323,31 +412,26 @@ pub fn print_text(v: &DemoSummary, out: &mut dyn Write) -> io::Result<()> {
         )?;
     }
     if let Some(t) = &v.transparency {
-        let m = &t.metrics;
-        writeln!(
-            out,
-            "  transparency: master-slave position error rms {} (max {}), force at the handle off by {} rms ({} % of peak), felt the puncture {} late, at {} of the peak force, needle went on {} after it",
-            num(m.position_error_rms_m, 1e6, "um", 3),
-            num(m.position_error_max_m, 1e6, "um", 3),
-            num(m.force_error_rms_n, 1e3, "mN", 2),
-            t.force_error_rms_pct.map_or("-".into(), |x| format!("{x:.1}")),
-            num(m.felt_puncture_lag_s, 1e3, "ms", 1),
-            m.felt_peak_ratio.map_or("-".into(), |x| format!("{:.0} %", 100.0 * x)),
-            num(m.overshoot_after_puncture_m, 1e6, "um", 3),
-        )?;
+        print_transparency(t, out)?;
     }
     writeln!(
         out,
-        "  tracking error rms {}, peak cell force {}",
-        num(v.tracking_rms_nm, 1.0, "nm", 1),
-        num(v.peak_force_n, 1e3, "mN", 3)
+        "  slave tracking (strain gauge - reference) rms {}, peak measured cell force {}",
+        num(v.tracking_measured_rms_nm, 1.0, "nm", 1),
+        num(v.peak_measured_force_n, 1e3, "mN", 3)
     )?;
-    writeln!(
-        out,
-        "  puncture: {} after engagement (the operator felt it at {})",
-        num(v.puncture_time_s, 1.0, "s", 3),
-        num(v.puncture_felt_s, 1.0, "s", 3)
-    )?;
+    match v.puncture_time_s {
+        Some(_) => writeln!(
+            out,
+            "  puncture: {} after engagement (the operator felt it at {})",
+            num(v.puncture_time_s, 1.0, "s", 3),
+            num(v.puncture_felt_s, 1.0, "s", 3)
+        )?,
+        None if v.server_engaged_at_s.is_some() => {
+            writeln!(out, "  puncture: no puncture in this run")?
+        }
+        None => {}
+    }
     writeln!(
         out,
         "  server state at the end of the session: {}",
@@ -357,4 +441,136 @@ pub fn print_text(v: &DemoSummary, out: &mut dyn Write) -> io::Result<()> {
         writeln!(out, "  plot: {p}")?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use teleop_sim::record::Row;
+    use teleop_sim::record::STATE_ENGAGED;
+
+    /// Engaged records of 3 s, on one wall clock: the needle presses on the
+    /// cell (the force rises to `peak_n`) and the session ends before the
+    /// membrane breaks; the handle renders kf Fe, the hand pushes 0.2 N.
+    fn records(peak_n: f64) -> (Vec<Row>, Vec<Row>) {
+        let (kp, kf) = (40e-6, 25.0);
+        let mut srv = Vec::new();
+        let mut cli = Vec::new();
+        for k in 0..3000 {
+            let t = k as f64 * 1e-3;
+            let theta = 0.3 * t;
+            let fe = peak_n * t / 3.0;
+            srv.push(Row {
+                t_s: t,
+                unix_s: Some(1.8e9 + t),
+                master_angle_rad: Some(theta),
+                slave_reference_m: Some(kp * theta),
+                slave_position_m: Some(kp * theta),
+                fe_n: Some(fe),
+                state: Some(STATE_ENGAGED),
+                ..Row::default()
+            });
+            cli.push(Row {
+                t_s: t,
+                unix_s: Some(1.8e9 + t),
+                master_angle_rad: Some(theta),
+                kf_fe_received_n: Some(kf * fe),
+                fh_n: Some(0.2),
+                state: Some(STATE_ENGAGED),
+                ..Row::default()
+            });
+        }
+        (srv, cli)
+    }
+
+    fn summary(transparency: Option<Transparency>, client_felt_s: Option<f64>) -> DemoSummary {
+        let mut c = ClientSummary::new("demo-operator", "demo", "preset loopback", "sim");
+        c.handshake = HandshakeOutcome::Accepted;
+        c.puncture_felt_s = client_felt_s;
+        summarise(Parts {
+            config: "preset loopback".into(),
+            duration_s: 3.0,
+            out_dir: Path::new("demo-out"),
+            client: &c,
+            server: None,
+            link: LinkReport {
+                configured: LinkParams::default(),
+                proto: Proto::Tcp,
+                steps: Vec::new(),
+                relay: None,
+            },
+            plots: Vec::new(),
+            transparency,
+        })
+    }
+
+    fn text_of(v: &DemoSummary) -> String {
+        let mut out = Vec::new();
+        print_text(v, &mut out).unwrap();
+        String::from_utf8(out).unwrap()
+    }
+
+    #[test]
+    fn a_session_without_a_puncture_reports_no_feel() {
+        let (srv, cli) = records(2e-3);
+        let m = session_metrics(&srv, &cli, 40e-6, 25.0, Events { punctured: false }).unwrap();
+        let v = summary(Some(Transparency::of(m)), None);
+        let json = serde_json::to_value(&v).unwrap();
+        let t = &json["transparency"];
+        for key in [
+            "felt_peak_ratio",
+            "felt_puncture_lag_s",
+            "overshoot_after_puncture_m",
+        ] {
+            assert!(t[key].is_null(), "{key}: {t}");
+        }
+        // In contact: the force figures apply, under their own names.
+        assert!(t["force_reflection_rms_pct"].is_number(), "{t}");
+        assert!(t["force_tracking_rms_pct"].is_number(), "{t}");
+        assert!(t.get("force_error_rms_pct").is_none(), "{t}");
+        let text = text_of(&v);
+        assert!(text.contains("feel: no puncture in this run"), "{text}");
+        assert!(!text.contains("felt the puncture"), "{text}");
+        assert!(text.contains("force reflection"), "{text}");
+    }
+
+    #[test]
+    fn a_session_without_contact_reports_no_force_figures() {
+        let (srv, cli) = records(0.0);
+        let m = session_metrics(&srv, &cli, 40e-6, 25.0, Events { punctured: false }).unwrap();
+        let v = summary(Some(Transparency::of(m)), None);
+        let json = serde_json::to_value(&v).unwrap();
+        let t = &json["transparency"];
+        for key in [
+            "force_reflection_rms_n",
+            "force_reflection_rms_pct",
+            "force_tracking_rms_n",
+            "force_tracking_rms_pct",
+            "force_peak_scaled_n",
+        ] {
+            assert!(t[key].is_null(), "{key}: {t}");
+        }
+        assert!(t["position_error_rms_m"].is_number(), "{t}");
+        let text = text_of(&v);
+        assert!(text.contains("force: no contact with the cell"), "{text}");
+    }
+
+    #[test]
+    fn the_demo_names_its_figures_as_run_does() {
+        let v = serde_json::to_value(summary(None, None)).unwrap();
+        assert!(v.get("tracking_measured_rms_nm").is_some(), "{v}");
+        assert!(v.get("peak_measured_force_n").is_some(), "{v}");
+        // run's `tracking_rms_nm` (true position) and `peak_force_n` (true
+        // force) are other definitions: not under those names here.
+        assert!(v.get("tracking_rms_nm").is_none(), "{v}");
+        assert!(v.get("peak_force_n").is_none(), "{v}");
+    }
+
+    #[test]
+    fn the_hand_felt_no_puncture_the_server_did_not_see() {
+        assert_eq!(felt_puncture(Some(None), Some(4.2)), None);
+        assert_eq!(felt_puncture(Some(Some(4.0)), Some(4.2)), Some(4.2));
+        // No server summary: the client's word is all there is.
+        assert_eq!(felt_puncture(None, Some(4.2)), Some(4.2));
+    }
 }
