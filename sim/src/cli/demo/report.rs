@@ -315,12 +315,11 @@ fn print_transparency(t: &Transparency, out: &mut dyn Write) -> io::Result<()> {
             pct(t.force_tracking_rms_pct),
         )?;
     }
-    if m.felt_peak_ratio.is_none()
-        && m.felt_puncture_lag_s.is_none()
-        && m.overshoot_after_puncture_m.is_none()
+    // Without a puncture the summary's puncture line says so, once.
+    if m.felt_peak_ratio.is_some()
+        || m.felt_puncture_lag_s.is_some()
+        || m.overshoot_after_puncture_m.is_some()
     {
-        writeln!(out, "  feel: no puncture in this run")?;
-    } else {
         writeln!(
             out,
             "  feel: the puncture reached the hand {} late, at {} of the peak force; the needle went on {} after it",
@@ -529,8 +528,8 @@ mod tests {
         assert!(t["force_tracking_rms_pct"].is_number(), "{t}");
         assert!(t.get("force_error_rms_pct").is_none(), "{t}");
         let text = text_of(&v);
-        assert!(text.contains("feel: no puncture in this run"), "{text}");
-        assert!(!text.contains("felt the puncture"), "{text}");
+        assert!(!text.contains("feel:"), "{text}");
+        assert!(!text.contains("went on"), "{text}");
         assert!(text.contains("force reflection"), "{text}");
     }
 
