@@ -22,6 +22,8 @@ pub const MAX_POINTS: usize = 1_000_000;
 /// Parse a script; errors name the line.
 pub fn parse_script(text: &str) -> Result<Vec<[f64; 2]>, String> {
     let mut points: Vec<[f64; 2]> = Vec::new();
+    // The line of the last point, for the time check's message.
+    let mut last_line: Option<usize> = None;
     for (i, raw) in text.lines().enumerate() {
         let line = raw.trim();
         let n = i + 1;
@@ -53,14 +55,16 @@ pub fn parse_script(text: &str) -> Result<Vec<[f64; 2]>, String> {
         if t < 0.0 {
             return Err(format!("line {n}: time_s {t} is negative"));
         }
-        if let Some(last) = points.last() {
+        if let Some((last, last_line)) = points.last().zip(last_line) {
             if t <= last[0] {
+                // The wording of `teleop-sim identify`'s time check.
                 return Err(format!(
-                    "line {n}: time_s {t} does not increase (previous {})",
+                    "line {n}: time_s {t} does not increase (line {last_line} has {})",
                     last[0]
                 ));
             }
         }
+        last_line = Some(n);
         if a.abs() > 100.0 {
             return Err(format!("line {n}: angle_rad {a} is beyond +-100 rad"));
         }
@@ -89,7 +93,10 @@ mod tests {
     fn errors_name_the_line() {
         for (text, want) in [
             ("0,0\n1\n", "line 2"),
-            ("0,0\n0,1\n", "does not increase"),
+            (
+                "0,0\n0,1\n",
+                "line 2: time_s 0 does not increase (line 1 has 0)",
+            ),
             ("0,x\n", "angle_rad \"x\" is not a number"),
             ("0,inf\n", "not finite"),
             ("-1,0\n", "negative"),
