@@ -29,8 +29,10 @@ pub enum Ui {
 ///
 /// Exit status: 0 after a session that ended normally (--duration, Ctrl-C,
 /// SIGTERM), 2 on bad input, 3 when the server refused the handshake (the
-/// reason is printed), 4 when no server answered or the server went away,
-/// 1 on any other failure.
+/// reason is printed: unstable at the measured delay, the two sites'
+/// configs differ, the rig busy), 4 when no server answered or the server
+/// went away, 5 when the session ended held by a fault or with its link
+/// lost, 70 when the loop panicked, 1 on any other failure.
 #[derive(Parser, Debug, Clone)]
 #[command(name = "teleop-client", version)]
 pub struct Args {

@@ -190,7 +190,7 @@ pub async fn find_server(
         };
         if let (Some(r), false) = (&refused, wait_when_refused) {
             return Ok(Some(format!(
-                "no server: {r}. Is teleop-server running, listening there (its --listen)? \
+                "{r}. Is teleop-server running, listening there (its --listen)? \
                  Start it first, or give --wait-server S to wait for one"
             )));
         }

@@ -14,12 +14,13 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// handshake (Llewellyn's absolute stability on the combined two-port at the
 /// measured delay), follows one client's master state and reflects force.
 ///
-/// Without --listen or a Zenoh config file it listens on tcp/127.0.0.1:7447
-/// (where teleop-client connects by default), not on the :0 the Zenoh
-/// options below mention.
+/// Without --listen or a Zenoh config file it listens on tcp/127.0.0.1:7447,
+/// where teleop-client connects by default.
 ///
 /// Exit status: 0 after a clean stop (Ctrl-C, SIGTERM, --duration), 2 on bad
-/// input (config, model file, flags), 1 on a runtime failure.
+/// input (config, model file, record path, flags, an endpoint it cannot
+/// listen on), 1 on a runtime failure (or another server live on the rig),
+/// 70 when the loop panicked (the stage ramped down first).
 #[derive(Parser, Debug, Clone)]
 #[command(name = "teleop-server", version)]
 pub struct Args {

@@ -1,6 +1,6 @@
 //! teleop-server binary: parse, set up, run, print the summary.
 
-use clap::Parser;
+use clap::{CommandFactory, FromArgMatches};
 use std::io::IsTerminal;
 use teleop_common::record::Row;
 use teleop_common::report::exit;
@@ -65,9 +65,23 @@ fn setup(args: Args, view: StatusView) -> anyhow::Result<ServerSetup> {
     })
 }
 
+/// The command line, with `--listen`'s help saying the server's own
+/// default (the shared Zenoh options say the client's).
+fn parse_args() -> Args {
+    let help = format!(
+        "Endpoint to listen on, e.g. tcp/192.168.1.20:7447 (repeatable) \
+         [default: {}, or the config file's]",
+        teleop_server::cli::DEFAULT_LISTEN
+    );
+    let matches = Args::command()
+        .mut_arg("listen", |a| a.help(help))
+        .get_matches();
+    Args::from_arg_matches(&matches).unwrap_or_else(|e| e.exit())
+}
+
 fn main() {
     // Parsed first: --view decides where the log lines go around the view.
-    let args = Args::parse();
+    let args = parse_args();
     let tty = std::io::stderr().is_terminal();
     let view = StatusView::new(args.view.resolve(tty));
     teleop_net::logging::init(view.clone(), tty);

@@ -113,6 +113,11 @@ fn a_client_with_nothing_listening_fails_at_once_and_says_why() {
         "{why}"
     );
     assert!(why.contains(&endpoint(port)), "{why}");
+    assert!(
+        !cli.stderr.contains("no server: no server"),
+        "{}",
+        cli.stderr
+    );
     // It did not wait: no progress line, and Zenoh's scouting note is gone.
     assert!(
         !cli.stderr.contains("waiting for the server"),
@@ -204,4 +209,22 @@ fn a_slow_handshake_says_what_it_waits_for() {
     drop(relay);
     srv.terminate();
     let _ = srv.wait(secs(30.0));
+}
+
+#[test]
+fn the_servers_help_says_its_own_listen_default() {
+    let help = run("teleop-server", &["--help"]);
+    assert!(help.status.success(), "{}", help.stderr);
+    assert!(
+        help.stdout
+            .contains("[default: tcp/127.0.0.1:7447, or the config file's]"),
+        "{}",
+        help.stdout
+    );
+    assert!(!help.stdout.contains("tcp/127.0.0.1:0"), "{}", help.stdout);
+    // Every binary documents its exit statuses in its help.
+    for bin_name in ["teleop-server", "teleop-client"] {
+        let h = run(bin_name, &["--help"]);
+        assert!(h.stdout.contains("Exit status"), "{bin_name}: {}", h.stdout);
+    }
 }

@@ -229,10 +229,21 @@ fn pump_stderr(
             if let Some(tx) = &watch.status {
                 if line.starts_with('[') {
                     let _ = tx.send(line);
+                } else if let Some(p) = progress_line(&line) {
+                    let _ = tx.send(p);
                 }
             }
         }
     }))
+}
+
+/// The client's handshake log lines (finding the server, probing, the
+/// server's check) for the demo's terminal: a handshake through a slow
+/// relay takes tens of seconds, which must not pass in silence.
+fn progress_line(log_line: &str) -> Option<String> {
+    const TARGET: &str = "teleop_client::handshake: ";
+    let at = log_line.find(TARGET)?;
+    Some(format!("client: {}", &log_line[at + TARGET.len()..]))
 }
 
 /// The JSON summary a site printed: its whole stdout is one document.
@@ -256,5 +267,19 @@ mod tests {
             .contains("nothing"));
         let e = read_summary::<Vec<u32>>("text\n[1]\n").unwrap_err();
         assert!(e.contains("not its JSON summary"), "{e}");
+    }
+
+    #[test]
+    fn the_clients_handshake_progress_reaches_the_demos_terminal() {
+        let line = "2026-12-21T17:45:16Z  INFO teleop_client::handshake: measuring the round \
+                    trip (up to 100 probes, one at a time): 4 s so far";
+        assert_eq!(
+            progress_line(line).as_deref(),
+            Some("client: measuring the round trip (up to 100 probes, one at a time): 4 s so far")
+        );
+        assert_eq!(
+            progress_line("INFO teleop_client::node: zenoh session open"),
+            None
+        );
     }
 }
