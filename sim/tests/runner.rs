@@ -520,7 +520,12 @@ fn cli_identify_fits_the_sweep_files_and_names_bad_lines() {
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("row 3"));
+    // The bad cell, named by its line, column and value.
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("line 3") && err.contains("t_s") && err.contains("abc"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
