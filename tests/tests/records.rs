@@ -18,6 +18,12 @@ use teleop_sim::record::read_csv;
 /// What a record may lag a kill by: the requirement.
 const MAX_LAG_S: f64 = 0.1;
 
+/// The two tests here each run a server and a client at 10 kHz; together
+/// on two cores they miss ticks by the ten thousand, which slows the
+/// simulated stage's shutdown ramp past its bound. Neither tests timing:
+/// they run one at a time.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 fn unix_now_s() -> f64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -42,6 +48,7 @@ fn last_row_unix_s(path: &std::path::Path) -> (usize, f64) {
 
 #[test]
 fn after_kill_9_each_record_is_whole_and_ends_within_100_ms_of_the_kill() {
+    let _alone = ONE_AT_A_TIME.blocking_lock();
     let dir = std::env::temp_dir().join(format!("teleop-records-kill-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (srv_rec, cli_rec) = (dir.join("server.csv"), dir.join("client.csv"));
@@ -174,6 +181,7 @@ impl Drop for FullDisk {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_disk_stops_the_record_with_a_clear_error_and_the_control_goes_on() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let dir = std::env::temp_dir().join(format!("teleop-records-full-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let disk = FullDisk::prepare(&dir);
