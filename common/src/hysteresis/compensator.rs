@@ -6,7 +6,11 @@
 //! inverse's state from it (z'_i = S_i z_i + sum_{j>i} w_j z_j, DESIGN §3).
 //! Unsaturated, that reproduces the inverse's own state to rounding;
 //! saturated, it puts the inverse where the stage is rather than where the
-//! command wanted it.
+//! command wanted it. So an unsaturated sample needs neither: when the
+//! voltage applied is the one the inverse gave, the forward model is left
+//! stale and rebuilt from the inverse's state only when it is next needed
+//! (a clipped sample, a query), which halves the compensator's cost a
+//! sample (docs/SIMULATION.md, Speed).
 
 use super::error::HysteresisError;
 use super::pi::{PiInverse, PiModel};
@@ -18,6 +22,24 @@ use super::Compensator;
 pub struct PiCompensator {
     forward: PiModel,
     inverse: PiInverse,
+    /// Where the forward model's true state is while `forward` is stale.
+    stale: Stale,
+    /// The inverse's plays when it last gave the applied voltage, kept when
+    /// `invert` moves it on before `applied` says what the stage got.
+    saved_state: Vec<f64>,
+    saved_voltage_v: f64,
+}
+
+/// Whether `forward` is in step with what was applied, and if not, which
+/// inverse state implies the forward's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Stale {
+    /// `forward` is in step.
+    No,
+    /// The inverse's present state (its voltage is the applied one).
+    InverseNow,
+    /// `saved_state`: `invert` has moved the inverse since.
+    Saved,
 }
 
 impl PiCompensator {
@@ -38,7 +60,15 @@ impl PiCompensator {
     /// From a forward model in whatever state it is (mid-history).
     pub fn from_state(forward: PiModel) -> Result<Self, HysteresisError> {
         let inverse = forward.inverse()?;
-        Ok(PiCompensator { forward, inverse })
+        let saved_state = inverse.state().to_vec();
+        let saved_voltage_v = inverse.voltage_v();
+        Ok(PiCompensator {
+            forward,
+            inverse,
+            stale: Stale::No,
+            saved_state,
+            saved_voltage_v,
+        })
     }
 
     /// Forget the history: reset, apply `voltage_v` (stage at rest there),
@@ -50,21 +80,42 @@ impl PiCompensator {
         self.forward.reset();
         self.forward.step(voltage_v);
         self.forward.sync_inverse(&mut self.inverse);
+        self.stale = Stale::No;
     }
 
     /// Quasi-static displacement [m] the model predicts for the voltages
     /// applied so far.
     pub fn predicted_displacement_m(&self) -> f64 {
-        self.forward.displacement_m()
+        match self.stale {
+            Stale::No => self.forward.displacement_m(),
+            Stale::InverseNow => self.forward.displacement_for_inverse_m(self.inverse.state()),
+            Stale::Saved => self.forward.displacement_for_inverse_m(&self.saved_state),
+        }
     }
 
     /// Last voltage passed to `applied` (or the initial voltage) [V].
     pub fn applied_voltage_v(&self) -> f64 {
-        self.forward.state()[0] + self.forward.input_offset_v()
+        match self.stale {
+            Stale::No => self.forward.state()[0] + self.forward.input_offset_v(),
+            Stale::InverseNow => self.inverse.voltage_v(),
+            Stale::Saved => self.saved_voltage_v,
+        }
     }
 
-    pub fn forward(&self) -> &PiModel {
+    /// The forward model, in step with what was applied.
+    pub fn forward(&mut self) -> &PiModel {
+        self.refresh_forward();
         &self.forward
+    }
+
+    #[inline]
+    fn refresh_forward(&mut self) {
+        match self.stale {
+            Stale::No => {}
+            Stale::InverseNow => self.forward.sync_from_inverse(self.inverse.state()),
+            Stale::Saved => self.forward.sync_from_inverse(&self.saved_state),
+        }
+        self.stale = Stale::No;
     }
 
     pub fn inverse(&self) -> &PiInverse {
@@ -76,6 +127,11 @@ impl Compensator for PiCompensator {
     /// Non-finite targets return the last voltage and change nothing.
     #[inline]
     fn invert(&mut self, target_m: f64) -> f64 {
+        if self.stale == Stale::InverseNow {
+            self.saved_state.copy_from_slice(self.inverse.state());
+            self.saved_voltage_v = self.inverse.voltage_v();
+            self.stale = Stale::Saved;
+        }
         self.inverse.step(target_m)
     }
 
@@ -85,12 +141,20 @@ impl Compensator for PiCompensator {
         if !voltage_v.is_finite() {
             return;
         }
+        // The voltage the inverse gave (or last applied): the inverse's
+        // state already is the stage's (plays are idempotent under a
+        // repeated input).
+        if voltage_v == self.inverse.voltage_v() {
+            self.stale = Stale::InverseNow;
+            return;
+        }
+        self.refresh_forward();
         self.forward.step(voltage_v);
         self.forward.sync_inverse(&mut self.inverse);
     }
 
     fn predicted_displacement_m(&self) -> Option<f64> {
-        Some(self.forward.displacement_m())
+        Some(PiCompensator::predicted_displacement_m(self))
     }
 }
 
@@ -167,6 +231,44 @@ mod tests {
             (xu - t).abs() > 1e-7,
             "untold should be off: {xu:e} vs {t:e}"
         );
+    }
+
+    #[test]
+    fn the_stale_forward_model_is_the_one_stepped_with_what_was_applied() {
+        // The forward model rebuilt from the inverse (unclipped samples)
+        // must say what a model stepped with every applied voltage says,
+        // across clipped and unclipped samples, queries in between and
+        // repeated voltages.
+        let mut c = PiCompensator::new(model(), 0.0).unwrap();
+        let mut truth = model();
+        truth.reset();
+        truth.step(0.0);
+        let mut clipped = 0;
+        for k in 0..6000 {
+            let target = 5e-5 + 4e-5 * (k as f64 * 0.003).sin();
+            let v = c.invert(target);
+            // A slew-like limit every third sample, the range always.
+            let v_app = if k % 3 == 0 {
+                v.clamp(0.0, 10.0).clamp(c.applied_voltage_v() - 0.05, c.applied_voltage_v() + 0.05)
+            } else {
+                v.clamp(0.0, 10.0)
+            };
+            clipped += usize::from(v_app != v);
+            c.applied(v_app);
+            if k % 7 == 0 {
+                c.applied(v_app);
+            }
+            let x = truth.step(v_app);
+            let va = c.applied_voltage_v();
+            assert!((va - v_app).abs() < 1e-12, "k {k}: {va} vs {v_app}");
+            let d = c.predicted_displacement_m();
+            assert!((d - x).abs() < 1e-9 * 1e-4, "k {k}: {d:e} vs {x:e}");
+            if k % 500 == 0 {
+                let f = c.forward().displacement_m();
+                assert!((f - x).abs() < 1e-9 * 1e-4, "k {k}: {f:e} vs {x:e}");
+            }
+        }
+        assert!(clipped > 500 && clipped < 5000, "{clipped}");
     }
 
     #[test]

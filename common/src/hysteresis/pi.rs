@@ -277,6 +277,34 @@ impl PiOperator {
         }
         inv.output = z[0];
     }
+
+    /// The converse of [`PiOperator::write_inverse_state`]: this operator's
+    /// plays from its inverse's `inv_state`, z_i = (z'_i - sum_{j>i} w_j z_j)
+    /// / S_i, and its output sum_i w_i z_i. O(n), allocation-free.
+    #[inline]
+    pub(crate) fn read_inverse_state(&mut self, inv_state: &[f64]) {
+        debug_assert_eq!(inv_state.len(), self.len());
+        let n = self.len();
+        let mut tail = 0.0;
+        for i in (0..n).rev() {
+            let zi = (inv_state[i] - tail) / self.partial_sums[i];
+            self.state[i] = zi;
+            tail += self.weights[i] * zi;
+        }
+        self.output = tail;
+    }
+
+    /// The output sum_i w_i z_i this operator would have with its inverse
+    /// in state `inv_state` ([`PiOperator::read_inverse_state`] without
+    /// writing).
+    #[inline]
+    pub(crate) fn output_for_inverse_state(&self, inv_state: &[f64]) -> f64 {
+        let mut tail = 0.0;
+        for i in (0..self.len()).rev() {
+            tail += self.weights[i] * (inv_state[i] - tail) / self.partial_sums[i];
+        }
+        tail
+    }
 }
 
 /// The quasi-static hysteresis Hx of eq. 4 (ks Hx(v) = H_F(v)): amplifier input voltage [V] to
@@ -408,6 +436,22 @@ impl PiModel {
     pub(crate) fn sync_inverse(&self, inv: &mut PiInverse) {
         self.gamma.write_inverse_state(&mut inv.gamma_inv);
         inv.voltage_v = inv.gamma_inv.output() + inv.input_offset_v;
+    }
+
+    /// The converse of [`PiModel::sync_inverse`]: this model to the state
+    /// its inverse has when its plays are `inv_state` ([`PiInverse::state`]).
+    /// O(n), allocation-free.
+    #[inline]
+    pub(crate) fn sync_from_inverse(&mut self, inv_state: &[f64]) {
+        self.gamma.read_inverse_state(inv_state);
+        self.output_m = self.finish(self.gamma.output);
+    }
+
+    /// The displacement [m] this model would give with its inverse's plays
+    /// at `inv_state`.
+    #[inline]
+    pub(crate) fn displacement_for_inverse_m(&self, inv_state: &[f64]) -> f64 {
+        self.finish(self.gamma.output_for_inverse_state(inv_state))
     }
 }
 

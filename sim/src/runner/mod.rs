@@ -23,6 +23,7 @@ pub mod link;
 pub mod metrics;
 pub mod open_loop;
 pub mod scenario;
+pub mod session_record;
 pub mod summary;
 pub mod teleop;
 
@@ -33,6 +34,7 @@ pub use teleop::{Parked, Teleop, TeleopSample, TeleopSetup};
 use crate::record::{record_buffer, write_csv, Row};
 use crate::transparency::pct_of_peak;
 use figures::Scales;
+use session_record::SessionSample;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
 use std::path::{Path, PathBuf};
 use summary::{pct_of_samples, Figures, HoldSummary, StabilitySummary};
@@ -451,13 +453,14 @@ impl PreparedRun {
         let n = (self.settings.duration_s * cfg.slave.rate_hz).round() as usize;
         let kf = cfg.scaling.force;
         let watch = clock::Stopwatch::start();
-        let Session {
-            rows,
-            clipped,
-            master,
-            figures: f,
-        } = run_session(&mut lp, n, kf);
+        let Session { samples, figures: f } = run_session(&mut lp, n, kf);
         let (wall_s, cpu_s) = watch.elapsed();
+        // The record is whole in `samples`; its rows for run.csv, the
+        // figures and the API, spread out after the loop.
+        let rows: Vec<Row> = samples.iter().map(SessionSample::row).collect();
+        let clipped: Vec<Clipped> = samples.iter().map(|s| s.clipped).collect();
+        let master: Vec<f64> = samples.iter().map(|s| s.master_scaled_m).collect();
+        drop(samples);
         let ramped_down = lp.shut_down();
         let mut s = self.base_summary(fit);
         s.shutdown_ramped_down = Some(ramped_down);
@@ -522,9 +525,7 @@ impl PreparedRun {
 
 /// What the session's loop recorded: one entry per slave sample.
 struct Session {
-    rows: Vec<Row>,
-    clipped: Vec<Clipped>,
-    master: Vec<f64>,
+    samples: Vec<SessionSample>,
     figures: Figures,
 }
 
@@ -534,20 +535,18 @@ struct Session {
 #[inline(never)]
 fn run_session(lp: &mut Teleop, n: usize, kf: f64) -> Session {
     let mut s = Session {
-        rows: record_buffer(n),
-        clipped: record_buffer(n),
-        master: record_buffer(n),
+        samples: record_buffer(n),
         figures: Figures::default(),
     };
     for _ in 0..n {
         let smp = lp.step();
         accumulate(&mut s.figures, &smp, kf);
-        s.clipped.push(Clipped {
+        let clipped = Clipped {
             voltage: smp.saturated,
             torque: smp.master_saturated,
-        });
-        s.master.push(smp.master_scaled_m);
-        s.rows.push(smp.row);
+        };
+        s.samples
+            .push(SessionSample::new(&smp.row, clipped, smp.master_scaled_m));
     }
     s
 }

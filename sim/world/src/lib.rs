@@ -27,6 +27,7 @@ pub mod devices;
 pub mod integrate;
 pub mod master;
 pub mod operator;
+pub mod phasor;
 pub mod sensor;
 pub mod stage;
 pub mod sweep;

@@ -18,6 +18,7 @@
 
 use super::{check_finite, check_non_negative, check_positive, invalid, WorldError};
 use serde::{Deserialize, Serialize};
+use crate::phasor::{Phasor, QuadraticPhase};
 use std::f64::consts::PI;
 
 /// Which intended trajectory the hand follows.
@@ -300,6 +301,9 @@ pub struct Operator {
     perception_gain: f64,
     script_cursor: usize,
     external: Option<Intent>,
+    /// The free motion's fade-in and chirp, sample to sample.
+    fade_phasor: Phasor,
+    chirp_phasor: Phasor,
 }
 
 impl Operator {
@@ -321,8 +325,10 @@ impl Operator {
             perception_gain: 1.0,
             script_cursor: 0,
             external: None,
+            fade_phasor: Phasor::default(),
+            chirp_phasor: Phasor::default(),
         };
-        op.intent = op.analytic_intent(0.0).unwrap_or(op.intent);
+        op.intent = op.analytic_intent(0.0, f64::NAN).unwrap_or(op.intent);
         op
     }
 
@@ -394,7 +400,9 @@ impl Operator {
 
     /// Intent of the time-only tasks at `t_s`; None for injection.
     #[inline]
-    fn analytic_intent(&mut self, t_s: f64) -> Option<Intent> {
+    /// `step_s` is the spacing of the calls (NaN if unknown): the chirp is
+    /// then advanced by its phasors rather than evaluated afresh.
+    fn analytic_intent(&mut self, t_s: f64, step_s: f64) -> Option<Intent> {
         let s = self.start_angle_rad;
         match self.p.task {
             TaskKind::Injection => None,
@@ -406,31 +414,42 @@ impl Operator {
                 let f = &self.p.free_motion;
                 let t = t_s.max(0.0);
                 let (w, dw) = if f.fade_in_s > 0.0 && t < f.fade_in_s {
-                    let a = PI * t / f.fade_in_s;
-                    (0.5 * (1.0 - a.cos()), 0.5 * PI / f.fade_in_s * a.sin())
+                    let fade = QuadraticPhase {
+                        phi0_rad: 0.0,
+                        phi1_rad_s: PI / f.fade_in_s,
+                        phi2_rad_s2: 0.0,
+                    };
+                    let (cos_a, sin_a) = self.fade_phasor.cos_sin(fade, t, step_s);
+                    (0.5 * (1.0 - cos_a), 0.5 * PI / f.fade_in_s * sin_a)
                 } else {
                     (1.0, 0.0)
                 };
                 let td = f.sweep_duration_s;
                 let df = f.end_frequency_hz - f.start_frequency_hz;
-                let (phi, dphi) = if t <= td {
-                    (
-                        2.0 * PI * (f.start_frequency_hz * t + 0.5 * df * t * t / td),
-                        2.0 * PI * (f.start_frequency_hz + df * t / td),
-                    )
+                // phi(t) = 2 pi (f0 t + df t^2 / (2 td)) over the sweep, then
+                // on at the end frequency.
+                let phase = if t <= td {
+                    QuadraticPhase {
+                        phi0_rad: 0.0,
+                        phi1_rad_s: 2.0 * PI * f.start_frequency_hz,
+                        phi2_rad_s2: 2.0 * PI * df / td,
+                    }
                 } else {
-                    (
-                        2.0 * PI
-                            * (f.start_frequency_hz * td
-                                + 0.5 * df * td
-                                + f.end_frequency_hz * (t - td)),
-                        2.0 * PI * f.end_frequency_hz,
-                    )
+                    QuadraticPhase {
+                        phi0_rad: 2.0
+                            * PI
+                            * (f.start_frequency_hz * td + 0.5 * df * td
+                                - f.end_frequency_hz * td),
+                        phi1_rad_s: 2.0 * PI * f.end_frequency_hz,
+                        phi2_rad_s2: 0.0,
+                    }
                 };
-                let wave = f.center_rad - s + f.amplitude_rad * phi.sin();
+                let dphi = phase.phi1_rad_s + phase.phi2_rad_s2 * t;
+                let (cos_phi, sin_phi) = self.chirp_phasor.cos_sin(phase, t, step_s);
+                let wave = f.center_rad - s + f.amplitude_rad * sin_phi;
                 Some(Intent {
                     angle_rad: s + w * wave,
-                    velocity_rad_s: dw * wave + w * f.amplitude_rad * phi.cos() * dphi,
+                    velocity_rad_s: dw * wave + w * f.amplitude_rad * cos_phi * dphi,
                 })
             }
             TaskKind::Scripted => {
@@ -492,7 +511,7 @@ impl Operator {
             return intent;
         }
         let t_end = inputs.t_s + dt_s;
-        if let Some(intent) = self.analytic_intent(t_end) {
+        if let Some(intent) = self.analytic_intent(t_end, dt_s) {
             self.intent = intent;
             return intent;
         }
