@@ -18,8 +18,8 @@ use clarabel::solver::{
     DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, SupportedConeT,
 };
 use teleop_common::hysteresis::{
-    identify, play, select, warmup_samples, HysteresisModel, IdentifyOptions, SelectOptions,
-    Selection,
+    identify, play, select, warmup_samples, CvScore, HysteresisModel, IdentifyOptions,
+    SelectOptions, Selection,
 };
 use teleop_sim::runner::identification::{record_sweep, SweepRecord};
 use teleop_world::{StageParams, Sweep, WorldParams};
@@ -157,6 +157,9 @@ struct Pair {
     /// `identify`'s fixed choice before the cross-validation (5 plays,
     /// partial-sum bound), printed for comparison only.
     fixed_pct: f64,
+    /// The choice before (3.18): one block per fold, the lowest CV;
+    /// printed for comparison only.
+    before_pct: f64,
 }
 
 fn pairs(stage: StageParams) -> Vec<Pair> {
@@ -179,6 +182,18 @@ fn pairs(stage: StageParams) -> Vec<Pair> {
             &SelectOptions::default(),
         )
         .unwrap();
+        let before = select(
+            &train.voltage_v,
+            &train.position_m,
+            &SelectOptions {
+                blocks_per_fold: 1,
+                // Not a candidate: no reference, the lowest CV.
+                reference_operators: 7,
+                ..SelectOptions::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(before.rule, "lowest_cv");
         let plain = nnls_pi(train, 5);
         let fixed = identify(
             &train.voltage_v,
@@ -197,6 +212,7 @@ fn pairs(stage: StageParams) -> Vec<Pair> {
             }
             let [identify_pct, plain_pct] = held_out_rms([&chosen.identified.model, &plain], test);
             let [fixed_pct, _] = held_out_rms([&fixed, &plain], test);
+            let [before_pct, _] = held_out_rms([&before.identified.model, &plain], test);
             out.push(Pair {
                 train: shapes[i].0,
                 test: shapes[j].0,
@@ -204,6 +220,7 @@ fn pairs(stage: StageParams) -> Vec<Pair> {
                 identify_pct,
                 plain_pct,
                 fixed_pct,
+                before_pct,
             });
         }
     }
@@ -211,7 +228,7 @@ fn pairs(stage: StageParams) -> Vec<Pair> {
         let c = p.chosen.chosen.candidate;
         eprintln!(
             "{:>15} -> {:<26} identify {:.3}% ({} plays, {} dead zones/side, {}, ridge {:e}; \
-             CV {:.3}%), plain NNLS 5 {:.3}%, fixed 5 plays {:.3}%",
+             CV {:.3}%, {}), plain NNLS 5 {:.3}%, before {:.3}%, fixed 5 plays {:.3}%",
             p.train,
             p.test,
             p.identify_pct,
@@ -220,7 +237,9 @@ fn pairs(stage: StageParams) -> Vec<Pair> {
             c.constraint.name(),
             c.ridge,
             p.chosen.chosen.cv_rms_pct.unwrap(),
+            p.chosen.rule,
             p.plain_pct,
+            p.before_pct,
             p.fixed_pct
         );
     }
@@ -241,21 +260,24 @@ fn asymmetric_stage() -> StageParams {
     }
 }
 
+/// Rounding-level tolerance of "at least as good as the plain fit": the
+/// plain fit and identify's own classical 5-play candidate solve the same
+/// problem with different solvers and warm-ups, and differ by ~0.1%.
+const TOLERANCE: f64 = 1.02;
+
 fn check(pairs: &[Pair]) {
-    // Over every pair, at least as good on average; and no pair far behind.
-    // Cross-validation on one shape cannot promise every other shape (PI
-    // has none of Bouc-Wen's non-congruent minor loops): on these stages a
-    // few pairs come out up to 20% behind the plain fit (docs/SIMULATION.md,
-    // "Identification"), most ahead, some by half.
+    // Over every pair, at least as good on average, and on every pair.
     let mean = |f: fn(&Pair) -> f64| pairs.iter().map(f).sum::<f64>() / pairs.len() as f64;
     let (mi, mp) = (mean(|p| p.identify_pct), mean(|p| p.plain_pct));
+    let mb = mean(|p| p.before_pct);
+    eprintln!("mean held-out RMS: identify {mi:.3}%, plain NNLS 5 {mp:.3}%, before {mb:.3}%");
     assert!(
         mi <= mp,
         "mean held-out RMS: identify {mi:.3}% vs plain {mp:.3}%"
     );
     for p in pairs {
         assert!(
-            p.identify_pct <= 1.25 * p.plain_pct,
+            p.identify_pct <= TOLERANCE * p.plain_pct,
             "{} -> {}: identify {:.3}% vs plain {:.3}%",
             p.train,
             p.test,
@@ -263,17 +285,31 @@ fn check(pairs: &[Pair]) {
             p.plain_pct
         );
     }
-    // The choice is the training file's: every candidate was scored and the
-    // chosen one has the lowest cross-validated error.
+    // The choice is the training file's (3.18): every candidate was
+    // scored; the chosen one is the reference, or beats it by the margin
+    // on every fold and has the lowest CV of those that do.
     for p in pairs {
         let s = &p.chosen;
+        assert!(s.scores.len() >= 100);
+        let r = s.reference.as_ref().expect("the reference is a candidate");
+        let keep = 1.0 - s.min_fold_gain;
+        let beats = |c: &&CvScore| {
+            c.fold_rms_pct.len() == r.fold_rms_pct.len()
+                && c.fold_rms_pct.iter().zip(&r.fold_rms_pct).all(|(a, b)| *a < keep * b)
+        };
         let best = s
             .scores
             .iter()
+            .filter(beats)
             .filter_map(|c| c.cv_rms_pct)
             .fold(f64::INFINITY, f64::min);
-        assert_eq!(s.chosen.cv_rms_pct, Some(best));
-        assert!(s.scores.len() >= 100);
+        if best.is_finite() {
+            assert_eq!(s.rule, "beats_reference");
+            assert_eq!(s.chosen.cv_rms_pct, Some(best));
+        } else {
+            assert_eq!(s.rule, "reference");
+            assert_eq!(s.chosen.candidate, r.candidate);
+        }
     }
 }
 
@@ -285,4 +321,29 @@ fn identify_holds_up_on_excitations_it_was_not_fitted_to_default_stage() {
 #[test]
 fn identify_holds_up_on_excitations_it_was_not_fitted_to_asymmetric_stage() {
     check(&pairs(asymmetric_stage()));
+}
+
+/// The issue's own case: a Bouc-Wen stage with asymmetric loops, trained
+/// on a decaying sine about mid-range, judged on random ramps between
+/// random reversal points (both draws).
+#[test]
+fn issue_case_decaying_sine_to_random_ramps_asymmetric_loops() {
+    let world = WorldParams {
+        stage: asymmetric_stage(),
+        ..WorldParams::default()
+    };
+    let train = record_sweep(&world, &Sweep::training(), DT, 11).unwrap();
+    let chosen = select(
+        &train.voltage_v,
+        &train.position_m,
+        &SelectOptions::default(),
+    )
+    .unwrap();
+    let plain = nnls_pi(&train, 5);
+    for seed in [3, 4] {
+        let test = record_sweep(&world, &ramps(seed), DT, 20 + seed).unwrap();
+        let [id, pl] = held_out_rms([&chosen.identified.model, &plain], &test);
+        eprintln!("issue case, ramps seed {seed}: identify {id:.3}%, plain NNLS 5 {pl:.3}%");
+        assert!(id <= TOLERANCE * pl, "ramps {seed}: identify {id:.3}% vs plain {pl:.3}%");
+    }
 }

@@ -6,16 +6,19 @@
 //!
 //! The samples after the warm-up (of the largest threshold any candidate
 //! has, so that every candidate is judged on the same samples) are cut into
-//! `folds` contiguous blocks. For each candidate and block, the model is
-//! fitted on the other blocks and its error on the block is the model's
-//! own output there (the plays' states follow the input, whatever the
-//! parameters). Contiguous blocks, not random samples: neighbouring
-//! samples share their noise and their loop, so a random split would let
-//! the fit see what it is tested on. On a decaying sweep the first block
-//! holds the largest loops: predicting it from the others is the
-//! extrapolation a different held-out history asks for. The candidate with
-//! the lowest cross-validated RMS is refitted on the whole sweep by
-//! [`identify`].
+//! `folds * blocks_per_fold` contiguous blocks, block b in fold b mod
+//! `folds`. For each candidate and fold, the model is fitted on the other
+//! folds and its error on the fold is the model's own output there (the
+//! plays' states follow the input, whatever the parameters). Blocks, not
+//! random samples: neighbouring samples share their noise and their loop,
+//! so a random split would let the fit see what it is tested on. Several
+//! blocks per fold, not one: on a decaying sweep a single first block holds
+//! all the largest loops, and predicting it from the rest rewarded ridges
+//! that then did worse on full-stroke loops.
+//!
+//! The choice (3.18) prefers the classical 5-play PI (the reference) unless
+//! a candidate beats it on every fold by `min_fold_gain`; the chosen one is
+//! refitted on the whole sweep by [`identify`].
 
 use serde::Serialize;
 
@@ -37,12 +40,22 @@ pub struct SelectOptions {
     pub constraints: Vec<WeightConstraint>,
     /// Ridge weights lambda of (3.16) to try.
     pub ridges: Vec<f64>,
-    /// Contiguous blocks of the training samples (>= 2).
+    /// Folds of the training samples (>= 2).
     pub folds: usize,
+    /// Contiguous blocks per fold (>= 1): the kept rows are cut into
+    /// `folds * blocks_per_fold` blocks, block b in fold b mod `folds`.
+    pub blocks_per_fold: usize,
     /// Dead zones on both sides of the centre.
     pub two_sided: bool,
     /// As in [`IdentifyOptions::min_slope_fraction`].
     pub min_slope_fraction: f64,
+    /// The simple model preferred unless the folds show a clear gain (eq.
+    /// 3.18): the classical PI of `reference_operators` plays, w_i >= 0,
+    /// no ridge, no dead zones.
+    pub reference_operators: usize,
+    /// A candidate replaces the reference only if its RMS is below
+    /// (1 - this) x the reference's on every fold; in [0, 1).
+    pub min_fold_gain: f64,
     /// Most samples one cross-validation fit uses: every k-th sample after
     /// the warm-up (the plays still see every sample). At 10 kHz a 1 Hz
     /// sweep has a hundred samples per volt; a few thousand rows determine
@@ -58,8 +71,11 @@ impl Default for SelectOptions {
             constraints: vec![WeightConstraint::PartialSums, WeightConstraint::NonNegative],
             ridges: vec![0.0, 1e-4, 1e-3],
             folds: 5,
+            blocks_per_fold: 4,
             two_sided: true,
             min_slope_fraction: IdentifyOptions::default().min_slope_fraction,
+            reference_operators: 5,
+            min_fold_gain: 0.05,
             max_rows: 5000,
         }
     }
@@ -103,7 +119,7 @@ impl Candidate {
 /// A candidate's cross-validated error, % of the training displacement
 /// range after the warm-up; None if a fold could not be fitted (too few
 /// samples, or a fold left a parameter unexcited).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CvScore {
     pub candidate: Candidate,
     pub cv_rms_pct: Option<f64>,
@@ -111,6 +127,8 @@ pub struct CvScore {
     /// Standard error of the folds' RMS [% of range]: how much of a
     /// difference between two scores the folds can tell.
     pub cv_se_pct: Option<f64>,
+    /// Each fold's RMS [% of range], in block order (empty if not fitted).
+    pub fold_rms_pct: Vec<f64>,
 }
 
 fn standard_error(xs: &[f64]) -> f64 {
@@ -133,6 +151,16 @@ pub struct Selection {
     pub warmup_samples: usize,
     /// Every `stride`-th sample after the warm-up entered the scores.
     pub stride: usize,
+    pub blocks_per_fold: usize,
+    /// The reference of (3.18) and its score, if it was among the
+    /// candidates and could be fitted on every fold.
+    pub reference: Option<CvScore>,
+    pub min_fold_gain: f64,
+    /// How the choice was made: "reference" (no candidate beat it by
+    /// `min_fold_gain` on every fold), "beats_reference" (the lowest CV
+    /// among those that did), or "lowest_cv" (no reference to compare
+    /// with: the lowest CV).
+    pub rule: &'static str,
     pub identified: Identified,
 }
 
@@ -171,6 +199,24 @@ fn check(options: &SelectOptions) -> Result<(), HysteresisError> {
     }
     if options.folds < 2 {
         return bad("folds", format!("is {} (need >= 2)", options.folds));
+    }
+    if options.blocks_per_fold == 0 {
+        return bad("blocks_per_fold", "is 0 (need >= 1)".into());
+    }
+    if !(options.min_fold_gain >= 0.0 && options.min_fold_gain < 1.0) {
+        return bad(
+            "min_fold_gain",
+            format!("is {} (need 0 <= x < 1)", options.min_fold_gain),
+        );
+    }
+    if options.reference_operators == 0 || options.reference_operators > MAX_OPERATORS {
+        return bad(
+            "reference_operators",
+            format!(
+                "is {} (need 1..={MAX_OPERATORS})",
+                options.reference_operators
+            ),
+        );
     }
     if options.max_rows < 100 {
         return bad("max_rows", format!("is {} (need >= 100)", options.max_rows));
@@ -221,7 +267,14 @@ pub fn select(
                 KeptRows { k0, stride },
             );
             let rows = design.rows();
-            let block = |j: usize| (j * rows / folds)..((j + 1) * rows / folds);
+            // Block b holds rows b rows / nb .. (b + 1) rows / nb.
+            let nb = folds * options.blocks_per_fold;
+            let mut fold_of_row = vec![0; rows];
+            for b in 0..nb {
+                fold_of_row[b * rows / nb..(b + 1) * rows / nb].fill(b % folds);
+            }
+            let fold_of = |k: usize| fold_of_row[k];
+            let block = |j: usize| (0..rows).filter(move |&k| fold_of(k) == j);
             for &constraint in &options.constraints {
                 for &ridge in &options.ridges {
                     let candidate = Candidate {
@@ -233,14 +286,15 @@ pub fn select(
                     let mut fold_rms = Vec::with_capacity(folds);
                     let judged = (0..folds).try_fold((0.0, 0.0), |(sum_sq, max_abs), j| {
                         let test: Vec<usize> = block(j).collect();
-                        let train: Vec<usize> =
-                            (0..rows).filter(|k| !block(j).contains(k)).collect();
+                        let train: Vec<usize> = (0..rows).filter(|&k| fold_of(k) != j).collect();
                         if train.len() < (4 * design.n_par()).max(20) || test.is_empty() {
                             return None;
                         }
                         let x = design.fit(&train, constraint, ridge, eps).ok()?;
                         let model = design.model(&x, constraint).ok()?.build().ok()?;
-                        let (s, mx) = design.errors(&model, &test);
+                        let e = design.error_vec(&model, &test);
+                        let s: f64 = e.iter().map(|x| x * x).sum();
+                        let mx = e.iter().fold(0.0f64, |m, x| m.max(x.abs()));
                         fold_rms.push((s / test.len() as f64).sqrt());
                         Some((sum_sq + s, f64::max(max_abs, mx)))
                     });
@@ -251,12 +305,17 @@ pub fn select(
                         cv_rms_pct: judged.map(|(s, _)| pct((s / rows as f64).sqrt())),
                         cv_max_pct: judged.map(|(_, mx)| pct(mx)),
                         cv_se_pct: judged.map(|_| pct(se)),
+                        fold_rms_pct: if judged.is_some() {
+                            fold_rms.iter().map(|&r| pct(r)).collect()
+                        } else {
+                            Vec::new()
+                        },
                     });
                 }
             }
         }
     }
-    let chosen = choose(&scores, options.two_sided)?;
+    let (chosen, reference, rule) = choose(&scores, options)?;
     let identified = identify(
         voltages_v,
         displacements_m,
@@ -268,19 +327,21 @@ pub fn select(
         folds,
         warmup_samples: k0,
         stride,
+        blocks_per_fold: options.blocks_per_fold,
+        reference,
+        min_fold_gain: options.min_fold_gain,
+        rule,
         identified,
     })
 }
 
-/// The lowest cross-validated RMS; between equal scores, fewer parameters,
-/// then the earlier candidate. (The "one standard error" rule, the
-/// simplest candidate within one SE of the best, was tried: it chose two
-/// to four plays and did worse on 7 of 9 training/held-out pairs of the
-/// default stage; so did the worst fold's RMS instead of the pooled one,
-/// sim/tests/identification.rs.)
-fn choose(scores: &[CvScore], two_sided: bool) -> Result<CvScore, HysteresisError> {
+/// The candidate with the lowest cross-validated RMS among `scores`;
+/// between equal scores, fewer parameters, then the earlier candidate.
+fn lowest<'a>(
+    scores: impl Iterator<Item = &'a CvScore>,
+    two_sided: bool,
+) -> Option<&'a CvScore> {
     scores
-        .iter()
         .enumerate()
         .filter_map(|(i, s)| s.cv_rms_pct.map(|r| (i, r, s)))
         .min_by(|a, b| {
@@ -292,12 +353,94 @@ fn choose(scores: &[CvScore], two_sided: bool) -> Result<CvScore, HysteresisErro
                 )
                 .then(a.0.cmp(&b.0))
         })
-        .map(|(_, _, s)| *s)
-        .ok_or_else(|| {
-            HysteresisError::Data(
-                "no candidate could be fitted on every fold (too few samples after the \
-                 warm-up?)"
-                    .into(),
-            )
-        })
+        .map(|(_, _, s)| s)
+}
+
+/// The reference of (3.18) unless a candidate beats it clearly: on every
+/// fold, by `min_fold_gain`; among those, the lowest pooled CV. A lower
+/// pooled CV alone is not enough: on a decaying sweep one fold (the
+/// largest loops) dominates it, and candidates within a few % of each
+/// other there did up to 20% worse than the plain fit on other shapes
+/// (docs/SIMULATION.md). Without the reference among the candidates (a
+/// restricted search), the lowest CV. (Tried and dropped, worse on the
+/// held-out shapes: the simplest candidate within one standard error of
+/// the best, the worst fold's RMS as the score, the median fold, a t-test
+/// on the folds, averaging the top candidates or mixing the lowest-CV
+/// one with the reference; sim/tests/identification.rs.)
+fn choose(
+    scores: &[CvScore],
+    options: &SelectOptions,
+) -> Result<(CvScore, Option<CvScore>, &'static str), HysteresisError> {
+    let two_sided = options.two_sided;
+    let none = || {
+        HysteresisError::Data(
+            "no candidate could be fitted on every fold (too few samples after the \
+             warm-up?)"
+                .into(),
+        )
+    };
+    let reference = scores.iter().find(|s| {
+        s.cv_rms_pct.is_some()
+            && s.candidate
+                == Candidate {
+                    operators: options.reference_operators,
+                    dead_zones_per_side: 0,
+                    constraint: WeightConstraint::NonNegative,
+                    ridge: 0.0,
+                }
+    });
+    let Some(reference) = reference else {
+        let best = lowest(scores.iter(), two_sided).ok_or_else(none)?;
+        return Ok((best.clone(), None, "lowest_cv"));
+    };
+    let keep = 1.0 - options.min_fold_gain;
+    let beats = |s: &&CvScore| {
+        s.fold_rms_pct.len() == reference.fold_rms_pct.len()
+            && s
+                .fold_rms_pct
+                .iter()
+                .zip(&reference.fold_rms_pct)
+                .all(|(a, r)| *a < keep * r)
+    };
+    Ok(match lowest(scores.iter().filter(beats), two_sided) {
+        Some(best) => (best.clone(), Some(reference.clone()), "beats_reference"),
+        None => (reference.clone(), Some(reference.clone()), "reference"),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_options_are_named() {
+        let v: Vec<f64> = (0..2000).map(|k| (k as f64 * 0.01).sin()).collect();
+        let y: Vec<f64> = v.iter().map(|x| 1e-6 * x).collect();
+        for (options, field) in [
+            (
+                SelectOptions {
+                    min_fold_gain: 1.0,
+                    ..SelectOptions::default()
+                },
+                "min_fold_gain",
+            ),
+            (
+                SelectOptions {
+                    blocks_per_fold: 0,
+                    ..SelectOptions::default()
+                },
+                "blocks_per_fold",
+            ),
+            (
+                SelectOptions {
+                    reference_operators: 0,
+                    ..SelectOptions::default()
+                },
+                "reference_operators",
+            ),
+        ] {
+            let e = select(&v, &y, &options).unwrap_err().to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
+    }
 }
