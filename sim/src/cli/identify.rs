@@ -41,6 +41,13 @@ pub struct Args {
 #[derive(Serialize)]
 struct SelectionOut {
     folds: usize,
+    blocks_per_fold: usize,
+    /// How the choice was made (DESIGN eq. 3.18): "reference",
+    /// "beats_reference" or "lowest_cv".
+    rule: &'static str,
+    /// The classical 5-play PI preferred unless beaten on every fold.
+    reference: Option<CvScore>,
+    min_fold_gain: f64,
     warmup_samples: usize,
     stride: usize,
     chosen: CvScore,
@@ -111,9 +118,13 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
         model: a.out.display().to_string(),
         selection: SelectionOut {
             folds: sel.folds,
+            blocks_per_fold: sel.blocks_per_fold,
+            rule: sel.rule,
+            reference: sel.reference.clone(),
+            min_fold_gain: sel.min_fold_gain,
             warmup_samples: sel.warmup_samples,
             stride: sel.stride,
-            chosen: sel.chosen,
+            chosen: sel.chosen.clone(),
             scores: sel.scores.clone(),
         },
     };
@@ -142,6 +153,19 @@ fn print_text(o: &Output, out: &mut dyn Write) -> std::io::Result<()> {
         cv.cv_rms_pct.unwrap_or(f64::NAN),
         cv.cv_se_pct.unwrap_or(f64::NAN),
     )?;
+    let gain = fmt_pct(100.0 * o.selection.min_fold_gain);
+    match (o.selection.rule, &o.selection.reference) {
+        ("reference", _) => writeln!(
+            out,
+            "no candidate beat the classical 5-play PI by {gain}% on every fold: kept it"
+        )?,
+        ("beats_reference", Some(r)) => writeln!(
+            out,
+            "beats the classical 5-play PI (CV RMS {:.3}%) by more than {gain}% on every fold",
+            r.cv_rms_pct.unwrap_or(f64::NAN)
+        )?,
+        _ => writeln!(out, "lowest CV RMS (the classical 5-play PI was not a candidate)")?,
+    }
     writeln!(
         out,
         "train: RMS {:.3}%, max {:.3}% of range ({} samples after warm-up)",
@@ -151,4 +175,10 @@ fn print_text(o: &Output, out: &mut dyn Write) -> std::io::Result<()> {
         writeln!(out, "test:  RMS {r:.3}%, max {m:.3}% of range")?;
     }
     Ok(())
+}
+
+/// A percentage as written in the options: 5, not 5.000.
+fn fmt_pct(x: f64) -> String {
+    let r = (x * 1000.0).round() / 1000.0;
+    format!("{r}")
 }
