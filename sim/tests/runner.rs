@@ -451,6 +451,14 @@ fn cli_identify_fits_the_sweep_files_and_names_bad_lines() {
     let test_rms = j["test_rms_pct"].as_f64().unwrap();
     assert!(test_rms > 0.0 && test_rms < 1.5, "{j}");
     assert!(j["train_max_pct"].as_f64().unwrap() > j["train_rms_pct"].as_f64().unwrap());
+    // How the structure was chosen (DESIGN eq. 3.18) is reported.
+    let sel = &j["selection"];
+    assert!(
+        ["reference", "beats_reference"].contains(&sel["rule"].as_str().unwrap()),
+        "{sel}"
+    );
+    assert_eq!(sel["reference"]["candidate"]["operators"], 5, "{sel}");
+    assert_eq!(sel["min_fold_gain"], 0.05, "{sel}");
     // The model file is what `run --model` and the server load; run with it.
     let out = cli()
         .args(["run", "--scenario", "feedforward", "--json", "--model"])
