@@ -295,7 +295,10 @@ fn check(pairs: &[Pair]) {
         let keep = 1.0 - s.min_fold_gain;
         let beats = |c: &&CvScore| {
             c.fold_rms_pct.len() == r.fold_rms_pct.len()
-                && c.fold_rms_pct.iter().zip(&r.fold_rms_pct).all(|(a, b)| *a < keep * b)
+                && c.fold_rms_pct
+                    .iter()
+                    .zip(&r.fold_rms_pct)
+                    .all(|(a, b)| *a < keep * b)
         };
         let best = s
             .scores
@@ -344,6 +347,9 @@ fn issue_case_decaying_sine_to_random_ramps_asymmetric_loops() {
         let test = record_sweep(&world, &ramps(seed), DT, 20 + seed).unwrap();
         let [id, pl] = held_out_rms([&chosen.identified.model, &plain], &test);
         eprintln!("issue case, ramps seed {seed}: identify {id:.3}%, plain NNLS 5 {pl:.3}%");
-        assert!(id <= TOLERANCE * pl, "ramps {seed}: identify {id:.3}% vs plain {pl:.3}%");
+        assert!(
+            id <= TOLERANCE * pl,
+            "ramps {seed}: identify {id:.3}% vs plain {pl:.3}%"
+        );
     }
 }

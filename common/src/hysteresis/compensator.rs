@@ -88,7 +88,9 @@ impl PiCompensator {
     pub fn predicted_displacement_m(&self) -> f64 {
         match self.stale {
             Stale::No => self.forward.displacement_m(),
-            Stale::InverseNow => self.forward.displacement_for_inverse_m(self.inverse.state()),
+            Stale::InverseNow => self
+                .forward
+                .displacement_for_inverse_m(self.inverse.state()),
             Stale::Saved => self.forward.displacement_for_inverse_m(&self.saved_state),
         }
     }
@@ -249,7 +251,8 @@ mod tests {
             let v = c.invert(target);
             // A slew-like limit every third sample, the range always.
             let v_app = if k % 3 == 0 {
-                v.clamp(0.0, 10.0).clamp(c.applied_voltage_v() - 0.05, c.applied_voltage_v() + 0.05)
+                v.clamp(0.0, 10.0)
+                    .clamp(c.applied_voltage_v() - 0.05, c.applied_voltage_v() + 0.05)
             } else {
                 v.clamp(0.0, 10.0)
             };

@@ -337,10 +337,7 @@ pub fn select(
 
 /// The candidate with the lowest cross-validated RMS among `scores`;
 /// between equal scores, fewer parameters, then the earlier candidate.
-fn lowest<'a>(
-    scores: impl Iterator<Item = &'a CvScore>,
-    two_sided: bool,
-) -> Option<&'a CvScore> {
+fn lowest<'a>(scores: impl Iterator<Item = &'a CvScore>, two_sided: bool) -> Option<&'a CvScore> {
     scores
         .enumerate()
         .filter_map(|(i, s)| s.cv_rms_pct.map(|r| (i, r, s)))
@@ -396,8 +393,7 @@ fn choose(
     let keep = 1.0 - options.min_fold_gain;
     let beats = |s: &&CvScore| {
         s.fold_rms_pct.len() == reference.fold_rms_pct.len()
-            && s
-                .fold_rms_pct
+            && s.fold_rms_pct
                 .iter()
                 .zip(&reference.fold_rms_pct)
                 .all(|(a, r)| *a < keep * r)

@@ -164,7 +164,10 @@ fn print_text(o: &Output, out: &mut dyn Write) -> std::io::Result<()> {
             "beats the classical 5-play PI (CV RMS {:.3}%) by more than {gain}% on every fold",
             r.cv_rms_pct.unwrap_or(f64::NAN)
         )?,
-        _ => writeln!(out, "lowest CV RMS (the classical 5-play PI was not a candidate)")?,
+        _ => writeln!(
+            out,
+            "lowest CV RMS (the classical 5-play PI was not a candidate)"
+        )?,
     }
     writeln!(
         out,

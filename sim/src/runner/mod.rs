@@ -34,8 +34,8 @@ pub use teleop::{Parked, Teleop, TeleopSample, TeleopSetup};
 use crate::record::{record_buffer, write_csv, Row};
 use crate::transparency::pct_of_peak;
 use figures::Scales;
-use session_record::SessionSample;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
+use session_record::SessionSample;
 use std::path::{Path, PathBuf};
 use summary::{pct_of_samples, Figures, HoldSummary, StabilitySummary};
 use teleop_common::config::{Config, ConfigError};
@@ -453,7 +453,10 @@ impl PreparedRun {
         let n = (self.settings.duration_s * cfg.slave.rate_hz).round() as usize;
         let kf = cfg.scaling.force;
         let watch = clock::Stopwatch::start();
-        let Session { samples, figures: f } = run_session(&mut lp, n, kf);
+        let Session {
+            samples,
+            figures: f,
+        } = run_session(&mut lp, n, kf);
         let (wall_s, cpu_s) = watch.elapsed();
         // The record is whole in `samples`; its rows for run.csv, the
         // figures and the API, spread out after the loop.

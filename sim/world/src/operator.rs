@@ -17,8 +17,8 @@
 //! 31.8 um of stage and pi rad is the 100 um travel.
 
 use super::{check_finite, check_non_negative, check_positive, invalid, WorldError};
-use serde::{Deserialize, Serialize};
 use crate::phasor::{Phasor, QuadraticPhase};
+use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
 /// Which intended trajectory the hand follows.
@@ -438,8 +438,7 @@ impl Operator {
                     QuadraticPhase {
                         phi0_rad: 2.0
                             * PI
-                            * (f.start_frequency_hz * td + 0.5 * df * td
-                                - f.end_frequency_hz * td),
+                            * (f.start_frequency_hz * td + 0.5 * df * td - f.end_frequency_hz * td),
                         phi1_rad_s: 2.0 * PI * f.end_frequency_hz,
                         phi2_rad_s2: 0.0,
                     }
