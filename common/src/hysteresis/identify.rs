@@ -520,16 +520,21 @@ impl Design {
         )
     }
 
-    /// The errors [m] of `model` on the kept rows `rows`, one per row.
-    pub fn error_vec(&self, model: &PiModel, rows: &[usize]) -> Vec<f64> {
+    /// Squared errors [m^2] of `model` (built from this design) on the
+    /// kept rows `rows`, and the largest |error| [m]: the model's output
+    /// from the plays' states, what running it over the input gives.
+    pub fn errors(&self, model: &PiModel, rows: &[usize]) -> (f64, f64) {
         let w = model.gamma().weights();
         let sc = &self.scaling;
-        rows.iter()
-            .map(|&k| {
-                let gamma: f64 = (0..w.len()).map(|i| w[i] * self.z[(k, i)]).sum();
-                model.output_for_gamma(gamma) - (sc.c_m + self.y_n[k] * sc.range_m)
-            })
-            .collect()
+        let (mut sum_sq, mut max_abs) = (0.0f64, 0.0f64);
+        for &k in rows {
+            let gamma: f64 = (0..w.len()).map(|i| w[i] * self.z[(k, i)]).sum();
+            let x = model.output_for_gamma(gamma);
+            let e = x - (sc.c_m + self.y_n[k] * sc.range_m);
+            sum_sq += e * e;
+            max_abs = max_abs.max(e.abs());
+        }
+        (sum_sq, max_abs)
     }
 }
 

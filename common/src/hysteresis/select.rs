@@ -292,9 +292,7 @@ pub fn select(
                         }
                         let x = design.fit(&train, constraint, ridge, eps).ok()?;
                         let model = design.model(&x, constraint).ok()?.build().ok()?;
-                        let e = design.error_vec(&model, &test);
-                        let s: f64 = e.iter().map(|x| x * x).sum();
-                        let mx = e.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+                        let (s, mx) = design.errors(&model, &test);
                         fold_rms.push((s / test.len() as f64).sqrt());
                         Some((sum_sq + s, f64::max(max_abs, mx)))
                     });
