@@ -360,6 +360,7 @@ impl PreparedRun {
             stability: None,
             realtime_factor: f64::NAN,
             realtime_factor_cpu: f64::NAN,
+            loop_threads: None,
         }
     }
 
@@ -453,11 +454,15 @@ impl PreparedRun {
         let n = (self.settings.duration_s * cfg.slave.rate_hz).round() as usize;
         let kf = cfg.scaling.force;
         let watch = clock::Stopwatch::start();
-        let Session {
-            samples,
-            figures: f,
-        } = run_session(&mut lp, n, kf);
+        let (
+            Session {
+                samples,
+                figures: f,
+            },
+            master_cpu_s,
+        ) = run_session(&mut lp, n, kf, self.settings.threads);
         let (wall_s, cpu_s) = watch.elapsed();
+        let cpu_s = cpu_s + master_cpu_s;
         // The record is whole in `samples`; its rows for run.csv, the
         // figures and the API, spread out after the loop.
         let rows: Vec<Row> = samples.iter().map(SessionSample::row).collect();
@@ -508,6 +513,7 @@ impl PreparedRun {
         });
         s.realtime_factor = self.settings.duration_s / wall_s.max(1e-9);
         s.realtime_factor_cpu = self.settings.duration_s / cpu_s.max(1e-9);
+        s.loop_threads = Some(self.settings.threads);
         Ok(RunOutput {
             summary: s,
             rows,
@@ -533,25 +539,32 @@ struct Session {
 }
 
 /// The session's `n` slave samples, recorded: what `realtime_factor`
-/// times. Never inlined, so that a profile (perf, callgrind's
-/// `--toggle-collect=*run_session*`) names the loop.
+/// times. With `threads` 2 the master's half runs on a second core
+/// ([`Teleop::run_split`]), the same samples bit for bit. Never inlined, so
+/// that a profile (perf, callgrind's `--toggle-collect=*run_session*`)
+/// names the loop. Returns the session and the CPU time of any thread
+/// beside the caller's [s].
 #[inline(never)]
-fn run_session(lp: &mut Teleop, n: usize, kf: f64) -> Session {
-    let mut s = Session {
-        samples: record_buffer(n),
-        figures: Figures::default(),
-    };
-    for _ in 0..n {
-        let smp = lp.step();
-        accumulate(&mut s.figures, &smp, kf);
+fn run_session(lp: &mut Teleop, n: usize, kf: f64, threads: usize) -> (Session, f64) {
+    let mut samples = record_buffer(n);
+    let mut figures = Figures::default();
+    let mut sink = |smp: &TeleopSample| {
+        accumulate(&mut figures, smp, kf);
         let clipped = Clipped {
             voltage: smp.saturated,
             torque: smp.master_saturated,
         };
-        s.samples
-            .push(SessionSample::new(&smp.row, clipped, smp.master_scaled_m));
-    }
-    s
+        samples.push(SessionSample::new(&smp.row, clipped, smp.master_scaled_m));
+    };
+    let other_cpu_s = if threads >= 2 {
+        lp.run_split(n, &mut sink)
+    } else {
+        for _ in 0..n {
+            sink(&lp.step());
+        }
+        0.0
+    };
+    (Session { samples, figures }, other_cpu_s)
 }
 
 /// One teleoperated sample into the figures.

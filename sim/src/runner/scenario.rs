@@ -167,16 +167,30 @@ pub struct RunSettings {
     /// Identify Kuhnen's modified PI instead of the plain one
     /// (`run.modified`).
     pub modified: bool,
+    /// Threads of the teleoperated loop (`run.threads`): 2 runs the
+    /// master's half on a second core, the same run bit for bit; the
+    /// default is 2 where the machine has two cores, else 1.
+    pub threads: usize,
 }
 
 /// The `run.*` keys, for messages.
-pub const RUN_KEYS: [&str; 5] = [
+pub const RUN_KEYS: [&str; 6] = [
     "run.duration_s",
     "run.start_position_m",
     "run.park_s",
     "run.operators",
     "run.modified",
+    "run.threads",
 ];
+
+/// 2 where the machine runs two threads at once, else 1: a second thread
+/// on one core would only wait for the first.
+fn default_threads() -> usize {
+    match std::thread::available_parallelism() {
+        Ok(n) if n.get() >= 2 => 2,
+        _ => 1,
+    }
+}
 
 impl RunSettings {
     pub fn defaults(scenario: Scenario) -> RunSettings {
@@ -186,6 +200,7 @@ impl RunSettings {
             park_s: 1.0,
             operators: 5,
             modified: false,
+            threads: default_threads(),
         }
     }
 
@@ -230,6 +245,13 @@ impl RunSettings {
                     .trim()
                     .parse::<bool>()
                     .map_err(|_| bad(format!("`{value}` is not true or false")))?;
+            }
+            "run.threads" => {
+                self.threads = match value.trim() {
+                    "1" => 1,
+                    "2" => 2,
+                    _ => return Err(bad(format!("`{value}` is not 1 or 2"))),
+                };
             }
             _ => {
                 return Err(bad(format!(

@@ -26,9 +26,12 @@
 //!   slew limit clipped; master_torque_saturated_pct the same for the
 //!   master's torque limit.
 //! - realtime_factor: simulated time / wall-clock time of the loop;
-//!   realtime_factor_cpu: the same over the loop thread's CPU time, which a
-//!   loaded machine does not distort. Neither is deterministic; everything
-//!   else is, for a seed.
+//!   realtime_factor_cpu: the same over the CPU time of the loop's threads
+//!   (both, when the master's half runs on its own: waiting included, as
+//!   it spins), which a loaded machine distorts less. Neither is
+//!   deterministic; everything else is, for a seed, whatever loop_threads.
+//! - loop_threads: threads the teleoperated loop ran on (`run.threads`;
+//!   null open loop).
 
 use super::identification::IdentificationReport;
 use super::metrics::ErrorStats;
@@ -124,6 +127,7 @@ pub struct Summary {
     pub stability: Option<StabilitySummary>,
     pub realtime_factor: f64,
     pub realtime_factor_cpu: f64,
+    pub loop_threads: Option<usize>,
 }
 
 /// Error statistics of a run, before they become a [`Summary`].
