@@ -142,3 +142,66 @@ fn two_threads_make_the_same_samples_as_one_at_other_rates() {
         6_000,
     );
 }
+
+/// A whole `run` with `run.threads` set: its rows and its summary but the
+/// timing.
+fn run_with_threads(threads: &str) -> (Vec<teleop_sim::record::Row>, serde_json::Value) {
+    let out = RunRequest {
+        scenario: Scenario::Inject,
+        config: Config::preset("loopback").unwrap(),
+        config_label: "loopback".into(),
+        preset: Some("loopback".into()),
+        sets: vec![format!("run.threads={threads}"), "run.duration_s=2".into()],
+        t1_s: Some(0.002),
+        t2_s: Some(0.003),
+        seed: None,
+        model: None,
+    }
+    .prepare()
+    .unwrap()
+    .execute()
+    .unwrap();
+    let mut summary = serde_json::to_value(&out.summary).unwrap();
+    assert_eq!(
+        summary["loop_threads"],
+        serde_json::json!(threads.parse::<u64>().unwrap())
+    );
+    for timing in ["realtime_factor", "realtime_factor_cpu", "loop_threads"] {
+        summary.as_object_mut().unwrap().remove(timing);
+    }
+    (out.rows, summary)
+}
+
+#[test]
+fn a_run_on_two_threads_records_and_reports_what_it_does_on_one() {
+    let (rows_one, summary_one) = run_with_threads("1");
+    let (rows_two, summary_two) = run_with_threads("2");
+    assert_eq!(rows_one.len(), 20_000);
+    assert!(rows_one == rows_two, "run.csv's rows differ");
+    assert_eq!(summary_one, summary_two);
+}
+
+#[test]
+fn run_threads_takes_one_or_two() {
+    for bad in ["0", "3", "two", ""] {
+        let err = RunRequest {
+            scenario: Scenario::Free,
+            config: Config::preset("loopback").unwrap(),
+            config_label: "loopback".into(),
+            preset: Some("loopback".into()),
+            sets: vec![format!("run.threads={bad}")],
+            t1_s: None,
+            t2_s: None,
+            seed: None,
+            model: None,
+        }
+        .prepare()
+        .err()
+        .unwrap_or_else(|| panic!("run.threads={bad} was taken"))
+        .to_string();
+        assert!(
+            err.contains("run.threads") && err.contains("1 or 2"),
+            "{err}"
+        );
+    }
+}

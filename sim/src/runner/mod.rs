@@ -17,6 +17,7 @@
 //! [`PreparedRun::model_fit`], then [`PreparedRun::execute_with`].
 
 pub mod clock;
+mod cores;
 pub mod figures;
 pub mod identification;
 pub mod link;

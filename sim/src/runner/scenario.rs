@@ -167,9 +167,12 @@ pub struct RunSettings {
     /// Identify Kuhnen's modified PI instead of the plain one
     /// (`run.modified`).
     pub modified: bool,
-    /// Threads of the teleoperated loop (`run.threads`): 2 runs the
-    /// master's half on a second core, the same run bit for bit; the
-    /// default is 2 where the machine has two cores, else 1.
+    /// Threads of the teleoperated loop (`run.threads`, default 1): 2 runs
+    /// the master's half on a second core, the same run bit for bit. Not
+    /// the default: on the 2-vCPU machines this is measured on, two busy
+    /// threads sometimes run at half speed each (the host shares a core
+    /// between the vCPUs), and then a split run is slower than one thread
+    /// (docs/SIMULATION.md, Speed).
     pub threads: usize,
 }
 
@@ -183,15 +186,6 @@ pub const RUN_KEYS: [&str; 6] = [
     "run.threads",
 ];
 
-/// 2 where the machine runs two threads at once, else 1: a second thread
-/// on one core would only wait for the first.
-fn default_threads() -> usize {
-    match std::thread::available_parallelism() {
-        Ok(n) if n.get() >= 2 => 2,
-        _ => 1,
-    }
-}
-
 impl RunSettings {
     pub fn defaults(scenario: Scenario) -> RunSettings {
         RunSettings {
@@ -200,7 +194,7 @@ impl RunSettings {
             park_s: 1.0,
             operators: 5,
             modified: false,
-            threads: default_threads(),
+            threads: 1,
         }
     }
 

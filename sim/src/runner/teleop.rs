@@ -20,6 +20,7 @@
 //! starts sending); the sites' clock runs on from the stage's first sample.
 
 use super::clock;
+use super::cores;
 use super::link::DelayChannel;
 use super::open_loop as conditioning;
 use super::RunError;
@@ -421,8 +422,18 @@ impl Teleop {
         let t1_ns = m2s.delay_ns();
         let kp = slave.kp_m_per_rad;
 
+        // The slave's half stays where it is, the master's goes elsewhere
+        // (`cores`).
+        let placement = cores::split();
+        let _stay = placement
+            .as_ref()
+            .map(|(here, _, allowed)| cores::Stay::on(here, *allowed));
+        let elsewhere = placement.as_ref().map(|(_, elsewhere, _)| *elsewhere);
         let (next_master_ns, next_link_ns, master_cpu_s) = std::thread::scope(|scope| {
             let master_half = scope.spawn(move || {
+                if let Some(cores) = elsewhere {
+                    cores.enter();
+                }
                 let cpu_start_s = clock::thread_cpu_s();
                 let mut rec = Completion {
                     parts: part_rx,
