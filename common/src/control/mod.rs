@@ -3,6 +3,7 @@
 
 pub mod filter;
 pub mod master;
+pub mod passivity;
 pub mod sampled;
 pub mod smcpe;
 
