@@ -11,6 +11,7 @@ use thiserror::Error;
 
 use crate::control::filter::FilterSpec;
 use crate::control::master::MasterParams;
+use crate::control::passivity::PassivityParams;
 use crate::control::smcpe::SlaveParams;
 use crate::protocol::handshake::{Certificate, MasterSide, Pair, SlaveSide};
 use crate::protocol::messages::{MasterImpedance, MasterPlant, SlaveImpedance};
@@ -262,6 +263,60 @@ impl Default for RecordConfig {
     }
 }
 
+/// Whether the channel runs the time-domain passivity layer (DESIGN §13).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PassivityMode {
+    /// No layer: the certificate covers the whole round trip (DESIGN §9).
+    #[default]
+    Off,
+    /// Energy observers and passivity controllers at both ports; the
+    /// certificate covers only the loops' own sample-and-hold (eq. 13.12).
+    Tdpa,
+}
+
+impl std::fmt::Display for PassivityMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            PassivityMode::Off => "off",
+            PassivityMode::Tdpa => "tdpa",
+        })
+    }
+}
+
+/// `[passivity]`: the time-domain passivity layer (DESIGN §13). Optional in
+/// a file; every bound has a default sized in §13 (eqs. 13.13-13.15).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PassivityConfig {
+    /// `off` or `tdpa`.
+    pub mode: PassivityMode,
+    /// Largest damping the handle's passivity controller adds, at the load
+    /// cell [N s/m]; 0: derived from the handle's loop (eq. 13.13).
+    pub damping_max_n_s_per_m: f64,
+    /// Largest admittance on the slave's reference [m/(N s)] (eq. 13.14).
+    pub admittance_max_m_per_n_s: f64,
+    /// Largest drift of the slave's reference from the master's [m].
+    pub drift_max_m: f64,
+    /// Fastest drift return [m/s] (eq. 13.10).
+    pub drift_return_m_per_s: f64,
+    /// Needle forces within +- this are no contact (eq. 13.3) [N].
+    pub force_deadband_n: f64,
+}
+
+impl Default for PassivityConfig {
+    fn default() -> Self {
+        PassivityConfig {
+            mode: PassivityMode::Off,
+            damping_max_n_s_per_m: 0.0,
+            admittance_max_m_per_n_s: 10.0,
+            drift_max_m: 20e-6,
+            drift_return_m_per_s: 10e-6,
+            force_deadband_n: 50e-6,
+        }
+    }
+}
+
 /// Everything the control system needs, loaded once.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -275,6 +330,9 @@ pub struct Config {
     /// The records' batching and syncing; optional in a file (defaults).
     #[serde(default)]
     pub record: RecordConfig,
+    /// The time-domain passivity layer; optional in a file (off).
+    #[serde(default)]
+    pub passivity: PassivityConfig,
     /// Parameters of the simulated world (stage truth, cell, operator);
     /// validated by teleop-sim, which owns their meaning.
     #[serde(default, skip_serializing_if = "toml::Table::is_empty")]
@@ -501,6 +559,38 @@ impl Config {
                 "must be >= 0 and < 1 (0: any time above T holds)",
             ));
         }
+        let pv = &self.passivity;
+        non_negative("passivity.damping_max_n_s_per_m", pv.damping_max_n_s_per_m)?;
+        positive(
+            "passivity.admittance_max_m_per_n_s",
+            pv.admittance_max_m_per_n_s,
+        )?;
+        positive("passivity.drift_max_m", pv.drift_max_m)?;
+        if pv.drift_max_m > s.travel_m {
+            return Err(range(
+                "passivity.drift_max_m",
+                pv.drift_max_m,
+                "must be at most slave.travel_m",
+            ));
+        }
+        non_negative("passivity.drift_return_m_per_s", pv.drift_return_m_per_s)?;
+        non_negative("passivity.force_deadband_n", pv.force_deadband_n)?;
+        if pv.force_deadband_n >= sf.force_limit_n {
+            return Err(range(
+                "passivity.force_deadband_n",
+                pv.force_deadband_n,
+                "must be below slave.safety.force_limit_n",
+            ));
+        }
+        let derived = self.damping_bound_n_s_per_m();
+        if pv.mode == PassivityMode::Tdpa && pv.damping_max_n_s_per_m == 0.0 && derived <= 0.0 {
+            return Err(range(
+                "passivity.damping_max_n_s_per_m",
+                derived,
+                "derived bound (eq. 13.13) is not positive: the handle's own damping already \
+                 uses the velocity filter's bandwidth; set it, or raise master.velocity_cutoff_hz",
+            ));
+        }
         let r = &self.record;
         if !(1..=MAX_BATCH_ROWS).contains(&r.batch_rows) {
             return Err(range(
@@ -580,6 +670,7 @@ impl Config {
                 travel_max_m: self.slave.safety.travel_max_m,
             },
             shutdown_timeout_s: self.shutdown_timeout_s(),
+            passivity: self.passivity_params(),
         }
     }
 
@@ -626,6 +717,56 @@ impl Config {
             controller: self.master_params(),
             velocity_cutoff_hz: self.master.velocity_cutoff_hz,
             safe_damping_n_m_s_per_rad: self.master.safe_damping,
+            passivity: self.passivity_params(),
+        }
+    }
+
+    /// N = kf Lm / kp [-] (DESIGN eq. 13.2): work at the slave port times N
+    /// is work at the handle, for the same force and motion through the
+    /// scales.
+    pub fn power_scale(&self) -> f64 {
+        self.scaling.force * self.master.lever_arm / self.scaling.position
+    }
+
+    /// The damper bound eq. 13.13 [N s/m at the load cell]: half the handle
+    /// loop's bandwidth on the desired inertia, less the desired damping
+    /// that already uses it.
+    pub fn damping_bound_n_s_per_m(&self) -> f64 {
+        let m = &self.master;
+        let lm2 = m.lever_arm * m.lever_arm;
+        let omega_v = std::f64::consts::TAU * m.velocity_cutoff_hz;
+        (0.5 * m.desired.inertia * omega_v - m.desired.damping) / lm2
+    }
+
+    /// The layer's parameters (DESIGN §13), or None with `passivity.mode =
+    /// off`.
+    pub fn passivity_params(&self) -> Option<PassivityParams> {
+        let pv = &self.passivity;
+        (pv.mode == PassivityMode::Tdpa).then(|| PassivityParams {
+            power_scale: self.power_scale(),
+            damping_max_n_s_per_m: if pv.damping_max_n_s_per_m > 0.0 {
+                pv.damping_max_n_s_per_m
+            } else {
+                self.damping_bound_n_s_per_m()
+            },
+            admittance_max_m_per_n_s: pv.admittance_max_m_per_n_s,
+            drift_max_m: pv.drift_max_m,
+            drift_return_m_per_s: pv.drift_return_m_per_s,
+            force_deadband_n: pv.force_deadband_n,
+        })
+    }
+
+    /// The certificate a handshake between two sites loading this config
+    /// would give for `measured_rtt_p99_s` (DESIGN §9): with `passivity.mode
+    /// = tdpa` the two-port is checked only at the delay the layer does not
+    /// cover (eq. 13.12), the supervisor's T staying (9.2).
+    pub fn certify(
+        &self,
+        measured_rtt_p99_s: Option<f64>,
+    ) -> Result<crate::protocol::handshake::Certification, crate::stability::StabilityError> {
+        match self.passivity.mode {
+            PassivityMode::Off => self.pair().certify(measured_rtt_p99_s),
+            PassivityMode::Tdpa => self.pair().certify_passive(measured_rtt_p99_s),
         }
     }
 

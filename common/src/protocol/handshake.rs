@@ -99,6 +99,9 @@ impl MasterSide {
             // The model is of the linked handle (link gain 1); the safe
             // mode is cut off from the link (DESIGN §10).
             safe_damping_n_m_s_per_rad: 0.0,
+            // The linear model is of the loops without the passivity
+            // layer, which only ever dissipates (DESIGN §13).
+            passivity: None,
         }
     }
 
@@ -271,6 +274,9 @@ pub struct Certification {
     pub certified_delay_s: f64,
     /// The measured round-trip p99 that entered T [s].
     pub measured_rtt_p99_s: Option<f64>,
+    /// The round trip the two-port was checked at [s]: T, or with the
+    /// passivity layer only the loops' own hold T_loc (DESIGN eq. 13.12).
+    pub checked_delay_s: f64,
     /// Llewellyn's check of the pair's ideal two-port at every delay in
     /// [0, T] (DESIGN §5).
     pub report: StabilityReport,
@@ -366,12 +372,40 @@ impl Pair {
         measured_rtt_p99_s: Option<f64>,
     ) -> Result<Certification, StabilityError> {
         let t = self.certified_delay_s(measured_rtt_p99_s);
-        let report = check_stability(&self.two_port(), t)?;
-        let (as_built, built_max_s) = self.as_built()?.check_and_max_delay(t)?;
+        self.certify_at(t, t, measured_rtt_p99_s)
+    }
+
+    /// The loops' own sample-and-hold, which the passivity layer does not
+    /// cover: T_loc = 1/f_m + 1/f_s [s] (DESIGN eq. 13.12).
+    pub fn local_hold_delay_s(&self) -> f64 {
+        1.0 / self.master.master_rate_hz + 1.0 / self.slave.slave_rate_hz
+    }
+
+    /// [`Pair::certify`] with the time-domain passivity layer on the
+    /// channel (DESIGN §13): the two-port is checked at T_loc only (the
+    /// layer keeps the channel passive at any network delay), and T stays
+    /// (9.2) for the supervisor and the watchdog.
+    pub fn certify_passive(
+        &self,
+        measured_rtt_p99_s: Option<f64>,
+    ) -> Result<Certification, StabilityError> {
+        let t = self.certified_delay_s(measured_rtt_p99_s);
+        self.certify_at(t, self.local_hold_delay_s(), measured_rtt_p99_s)
+    }
+
+    fn certify_at(
+        &self,
+        t: f64,
+        checked: f64,
+        measured_rtt_p99_s: Option<f64>,
+    ) -> Result<Certification, StabilityError> {
+        let report = check_stability(&self.two_port(), checked)?;
+        let (as_built, built_max_s) = self.as_built()?.check_and_max_delay(checked)?;
         let max_delay_s = smaller_tolerance(report.max_delay_s, built_max_s);
         Ok(Certification {
             certified_delay_s: t,
             measured_rtt_p99_s,
+            checked_delay_s: checked,
             report,
             as_built,
             max_delay_s,
