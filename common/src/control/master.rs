@@ -125,6 +125,19 @@ impl MasterController {
     /// only has to be a positive number: the law is static apart from Ff,
     /// which runs at `sample_rate_hz`.
     pub fn step(&mut self, i: &MasterInputs, dt_s: f64) -> Result<MasterOutputs, ControlError> {
+        self.step_shaped(i, dt_s, |_| 0.0)
+    }
+
+    /// [`MasterController::step`] with a force added to the reflected one
+    /// before the law: `extra` gets kf Ff(Fe received) [N] and returns the
+    /// force to add [N] (the passivity layer's damper, DESIGN eq. 13.7). It
+    /// is called only for an input the law takes.
+    pub fn step_shaped(
+        &mut self,
+        i: &MasterInputs,
+        dt_s: f64,
+        extra: impl FnOnce(f64) -> f64,
+    ) -> Result<MasterOutputs, ControlError> {
         check_finite("theta_rad", i.theta_rad)?;
         check_finite("theta_dot_rad_s", i.theta_dot_rad_s)?;
         check_finite("operator_force_n", i.operator_force_n)?;
@@ -149,7 +162,9 @@ impl MasterController {
         let lm = p.lever_arm_m;
         // Ff on the received force: what the operator feels and what the
         // stability model's h12 contains.
-        let reflected = p.force_scale * self.force_filter.step(i.fe_received_n);
+        let filtered = p.force_scale * self.force_filter.step(i.fe_received_n);
+        let added = extra(filtered);
+        let reflected = filtered + if added.is_finite() { added } else { 0.0 };
         let r = jm / jd;
         // eq. 10 (DESIGN §2): substitute theta'' of eq. 9 into eq. 1.
         let um = (bm - r * bd) * i.theta_dot_rad_s

@@ -281,6 +281,19 @@ impl<C: Compensator> Smcpe<C> {
     /// way (the filters have then advanced; the compensator is told the held
     /// voltage). No NaN ever reaches `voltage_v`.
     pub fn step(&mut self, i: &SlaveInputs, dt_s: f64) -> Result<SlaveOutputs, ControlError> {
+        self.step_shaped(i, dt_s, |_| (0.0, 0.0))
+    }
+
+    /// [`Smcpe::step`] with the reference shaped after Fp: `shape` gets
+    /// xr = Fp(kp theta) [m] and returns what to add to xr [m] and to xr'
+    /// [m/s] (the passivity layer's drift and its rate, DESIGN eq. 13.11).
+    /// It is called only for an input the law takes.
+    pub fn step_shaped(
+        &mut self,
+        i: &SlaveInputs,
+        dt_s: f64,
+        shape: impl FnOnce(f64) -> (f64, f64),
+    ) -> Result<SlaveOutputs, ControlError> {
         check_finite("xs_m", i.xs_m)?;
         check_finite("fe_n", i.fe_n)?;
         check_finite("theta_rad", i.theta_rad)?;
@@ -310,6 +323,8 @@ impl<C: Compensator> Smcpe<C> {
         let xr = self.ref_x.step(kp * i.theta_rad);
         let vr = self.ref_v.step(kp * i.theta_dot_rad_s);
         let ar = self.ref_a.step(kp * i.theta_ddot_rad_s2);
+        let (dx, dv) = shape(xr);
+        let (xr, vr) = (xr + dx, vr + dv);
 
         // The one estimator filter F on everything measured.
         let x = self.est_x.step(i.xs_m);

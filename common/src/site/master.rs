@@ -3,6 +3,7 @@
 
 use crate::control::filter::StateVariableFilter;
 use crate::control::master::{MasterController, MasterInputs, MasterParams};
+use crate::control::passivity::{MasterPassivity, PassivityFigures, PassivityParams, PortEnergy};
 use crate::control::sampled::zero_order_hold;
 use crate::control::ControlError;
 use crate::device::{MasterDevice, MasterSensors};
@@ -16,6 +17,8 @@ pub struct MasterSiteParams {
     pub velocity_cutoff_hz: f64,
     /// The safe mode's damping on theta' [N m s/rad] (link lost).
     pub safe_damping_n_m_s_per_rad: f64,
+    /// The time-domain passivity layer (DESIGN §13); None: off.
+    pub passivity: Option<PassivityParams>,
 }
 
 /// What the master sends and applies after one sample.
@@ -37,8 +40,10 @@ pub struct MasterCycleOutputs {
     /// Operator force Fh [N].
     pub operator_force_n: f64,
     /// The received cell force as the link delivers it, kf * Ff(Fe
-    /// received) [N].
+    /// received), plus the passivity layer's damping force [N].
     pub reflected_force_n: f64,
+    /// The passivity layer's damping force in it [N] (DESIGN eq. 13.7).
+    pub passivity_force_n: f64,
     /// The force the handle is commanded to render [N]: the reflected
     /// force times the link gain (eq. 10.12; faded out when the slave
     /// stream is lost), 0 after a refused sample.
@@ -52,6 +57,7 @@ pub struct MasterSite {
     ctrl: MasterController,
     velocity: StateVariableFilter,
     safe_damping_n_m_s_per_rad: f64,
+    passivity: Option<MasterPassivity>,
     started: bool,
     refused: u64,
 }
@@ -62,6 +68,7 @@ impl MasterSite {
             ctrl: MasterController::new(p.controller)?,
             velocity: StateVariableFilter::new(p.velocity_cutoff_hz, p.controller.sample_rate_hz)?,
             safe_damping_n_m_s_per_rad: p.safe_damping_n_m_s_per_rad,
+            passivity: p.passivity.map(MasterPassivity::new).transpose()?,
             started: false,
             refused: 0,
         })
@@ -70,6 +77,26 @@ impl MasterSite {
     /// Samples refused for non-finite inputs so far.
     pub fn refused(&self) -> u64 {
         self.refused
+    }
+
+    /// The slave port's energies a state message reported (DESIGN eq.
+    /// 13.5); ignored with the passivity layer off.
+    pub fn receive_energy(&mut self, slave_port: PortEnergy) {
+        if let Some(pc) = &mut self.passivity {
+            pc.receive(slave_port);
+        }
+    }
+
+    /// The handle port's energies, for the state message (zero when off).
+    pub fn port_energy(&self) -> PortEnergy {
+        self.passivity
+            .as_ref()
+            .map_or_else(PortEnergy::default, |pc| pc.figures().own)
+    }
+
+    /// The passivity layer's figures; None when off.
+    pub fn passivity(&self) -> Option<&PassivityFigures> {
+        self.passivity.as_ref().map(|pc| pc.figures())
     }
 
     /// One sample. `fe_received_n` is the latest cell force received from the
@@ -117,7 +144,19 @@ impl MasterSite {
             operator_force_n: sensors.operator_force_n,
             fe_received_n: fe_received_n.unwrap_or(0.0),
         };
-        match self.ctrl.step(&inputs, dt_s) {
+        let lm = self.ctrl.params().lever_arm_m;
+        let mut damper_n = 0.0;
+        let pc = &mut self.passivity;
+        // DESIGN eq. 13.1: the handle port is the force the handle renders,
+        // g times the reflected one, against vm = Lm theta'.
+        let shaped = self.ctrl.step_shaped(&inputs, dt_s, |reflected| match pc {
+            Some(pc) if g > 0.0 => {
+                damper_n = pc.step(g * reflected, lm * est.dx, dt_s);
+                damper_n / g
+            }
+            _ => 0.0,
+        });
+        match shaped {
             Ok(o) => {
                 let limit = self.ctrl.params().torque_limit_nm;
                 let safe_nm = (-self.safe_damping_n_m_s_per_rad * est.dx).clamp(-limit, limit);
@@ -128,6 +167,7 @@ impl MasterSite {
                     theta_ddot_rad_s2: est.ddx,
                     operator_force_n: sensors.operator_force_n,
                     reflected_force_n: o.reflected_force_n,
+                    passivity_force_n: damper_n,
                     rendered_force_n: g * o.reflected_force_n,
                     saturated: o.saturated && g > 0.0,
                     refused: false,

@@ -25,7 +25,8 @@
 //! ever a voltage step.
 
 use super::ramp::{settled_since, Conditioning, Ramp};
-use crate::control::smcpe::{SlaveInputs, SlaveParams, Smcpe};
+use crate::control::passivity::{PassivityFigures, PassivityParams, PortEnergy, SlavePassivity};
+use crate::control::smcpe::{SlaveInputs, SlaveOutputs, SlaveParams, Smcpe};
 use crate::control::ControlError;
 use crate::device::StageSensors;
 use crate::hysteresis::Compensator;
@@ -48,6 +49,8 @@ pub struct SlaveSiteParams {
     pub parked: ParkedLimits,
     /// Longest shutdown before the site stops driving the stage anyway [s].
     pub shutdown_timeout_s: f64,
+    /// The time-domain passivity layer (DESIGN §13); None: off.
+    pub passivity: Option<PassivityParams>,
 }
 
 /// The master's state as last received (held between arrivals).
@@ -91,6 +94,11 @@ pub struct SlaveCycleOutputs {
     /// shutting down.
     pub state: ServerState,
     pub cause: Option<HoldCause>,
+    /// The cell force the state message carries [N]: Fe as measured, or
+    /// with the passivity layer the port force of DESIGN eq. 13.3.
+    pub channel_force_n: f64,
+    /// The passivity layer's drift in the reference [m] (0 when off).
+    pub drift_m: f64,
 }
 
 /// Where the shutdown is.
@@ -142,6 +150,7 @@ pub struct SlaveSite<C: Compensator> {
     /// The voltage of the last sample [V].
     voltage_v: f64,
     refused: u64,
+    passivity: Option<SlavePassivity>,
 }
 
 impl<C: Compensator> SlaveSite<C> {
@@ -174,6 +183,7 @@ impl<C: Compensator> SlaveSite<C> {
             },
             last_master: MasterSample::default(),
             refused: 0,
+            passivity: p.passivity.map(SlavePassivity::new).transpose()?,
         })
     }
 
@@ -203,6 +213,29 @@ impl<C: Compensator> SlaveSite<C> {
     /// The voltage of the last sample [V].
     pub fn voltage_v(&self) -> f64 {
         self.voltage_v
+    }
+    /// The master port's energies a state message reported (DESIGN eq.
+    /// 13.5); ignored with the passivity layer off.
+    pub fn receive_energy(&mut self, master_port: PortEnergy) {
+        if let Some(pc) = &mut self.passivity {
+            pc.receive(master_port);
+        }
+    }
+    /// The slave port's energies, for the state message (zero when off).
+    pub fn port_energy(&self) -> PortEnergy {
+        self.passivity
+            .as_ref()
+            .map_or_else(PortEnergy::default, |pc| pc.figures().own)
+    }
+    /// The passivity layer's figures; None when off.
+    pub fn passivity(&self) -> Option<&PassivityFigures> {
+        self.passivity.as_ref().map(|pc| pc.figures())
+    }
+    /// The reference's drift now and its largest |value| [m]; None when off.
+    pub fn drift_m(&self) -> Option<(f64, f64)> {
+        self.passivity
+            .as_ref()
+            .map(|pc| (pc.drift_m(), pc.drift_peak_m()))
     }
     /// Parked at the park position and settled there for
     /// [`SETTLE_TIME_S`]: a session may engage.
@@ -324,6 +357,9 @@ impl<C: Compensator> SlaveSite<C> {
         };
         self.offset_rad = xs / kp - master.theta_rad;
         self.last_master = master;
+        if let Some(pc) = &mut self.passivity {
+            pc.engage();
+        }
         let inputs = self.inputs(sensors, master, self.offset_rad);
         match self.phase {
             SlavePhase::Idle | SlavePhase::Conditioning { .. } => {
@@ -408,7 +444,7 @@ impl<C: Compensator> SlaveSite<C> {
             SlavePhase::Parking { .. } => self.park_step(i, dt_s),
             SlavePhase::Engaged => {
                 let inputs = self.inputs(&i.sensors, self.last_master, self.offset_rad);
-                let out = self.control(&inputs, i, dt_s);
+                let out = self.control_passive(&inputs, i, dt_s);
                 if self.phase == SlavePhase::Engaged && self.supervise(i, &out) == ServerState::Hold
                 {
                     self.start_hold_ramp(&i.sensors);
@@ -426,9 +462,15 @@ impl<C: Compensator> SlaveSite<C> {
             }
         };
         let (state, cause) = self.reported();
+        let (channel_force_n, drift_m) = match &self.passivity {
+            Some(pc) => (pc.port_force_n(i.sensors.force_n), pc.drift_m()),
+            None => (i.sensors.force_n, 0.0),
+        };
         SlaveCycleOutputs {
             state,
             cause,
+            channel_force_n,
+            drift_m,
             ..out
         }
     }
@@ -573,6 +615,8 @@ impl<C: Compensator> SlaveSite<C> {
             saturated: false,
             state: ServerState::Idle,
             cause: None,
+            channel_force_n: 0.0,
+            drift_m: 0.0,
         }
     }
 
@@ -582,7 +626,36 @@ impl<C: Compensator> SlaveSite<C> {
         i: &SlaveCycleInputs,
         dt_s: f64,
     ) -> SlaveCycleOutputs {
-        match self.smcpe.step(inputs, dt_s) {
+        let stepped = self.smcpe.step(inputs, dt_s);
+        self.controlled(stepped, i)
+    }
+
+    /// [`Self::control`] with the passivity layer on the reference (DESIGN
+    /// eqs. 13.8-13.11), when it is on.
+    fn control_passive(
+        &mut self,
+        inputs: &SlaveInputs,
+        i: &SlaveCycleInputs,
+        dt_s: f64,
+    ) -> SlaveCycleOutputs {
+        let Some(pc) = self.passivity.as_mut() else {
+            return self.control(inputs, i, dt_s);
+        };
+        let force_n = pc.port_force_n(i.sensors.force_n);
+        let before_m = pc.drift_m();
+        let stepped = self.smcpe.step_shaped(inputs, dt_s, |xr| {
+            let d = pc.step(xr, force_n, dt_s);
+            (d, (d - before_m) / dt_s)
+        });
+        self.controlled(stepped, i)
+    }
+
+    fn controlled(
+        &mut self,
+        stepped: Result<SlaveOutputs, ControlError>,
+        i: &SlaveCycleInputs,
+    ) -> SlaveCycleOutputs {
+        match stepped {
             Ok(o) => {
                 self.voltage_v = o.voltage_v;
                 SlaveCycleOutputs {
@@ -595,6 +668,8 @@ impl<C: Compensator> SlaveSite<C> {
                     saturated: o.saturated,
                     state: ServerState::Idle,
                     cause: None,
+                    channel_force_n: 0.0,
+                    drift_m: 0.0,
                 }
             }
             Err(_) => {
@@ -612,6 +687,8 @@ impl<C: Compensator> SlaveSite<C> {
                     saturated: false,
                     state: ServerState::Idle,
                     cause: None,
+                    channel_force_n: 0.0,
+                    drift_m: 0.0,
                 }
             }
         }
