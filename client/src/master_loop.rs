@@ -268,6 +268,7 @@ impl<D: ClientDevice> MasterLoop<D> {
             self.io.master_tx.push(MasterState {
                 header,
                 session_token: token,
+                energy: self.site.port_energy(),
                 theta_rad: out.theta_rad,
                 theta_dot_rad_s: out.theta_dot_rad_s,
                 theta_ddot_rad_s2: out.theta_ddot_rad_s2,

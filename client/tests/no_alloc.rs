@@ -18,7 +18,7 @@ use teleop_client::master_loop::{
 };
 use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
-use teleop_common::protocol::{MasterState, ServerState, SlaveState};
+use teleop_common::protocol::{MasterState, PortEnergy, ServerState, SlaveState};
 use teleop_common::record::Row;
 use teleop_common::site::master::MasterSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
@@ -100,6 +100,7 @@ fn master_tick_does_not_allocate_after_warm_up() {
         let msg = SlaveState {
             header: h.next(t),
             session_token: token,
+            energy: PortEnergy::default(),
             position_m: 50e-6 + 1e-9 * (i % 100) as f64,
             reference_m: 50e-6,
             force_n: 1e-4 * (i % 10) as f64,

@@ -15,7 +15,7 @@ use teleop_client::master_loop::{
 };
 use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
-use teleop_common::protocol::{MasterState, ServerState, SlaveState};
+use teleop_common::protocol::{MasterState, PortEnergy, ServerState, SlaveState};
 use teleop_common::site::master::MasterSite;
 use teleop_net::handoff::{latest, queue, LatestWriter};
 use teleop_net::pubsub::{Received, STATE_QUEUE_DEPTH};
@@ -75,6 +75,7 @@ fn a_silent_stream_fades_the_force_out_after_the_watchdog_and_a_new_session_rest
             msg: SlaveState {
                 header: h.next(t),
                 session_token: token,
+                energy: PortEnergy::default(),
                 position_m: 50e-6,
                 reference_m: 50e-6,
                 // 2 mN against the needle: kf times it at the handle.

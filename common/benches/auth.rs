@@ -10,7 +10,9 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, Criterion};
 use teleop_common::protocol::auth::{Authenticator, SessionKey};
 use teleop_common::protocol::codec::{decode, decode_sealed, Encoder};
-use teleop_common::protocol::{Header, MasterState, ServerState, SlaveState, StateMessage};
+use teleop_common::protocol::{
+    Header, MasterState, PortEnergy, ServerState, SlaveState, StateMessage,
+};
 
 fn header(seq: u64) -> Header {
     Header {
@@ -26,6 +28,7 @@ fn master() -> MasterState {
     MasterState {
         header: header(123_456),
         session_token: 0xDEAD_BEEF_0123_4567,
+        energy: PortEnergy::default(),
         theta_rad: 0.75,
         theta_dot_rad_s: -1.5,
         theta_ddot_rad_s2: 120.0,
@@ -37,6 +40,7 @@ fn slave() -> SlaveState {
     SlaveState {
         header: header(123_456),
         session_token: 0xDEAD_BEEF_0123_4567,
+        energy: PortEnergy::default(),
         position_m: 23.5e-6,
         reference_m: 24e-6,
         force_n: -1.2e-3,

@@ -40,7 +40,7 @@ use support::{flag, has, quantile};
 use teleop_common::protocol::auth::{SessionKey, TAG_BYTES};
 use teleop_common::protocol::codec::encode_to_vec;
 use teleop_common::protocol::link::HeaderBuilder;
-use teleop_common::protocol::{MasterState, ServerState, SlaveState};
+use teleop_common::protocol::{MasterState, PortEnergy, ServerState, SlaveState};
 use teleop_net::handoff::{queue, LatestReader};
 use teleop_net::pubsub::{declare_state_subscriber, wait_for_subscribers, StatePublisher};
 use teleop_net::session_keys::SessionKeys;
@@ -101,6 +101,7 @@ fn master_state(h: &mut HeaderBuilder, now_s: f64, k: u64) -> MasterState {
     MasterState {
         header: h.next(now_s),
         session_token: 0x5EED_0001,
+        energy: PortEnergy::default(),
         theta_rad: 0.5 + x,
         theta_dot_rad_s: -0.25 + x,
         theta_ddot_rad_s2: 12.5 + x,
@@ -112,6 +113,7 @@ fn slave_state(h: &mut HeaderBuilder, now_s: f64, m: &MasterState) -> SlaveState
     SlaveState {
         header: h.next(now_s),
         session_token: m.session_token,
+        energy: PortEnergy::default(),
         position_m: 50e-6 + 1e-9 * m.theta_rad,
         reference_m: 50.1e-6,
         force_n: 1.5e-3,

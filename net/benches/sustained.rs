@@ -27,7 +27,7 @@ use std::io::BufRead;
 use std::time::Duration;
 use support::{flag, has, rss_kib, slope};
 use teleop_common::protocol::link::HeaderBuilder;
-use teleop_common::protocol::{MasterState, ServerState, SlaveState};
+use teleop_common::protocol::{MasterState, PortEnergy, ServerState, SlaveState};
 use teleop_net::handoff::{latest, queue, LatestWriter, QueueWriter};
 use teleop_net::pubsub::{declare_state_subscriber, wait_for_subscribers, StatePublisher};
 use teleop_net::rt_loop::{spawn_loop, Flow, LoopConfig};
@@ -103,6 +103,7 @@ fn master_state(h: &mut HeaderBuilder, now_s: f64) -> MasterState {
     MasterState {
         header: h.next(now_s),
         session_token: 1,
+        energy: PortEnergy::default(),
         theta_rad: 0.5,
         theta_dot_rad_s: 0.1,
         theta_ddot_rad_s2: 2.0,
@@ -114,6 +115,7 @@ fn slave_state(h: &mut HeaderBuilder, now_s: f64) -> SlaveState {
     SlaveState {
         header: h.next(now_s),
         session_token: 1,
+        energy: PortEnergy::default(),
         position_m: 50e-6,
         reference_m: 50e-6,
         force_n: 1e-3,

@@ -98,6 +98,7 @@ async fn two_loop_threads_exchange_state_at_link_rate() {
             srv_out.write(SlaveState {
                 header,
                 session_token: token,
+                energy: PortEnergy::default(),
                 position_m: x,
                 reference_m: x,
                 force_n: 0.0,
@@ -133,6 +134,7 @@ async fn two_loop_threads_exchange_state_at_link_rate() {
             cli_out.write(MasterState {
                 header,
                 session_token: token,
+                energy: PortEnergy::default(),
                 theta_rad: (tick.now_s * 3.0).sin(),
                 theta_dot_rad_s: 0.0,
                 theta_ddot_rad_s2: 0.0,

@@ -39,6 +39,7 @@ fn master(header: Header, token: u64, theta: f64) -> MasterState {
     MasterState {
         header,
         session_token: token,
+        energy: PortEnergy::default(),
         theta_rad: theta,
         theta_dot_rad_s: 0.0,
         theta_ddot_rad_s2: 0.0,
@@ -50,6 +51,7 @@ fn slave(header: Header, token: u64, x: f64) -> SlaveState {
     SlaveState {
         header,
         session_token: token,
+        energy: PortEnergy::default(),
         position_m: x,
         reference_m: x,
         force_n: 1e-3,

@@ -306,6 +306,19 @@ fn take_proof(sh: &Shared, req: &HandshakeRequest, token: u64) -> Result<(), Str
     Ok(())
 }
 
+/// Why a live session cannot run this config's passivity layer yet (DESIGN
+/// §13): the live loops do not exchange the ports' energies, and a layer
+/// without the peer's energy would hold the channel shut. None with
+/// `passivity.mode = off`.
+pub fn live_passivity_refusal(cfg: &teleop_common::config::Config) -> Option<String> {
+    (cfg.passivity.mode == teleop_common::config::PassivityMode::Tdpa).then(|| {
+        "this server runs passivity.mode = tdpa, which the live loops do not run yet (they do \
+         not feed the peer's energies to the layer, DESIGN §13); only the offline runner \
+         (teleop-sim run, terminations) runs it: start the server with passivity.mode = off"
+            .to_string()
+    })
+}
+
 async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) -> HandshakeReply {
     let refuse = HandshakeReply::Refuse;
     let req = match &incoming.request {
@@ -331,6 +344,10 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
     }
     if sh.flags.shutdown.load(Ordering::Relaxed) {
         return refuse(Refusal::BadRequest("the server is shutting down".into()));
+    }
+    if let Some(why) = live_passivity_refusal(&sh.cfg) {
+        info!("handshake from {id} refused: {why}");
+        return refuse(Refusal::BadRequest(why));
     }
     // The session this handshake must prove (and may replace), if any.
     let in_force = session_in_force(sh);

@@ -481,6 +481,7 @@ impl<D: ServerStage> SlaveLoop<D> {
         self.io.slave_tx.push(SlaveState {
             header,
             session_token: token,
+            energy: self.site.port_energy(),
             position_m: sensors.position_m,
             reference_m: self.reference_m,
             force_n: sensors.force_n,
@@ -667,6 +668,7 @@ mod tests {
                         echo_hold_s: 0.0,
                     },
                     session_token: token,
+                    energy: teleop_common::protocol::PortEnergy::default(),
                     theta_rad: theta,
                     theta_dot_rad_s: theta_dot,
                     theta_ddot_rad_s2: 0.0,

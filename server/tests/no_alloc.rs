@@ -14,7 +14,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use teleop_common::config::Config;
 use teleop_common::protocol::link::HeaderBuilder;
-use teleop_common::protocol::{Header, MasterState, ServerState, SlaveState};
+use teleop_common::protocol::{Header, MasterState, PortEnergy, ServerState, SlaveState};
 use teleop_common::record::Row;
 use teleop_common::site::slave::SlaveSite;
 use teleop_net::alloc_count::{allocations_in, CountingAllocator};
@@ -115,6 +115,7 @@ fn slave_tick_does_not_allocate_after_warm_up() {
         let msg = MasterState {
             header: h.next(t),
             session_token: token,
+            energy: PortEnergy::default(),
             theta_rad: theta,
             theta_dot_rad_s: 0.3,
             theta_ddot_rad_s2: 0.0,

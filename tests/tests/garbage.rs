@@ -90,6 +90,7 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
     let master = MasterState {
         header,
         session_token: 1,
+        energy: PortEnergy::default(),
         theta_rad: 0.123_456_789,
         theta_dot_rad_s: 0.0,
         theta_ddot_rad_s2: 0.0,
@@ -98,6 +99,7 @@ async fn garbage_on_every_key_is_counted_and_ignored() {
     let slave = SlaveState {
         header,
         session_token: 1,
+        energy: PortEnergy::default(),
         position_m: 1.234_567e-5,
         reference_m: 0.0,
         force_n: 0.0,

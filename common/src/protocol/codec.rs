@@ -186,6 +186,7 @@ mod tests {
         MasterState {
             header: header(7),
             session_token: 0xDEAD_BEEF_0123_4567,
+            energy: PortEnergy::default(),
             theta_rad: 0.75,
             theta_dot_rad_s: -1.5,
             theta_ddot_rad_s2: 120.0,
@@ -209,6 +210,7 @@ mod tests {
             pest_n: -0.3,
             server_state: ServerState::Hold,
             hold_cause: Some(HoldCause::DelayAboveCertified),
+            energy: PortEnergy::default(),
         }
     }
 
@@ -426,8 +428,9 @@ mod tests {
     fn state_messages_are_small() {
         let m = encode_to_vec(&master()).unwrap();
         let s = encode_to_vec(&slave()).unwrap();
-        assert!(m.len() <= 96, "MasterState is {} bytes", m.len());
-        assert!(s.len() <= 96, "SlaveState is {} bytes", s.len());
+        // Protocol 4 added the ports' two energies (16 bytes) to each.
+        assert!(m.len() <= 112, "MasterState is {} bytes", m.len());
+        assert!(s.len() <= 112, "SlaveState is {} bytes", s.len());
     }
 
     #[test]

@@ -22,6 +22,7 @@ use std::fmt;
 pub use super::keys::PROTOCOL_VERSION;
 pub use super::link::header::Header;
 pub use super::validate::{MAX_DELAY_S, MAX_RATE_HZ};
+pub use crate::control::passivity::PortEnergy;
 
 /// Longest free-text field (failed condition, suggestion, status message) [bytes].
 pub const MAX_TEXT_LEN: usize = 512;
@@ -54,6 +55,9 @@ pub struct MasterState {
     pub theta_ddot_rad_s2: f64,
     /// Operator force Fh on the handle [N].
     pub operator_force_n: f64,
+    /// The handle port's cumulative energies, master units (DESIGN eq.
+    /// 13.4; zero with the passivity layer off). Since protocol 4.
+    pub energy: PortEnergy,
 }
 
 impl StateMessage for MasterState {
@@ -72,8 +76,16 @@ impl Validate for MasterState {
         in_range("theta_rad", self.theta_rad, -1e4, 1e4)?;
         in_range("theta_dot_rad_s", self.theta_dot_rad_s, -1e5, 1e5)?;
         in_range("theta_ddot_rad_s2", self.theta_ddot_rad_s2, -1e8, 1e8)?;
-        in_range("operator_force_n", self.operator_force_n, -1e4, 1e4)
+        in_range("operator_force_n", self.operator_force_n, -1e4, 1e4)?;
+        energy_valid(&self.energy)
     }
+}
+
+/// A port's energies are finite, >= 0 and below 1e12 J: cumulative, they
+/// only grow from 0 (DESIGN eq. 13.4).
+fn energy_valid(e: &PortEnergy) -> Result<(), ValidationError> {
+    in_range("energy.in_j", e.in_j, 0.0, 1e12)?;
+    in_range("energy.out_j", e.out_j, 0.0, 1e12)
 }
 
 /// What the server is doing with the stage.
@@ -163,6 +175,9 @@ pub struct SlaveState {
     pub server_state: ServerState,
     /// Set when `server_state` is `Hold`.
     pub hold_cause: Option<HoldCause>,
+    /// The needle port's cumulative energies, master units (DESIGN eq.
+    /// 13.4; zero with the passivity layer off). Since protocol 4.
+    pub energy: PortEnergy,
 }
 
 impl StateMessage for SlaveState {
@@ -183,7 +198,8 @@ impl Validate for SlaveState {
         in_range("force_n", self.force_n, -1e4, 1e4)?;
         in_range("voltage_v", self.voltage_v, -1e4, 1e4)?;
         in_range("sliding_s", self.sliding_s, -1e6, 1e6)?;
-        in_range("pest_n", self.pest_n, -1e9, 1e9)
+        in_range("pest_n", self.pest_n, -1e9, 1e9)?;
+        energy_valid(&self.energy)
     }
 }
 
