@@ -35,6 +35,7 @@ use crate::runner::{PreparedRun, RunError, RunOutput, RunRequest, Scenario};
 use serde::Serialize;
 use std::sync::Mutex;
 use teleop_common::config::Config;
+use teleop_common::config::PassivityMode;
 use teleop_common::protocol::handshake::Certification;
 use teleop_common::protocol::messages::HoldCause;
 use teleop_common::stability::as_built::AsBuiltCheck;
@@ -804,19 +805,27 @@ impl Lab {
         let cfg = &base.config;
         let pair = cfg.pair();
         let exchange_hold_s = pair.exchange_hold_delay_s();
-        // The handshake's T and its check, or the same check at --delay.
+        // The handshake's T and its check, or the same check at --delay;
+        // with the passivity layer the check is at the loops' own hold
+        // only (DESIGN eq. 13.12), T still sets the delayed cases.
         let (certified_delay_s, stability, as_built) = match request.delay_s {
             None => {
-                let c = pair.certify(None).map_err(RunError::from)?;
+                let c = cfg.certify(None).map_err(RunError::from)?;
                 (c.certified_delay_s, c.report, c.as_built)
             }
-            Some(t) => (
-                t,
-                check_stability(&pair.two_port(), t).map_err(RunError::from)?,
-                pair.as_built()
-                    .and_then(|b| b.check(t))
-                    .map_err(RunError::from)?,
-            ),
+            Some(t) => {
+                let checked = match cfg.passivity.mode {
+                    PassivityMode::Off => t,
+                    PassivityMode::Tdpa => pair.local_hold_delay_s(),
+                };
+                (
+                    t,
+                    check_stability(&pair.two_port(), checked).map_err(RunError::from)?,
+                    pair.as_built()
+                        .and_then(|b| b.check(checked))
+                        .map_err(RunError::from)?,
+                )
+            }
         };
         // Rounded to the picosecond: 0.001 - 0.0004 reads 0.0006.
         let round_trip_s = ((certified_delay_s - exchange_hold_s).max(0.0) * 1e12).round() / 1e12;

@@ -37,7 +37,7 @@ use figures::Scales;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
 use session_record::SessionSample;
 use std::path::{Path, PathBuf};
-use summary::{pct_of_samples, Figures, HoldSummary, StabilitySummary};
+use summary::{pct_of_samples, Figures, HoldSummary, PassivitySummary, StabilitySummary};
 use teleop_common::config::{Config, ConfigError};
 use teleop_common::control::ControlError;
 use teleop_common::hysteresis::{HysteresisError, HysteresisModel, IdentifyOptions};
@@ -298,7 +298,7 @@ impl PreparedRun {
     ///
     /// [`execute_certified`]: PreparedRun::execute_certified
     pub fn certificate(&self) -> Result<Certification, RunError> {
-        Ok(self.config.pair().certify(Some(self.t1_s + self.t2_s))?)
+        Ok(self.config.certify(Some(self.t1_s + self.t2_s))?)
     }
 
     /// [`execute_with`](PreparedRun::execute_with) with the certificate
@@ -358,6 +358,8 @@ impl PreparedRun {
             parked_settled: None,
             identification: fit.report.clone(),
             stability: None,
+            needle_travel_after_puncture_um: None,
+            passivity: None,
             realtime_factor: f64::NAN,
             realtime_factor_cpu: f64::NAN,
         }
@@ -497,9 +499,13 @@ impl PreparedRun {
         s.engaged_pct = Some(pct_of_samples(f.engaged, f.samples));
         s.hold = lp.hold().map(|(t_s, cause)| HoldSummary { t_s, cause });
         s.refused_samples = lp.slave_site().refused() + lp.master_site().refused();
+        s.needle_travel_after_puncture_um =
+            summary::needle_travel_after_puncture_um(&rows, s.puncture_time_s.is_some());
+        s.passivity = PassivitySummary::of(lp.master_site(), lp.slave_site());
         s.stability = Some(StabilitySummary {
             round_trip_s: round_trip,
             certified_delay_s,
+            checked_delay_s: cert.checked_delay_s,
             exchange_hold_s: hold_s,
             certified,
             tolerated_delay_s,

@@ -25,6 +25,17 @@
 //! - voltage_saturated_pct: samples whose command the amplifier range or the
 //!   slew limit clipped; master_torque_saturated_pct the same for the
 //!   master's torque limit.
+//! - needle_travel_after_puncture_um: the largest true needle position
+//!   after the peak of the needle load cell's reading minus the position at
+//!   the peak (`teleop_sim::transparency`'s overshoot, offline); null
+//!   without a puncture.
+//! - passivity (null with `passivity.mode = off`): the layer's figures
+//!   (DESIGN §13) at the end of the session, energies in master units [J]:
+//!   each port's cumulative input and output, the channel's observed
+//!   energy (inputs minus outputs of both ports at the same instant), what
+//!   each passivity controller dissipated, the deficit (what the bounded
+//!   controllers could not dissipate) and its share of the input, and the
+//!   slave reference's drift, at the end and its largest.
 //! - realtime_factor: simulated time / wall-clock time of the loop;
 //!   realtime_factor_cpu: the same over the loop thread's CPU time, which a
 //!   loaded machine does not distort. Neither is deterministic; everything
@@ -32,8 +43,13 @@
 
 use super::identification::IdentificationReport;
 use super::metrics::ErrorStats;
+use crate::record::Row;
 use serde::Serialize;
+use teleop_common::control::passivity::PassivityFigures;
+use teleop_common::hysteresis::Compensator;
 use teleop_common::protocol::messages::HoldCause;
+use teleop_common::site::master::MasterSite;
+use teleop_common::site::slave::SlaveSite;
 use teleop_common::stability::as_built::AsBuiltCheck;
 use teleop_common::stability::StabilityReport;
 
@@ -47,6 +63,9 @@ pub struct StabilitySummary {
     /// The round trip T the handshake would certify for it, and the check's
     /// delay: max(declared bound, T1 + T2 x margin) + exchange hold [s].
     pub certified_delay_s: f64,
+    /// The round trip the two-port was checked at: T, or with the
+    /// passivity layer the loops' own hold (DESIGN eq. 13.12) [s].
+    pub checked_delay_s: f64,
     /// The exchange's worst-case sample-and-hold included in T [s].
     pub exchange_hold_s: f64,
     /// The ideal two-port and the loops as built both pass every delay in
@@ -122,6 +141,10 @@ pub struct Summary {
     pub parked_settled: Option<bool>,
     pub identification: IdentificationReport,
     pub stability: Option<StabilitySummary>,
+    /// How far the needle went on after the puncture [um]; None without.
+    pub needle_travel_after_puncture_um: Option<f64>,
+    /// The passivity layer (DESIGN §13); None when off.
+    pub passivity: Option<PassivitySummary>,
     pub realtime_factor: f64,
     pub realtime_factor_cpu: f64,
 }
@@ -151,4 +174,80 @@ pub fn pct_of_samples(count: u64, samples: u64) -> f64 {
     } else {
         0.0
     }
+}
+
+/// The passivity layer's figures at the end of a session (DESIGN §13).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PassivitySummary {
+    /// The handle port: its energies, the damper's dissipation and deficit.
+    pub master: PassivityFigures,
+    /// The needle port: its energies, the admittance's dissipation and
+    /// deficit.
+    pub slave: PassivityFigures,
+    /// Both ports' input energy [J, master units].
+    pub input_j: f64,
+    /// Both ports' output energy [J].
+    pub output_j: f64,
+    /// input - output: the channel's observed energy now (>= 0: passive) [J].
+    pub channel_j: f64,
+    /// Dissipated by the two controllers [J].
+    pub dissipated_j: f64,
+    /// Not dissipated for want of a larger bound [J].
+    pub deficit_j: f64,
+    /// deficit / input [%] (0 without input).
+    pub deficit_pct_of_input: f64,
+    /// The slave reference's drift at the end [um] and its largest |value|.
+    pub drift_final_um: f64,
+    pub drift_peak_um: f64,
+}
+
+impl PassivitySummary {
+    /// None when the layer is off.
+    pub fn of<C: Compensator>(master: &MasterSite, slave: &SlaveSite<C>) -> Option<Self> {
+        let (m, s) = (*master.passivity()?, *slave.passivity()?);
+        let (drift, peak) = slave.drift_m()?;
+        let input_j = m.own.in_j + s.own.in_j;
+        let output_j = m.own.out_j + s.own.out_j;
+        let deficit_j = m.deficit_j + s.deficit_j;
+        Some(PassivitySummary {
+            master: m,
+            slave: s,
+            input_j,
+            output_j,
+            channel_j: input_j - output_j,
+            dissipated_j: m.dissipated_j + s.dissipated_j,
+            deficit_j,
+            deficit_pct_of_input: pct_of(deficit_j, input_j),
+            drift_final_um: drift * 1e6,
+            drift_peak_um: peak * 1e6,
+        })
+    }
+}
+
+fn pct_of(part: f64, whole: f64) -> f64 {
+    if whole > 0.0 {
+        100.0 * part / whole
+    } else {
+        0.0
+    }
+}
+
+/// The largest true needle position after the peak of the needle load
+/// cell's reading, minus the position at the peak [um]; None without a
+/// puncture or a record of both.
+pub fn needle_travel_after_puncture_um(rows: &[Row], punctured: bool) -> Option<f64> {
+    if !punctured {
+        return None;
+    }
+    let (k, _) = rows
+        .iter()
+        .enumerate()
+        .filter_map(|(k, r)| r.fe_n.filter(|f| f.is_finite()).map(|f| (k, f)))
+        .max_by(|a, b| a.1.total_cmp(&b.1))?;
+    let at = rows[k].true_position_m?;
+    let after = rows[k..]
+        .iter()
+        .filter_map(|r| r.true_position_m)
+        .fold(f64::NEG_INFINITY, f64::max);
+    after.is_finite().then(|| (after - at).max(0.0) * 1e6)
 }

@@ -22,6 +22,7 @@ use super::open_loop as conditioning;
 use super::RunError;
 use crate::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use teleop_common::config::Config;
+use teleop_common::control::passivity::PortEnergy;
 use teleop_common::device::{MasterSensors, StageDriver, StageSensors};
 use teleop_common::hysteresis::{HysteresisModel, PiCompensator};
 use teleop_common::protocol::messages::{HoldCause, ServerState};
@@ -75,8 +76,10 @@ pub struct Teleop {
     master: SimMaster,
     slave_site: SlaveSite<PiCompensator>,
     master_site: MasterSite,
-    m2s: DelayChannel<MasterSample>,
-    s2m: DelayChannel<f64>,
+    /// The master's state and its port's energies (DESIGN §13).
+    m2s: DelayChannel<(MasterSample, PortEnergy)>,
+    /// The cell force and the slave port's energies.
+    s2m: DelayChannel<(f64, PortEnergy)>,
     slave_period_ns: u64,
     master_period_ns: u64,
     link_period_ns: u64,
@@ -359,10 +362,11 @@ impl Teleop {
                 self.next_master_ns += self.master_period_ns;
             } else if self.next_link_ns == t {
                 if let Some(m) = self.master_sample {
-                    self.m2s.send(t, m);
+                    self.m2s.send(t, (m, self.master_site.port_energy()));
                 }
                 if self.in_session {
-                    self.s2m.send(t, self.fe_latest_n);
+                    let e = self.slave_site.port_energy();
+                    self.s2m.send(t, (self.fe_latest_n, e));
                 }
                 self.next_link_ns += self.link_period_ns;
             } else {
@@ -375,7 +379,11 @@ impl Teleop {
 
     fn master_step(&mut self, t_ns: u64) {
         let t = t_ns as f64 * 1e-9;
-        let fe_rx = self.s2m.receive(t_ns);
+        let rx = self.s2m.receive(t_ns);
+        if let Some((_, e)) = rx {
+            self.master_site.receive_energy(e);
+        }
+        let fe_rx = rx.map(|(fe, _)| fe);
         // The true angle at the sample (before the torque advances it). Not
         // truth(): it copies the whole state, on the 10 kHz path.
         self.master_true_angle_rad = self.master.motor().state().angle_rad;
@@ -400,7 +408,11 @@ impl Teleop {
     fn slave_step(&mut self, t_ns: u64) -> TeleopSample {
         let t = t_ns as f64 * 1e-9;
         let run_t = (t_ns - self.session_start_ns) as f64 * 1e-9;
-        let master = self.m2s.receive(t_ns);
+        let rx = self.m2s.receive(t_ns);
+        if let Some((_, e)) = rx {
+            self.slave_site.receive_energy(e);
+        }
+        let master = rx.map(|(m, _)| m);
         let arrival = self.m2s.latest_arrival_ns();
         let sensors: StageSensors = self.stage.read(t);
         if let (Some(m), true) = (master, arrival != self.seen_arrival_ns) {
@@ -437,7 +449,7 @@ impl Teleop {
         };
         let out = self.slave_site.step(&inputs, self.dt_slave_s);
         let applied = self.stage.write_voltage(out.voltage_v, self.dt_slave_s);
-        self.fe_latest_n = sensors.force_n;
+        self.fe_latest_n = out.channel_force_n;
         if self.punctured_at_s.is_none() && self.stage.cell().state().punctured {
             self.punctured_at_s = Some(run_t);
         }
