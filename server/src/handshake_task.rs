@@ -521,3 +521,19 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
     );
     HandshakeReply::Accept(cert.accept(token, key, &sh.server_id))
 }
+
+#[cfg(test)]
+mod passivity_tests {
+    use super::live_passivity_refusal;
+    use teleop_common::config::Config;
+
+    #[test]
+    fn a_server_with_the_passivity_layer_refuses_naming_the_key() {
+        let off = Config::preset("loopback").unwrap();
+        assert_eq!(live_passivity_refusal(&off), None);
+        let on = off.with_overrides(&["passivity.mode=tdpa".into()]).unwrap();
+        let why = live_passivity_refusal(&on).unwrap();
+        assert!(why.contains("passivity.mode = tdpa"), "{why}");
+        assert!(why.len() <= teleop_common::protocol::MAX_TEXT_LEN, "{why}");
+    }
+}
