@@ -36,16 +36,7 @@ fn run_with(p: &PreparedRun, fit: &ModelFit) -> RunOutput {
 /// slave sample of a session: its lowest value and the input at the end
 /// [J, master units].
 fn lowest_channel_energy(p: &PreparedRun, fit: &ModelFit) -> (f64, f64) {
-    let mut lp = Teleop::new(&TeleopSetup {
-        config: &p.config,
-        world: &p.world,
-        model: &fit.model,
-        t1_s: p.t1_s,
-        t2_s: p.t2_s,
-        start_position_m: p.settings.start_position_m,
-        park_s: p.settings.park_s,
-    })
-    .unwrap();
+    let mut lp = teleop(p, fit);
     let n = (p.settings.duration_s * p.config.slave.rate_hz).round() as usize;
     let mut lowest = f64::INFINITY;
     let mut input = 0.0;
@@ -59,6 +50,41 @@ fn lowest_channel_energy(p: &PreparedRun, fit: &ModelFit) -> (f64, f64) {
         lowest = lowest.min(input - m.out_j - s.out_j);
     }
     (lowest, input)
+}
+
+fn teleop(p: &PreparedRun, fit: &ModelFit) -> Teleop {
+    Teleop::new(&TeleopSetup {
+        config: &p.config,
+        world: &p.world,
+        model: &fit.model,
+        t1_s: p.t1_s,
+        t2_s: p.t2_s,
+        start_position_m: p.settings.start_position_m,
+        park_s: p.settings.park_s,
+    })
+    .unwrap()
+}
+
+/// The energies cross between the halves with the states: the loop split
+/// on two threads (`Teleop::run_split`) makes the same samples, energies
+/// and drift as stepped on one, with the layer acting (the cell at 100 ms).
+#[test]
+fn two_threads_carry_the_energies_as_one_does() {
+    let p = prepared(Scenario::Inject, "loopback", 0.1, &[TDPA]);
+    let (fit, _, _) = p.model_fit().unwrap();
+    let n = 60_000; // into the press: the admittance acts
+    let mut one = teleop(&p, &fit);
+    let stepped: Vec<_> = (0..n).map(|_| one.step()).collect();
+    let mut two = teleop(&p, &fit);
+    let mut split = Vec::with_capacity(n);
+    two.run_split(n, |s| split.push(*s));
+    assert!(stepped == split, "the samples differ");
+    for lp in [&one, &two] {
+        assert!(lp.slave_site().passivity().unwrap().active_samples > 0);
+    }
+    assert_eq!(one.master_site().passivity(), two.master_site().passivity());
+    assert_eq!(one.slave_site().passivity(), two.slave_site().passivity());
+    assert_eq!(one.slave_site().drift_m(), two.slave_site().drift_m());
 }
 
 fn passivity(s: &Summary) -> &teleop_sim::runner::summary::PassivitySummary {
