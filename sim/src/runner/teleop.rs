@@ -26,6 +26,7 @@ use super::open_loop as conditioning;
 use super::RunError;
 use crate::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use teleop_common::config::Config;
+use teleop_common::control::passivity::PortEnergy;
 use teleop_common::device::{StageDriver, StageSensors};
 use teleop_common::hysteresis::{HysteresisModel, PiCompensator};
 use teleop_common::protocol::messages::{HoldCause, ServerState};
@@ -71,6 +72,12 @@ pub struct TeleopSample {
     pub cell_force_n: f64,
 }
 
+/// What the link carries master -> slave: the state and the handle port's
+/// energies (DESIGN §13).
+type MasterSent = (MasterSample, PortEnergy);
+/// Slave -> master: the cell force and the needle port's energies.
+type SlaveSent = (f64, PortEnergy);
+
 fn ns(seconds: f64) -> u64 {
     (seconds * 1e9).round() as u64
 }
@@ -102,9 +109,19 @@ struct MasterRecord {
 }
 
 impl MasterHalf {
-    /// One master sample at `t_ns` with the force the link delivered.
+    /// What the link sends now, if anything.
     #[inline]
-    fn step(&mut self, t_ns: u64, fe_rx: Option<f64>) {
+    fn outgoing(&self) -> Option<MasterSent> {
+        self.sample.map(|m| (m, self.site.port_energy()))
+    }
+
+    /// One master sample at `t_ns` with what the link delivered.
+    #[inline]
+    fn step(&mut self, t_ns: u64, rx: Option<SlaveSent>) {
+        if let Some((_, e)) = rx {
+            self.site.receive_energy(e);
+        }
+        let fe_rx = rx.map(|(fe, _)| fe);
         let t = t_ns as f64 * 1e-9;
         // The true angle at the sample (before the torque advances it). Not
         // truth(): it copies the whole state, on the 10 kHz path.
@@ -142,7 +159,8 @@ struct SlaveHalf {
     session_start_ns: u64,
     /// The limits the handshake certified for T1 + T2.
     limits: SupervisorParams,
-    /// Latest measured Fe [N].
+    /// Latest cell force for the link, the port force of DESIGN eq. 13.3
+    /// with the passivity layer [N].
     fe_latest_n: f64,
     /// The slave has engaged the session: its states carry the session's
     /// token, so the master takes their force.
@@ -177,8 +195,8 @@ struct Schedule {
 pub struct Teleop {
     master: MasterHalf,
     slave: SlaveHalf,
-    m2s: DelayChannel<MasterSample>,
-    s2m: DelayChannel<f64>,
+    m2s: DelayChannel<MasterSent>,
+    s2m: DelayChannel<SlaveSent>,
     sched: Schedule,
 }
 
@@ -356,7 +374,7 @@ impl Teleop {
                 self.master.step(t, fe_rx);
                 s.next_master_ns += s.master_period_ns;
             } else if s.next_link_ns == t {
-                if let Some(m) = self.master.sample {
+                if let Some(m) = self.master.outgoing() {
                     self.m2s.send(t, m);
                 }
                 if let Some(fe) = self.slave.outgoing() {
@@ -413,8 +431,8 @@ impl Teleop {
         let link_ring = ((m2s.delay_ns().max(s2m.delay_ns()) + apart_ns)
             / sch.link_period_ns.max(1)) as usize
             + 4;
-        let (mut m2s_tx, mut m2s_rx) = RingBuffer::<(u64, Option<MasterSample>)>::new(link_ring);
-        let (mut s2m_tx, s2m_rx) = RingBuffer::<(u64, Option<f64>)>::new(link_ring);
+        let (mut m2s_tx, mut m2s_rx) = RingBuffer::<(u64, Option<MasterSent>)>::new(link_ring);
+        let (mut s2m_tx, s2m_rx) = RingBuffer::<(u64, Option<SlaveSent>)>::new(link_ring);
         let (mut part_tx, part_rx) = RingBuffer::<SlavePart>::new(SAMPLE_RING);
         // The master at t has every force sent at L with L + T2 <= t, and at
         // T2 = 0 not the one sent at t itself (the master goes first).
@@ -479,7 +497,7 @@ impl Teleop {
                         if next_l > end_ns {
                             break;
                         }
-                        push_waiting(&mut m2s_tx, (next_l, master.sample));
+                        push_waiting(&mut m2s_tx, (next_l, master.outgoing()));
                         next_l += sch.link_period_ns;
                         rec.complete_ready(&mut sink);
                     }
@@ -713,8 +731,9 @@ impl SlaveHalf {
     /// What the slave puts on the link now: its latest measured force,
     /// once the session is engaged.
     #[inline]
-    fn outgoing(&self) -> Option<f64> {
-        self.in_session.then_some(self.fe_latest_n)
+    fn outgoing(&self) -> Option<SlaveSent> {
+        self.in_session
+            .then(|| (self.fe_latest_n, self.site.port_energy()))
     }
 
     /// The slave alone (no session, no link) from its first sample: the
@@ -796,7 +815,11 @@ impl SlaveHalf {
     /// One slave sample at `t_ns` with the latest master state the link
     /// delivered and when it arrived: the slave's part of the sample.
     #[inline]
-    fn step(&mut self, t_ns: u64, master: Option<MasterSample>, arrival: Option<u64>) -> SlavePart {
+    fn step(&mut self, t_ns: u64, rx: Option<MasterSent>, arrival: Option<u64>) -> SlavePart {
+        if let Some((_, e)) = rx {
+            self.site.receive_energy(e);
+        }
+        let master = rx.map(|(m, _)| m);
         let t = t_ns as f64 * 1e-9;
         let run_t = (t_ns - self.session_start_ns) as f64 * 1e-9;
         let sensors: StageSensors = self.stage.read(t);
@@ -834,7 +857,7 @@ impl SlaveHalf {
         };
         let out = self.site.step(&inputs, self.dt_s);
         let applied = self.stage.write_voltage(out.voltage_v, self.dt_s);
-        self.fe_latest_n = sensors.force_n;
+        self.fe_latest_n = out.channel_force_n;
         if self.punctured_at_s.is_none() && self.stage.cell().state().punctured {
             self.punctured_at_s = Some(run_t);
         }
