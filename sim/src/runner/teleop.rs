@@ -650,20 +650,7 @@ impl Completion {
         rx: &mut Consumer<T>,
         sink: &mut F,
     ) -> T {
-        let mut polls = 0;
-        loop {
-            if let Ok(v) = rx.pop() {
-                return v;
-            }
-            if rx.is_abandoned() {
-                if let Ok(v) = rx.pop() {
-                    return v;
-                }
-                panic!("the slave's half ended before sending what the master's needs");
-            }
-            self.complete_ready(sink);
-            wait(&mut polls);
-        }
+        pop_waiting_doing(rx, || self.complete_ready(sink))
     }
 
     /// After the master's last sample: complete the rest, waiting for them.
@@ -696,6 +683,13 @@ fn wait(polls: &mut u32) {
 
 /// Take the next value from the other half, waiting for it.
 fn pop_waiting<T>(rx: &mut Consumer<T>) -> T {
+    pop_waiting_doing(rx, || {})
+}
+
+/// Take the next value from the other half, doing `meanwhile` between
+/// polls while it is not there.
+#[inline]
+fn pop_waiting_doing<T>(rx: &mut Consumer<T>, mut meanwhile: impl FnMut()) -> T {
     let mut polls = 0;
     loop {
         if let Ok(v) = rx.pop() {
@@ -708,6 +702,7 @@ fn pop_waiting<T>(rx: &mut Consumer<T>) -> T {
             }
             panic!("the other half of the loop ended before sending what this half needs");
         }
+        meanwhile();
         wait(&mut polls);
     }
 }
