@@ -7,7 +7,7 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use std::hint::black_box;
 use teleop_common::config::Config;
 use teleop_common::device::{MasterDevice, StageDriver};
-use teleop_sim::runner::{RunRequest, Scenario, Teleop, TeleopSetup};
+use teleop_sim::runner::{RunRequest, Scenario, Teleop};
 use teleop_world::{Sweep, WorldParams};
 
 const DT: f64 = 1e-4;
@@ -76,17 +76,8 @@ fn teleop(scenario: Scenario, preset: &str) -> (Teleop, u64) {
     .prepare()
     .unwrap();
     let (fit, _, _) = p.model_fit().unwrap();
-    let lp = Teleop::new(&TeleopSetup {
-        config: &p.config,
-        world: &p.world,
-        model: &fit.model,
-        t1_s: p.t1_s,
-        t2_s: p.t2_s,
-        start_position_m: p.settings.start_position_m,
-        park_s: p.settings.park_s,
-    })
-    .unwrap();
-    let steps = (p.settings.duration_s * p.config.slave.rate_hz).round() as u64;
+    let lp = p.teleop(&fit.model).unwrap();
+    let steps = p.session_samples() as u64;
     (lp, steps)
 }
 

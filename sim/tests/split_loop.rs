@@ -5,7 +5,7 @@
 //! with the master at another rate than the slave.
 
 use teleop_common::config::Config;
-use teleop_sim::runner::{RunRequest, Scenario, Teleop, TeleopSample, TeleopSetup};
+use teleop_sim::runner::{RunRequest, Scenario, Teleop, TeleopSample};
 
 /// A loop as `run` builds it.
 fn teleop(scenario: Scenario, sets: &[&str], t1_s: f64, t2_s: f64) -> Teleop {
@@ -23,16 +23,7 @@ fn teleop(scenario: Scenario, sets: &[&str], t1_s: f64, t2_s: f64) -> Teleop {
     .prepare()
     .unwrap();
     let (fit, _, _) = p.model_fit().unwrap();
-    Teleop::new(&TeleopSetup {
-        config: &p.config,
-        world: &p.world,
-        model: &fit.model,
-        t1_s: p.t1_s,
-        t2_s: p.t2_s,
-        start_position_m: p.settings.start_position_m,
-        park_s: p.settings.park_s,
-    })
-    .unwrap()
+    p.teleop(&fit.model).unwrap()
 }
 
 /// Every value of a sample, as bits (NaN compares equal to itself).

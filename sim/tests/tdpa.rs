@@ -6,7 +6,7 @@
 
 use teleop_common::config::Config;
 use teleop_sim::runner::identification::ModelFit;
-use teleop_sim::runner::teleop::{Teleop, TeleopSetup};
+use teleop_sim::runner::teleop::Teleop;
 use teleop_sim::runner::{PreparedRun, RunOutput, RunRequest, Scenario, Summary};
 use teleop_sim::terminations::{Environment, Grid, Hand, Lab, LabRequest, Termination};
 
@@ -37,7 +37,7 @@ fn run_with(p: &PreparedRun, fit: &ModelFit) -> RunOutput {
 /// [J, master units].
 fn lowest_channel_energy(p: &PreparedRun, fit: &ModelFit) -> (f64, f64) {
     let mut lp = teleop(p, fit);
-    let n = (p.settings.duration_s * p.config.slave.rate_hz).round() as usize;
+    let n = p.session_samples();
     let mut lowest = f64::INFINITY;
     let mut input = 0.0;
     for _ in 0..n {
@@ -53,16 +53,7 @@ fn lowest_channel_energy(p: &PreparedRun, fit: &ModelFit) -> (f64, f64) {
 }
 
 fn teleop(p: &PreparedRun, fit: &ModelFit) -> Teleop {
-    Teleop::new(&TeleopSetup {
-        config: &p.config,
-        world: &p.world,
-        model: &fit.model,
-        t1_s: p.t1_s,
-        t2_s: p.t2_s,
-        start_position_m: p.settings.start_position_m,
-        park_s: p.settings.park_s,
-    })
-    .unwrap()
+    p.teleop(&fit.model).unwrap()
 }
 
 /// The energies cross between the halves with the states: the loop split

@@ -420,6 +420,25 @@ impl PreparedRun {
         })
     }
 
+    /// The teleoperated loop this run steps, built (the stage conditioned
+    /// and parked) with `model` as its compensator's.
+    pub fn teleop(&self, model: &HysteresisModel) -> Result<Teleop, RunError> {
+        Teleop::new(&TeleopSetup {
+            config: &self.config,
+            world: &self.world,
+            model,
+            t1_s: self.t1_s,
+            t2_s: self.t2_s,
+            start_position_m: self.settings.start_position_m,
+            park_s: self.settings.park_s,
+        })
+    }
+
+    /// Slave samples the session lasts.
+    pub fn session_samples(&self) -> usize {
+        (self.settings.duration_s * self.config.slave.rate_hz).round() as usize
+    }
+
     fn execute_teleop(&self, fit: &ModelFit, cert: &Certification) -> Result<RunOutput, RunError> {
         let cfg = &self.config;
         let hold_s = cfg.pair().exchange_hold_delay_s();
@@ -445,16 +464,8 @@ impl PreparedRun {
                 tolerated_delay_s.map_or("none".to_string(), |t| format!("{t:.3e} s")),
             )
         });
-        let mut lp = Teleop::new(&TeleopSetup {
-            config: cfg,
-            world: &self.world,
-            model: &fit.model,
-            t1_s: self.t1_s,
-            t2_s: self.t2_s,
-            start_position_m: self.settings.start_position_m,
-            park_s: self.settings.park_s,
-        })?;
-        let n = (self.settings.duration_s * cfg.slave.rate_hz).round() as usize;
+        let mut lp = self.teleop(&fit.model)?;
+        let n = self.session_samples();
         let kf = cfg.scaling.force;
         let watch = clock::Stopwatch::start();
         let (
