@@ -31,7 +31,7 @@ use crate::record::Row;
 use crate::runner::identification::ModelFit;
 use crate::runner::metrics::ErrorStats;
 use crate::runner::summary::pct_of_samples;
-use crate::runner::{PreparedRun, RunError, RunOutput, RunRequest, Scenario};
+use crate::runner::{ParkCache, PreparedRun, RunError, RunOutput, RunRequest, Scenario};
 use serde::Serialize;
 use std::sync::Mutex;
 use teleop_common::config::Config;
@@ -758,6 +758,8 @@ pub struct Lab {
     /// The handshake's certificate per round trip run (by its bits): every
     /// case has the lab's config, so two are enough for the whole grid.
     certificates: Mutex<Vec<(u64, Certification)>>,
+    /// The stage conditioned and parked, kept for the cases it fits.
+    parked: ParkCache,
 }
 
 impl Lab {
@@ -854,6 +856,7 @@ impl Lab {
             as_built,
             rule: Rule::default(),
             certificates: Mutex::new(Vec::new()),
+            parked: ParkCache::default(),
         };
         // Every case must leave a quiet part to judge.
         if let Some(d) = lab.request.duration_s {
@@ -1040,7 +1043,7 @@ impl Lab {
         };
         match self
             .certificate(&prepared, round_trip_s)
-            .and_then(|c| prepared.execute_certified(fit, &c))
+            .and_then(|c| prepared.execute_in_batch(fit, &c, &self.parked))
         {
             Ok(out) => Ok(self.judge(t, round_trip_s, &e, duration_s, windows, &out)),
             Err(RunError::NotParked { why, cause }) => {
@@ -1205,15 +1208,68 @@ impl Lab {
         Ok(c)
     }
 
-    /// Every case in order, one at a time; `each` sees each report as it
-    /// is made.
-    pub fn run(&self, mut each: impl FnMut(&CaseReport)) -> Result<LabReport, LabError> {
+    /// Every case, on as many threads as the machine has cores; `each` sees
+    /// each report in case order as soon as it and those before it are made.
+    pub fn run(&self, each: impl FnMut(&CaseReport)) -> Result<LabReport, LabError> {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        self.run_on(cores, each)
+    }
+
+    /// [`Self::run`] on `jobs` threads (at least one). The cases are
+    /// independent and each is deterministic, so the report is the same
+    /// for any `jobs` but `run_time_s`.
+    pub fn run_on(
+        &self,
+        jobs: usize,
+        mut each: impl FnMut(&CaseReport),
+    ) -> Result<LabReport, LabError> {
         let watch = std::time::Instant::now();
-        let mut cases = Vec::new();
-        for (t, d) in self.cases() {
-            let c = self.run_case(&t, d)?;
-            each(&c);
-            cases.push(c);
+        let todo = self.cases();
+        let jobs = jobs.clamp(1, todo.len().max(1));
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let failed = std::sync::atomic::AtomicBool::new(false);
+        let (tx, rx) = std::sync::mpsc::channel();
+        let mut cases = Vec::with_capacity(todo.len());
+        let mut first_error = None;
+        std::thread::scope(|scope| {
+            for _ in 0..jobs {
+                let (tx, todo, next, failed) = (tx.clone(), &todo, &next, &failed);
+                scope.spawn(move || loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if i >= todo.len() || failed.load(std::sync::atomic::Ordering::Relaxed) {
+                        break;
+                    }
+                    let (t, d) = &todo[i];
+                    let r = self.run_case(t, *d);
+                    if r.is_err() {
+                        failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                    }
+                    if tx.send((i, r)).is_err() {
+                        break;
+                    }
+                });
+            }
+            drop(tx);
+            // Reports in case order: a finished case waits for those before it.
+            let mut waiting: Vec<Option<CaseReport>> = (0..todo.len()).map(|_| None).collect();
+            for (i, r) in rx {
+                match r {
+                    Ok(c) => waiting[i] = Some(c),
+                    Err(e) => {
+                        // The error of the earliest failing case is the one reported.
+                        if first_error.as_ref().is_none_or(|(j, _)| i < *j) {
+                            first_error = Some((i, e));
+                        }
+                    }
+                }
+                while let Some(c) = waiting.get_mut(cases.len()).and_then(Option::take) {
+                    each(&c);
+                    cases.push(c);
+                }
+            }
+        });
+        if let Some((_, e)) = first_error {
+            return Err(e);
         }
         let accepts = self.certificate_accepts();
         let unbounded = cases

@@ -137,6 +137,8 @@ pub enum SlavePhase {
     },
 }
 
+/// Clone: a parked site can be copied to start several sessions from.
+#[derive(Clone)]
 pub struct SlaveSite<C: Compensator> {
     p: SlaveSiteParams,
     smcpe: Smcpe<C>,

@@ -33,6 +33,10 @@ pub struct Args {
     /// the loops see at most T.
     #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub delay: Option<f64>,
+    /// Threads to run the cases on [default: the machine's cores]; the
+    /// report is the same for any number.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u16).range(1..))]
+    pub jobs: Option<u16>,
     /// Simulated time of every case [s] (default: the hand's motion and a
     /// round trip, then 2 s or 6 T of quiet, whichever is longer).
     #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
@@ -96,10 +100,14 @@ pub fn run(a: Args) -> anyhow::Result<i32> {
         Box::new(std::io::stdout())
     };
     print_header(&lab, &mut text)?;
-    let report = lab.run(|c| {
+    let print = |c: &CaseReport| {
         // A closed stdout or stderr must not stop the grid.
         let _ = print_case(c, &mut text);
-    })?;
+    };
+    let report = match a.jobs {
+        Some(jobs) => lab.run_on(usize::from(jobs), print)?,
+        None => lab.run(print)?,
+    };
     print_footer(&report, &mut text)?;
     if a.json {
         println!("{}", serde_json::to_string(&report)?);

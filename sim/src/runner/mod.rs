@@ -30,7 +30,7 @@ pub mod teleop;
 
 pub use scenario::{RunSettings, Scenario, RUN_KEYS, SCENARIO_NAMES};
 pub use summary::Summary;
-pub use teleop::{Parked, Teleop, TeleopSample, TeleopSetup};
+pub use teleop::{ParkCache, Parked, Teleop, TeleopSample, TeleopSetup};
 
 use crate::record::{record_buffer, write_csv, Row};
 use crate::transparency::pct_of_peak;
@@ -141,6 +141,28 @@ fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<(String, String)>) {
 }
 
 impl RunRequest {
+    /// A request for `scenario` on built-in preset `name`, with `sets` and
+    /// the delays given, as `teleop-sim run --preset NAME` makes it.
+    pub fn preset(
+        scenario: Scenario,
+        name: &str,
+        sets: &[&str],
+        t1_s: f64,
+        t2_s: f64,
+    ) -> Result<RunRequest, RunError> {
+        Ok(RunRequest {
+            scenario,
+            config: Config::preset(name)?,
+            config_label: format!("preset {name}"),
+            preset: Some(name.into()),
+            sets: sets.iter().map(|s| s.to_string()).collect(),
+            t1_s: Some(t1_s),
+            t2_s: Some(t2_s),
+            seed: None,
+            model: None,
+        })
+    }
+
     /// Resolve the config (`--set` config and `world.*` keys), the world
     /// (scenario defaults, then the config's `[world]`, then `--seed`), the
     /// `run.*` settings and the delays. Unknown keys are refused by name.
@@ -284,7 +306,7 @@ impl PreparedRun {
     /// [`model_fit`]: PreparedRun::model_fit
     pub fn execute_with(&self, fit: &ModelFit) -> Result<RunOutput, RunError> {
         if self.scenario.is_teleoperated() {
-            self.execute_teleop(fit, &self.certificate()?)
+            self.execute_teleop(fit, &self.certificate()?, None)
         } else {
             self.execute_open_loop(fit)
         }
@@ -310,6 +332,33 @@ impl PreparedRun {
         fit: &ModelFit,
         certificate: &Certification,
     ) -> Result<RunOutput, RunError> {
+        self.check_certificate(certificate)?;
+        if self.scenario.is_teleoperated() {
+            self.execute_teleop(fit, certificate, None)
+        } else {
+            self.execute_open_loop(fit)
+        }
+    }
+
+    /// [`Self::execute_certified`] as one of a batch of sessions (the
+    /// termination lab's cases): the session starts from a parking kept in
+    /// `parked` where one fits (the same session bit for bit), and the
+    /// stage is not ramped down after it (no verdict looks at the ramp;
+    /// the summary's `shutdown_ramped_down` is null).
+    pub fn execute_in_batch(
+        &self,
+        fit: &ModelFit,
+        certificate: &Certification,
+        parked: &ParkCache,
+    ) -> Result<RunOutput, RunError> {
+        if !self.scenario.is_teleoperated() {
+            return self.execute_certified(fit, certificate);
+        }
+        self.check_certificate(certificate)?;
+        self.execute_teleop(fit, certificate, Some(parked))
+    }
+
+    fn check_certificate(&self, certificate: &Certification) -> Result<(), RunError> {
         let round_trip = self.t1_s + self.t2_s;
         if certificate.measured_rtt_p99_s != Some(round_trip) {
             return Err(RunError::Setting {
@@ -320,11 +369,7 @@ impl PreparedRun {
                 ),
             });
         }
-        if self.scenario.is_teleoperated() {
-            self.execute_teleop(fit, certificate)
-        } else {
-            self.execute_open_loop(fit)
-        }
+        Ok(())
     }
 
     fn base_summary(&self, fit: &ModelFit) -> Summary {
@@ -423,7 +468,11 @@ impl PreparedRun {
     /// The teleoperated loop this run steps, built (the stage conditioned
     /// and parked) with `model` as its compensator's.
     pub fn teleop(&self, model: &HysteresisModel) -> Result<Teleop, RunError> {
-        Teleop::new(&TeleopSetup {
+        Teleop::new(&self.teleop_setup(model))
+    }
+
+    fn teleop_setup<'a>(&'a self, model: &'a HysteresisModel) -> TeleopSetup<'a> {
+        TeleopSetup {
             config: &self.config,
             world: &self.world,
             model,
@@ -431,7 +480,7 @@ impl PreparedRun {
             t2_s: self.t2_s,
             start_position_m: self.settings.start_position_m,
             park_s: self.settings.park_s,
-        })
+        }
     }
 
     /// Slave samples the session lasts.
@@ -439,7 +488,12 @@ impl PreparedRun {
         (self.settings.duration_s * self.config.slave.rate_hz).round() as usize
     }
 
-    fn execute_teleop(&self, fit: &ModelFit, cert: &Certification) -> Result<RunOutput, RunError> {
+    fn execute_teleop(
+        &self,
+        fit: &ModelFit,
+        cert: &Certification,
+        batch: Option<&ParkCache>,
+    ) -> Result<RunOutput, RunError> {
         let cfg = &self.config;
         let hold_s = cfg.pair().exchange_hold_delay_s();
         let round_trip = self.t1_s + self.t2_s;
@@ -464,7 +518,10 @@ impl PreparedRun {
                 tolerated_delay_s.map_or("none".to_string(), |t| format!("{t:.3e} s")),
             )
         });
-        let mut lp = self.teleop(&fit.model)?;
+        let mut lp = match batch {
+            None => self.teleop(&fit.model)?,
+            Some(parked) => parked.teleop(&self.teleop_setup(&fit.model))?,
+        };
         let n = self.session_samples();
         let kf = cfg.scaling.force;
         let watch = clock::Stopwatch::start();
@@ -483,9 +540,9 @@ impl PreparedRun {
         let clipped: Vec<Clipped> = samples.iter().map(|s| s.clipped).collect();
         let master: Vec<f64> = samples.iter().map(|s| s.master_scaled_m).collect();
         drop(samples);
-        let ramped_down = lp.shut_down();
+        let ramped_down = batch.is_none().then(|| lp.shut_down());
         let mut s = self.base_summary(fit);
-        s.shutdown_ramped_down = Some(ramped_down);
+        s.shutdown_ramped_down = ramped_down;
         s.parked_settled = Some(lp.parking() == Parked::Settled);
         let parking_warning = match lp.parking() {
             Parked::Settled => None,

@@ -33,6 +33,7 @@ use teleop_common::protocol::messages::{HoldCause, ServerState};
 use teleop_common::safety::{RoundTrip, SupervisorParams};
 use teleop_common::site::master::{master_sample, MasterCycleOutputs, MasterSite};
 use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlavePhase, SlaveSite};
+use teleop_world::stage::StageParams;
 use teleop_world::{SimMaster, SimStage, WorldParams};
 
 use rtrb::{Consumer, Producer, PushError, RingBuffer};
@@ -150,6 +151,7 @@ impl MasterHalf {
 /// The slave's half: the stage, its site and the session's lifecycle. All
 /// it takes from the master is the state the link delivers (and, for the
 /// record only, the master's latest sample).
+#[derive(Clone)]
 struct SlaveHalf {
     stage: SimStage,
     site: SlaveSite<PiCompensator>,
@@ -217,14 +219,25 @@ pub enum Parked {
     },
 }
 
-impl Teleop {
-    /// Build both sites and the world; condition the fresh stage and park
-    /// it at `start_position_m` through the slave site's lifecycle; then
-    /// start the session at run time 0 as an accepted handshake would, with
-    /// the supervisor limits certified for T1 + T2. The slave engages on
-    /// the first master state that arrives.
-    pub fn new(s: &TeleopSetup) -> Result<Teleop, RunError> {
-        let cfg = s.config;
+/// Everything a slave's conditioning and parking depend on: two setups
+/// with equal inputs park the same stage the same way, bit for bit.
+#[derive(Debug, Clone, PartialEq)]
+struct ParkInputs {
+    /// The config without its `[world]` (the stage and the seed below are
+    /// what parking takes of the world; the cell must be unreached).
+    config: Config,
+    stage: StageParams,
+    seed: u64,
+    model: HysteresisModel,
+    /// T1 + T2: the certified T the site's limits are for [s].
+    rtt_s: f64,
+    start_position_m: f64,
+    park_s: f64,
+    conditioning_peak_v: f64,
+}
+
+impl ParkInputs {
+    fn of(s: &TeleopSetup) -> Result<ParkInputs, RunError> {
         for (name, d) in [("--t1", s.t1_s), ("--t2", s.t2_s)] {
             if !(d.is_finite() && (0.0..=10.0).contains(&d)) {
                 return Err(RunError::Setting {
@@ -233,7 +246,11 @@ impl Teleop {
                 });
             }
         }
-        let safety = &cfg.slave.safety;
+        s.world.validate().map_err(|e| RunError::World {
+            context: "world".into(),
+            error: e,
+        })?;
+        let safety = &s.config.slave.safety;
         if !(safety.travel_min_m..=safety.travel_max_m).contains(&s.start_position_m) {
             return Err(RunError::Setting {
                 key: "run.start_position_m".into(),
@@ -243,19 +260,51 @@ impl Teleop {
                 ),
             });
         }
-        let (stage, master) = s.world.build().map_err(|e| RunError::World {
-            context: "world".into(),
-            error: e,
+        // The world's keys are compared as the parts parking uses.
+        let config = Config {
+            world: Default::default(),
+            ..s.config.clone()
+        };
+        Ok(ParkInputs {
+            config,
+            stage: s.world.stage.clone(),
+            seed: s.world.seed,
+            model: s.model.clone(),
+            rtt_s: s.t1_s + s.t2_s,
+            start_position_m: s.start_position_m,
+            park_s: s.park_s,
+            // The cycle stops short of the cell (open_loop::conditioning_peak_v).
+            conditioning_peak_v: conditioning::conditioning_peak_v(s.model, s.world)?,
+        })
+    }
+}
+
+/// A slave half conditioned and parked, ready for its session, with what
+/// it was parked from.
+#[derive(Clone)]
+struct ParkedSlave {
+    slave: SlaveHalf,
+    /// Site clock at which the session starts [ns].
+    start_ns: u64,
+    from: ParkInputs,
+}
+
+impl ParkedSlave {
+    /// Build the stage and the slave site, condition the fresh stage and
+    /// park it at the start position through the site's lifecycle.
+    fn park(s: &TeleopSetup, from: ParkInputs) -> Result<ParkedSlave, RunError> {
+        let cfg = s.config;
+        let stage = SimStage::new(&s.world.stage, &s.world.cell, s.world.seed).map_err(|e| {
+            RunError::World {
+                context: "world".into(),
+                error: e,
+            }
         })?;
-        let rtt_s = s.t1_s + s.t2_s;
+        let rtt_s = from.rtt_s;
         let certified = cfg.certified_delay_s(Some(rtt_s));
         let slave_site =
             SlaveSite::new(cfg.slave_site_params(certified), s.model.compensator(0.0)?)?;
-        let master_site = MasterSite::new(cfg.master_site_params())?;
-
         let slave_period_ns = ns(1.0 / cfg.slave.rate_hz);
-        let master_period_ns = ns(1.0 / cfg.master.rate_hz);
-        let link_period_ns = ns(1.0 / cfg.link.rate_hz);
         let mut slave = SlaveHalf {
             stage,
             site: slave_site,
@@ -273,12 +322,90 @@ impl Teleop {
             hold: None,
             parking: Parked::Settled,
         };
-        let peak = conditioning::conditioning_peak_v(s.model, s.world)?;
         let start_ns = slave.park(
             s.start_position_m,
-            conditioning::conditioning(peak),
+            conditioning::conditioning(from.conditioning_peak_v),
             s.park_s,
         )?;
+        Ok(ParkedSlave {
+            slave,
+            start_ns,
+            from,
+        })
+    }
+}
+
+/// Parked slaves kept to start later sessions from (the termination lab's
+/// cases differ only in the hand and the cell, so a handful of parkings
+/// serve a hundred sessions). A session started from here is the session
+/// [`Teleop::new`] would build, bit for bit: a parked slave is reused only
+/// for equal [`ParkInputs`] and only where its needle never reached the new
+/// cell (`sim/tests/lab_batch.rs` checks both ways).
+#[derive(Default)]
+pub struct ParkCache {
+    parked: std::sync::Mutex<Vec<ParkedSlave>>,
+}
+
+impl ParkCache {
+    /// Parkings made so far (each kept).
+    pub fn parkings(&self) -> usize {
+        self.parked
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .len()
+    }
+
+    /// [`Teleop::new`], from a kept parking where one fits.
+    pub fn teleop(&self, s: &TeleopSetup) -> Result<Teleop, RunError> {
+        let from = ParkInputs::of(s)?;
+        let lock = || {
+            self.parked
+                .lock()
+                .unwrap_or_else(|poisoned| poisoned.into_inner())
+        };
+        let kept = lock()
+            .iter()
+            .find(|p| p.from == from && p.slave.stage.could_have_had(&s.world.cell))
+            .cloned();
+        if let Some(mut p) = kept {
+            let replaced = p.slave.stage.replace_unreached_cell(&s.world.cell);
+            if let Ok(true) = replaced {
+                return Teleop::from_parked(p, s);
+            }
+            // Not reusable after all: park anew (which reports a bad cell).
+        }
+        let p = ParkedSlave::park(s, from)?;
+        lock().push(p.clone());
+        Teleop::from_parked(p, s)
+    }
+}
+
+impl Teleop {
+    /// Build both sites and the world; condition the fresh stage and park
+    /// it at `start_position_m` through the slave site's lifecycle; then
+    /// start the session at run time 0 as an accepted handshake would, with
+    /// the supervisor limits certified for T1 + T2. The slave engages on
+    /// the first master state that arrives.
+    pub fn new(s: &TeleopSetup) -> Result<Teleop, RunError> {
+        let from = ParkInputs::of(s)?;
+        Teleop::from_parked(ParkedSlave::park(s, from)?, s)
+    }
+
+    /// The session of `s` from a slave already parked by the same inputs,
+    /// its stage given `s`'s cell (which parking never reached).
+    fn from_parked(p: ParkedSlave, s: &TeleopSetup) -> Result<Teleop, RunError> {
+        let cfg = s.config;
+        let master =
+            SimMaster::new(&s.world.master, &s.world.operator, s.world.seed).map_err(|e| {
+                RunError::World {
+                    context: "world".into(),
+                    error: e,
+                }
+            })?;
+        let master_site = MasterSite::new(cfg.master_site_params())?;
+        let master_period_ns = ns(1.0 / cfg.master.rate_hz);
+        let link_period_ns = ns(1.0 / cfg.link.rate_hz);
+        let start_ns = p.start_ns;
         Ok(Teleop {
             master: MasterHalf {
                 latest: MasterRecord {
@@ -291,17 +418,17 @@ impl Teleop {
                 sample: None,
                 out: MasterCycleOutputs::default(),
             },
-            slave,
-            m2s: DelayChannel::new(ns(s.t1_s), link_period_ns),
-            s2m: DelayChannel::new(ns(s.t2_s), link_period_ns),
             sched: Schedule {
-                slave_period_ns,
+                slave_period_ns: p.slave.period_ns,
                 master_period_ns,
                 link_period_ns,
                 next_slave_ns: start_ns,
                 next_master_ns: start_ns,
                 next_link_ns: start_ns,
             },
+            slave: p.slave,
+            m2s: DelayChannel::new(ns(s.t1_s), link_period_ns),
+            s2m: DelayChannel::new(ns(s.t2_s), link_period_ns),
         })
     }
 

@@ -56,6 +56,8 @@ pub struct SimStage {
     rng: ChaCha8Rng,
     t_s: f64,
     force_n: f64,
+    /// Farthest tip position any cell has been shown so far [m].
+    farthest_tip_m: f64,
 }
 
 impl SimStage {
@@ -72,7 +74,31 @@ impl SimStage {
             rng: rng_for(seed, STAGE_STREAM),
             t_s: 0.0,
             force_n: 0.0,
+            farthest_tip_m: f64::NEG_INFINITY,
         })
+    }
+
+    /// Put a fresh cell of `params` in front of the needle as if it had been
+    /// there from the start, when that changes nothing so far: the needle
+    /// never reached where the new cell's surface is, and the cell there
+    /// now is as it was made. Otherwise nothing changes and this returns
+    /// false. (A termination lab parks one stage and gives each case its
+    /// own cell.)
+    pub fn replace_unreached_cell(&mut self, params: &CellParams) -> Result<bool, WorldError> {
+        params.validate()?;
+        if !self.could_have_had(params) {
+            return Ok(false);
+        }
+        self.cell = Cell::new(params);
+        Ok(true)
+    }
+
+    /// Whether this stage would be where it is had a cell of `params` been
+    /// there from the start ([`Self::replace_unreached_cell`]).
+    pub fn could_have_had(&self, params: &CellParams) -> bool {
+        // The cell pushes only at a tip beyond its surface (Cell::step).
+        let unreached = !params.enabled || self.farthest_tip_m <= params.surface_position_m;
+        unreached && *self.cell.state() == CellState::default() && self.force_n == 0.0
     }
 
     pub fn truth(&self) -> StageTruth {
@@ -132,6 +158,7 @@ impl StageDriver for SimStage {
             };
         }
         let s = *self.plant.state();
+        self.farthest_tip_m = self.farthest_tip_m.max(s.position_m);
         // Fe from the state at the start of the step, held over it: the
         // cell (~100 N/m) is 3000x softer than the stage, so this is stable;
         // a wall is stiffer than the stage, and its damping pays for the

@@ -44,6 +44,16 @@ pub use sweep::Sweep;
 
 use serde::{Deserialize, Serialize};
 
+/// Table 1 of the paper, as the `paper` preset states it, parsed once: every
+/// world's defaults start from it, and a termination lab builds thousands.
+pub(crate) fn table1() -> &'static teleop_common::config::Config {
+    static TABLE1: std::sync::OnceLock<teleop_common::config::Config> = std::sync::OnceLock::new();
+    TABLE1.get_or_init(|| {
+        teleop_common::config::Config::preset("paper")
+            .expect("the built-in `paper` preset loads (tested in teleop-common)")
+    })
+}
+
 /// A bad parameter, an unknown key or an unparsable value. Every variant names
 /// the dotted key it is about (e.g. `cell.puncture_force_n`).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

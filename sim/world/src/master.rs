@@ -44,9 +44,7 @@ impl Default for MasterParams {
     fn default() -> Self {
         // The simulated motor is the identified one: Table 1, as the
         // `paper` preset states it (`master.plant`).
-        let table1 = teleop_common::config::Config::preset("paper")
-            .map(|c| c.master.plant)
-            .expect("the built-in `paper` preset loads (tested in teleop-common)");
+        let table1 = &crate::table1().master.plant;
         Self {
             inertia_kg_m2: table1.inertia,
             damping_n_m_s_per_rad: table1.damping,

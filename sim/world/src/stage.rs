@@ -29,9 +29,7 @@ use serde::{Deserialize, Serialize};
 /// preset states it (`slave.plant`: ms [kg], bs [N s/m], ks [N/m]); the
 /// truth's defaults are set off it.
 pub fn nominal_plant() -> teleop_common::config::LinearImpedance {
-    teleop_common::config::Config::preset("paper")
-        .map(|c| c.slave.plant)
-        .expect("the built-in `paper` preset loads (tested in teleop-common)")
+    crate::table1().slave.plant
 }
 /// Most creep elements a stage has.
 pub const MAX_CREEP_ELEMENTS: usize = 4;
