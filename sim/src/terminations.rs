@@ -810,9 +810,14 @@ impl Lab {
         // The handshake's T and its check, or the same check at --delay;
         // with the passivity layer the check is at the loops' own hold
         // only (DESIGN eq. 13.12), T still sets the delayed cases.
+        // The zero round trip's certificate is the one the handshake's T
+        // comes from (no measured round trip raises it): made once, kept
+        // for the cases at zero.
+        let mut kept = Vec::new();
         let (certified_delay_s, stability, as_built) = match request.delay_s {
             None => {
-                let c = cfg.certify(None).map_err(RunError::from)?;
+                let c = base.certificate()?;
+                kept.push(((base.t1_s + base.t2_s).to_bits(), c.clone()));
                 (c.certified_delay_s, c.report, c.as_built)
             }
             Some(t) => {
@@ -855,7 +860,7 @@ impl Lab {
             stability,
             as_built,
             rule: Rule::default(),
-            certificates: Mutex::new(Vec::new()),
+            certificates: Mutex::new(kept),
             parked: ParkCache::default(),
         };
         // Every case must leave a quiet part to judge.
