@@ -24,15 +24,6 @@ fn setup(args: Args, logs: LogRouter) -> anyhow::Result<ClientSetup> {
         std::io::stdin().is_terminal(),
     )?;
     let (cfg, cfg_name) = args.load_config()?;
-    // DESIGN §13: the live master loop does not feed the slave's energies
-    // to the passivity layer yet; refused as bad input (exit 2) by name.
-    if cfg.passivity.mode == teleop_common::config::PassivityMode::Tdpa {
-        anyhow::bail!(
-            "passivity.mode = tdpa is not supported by the live client yet (the live loops do \
-             not exchange the ports' energies, DESIGN §13); it runs offline only (teleop-sim \
-             run, terminations): use passivity.mode = off"
-        );
-    }
     let script = match &args.script {
         Some(path) => {
             let text = std::fs::read_to_string(path)

@@ -11,6 +11,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
+use teleop_common::control::passivity::PassivityState;
 use teleop_common::protocol::link::HeaderBuilder;
 use teleop_common::protocol::{HoldCause, MasterState, ServerState, SlaveState};
 use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
@@ -61,6 +62,9 @@ pub struct ClientSnapshot {
     pub task_done: bool,
     /// The loop ended.
     pub finished: bool,
+    /// The passivity layer of the session (DESIGN §13); None with
+    /// `passivity.mode = off`.
+    pub passivity: Option<PassivityState>,
 }
 
 /// When and why the loop declared the slave stream lost.
@@ -210,6 +214,9 @@ impl<D: ClientDevice> MasterLoop<D> {
             self.token = token;
             self.headers.reset();
             self.fe_received_n = None;
+            // Its energies count from zero, as the slave's do from its
+            // engagement (DESIGN §13, per session).
+            self.site.begin_session();
             if token == 0 {
                 self.watch.stop();
             } else {
@@ -230,6 +237,10 @@ impl<D: ClientDevice> MasterLoop<D> {
         if let Some(r) = self.io.slave_rx.take_new() {
             let m = &r.msg;
             if m.session_token == self.token && token != 0 {
+                // The session in force only: authentic under its key (the
+                // subscriber), its token, in sequence, energies validated by
+                // the codec (a failing message is dropped, `rejected`).
+                self.site.receive_energy(m.energy);
                 self.headers.on_peer_message(&m.header, r.received_at_s);
                 self.watch.on_fresh(r.received_at_s);
                 self.fe_received_n = Some(m.force_n);
@@ -284,6 +295,7 @@ impl<D: ClientDevice> MasterLoop<D> {
         s.rendered_force_n = out.rendered_force_n;
         s.torque_nm = torque;
         s.refused_samples = self.site.refused();
+        s.passivity = self.site.passivity_state();
         if s.puncture_felt_s.is_none() {
             // Device time starts with the loop: one period per tick.
             s.puncture_felt_s = self.device.puncture_felt_s();
@@ -315,7 +327,9 @@ impl<D: ClientDevice> MasterLoop<D> {
                 pest_n: None,
                 state: s.server_state.map(state_code),
                 true_position_m: None,
-            });
+                ..Row::default()
+            }
+            .with_passivity(s.passivity.as_ref()));
         }
         if tick.index.is_multiple_of(self.p.link_every) || stop {
             self.io.snapshot_tx.write(*s);

@@ -153,11 +153,13 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     summary.accept = Some(accept.public());
     summary.sessions_accepted = 1;
     info!(
-        "handshake accepted: T = {:.3} ms certified, eta_min = {:.4}, slave at {} Hz, link at {} Hz",
+        "handshake accepted: T = {:.3} ms certified, eta_min = {:.4}, slave at {} Hz, link at {} Hz; \
+         guarantee: {}",
         accept.certified_delay_s * 1e3,
         accept.eta_min,
         accept.slave_rate_hz,
-        accept.link_rate_hz
+        accept.link_rate_hz,
+        accept.public().guarantee_text()
     );
     // Slave states tagged with the session's key are taken from now on:
     // the server proves itself through them.

@@ -356,9 +356,11 @@ impl Session<'_> {
                     }
                     Ok((Outcome::Reply(HandshakeReply::Accept(a)), _)) => {
                         info!(
-                            "new session accepted: T = {:.3} ms certified, eta_min = {:.4}",
+                            "new session accepted: T = {:.3} ms certified, eta_min = {:.4}; \
+                             guarantee: {}",
                             a.certified_delay_s * 1e3,
-                            a.eta_min
+                            a.eta_min,
+                            a.public().guarantee_text()
                         );
                         self.io.session_keys.install(
                             a.session_token,
@@ -463,6 +465,7 @@ impl Session<'_> {
                 driver: Some(self.summary.driver.clone()),
                 message: self.snap.link_lost.map(|l| l.why()),
                 recording: self.io.record.as_ref().and_then(|r| r.status_text()),
+                passivity: self.snap.passivity,
             };
             if let Err(e) = publish_status(&self.io.status_pub, &status).await {
                 warn!("status: {e:#}");

@@ -8,7 +8,7 @@ use std::io::{self, Write};
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
 use teleop_common::protocol::{HoldCause, ServerState};
 pub use teleop_common::report::{ClientSummary, HandshakeOutcome, RecordInfo};
-use teleop_net::summary_text::{link_line, loop_line, opt, record_line};
+use teleop_net::summary_text::{link_line, loop_line, opt, passivity_line, record_line};
 
 /// The session's end into the summary: the loop's last snapshot and
 /// timing, the slave-state stream as the subscriber saw it.
@@ -33,6 +33,7 @@ pub fn ended(
     s.puncture_felt_s = snap.puncture_felt_s;
     s.task_done = snap.task_done;
     s.refused_samples = snap.refused_samples;
+    s.passivity = snap.passivity;
     s.ended_held = ended_held(snap);
 }
 
@@ -69,7 +70,8 @@ pub fn print_text(s: &ClientSummary, out: &mut dyn Write) -> io::Result<()> {
             a.eta_min,
             opt(s.probe_rtt_p50_s, 1e6, "us"),
             opt(s.probe_rtt_p99_s, 1e6, "us")
-        )?,
+        )
+        .and_then(|()| writeln!(out, "  guarantee: {}", a.guarantee_text()))?,
         (HandshakeOutcome::Refused, _) => writeln!(
             out,
             "  handshake: REFUSED: {}",
@@ -119,6 +121,9 @@ pub fn print_text(s: &ClientSummary, out: &mut dyn Write) -> io::Result<()> {
             "  slave stream lost in {} session(s); last: {l}",
             s.link_losses
         )?;
+    }
+    if let Some(p) = &s.passivity {
+        writeln!(out, "{}", passivity_line(p))?;
     }
     if let Some(r) = &s.record {
         writeln!(out, "{}", record_line(r))?;

@@ -263,26 +263,7 @@ impl Default for RecordConfig {
     }
 }
 
-/// Whether the channel runs the time-domain passivity layer (DESIGN §13).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PassivityMode {
-    /// No layer: the certificate covers the whole round trip (DESIGN §9).
-    #[default]
-    Off,
-    /// Energy observers and passivity controllers at both ports; the
-    /// certificate covers only the loops' own sample-and-hold (eq. 13.12).
-    Tdpa,
-}
-
-impl std::fmt::Display for PassivityMode {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            PassivityMode::Off => "off",
-            PassivityMode::Tdpa => "tdpa",
-        })
-    }
-}
+pub use crate::control::passivity::PassivityMode;
 
 /// `[passivity]`: the time-domain passivity layer (DESIGN §13). Optional in
 /// a file; every bound has a default sized in §13 (eqs. 13.13-13.15).
@@ -764,10 +745,7 @@ impl Config {
         &self,
         measured_rtt_p99_s: Option<f64>,
     ) -> Result<crate::protocol::handshake::Certification, crate::stability::StabilityError> {
-        match self.passivity.mode {
-            PassivityMode::Off => self.pair().certify(measured_rtt_p99_s),
-            PassivityMode::Tdpa => self.pair().certify_passive(measured_rtt_p99_s),
-        }
+        self.pair().certify_mode(measured_rtt_p99_s)
     }
 
     /// The client's side of the handshake (DESIGN §9): what this config's
@@ -793,6 +771,7 @@ impl Config {
             master_rate_hz: m.rate_hz,
             link_rate_hz: self.link.rate_hz,
             declared_delay_bound_s: self.link.delay_bound_s,
+            passivity_mode: self.passivity.mode,
         }
     }
 
@@ -814,6 +793,7 @@ impl Config {
             rtt_margin: self.link.rtt_margin,
             watchdog_s: self.link.watchdog_s,
             max_client_delay_s: self.link.max_client_delay_s,
+            passivity_mode: self.passivity.mode,
         }
     }
 

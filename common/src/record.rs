@@ -43,6 +43,44 @@ pub struct Row {
     pub state: Option<u8>,
     /// True stage position (simulation only) [m].
     pub true_position_m: Option<f64>,
+    /// The passivity layer (DESIGN §13; empty with it off, and in records
+    /// made before it): this side's port energies, in and out of the
+    /// channel, since the session began [J, master units] (eq. 13.4).
+    #[serde(default)]
+    pub energy_in_j: Option<f64>,
+    #[serde(default)]
+    pub energy_out_j: Option<f64>,
+    /// The peer's port energies as this side holds them (eq. 13.5) [J].
+    #[serde(default)]
+    pub peer_energy_in_j: Option<f64>,
+    #[serde(default)]
+    pub peer_energy_out_j: Option<f64>,
+    /// Dissipated by this side's passivity controller [J] (eqs. 13.7, 13.11).
+    #[serde(default)]
+    pub dissipated_j: Option<f64>,
+    /// The slave reference's drift (slave only) [m] (eq. 13.9).
+    #[serde(default)]
+    pub drift_m: Option<f64>,
+}
+
+impl Row {
+    /// This row with a side's passivity columns filled from `p` (None: the
+    /// layer is off, the columns stay empty).
+    #[inline]
+    pub fn with_passivity(self, p: Option<&crate::control::passivity::PassivityState>) -> Row {
+        match p {
+            None => self,
+            Some(p) => Row {
+                energy_in_j: Some(p.figures.own.in_j),
+                energy_out_j: Some(p.figures.own.out_j),
+                peer_energy_in_j: Some(p.figures.peer.in_j),
+                peer_energy_out_j: Some(p.figures.peer.out_j),
+                dissipated_j: Some(p.figures.dissipated_j),
+                drift_m: p.drift_m,
+                ..self
+            },
+        }
+    }
 }
 
 pub const STATE_IDLE: u8 = 0;

@@ -9,6 +9,7 @@
 use crate::hysteresis::FitReport;
 use crate::protocol::link::{LinkSummary, LoopTimingSummary};
 use crate::protocol::messages::ConfigDifference;
+use crate::control::passivity::PassivityState;
 use crate::protocol::{HoldCause, PublicAccept};
 use serde::{Deserialize, Serialize};
 
@@ -146,6 +147,12 @@ pub struct ServerSummary {
     pub peak_force_n: Option<f64>,
     /// Last session: the simulated membrane broke this long after engagement [s].
     pub puncture_time_s: Option<f64>,
+    /// Last session: the passivity layer at its end (DESIGN §13): the
+    /// slave port's energies, the master's as received, what the
+    /// admittance dissipated, the drift now and at its largest. None with
+    /// `passivity.mode = off` (never zeros that look measured).
+    #[serde(default)]
+    pub passivity: Option<PassivityState>,
     /// The stage reached the safe position and 0 V before the loop ended.
     pub ramped_down: bool,
     /// The slave loop panicked with this message; its safe stop ramped the
@@ -287,6 +294,11 @@ pub struct ClientSummary {
     /// the motor (exit status 70).
     #[serde(default)]
     pub loop_panic: Option<String>,
+    /// Last session: the passivity layer at its end (DESIGN §13): the
+    /// handle port's energies, the slave's as received, what the damper
+    /// dissipated. None with `passivity.mode = off`.
+    #[serde(default)]
+    pub passivity: Option<PassivityState>,
     pub record: Option<RecordInfo>,
 }
 
@@ -324,6 +336,7 @@ impl ClientSummary {
             link_lost: None,
             ended_held: None,
             loop_panic: None,
+            passivity: None,
             record: None,
         }
     }

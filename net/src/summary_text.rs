@@ -2,6 +2,7 @@
 //! timing and an incoming state stream, in the same words on both sides.
 
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
+use teleop_common::control::passivity::PassivityState;
 use teleop_common::report::RecordInfo;
 
 /// `x * scale` with one decimal and its unit, or `-`.
@@ -81,4 +82,30 @@ mod tests {
         assert!(line.contains("one-way p50 150.0 us"), "{line}");
         assert_eq!(opt(None, 1.0, "Hz"), "-");
     }
+}
+
+/// `  passivity layer: port in/out, peer in/out, dissipated, deficit[, drift
+/// now and peak]` (DESIGN §13), energies in master units [J].
+pub fn passivity_line(p: &PassivityState) -> String {
+    let f = &p.figures;
+    let mut line = format!(
+        "  passivity layer (tdpa): port in {:.3e} J out {:.3e} J; peer in {:.3e} J out {:.3e} J; \
+         dissipated {:.3e} J, deficit {:.3e} J ({} samples acted, {} at the bound)",
+        f.own.in_j,
+        f.own.out_j,
+        f.peer.in_j,
+        f.peer.out_j,
+        f.dissipated_j,
+        f.deficit_j,
+        f.active_samples,
+        f.bounded_samples
+    );
+    if let (Some(d), Some(peak)) = (p.drift_m, p.drift_peak_m) {
+        line.push_str(&format!(
+            "; drift {:.3} um (peak {:.3} um)",
+            d * 1e6,
+            peak * 1e6
+        ));
+    }
+    line
 }

@@ -409,6 +409,8 @@ async fn probes_and_handshake_queries_are_answered() {
                     eta_min: 1.1,
                     max_delay_s: Some(0.05),
                     measured_rtt_p99_s: r.measured_rtt_p99_s,
+                    guarantee: teleop_common::protocol::Guarantee::Llewellyn,
+                    checked_delay_s: 0.0,
                 }),
                 Err((_, Some(v))) if *v != PROTOCOL_VERSION => {
                     HandshakeReply::Refuse(Refusal::VersionMismatch {
@@ -453,6 +455,7 @@ async fn probes_and_handshake_queries_are_answered() {
         measured_rtt_p99_s: Some(p99),
         allow_unstable: false,
         session_proof: None,
+        passivity_mode: teleop_common::protocol::PassivityMode::Off,
     };
     let reply: HandshakeReply = request(&client, &keys.session, &req, Duration::from_secs(2))
         .await
@@ -527,6 +530,7 @@ async fn matching_times_out_without_subscriber_and_status_travels_as_json() {
         driver: Some("sim".into()),
         message: None,
         recording: None,
+        passivity: None,
     };
     publish_status(&publisher, &status).await.unwrap();
     eventually("status", Duration::from_secs(5), || {

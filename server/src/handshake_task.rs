@@ -306,19 +306,6 @@ fn take_proof(sh: &Shared, req: &HandshakeRequest, token: u64) -> Result<(), Str
     Ok(())
 }
 
-/// Why a live session cannot run this config's passivity layer yet (DESIGN
-/// §13): the live loops do not exchange the ports' energies, and a layer
-/// without the peer's energy would hold the channel shut. None with
-/// `passivity.mode = off`.
-pub fn live_passivity_refusal(cfg: &teleop_common::config::Config) -> Option<String> {
-    (cfg.passivity.mode == teleop_common::config::PassivityMode::Tdpa).then(|| {
-        "this server runs passivity.mode = tdpa, which the live loops do not run yet (they do \
-         not feed the peer's energies to the layer, DESIGN §13); only the offline runner \
-         (teleop-sim run, terminations) runs it: start the server with passivity.mode = off"
-            .to_string()
-    })
-}
-
 async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) -> HandshakeReply {
     let refuse = HandshakeReply::Refuse;
     let req = match &incoming.request {
@@ -345,10 +332,6 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
     if sh.flags.shutdown.load(Ordering::Relaxed) {
         return refuse(Refusal::BadRequest("the server is shutting down".into()));
     }
-    if let Some(why) = live_passivity_refusal(&sh.cfg) {
-        info!("handshake from {id} refused: {why}");
-        return refuse(Refusal::BadRequest(why));
-    }
     // The session this handshake must prove (and may replace), if any.
     let in_force = session_in_force(sh);
     if let Some((holder, token)) = &in_force {
@@ -366,6 +349,12 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         }
     }
     let slave = sh.cfg.slave_side();
+    // The channel first: with the passivity layer on one side only, no
+    // certificate covers the pair (DESIGN §13).
+    if let Err(r) = handshake::check_same_passivity(&slave, req) {
+        info!("handshake from {id} refused: {r}");
+        return refuse(r);
+    }
     if let Err(r) = handshake::check_same_config(&sh.cfg.master_side(), req) {
         return refuse(r);
     }
@@ -513,27 +502,14 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         server_rtt_p99_s: server_p99,
         unstable_override: cert.unstable_override,
     });
+    let accept = cert.accept(token, key, &sh.server_id);
     info!(
-        "handshake from {id} accepted: T = {:.3} ms, eta_min = {:.4}, watchdog {:.1} ms",
+        "handshake from {id} accepted: T = {:.3} ms, eta_min = {:.4}, watchdog {:.1} ms; \
+         guarantee: {}",
         t * 1e3,
         cert.eta_min(),
-        cert.watchdog_s() * 1e3
+        cert.watchdog_s() * 1e3,
+        accept.public().guarantee_text()
     );
-    HandshakeReply::Accept(cert.accept(token, key, &sh.server_id))
-}
-
-#[cfg(test)]
-mod passivity_tests {
-    use super::live_passivity_refusal;
-    use teleop_common::config::Config;
-
-    #[test]
-    fn a_server_with_the_passivity_layer_refuses_naming_the_key() {
-        let off = Config::preset("loopback").unwrap();
-        assert_eq!(live_passivity_refusal(&off), None);
-        let on = off.with_overrides(&["passivity.mode=tdpa".into()]).unwrap();
-        let why = live_passivity_refusal(&on).unwrap();
-        assert!(why.contains("passivity.mode = tdpa"), "{why}");
-        assert!(why.len() <= teleop_common::protocol::MAX_TEXT_LEN, "{why}");
-    }
+    HandshakeReply::Accept(accept)
 }

@@ -158,5 +158,6 @@ pub fn build_status(sh: &Shared, timing: &LoopTimingSummary, over: Option<PeerSt
         driver: Some(sh.driver.clone()),
         message: Some(message),
         recording: sh.record.get().and_then(|r| r.status_text()),
+        passivity: snap.and_then(|s| s.passivity),
     }
 }

@@ -20,6 +20,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use teleop_common::config::Config;
+use teleop_common::control::passivity::PassivityState;
 use teleop_common::device::StageSensors;
 use teleop_common::hysteresis::PiCompensator;
 use teleop_common::protocol::link::HeaderBuilder;
@@ -106,6 +107,9 @@ pub struct Snapshot {
     /// Master messages of another token that reached the loop (sent before
     /// a session switch).
     pub stale_messages: u64,
+    /// The passivity layer of the current (or last) session (DESIGN §13);
+    /// None with `passivity.mode = off`.
+    pub passivity: Option<PassivityState>,
 }
 
 /// What the loop hands over when it ends.
@@ -308,7 +312,9 @@ impl<D: ServerStage> SlaveLoop<D> {
                 pest_n: Some(self.pest_n),
                 state: Some(state_code(state)),
                 true_position_m: self.stage.true_position_m(),
-            });
+                ..Row::default()
+            }
+            .with_passivity(self.site.passivity_state().as_ref()));
         }
         let snap = self.snapshot(now, t, &sensors, state, cause);
         if tick.index.is_multiple_of(self.p.link_every) || flow == Flow::Stop {
@@ -428,6 +434,12 @@ impl<D: ServerStage> SlaveLoop<D> {
             self.stale += 1;
             return None;
         }
+        // Only the session in force reaches here: authentic under its key
+        // (the subscriber), its token (above), in sequence, and validated
+        // by the codec (finite energies in [0, 1e12] J; a failing message
+        // is dropped and counted `rejected`). Its energies are the master
+        // port's of this session (DESIGN eq. 13.5).
+        self.site.receive_energy(m.energy);
         self.headers.on_peer_message(&m.header, r.received_at_s);
         self.last_master_rx_s = Some(r.received_at_s);
         self.round_trip.on_message(&m.header, r.received_at_s);
@@ -524,6 +536,7 @@ impl<D: ServerStage> SlaveLoop<D> {
             refused_samples: self.site.refused(),
             expired_engagements: self.expired,
             stale_messages: self.stale,
+            passivity: self.site.passivity_state(),
         }
     }
 

@@ -4,7 +4,9 @@
 //!
 //! Shown: the state and why (hold cause), who holds the rig; the loop rate,
 //! overruns and period p99; the link's round trip, rate and losses, and the
-//! certified delay; the stage position, reference, force Fe and voltage.
+//! certified delay; the stage position, reference, force Fe and voltage;
+//! with the passivity layer (DESIGN §13) a fifth line: the ports' energies,
+//! what the admittance dissipated and the reference's drift.
 //!
 //! Log lines and the view share stderr: [`StatusView`] is also the
 //! `tracing` writer, so a log line first erases the view, is written, and
@@ -83,7 +85,7 @@ pub fn format_view(i: &ViewInputs) -> Vec<String> {
         ),
         None => (None, None, None, None, None),
     };
-    vec![
+    let mut lines = vec![
         format!(
             "teleop-server rig {} t {}: {state}",
             i.rig,
@@ -112,7 +114,21 @@ pub fn format_view(i: &ViewInputs) -> Vec<String> {
             opt(fe, 1e3, 3, "mN"),
             opt(v, 1.0, 2, "V"),
         ),
-    ]
+    ];
+    if let Some(p) = i.snap.and_then(|s| s.passivity) {
+        let f = &p.figures;
+        lines.push(format!(
+            "  tdpa in {:.3e} out {:.3e} J | master in {:.3e} out {:.3e} J | dissipated {:.3e} J | drift {} (peak {})",
+            f.own.in_j,
+            f.own.out_j,
+            f.peer.in_j,
+            f.peer.out_j,
+            f.dissipated_j,
+            opt(p.drift_m, 1e6, 3, "um"),
+            opt(p.drift_peak_m, 1e6, 3, "um"),
+        ));
+    }
+    lines
 }
 
 /// The view's lines as one plain line.
@@ -277,6 +293,7 @@ mod tests {
             refused_samples: 0,
             expired_engagements: 0,
             stale_messages: 0,
+            passivity: None,
         }
     }
 
@@ -338,6 +355,40 @@ mod tests {
             certified_delay_s: None,
         });
         assert!(none[0].contains("starting") && none[3].contains("xs -"));
+        assert_eq!(none.len(), 4, "no layer line with the layer off");
+    }
+
+    #[test]
+    fn with_the_passivity_layer_a_fifth_line_shows_energies_and_drift() {
+        let mut layer = teleop_common::control::passivity::PassivityState {
+            drift_m: Some(-1.25e-6),
+            drift_peak_m: Some(3.5e-6),
+            ..Default::default()
+        };
+        layer.figures.own.in_j = 2.5e-3;
+        layer.figures.peer.in_j = 4e-3;
+        layer.figures.dissipated_j = 1.5e-4;
+        let s = Snapshot {
+            passivity: Some(layer),
+            ..snap(ServerState::Engaged, None)
+        };
+        let lines = format_view(&ViewInputs {
+            rig: "r",
+            snap: Some(&s),
+            timing: &LoopTimingSummary::default(),
+            link: &LinkSummary::default(),
+            holder: Some("op-1"),
+            certified_delay_s: None,
+        });
+        assert_eq!(lines.len(), 5, "{lines:?}");
+        for want in [
+            "tdpa in 2.500e-3 out 0.000e0 J",
+            "master in 4.000e-3",
+            "dissipated 1.500e-4 J",
+            "drift -1.250 um (peak 3.500 um)",
+        ] {
+            assert!(lines[4].contains(want), "missing {want:?} in {}", lines[4]);
+        }
     }
 
     #[test]

@@ -10,7 +10,7 @@ use teleop_common::protocol::link::LoopTimingSummary;
 pub use teleop_common::report::{
     HandshakeCounts, ModelOrigin, RecordInfo, Rejected, ServerSummary, SessionRecord,
 };
-use teleop_net::summary_text::{link_line, loop_line, opt, record_line};
+use teleop_net::summary_text::{link_line, loop_line, opt, passivity_line, record_line};
 
 /// What the wiring hands over at the end, beside the shared state (whose
 /// `latest` holds the loop's last snapshot by then).
@@ -84,6 +84,7 @@ pub fn build(sh: &Shared, end: Ending) -> ServerSummary {
         puncture_time_s: last.and_then(|s| s.session.puncture_after_engagement_s()),
         ramped_down: fin.as_ref().is_some_and(|f| f.ramped_down),
         hold_alarms: last.map_or(0, |s| s.hold_alarms),
+        passivity: last.and_then(|s| s.passivity),
         loop_panic,
         record,
     }
@@ -149,6 +150,9 @@ pub fn print_text(s: &ServerSummary, out: &mut dyn Write) -> io::Result<()> {
         s.rejected.probe_queries,
         s.rejected.refused_samples
     )?;
+    if let Some(p) = &s.passivity {
+        writeln!(out, "{}", passivity_line(p))?;
+    }
     if let Some(r) = &s.record {
         writeln!(out, "{}", record_line(r))?;
     }

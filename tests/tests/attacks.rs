@@ -271,7 +271,7 @@ struct Captured {
 }
 
 /// A third Zenoh peer on the rig, listening to everything under
-/// `teleop/@v4/t/**` (others' publications only: its own are not
+/// `teleop/@v5/t/**` (others' publications only: its own are not
 /// captured). With `echo` set, every master frame is handed on as it comes.
 struct Attacker {
     z: zenoh::Session,

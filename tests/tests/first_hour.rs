@@ -62,12 +62,6 @@ fn bad_input_is_exit_2_and_named_on_every_binary() {
             vec!["--rt-priority", "100"],
             "--rt-priority",
         ),
-        // DESIGN §13: the live loops do not run the passivity layer yet.
-        (
-            "teleop-client",
-            vec!["--set", "passivity.mode=tdpa"],
-            "passivity.mode = tdpa",
-        ),
     ];
     for (bin_name, args, named) in cases {
         let end = run(bin_name, &args);

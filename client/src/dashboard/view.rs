@@ -459,6 +459,8 @@ mod tests {
             eta_min: 1.0123,
             max_delay_s: Some(0.05),
             measured_rtt_p99_s: Some(3e-4),
+            guarantee: teleop_common::protocol::Guarantee::Llewellyn,
+            checked_delay_s: 0.0102,
         }
     }
 

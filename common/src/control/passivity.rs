@@ -11,6 +11,27 @@
 
 use super::{non_negative, positive, ControlError};
 
+/// Whether the channel runs the time-domain passivity layer (DESIGN §13).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PassivityMode {
+    /// No layer: the certificate covers the whole round trip (DESIGN §9).
+    #[default]
+    Off,
+    /// Energy observers and passivity controllers at both ports; the
+    /// certificate covers only the loops' own sample-and-hold (eq. 13.12).
+    Tdpa,
+}
+
+impl std::fmt::Display for PassivityMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            PassivityMode::Off => "off",
+            PassivityMode::Tdpa => "tdpa",
+        })
+    }
+}
+
 /// The layer's parameters, validated once ([`PassivityParams::validate`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PassivityParams {
@@ -74,7 +95,7 @@ impl PortEnergy {
 }
 
 /// What one side's controller did, for records and summaries.
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct PassivityFigures {
     /// This port's cumulative energies [J, master units].
     pub own: PortEnergy,
@@ -88,6 +109,42 @@ pub struct PassivityFigures {
     pub active_samples: u64,
     /// Samples at which its bound stopped it short.
     pub bounded_samples: u64,
+}
+
+impl PassivityFigures {
+    /// Every figure finite and >= 0 (what a status or summary may carry).
+    pub fn is_valid(&self) -> bool {
+        [
+            self.own.in_j,
+            self.own.out_j,
+            self.peer.in_j,
+            self.peer.out_j,
+            self.dissipated_j,
+            self.deficit_j,
+        ]
+        .iter()
+        .all(|v| v.is_finite() && *v >= 0.0)
+    }
+}
+
+/// One site's layer as a status, a snapshot or a summary shows it: its
+/// figures and, at the slave, the reference's drift (DESIGN §13).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct PassivityState {
+    pub figures: PassivityFigures,
+    /// The slave reference's drift now [m]; None at the master.
+    pub drift_m: Option<f64>,
+    /// Its largest |value| in the session [m]; None at the master.
+    pub drift_peak_m: Option<f64>,
+}
+
+impl PassivityState {
+    /// Finite figures, non-negative energies (see [`PassivityFigures::is_valid`]).
+    pub fn is_valid(&self) -> bool {
+        self.figures.is_valid()
+            && self.drift_m.is_none_or(f64::is_finite)
+            && self.drift_peak_m.is_none_or(|d| d.is_finite() && d >= 0.0)
+    }
 }
 
 /// The handle's side: observer and bounded variable damper (eqs. 13.6-13.7).
@@ -108,6 +165,13 @@ impl MasterPassivity {
 
     pub fn figures(&self) -> &PassivityFigures {
         &self.f
+    }
+
+    /// A new session: its energies count from zero on both sides (the
+    /// slave's from its engagement), so no energy of an earlier session
+    /// pays for this one's output (DESIGN §13, per session).
+    pub fn begin_session(&mut self) {
+        self.f = PassivityFigures::default();
     }
 
     /// The slave port's energies as a message reports them.
@@ -201,9 +265,12 @@ impl SlavePassivity {
     }
 
     /// A session starts: no drift; the next sample's reference is the
-    /// first (no increment).
+    /// first (no increment); its energies and figures count from zero, as
+    /// the master's do from its Accept (DESIGN §13, per session).
     pub fn engage(&mut self) {
+        self.f = PassivityFigures::default();
         self.drift_m = 0.0;
+        self.drift_peak_m = 0.0;
         self.last_reference_m = None;
     }
 

@@ -246,6 +246,7 @@ mod tests {
                 counter: 3,
                 tag: [0xA5; crate::protocol::auth::TAG_BYTES],
             }),
+            passivity_mode: PassivityMode::Tdpa,
         }
     }
 
@@ -267,6 +268,8 @@ mod tests {
             eta_min: 1.02,
             max_delay_s: Some(0.012),
             measured_rtt_p99_s: None,
+            guarantee: Guarantee::PassivityLayer,
+            checked_delay_s: 0.0002,
         })
     }
 
@@ -288,6 +291,10 @@ mod tests {
                 suggestions: vec!["raise master damping b̄m".into(), "lower k̄s".into()],
             }),
             HandshakeReply::Refuse(Refusal::BadRequest("client_id is empty".into())),
+            HandshakeReply::Refuse(Refusal::PassivityMismatch {
+                client: PassivityMode::Tdpa,
+                server: PassivityMode::Off,
+            }),
         ]
     }
 
@@ -314,6 +321,7 @@ mod tests {
             driver: Some("sim".into()),
             message: Some("ok".into()),
             recording: None,
+            passivity: None,
         }
     }
 
@@ -357,6 +365,24 @@ mod tests {
         assert!(stopped.validate().is_ok());
         let bad = Status {
             recording: Some("x".repeat(crate::protocol::messages::MAX_TEXT_LEN + 1)),
+            ..status()
+        };
+        assert!(bad.validate().is_err());
+        // And `passivity`: absent reads as None; a NaN energy is refused.
+        let mut v = serde_json::to_value(status()).unwrap();
+        v.as_object_mut().unwrap().remove("passivity");
+        assert_eq!(serde_json::from_value::<Status>(v).unwrap(), status());
+        let mut layer = PassivityState::default();
+        layer.figures.dissipated_j = 1e-6;
+        layer.drift_m = Some(-2e-6);
+        let on = Status {
+            passivity: Some(layer),
+            ..status()
+        };
+        assert!(on.validate().is_ok());
+        layer.figures.peer.in_j = f64::NAN;
+        let bad = Status {
+            passivity: Some(layer),
             ..status()
         };
         assert!(bad.validate().is_err());

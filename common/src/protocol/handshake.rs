@@ -21,8 +21,9 @@
 use super::auth::{Authenticator, SessionKey};
 use super::codec::{encode_to_vec, CodecError};
 use super::messages::{
-    ConfigDifference, HandshakeAccept, HandshakeRequest, MasterImpedance, MasterPlant, Refusal,
-    SessionProof, SlaveImpedance, MAX_SUGGESTIONS, MAX_TEXT_LEN, PROTOCOL_VERSION,
+    ConfigDifference, Guarantee, HandshakeAccept, HandshakeRequest, MasterImpedance, MasterPlant,
+    PassivityMode, Refusal, SessionProof, SlaveImpedance, MAX_SUGGESTIONS, MAX_TEXT_LEN,
+    PROTOCOL_VERSION,
 };
 use crate::control::filter::FilterSpec;
 use crate::control::master::MasterParams;
@@ -59,6 +60,8 @@ pub struct MasterSide {
     pub link_rate_hz: f64,
     /// Round trip T1 + T2 the operator declares [s].
     pub declared_delay_bound_s: f64,
+    /// The channel the client runs (`passivity.mode`, DESIGN §13).
+    pub passivity_mode: PassivityMode,
 }
 
 impl MasterSide {
@@ -74,6 +77,7 @@ impl MasterSide {
             master_rate_hz: req.master_rate_hz,
             link_rate_hz: req.link_rate_hz,
             declared_delay_bound_s: req.declared_delay_bound_s,
+            passivity_mode: req.passivity_mode,
         }
     }
 
@@ -123,6 +127,7 @@ impl MasterSide {
             measured_rtt_p99_s,
             allow_unstable: false,
             session_proof: None,
+            passivity_mode: self.passivity_mode,
         }
     }
 }
@@ -193,6 +198,8 @@ pub struct SlaveSide {
     /// Largest delay bound or measured round trip a client may claim [s]
     /// ([`check_delay_claims`]).
     pub max_client_delay_s: f64,
+    /// The channel the server runs (`passivity.mode`, DESIGN §13).
+    pub passivity_mode: PassivityMode,
 }
 
 /// A master side and a slave side together: what the two sites run.
@@ -393,6 +400,20 @@ impl Pair {
         self.certify_at(t, self.local_hold_delay_s(), measured_rtt_p99_s)
     }
 
+    /// The certificate of this pair's channel: [`Pair::certify`] with
+    /// `passivity.mode = off`, [`Pair::certify_passive`] with the layer.
+    /// The sides' modes must agree ([`check_same_passivity`]); the
+    /// server's decides.
+    pub fn certify_mode(
+        &self,
+        measured_rtt_p99_s: Option<f64>,
+    ) -> Result<Certification, StabilityError> {
+        match self.slave.passivity_mode {
+            PassivityMode::Off => self.certify(measured_rtt_p99_s),
+            PassivityMode::Tdpa => self.certify_passive(measured_rtt_p99_s),
+        }
+    }
+
     fn certify_at(
         &self,
         t: f64,
@@ -413,11 +434,12 @@ impl Pair {
     }
 
     /// The stability part of the decision (DESIGN §9, eq. 9.4): Accept if the
-    /// pair is absolutely stable at every delay in [0, T] (or
-    /// `allow_unstable`), else Refuse with the failed condition, the delay
-    /// where it fails, and what to change.
+    /// pair is absolutely stable at every delay in [0, T] (with the
+    /// passivity layer: in [0, T_loc], eq. 13.12) (or `allow_unstable`),
+    /// else Refuse with the failed condition, the delay where it fails,
+    /// and what to change. The refusal names the delay checked.
     pub fn decide(&self, measured_rtt_p99_s: Option<f64>, allow_unstable: bool) -> Decision {
-        let c = match self.certify(measured_rtt_p99_s) {
+        let c = match self.certify_mode(measured_rtt_p99_s) {
             Ok(c) => c,
             Err(e) => {
                 return Decision::Refuse(Refusal::BadRequest(clip(&format!(
@@ -430,9 +452,9 @@ impl Pair {
                 eta_min: c.report.eta_min,
                 omega_at_min_rad_s: c.report.omega_at_min_rad_s,
                 max_delay_s: c.max_delay_s,
-                certified_delay_s: c.certified_delay_s,
+                certified_delay_s: c.checked_delay_s,
                 failed_condition: describe_at(c.report.failed_condition, c.report.delay_at_min_s),
-                suggestions: suggestions(&self.two_port(), c.certified_delay_s),
+                suggestions: suggestions(&self.two_port(), c.checked_delay_s),
             });
         }
         if let (Some(failed), false) = (c.as_built.failed, allow_unstable) {
@@ -449,7 +471,7 @@ impl Pair {
                 eta_min: a.eta_min,
                 omega_at_min_rad_s: Some(at),
                 max_delay_s: c.max_delay_s,
-                certified_delay_s: c.certified_delay_s,
+                certified_delay_s: c.checked_delay_s,
                 failed_condition: clip(&format!(
                     "{} (at {:.1} Hz; the ideal two-port passes)",
                     failed.describe(),
@@ -509,6 +531,10 @@ impl Certificate {
     pub fn watchdog_s(&self) -> f64 {
         self.pair.watchdog_s(self.certified_delay_s())
     }
+    /// What the session's stability rests on (DESIGN §9, §13).
+    pub fn guarantee(&self) -> Guarantee {
+        Guarantee::of_mode(self.pair.slave.passivity_mode)
+    }
 
     /// The Accept message for session `token`, keyed `key`, from server
     /// instance `server_id`.
@@ -527,6 +553,8 @@ impl Certificate {
             eta_min: self.eta_min(),
             max_delay_s: self.max_delay_s(),
             measured_rtt_p99_s: self.certification.measured_rtt_p99_s,
+            guarantee: self.guarantee(),
+            checked_delay_s: self.certification.checked_delay_s,
         }
     }
 }
@@ -610,6 +638,21 @@ pub fn check_same_config(expected: &MasterSide, req: &HandshakeRequest) -> Resul
     }
 }
 
+/// Both sites must run the same channel (DESIGN §13): the passivity layer
+/// needs its observers and controllers at both ports, and a Llewellyn
+/// certificate checked at T_loc covers nothing without them. Refused
+/// naming both modes and the key, before any probe or check.
+pub fn check_same_passivity(slave: &SlaveSide, req: &HandshakeRequest) -> Result<(), Refusal> {
+    if req.passivity_mode == slave.passivity_mode {
+        Ok(())
+    } else {
+        Err(Refusal::PassivityMismatch {
+            client: req.passivity_mode,
+            server: slave.passivity_mode,
+        })
+    }
+}
+
 /// The position scale the client multiplies its angle with must be the one
 /// the slave uses (the slave turns the received angle into its reference
 /// with its own kp); the refusal names the config key.
@@ -658,6 +701,9 @@ pub fn evaluate(
     allow_unstable: bool,
 ) -> Decision {
     if let Err(r) = check_version(req.protocol_version) {
+        return Decision::Refuse(r);
+    }
+    if let Err(r) = check_same_passivity(slave, req) {
         return Decision::Refuse(r);
     }
     if let Err(r) = check_scaling(slave, req) {

@@ -22,7 +22,7 @@ use std::fmt;
 pub use super::keys::PROTOCOL_VERSION;
 pub use super::link::header::Header;
 pub use super::validate::{MAX_DELAY_S, MAX_RATE_HZ};
-pub use crate::control::passivity::PortEnergy;
+pub use crate::control::passivity::{PassivityMode, PassivityState, PortEnergy};
 
 /// Longest free-text field (failed condition, suggestion, status message) [bytes].
 pub const MAX_TEXT_LEN: usize = 512;
@@ -345,6 +345,9 @@ pub struct HandshakeRequest {
     /// While a session is engaged or its holder alive, a new handshake is
     /// refused unless it proves that session's key (DESIGN §8.4).
     pub session_proof: Option<SessionProof>,
+    /// The channel the client runs (`passivity.mode`, DESIGN §13): the
+    /// server refuses one that is not its own. Since protocol 5.
+    pub passivity_mode: PassivityMode,
 }
 
 /// Proof that a handshake comes from the holder of the session `token`:
@@ -441,6 +444,59 @@ pub struct HandshakeAccept {
     pub max_delay_s: Option<f64>,
     /// Round-trip p99 the certificate took into account [s], if measured.
     pub measured_rtt_p99_s: Option<f64>,
+    /// What keeps the session stable (DESIGN §9, §13). Since protocol 5.
+    pub guarantee: Guarantee,
+    /// The round trip Llewellyn's check was passed at [s]:
+    /// `certified_delay_s` for [`Guarantee::Llewellyn`], the loops' own
+    /// hold T_loc (eq. 13.12) for [`Guarantee::PassivityLayer`].
+    pub checked_delay_s: f64,
+}
+
+/// Which argument an Accept rests on (DESIGN §9, §13).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Guarantee {
+    /// `passivity.mode = off`: the two-port is absolutely stable
+    /// (Llewellyn, ideal and as built) at every round trip up to T (eq. 9.4).
+    Llewellyn,
+    /// `passivity.mode = tdpa`: the passivity layer keeps the channel
+    /// passive at any delay, and Llewellyn's check at the loops' own hold
+    /// T_loc makes each site's closed loop passive (eq. 13.12).
+    PassivityLayer,
+}
+
+impl Guarantee {
+    /// The guarantee of a session on `mode`'s channel.
+    pub fn of_mode(mode: PassivityMode) -> Guarantee {
+        match mode {
+            PassivityMode::Off => Guarantee::Llewellyn,
+            PassivityMode::Tdpa => Guarantee::PassivityLayer,
+        }
+    }
+
+    /// In words, with the round trip the check was passed at.
+    pub fn describe(&self, checked_delay_s: f64, certified_delay_s: f64) -> String {
+        match self {
+            Guarantee::Llewellyn => format!(
+                "Llewellyn's absolute stability at every round trip up to T = {:.3} ms",
+                certified_delay_s * 1e3
+            ),
+            Guarantee::PassivityLayer => format!(
+                "passivity layer (tdpa) on the channel at any delay, with Llewellyn's absolute \
+                 stability at the loops' own hold T_loc = {:.3} ms",
+                checked_delay_s * 1e3
+            ),
+        }
+    }
+}
+
+impl fmt::Display for Guarantee {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Guarantee::Llewellyn => "llewellyn",
+            Guarantee::PassivityLayer => "passivity_layer",
+        })
+    }
 }
 
 impl Validate for HandshakeAccept {
@@ -475,7 +531,13 @@ impl Validate for HandshakeAccept {
         })?;
         optional("measured_rtt_p99_s", self.measured_rtt_p99_s, |f, v| {
             in_range(f, v, 0.0, MAX_DELAY_S)
-        })
+        })?;
+        in_range(
+            "checked_delay_s",
+            self.checked_delay_s,
+            0.0,
+            self.certified_delay_s,
+        )
     }
 }
 
@@ -494,6 +556,16 @@ pub struct PublicAccept {
     pub eta_min: f64,
     pub max_delay_s: Option<f64>,
     pub measured_rtt_p99_s: Option<f64>,
+    pub guarantee: Guarantee,
+    pub checked_delay_s: f64,
+}
+
+impl PublicAccept {
+    /// The guarantee in words (what the client prints and records).
+    pub fn guarantee_text(&self) -> String {
+        self.guarantee
+            .describe(self.checked_delay_s, self.certified_delay_s)
+    }
 }
 
 impl HandshakeAccept {
@@ -511,6 +583,8 @@ impl HandshakeAccept {
             eta_min: self.eta_min,
             max_delay_s: self.max_delay_s,
             measured_rtt_p99_s: self.measured_rtt_p99_s,
+            guarantee: self.guarantee,
+            checked_delay_s: self.checked_delay_s,
         }
     }
 }
@@ -547,6 +621,13 @@ pub enum Refusal {
     /// otherwise blame a gain for a file that was not the one meant.
     ConfigMismatch {
         differences: Vec<ConfigDifference>,
+    },
+    /// The two sites run different channels (`passivity.mode`, DESIGN
+    /// §13): a layer on one side only would dissipate with no energy from
+    /// the other, or guard nothing. Since protocol 5.
+    PassivityMismatch {
+        client: PassivityMode,
+        server: PassivityMode,
     },
 }
 
@@ -600,6 +681,7 @@ impl Validate for Refusal {
                 Ok(())
             }
             Refusal::BadRequest(why) => text("bad_request", why, MAX_TEXT_LEN),
+            Refusal::PassivityMismatch { .. } => Ok(()),
             Refusal::ConfigMismatch { differences } => {
                 if differences.is_empty() || differences.len() > MAX_CONFIG_DIFFERENCES {
                     return Err(ValidationError::new(
@@ -671,6 +753,12 @@ impl fmt::Display for Refusal {
                 Ok(())
             }
             Refusal::BadRequest(why) => write!(f, "refused: bad request: {why}"),
+            Refusal::PassivityMismatch { client, server } => write!(
+                f,
+                "refused: the two sites run different channels: passivity.mode = {client} on \
+                 the client, passivity.mode = {server} on the server; load the same config, \
+                 with the same --set passivity.mode, on both sides (no stability check was made)"
+            ),
             Refusal::ConfigMismatch { differences } => {
                 let n = differences.len();
                 write!(
@@ -796,6 +884,12 @@ pub struct Status {
     /// disk): the control goes on without it. Added like `driver`.
     #[serde(default)]
     pub recording: Option<String>,
+    /// The passivity layer of the sender's session (DESIGN §13): its port
+    /// energies, the peer's as received, what its controller dissipated
+    /// and (server) the drift. None with `passivity.mode = off`. Added
+    /// like `driver`.
+    #[serde(default)]
+    pub passivity: Option<PassivityState>,
 }
 
 impl Validate for Status {
@@ -818,6 +912,12 @@ impl Validate for Status {
         }
         if let Some(r) = &self.recording {
             text("recording", r, MAX_TEXT_LEN)?;
+        }
+        if self.passivity.is_some_and(|p| !p.is_valid()) {
+            return Err(ValidationError::new(
+                "passivity",
+                "has a negative or non-finite figure",
+            ));
         }
         Ok(())
     }

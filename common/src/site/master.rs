@@ -3,7 +3,9 @@
 
 use crate::control::filter::StateVariableFilter;
 use crate::control::master::{MasterController, MasterInputs, MasterParams};
-use crate::control::passivity::{MasterPassivity, PassivityFigures, PassivityParams, PortEnergy};
+use crate::control::passivity::{
+    MasterPassivity, PassivityFigures, PassivityParams, PassivityState, PortEnergy,
+};
 use crate::control::sampled::zero_order_hold;
 use crate::control::ControlError;
 use crate::device::{MasterDevice, MasterSensors};
@@ -97,6 +99,23 @@ impl MasterSite {
     /// The passivity layer's figures; None when off.
     pub fn passivity(&self) -> Option<&PassivityFigures> {
         self.passivity.as_ref().map(|pc| pc.figures())
+    }
+
+    /// The layer's figures as a status or summary shows them; None when off.
+    pub fn passivity_state(&self) -> Option<PassivityState> {
+        self.passivity().map(|f| PassivityState {
+            figures: *f,
+            drift_m: None,
+            drift_peak_m: None,
+        })
+    }
+
+    /// A new session (a new Accept): the handle port's energies and the
+    /// slave's as received count from zero (DESIGN §13, per session).
+    pub fn begin_session(&mut self) {
+        if let Some(pc) = &mut self.passivity {
+            pc.begin_session();
+        }
     }
 
     /// One sample. `fe_received_n` is the latest cell force received from the

@@ -25,7 +25,9 @@
 //! ever a voltage step.
 
 use super::ramp::{settled_since, Conditioning, Ramp};
-use crate::control::passivity::{PassivityFigures, PassivityParams, PortEnergy, SlavePassivity};
+use crate::control::passivity::{
+    PassivityFigures, PassivityParams, PassivityState, PortEnergy, SlavePassivity,
+};
 use crate::control::smcpe::{SlaveInputs, SlaveOutputs, SlaveParams, Smcpe};
 use crate::control::ControlError;
 use crate::device::StageSensors;
@@ -230,6 +232,15 @@ impl<C: Compensator> SlaveSite<C> {
     /// The passivity layer's figures; None when off.
     pub fn passivity(&self) -> Option<&PassivityFigures> {
         self.passivity.as_ref().map(|pc| pc.figures())
+    }
+    /// The layer's figures and drift as a status or summary shows them;
+    /// None when off.
+    pub fn passivity_state(&self) -> Option<PassivityState> {
+        self.passivity.as_ref().map(|pc| PassivityState {
+            figures: *pc.figures(),
+            drift_m: Some(pc.drift_m()),
+            drift_peak_m: Some(pc.drift_peak_m()),
+        })
     }
     /// The reference's drift now and its largest |value| [m]; None when off.
     pub fn drift_m(&self) -> Option<(f64, f64)> {

@@ -78,6 +78,7 @@ impl SessionSample {
             pest_n: Some(self.pest_n),
             state: (self.state != u8::MAX).then_some(self.state),
             true_position_m: Some(self.true_position_m),
+            ..Row::default()
         }
     }
 }
@@ -108,6 +109,7 @@ mod tests {
             pest_n: Some(-0.2),
             state: Some(1),
             true_position_m: Some(2.05e-5),
+            ..Row::default()
         };
         let c = Clipped {
             voltage: true,

@@ -922,6 +922,7 @@ impl SlavePart {
                 pest_n: Some(self.pest_n),
                 state: Some(self.state),
                 true_position_m: Some(self.true_position_m),
+                ..Row::default()
             },
             engaged: self.engaged,
             saturated: self.saturated,
