@@ -29,6 +29,7 @@
 
 use crate::record::Row;
 use crate::runner::identification::ModelFit;
+use crate::runner::impaired::LinkImpairment;
 use crate::runner::metrics::ErrorStats;
 use crate::runner::summary::pct_of_samples;
 use crate::runner::{PreparedRun, RunError, RunOutput, RunRequest, Scenario};
@@ -726,6 +727,10 @@ pub struct LabReport {
     pub damping_n_s_per_m: Vec<f64>,
     pub environments: Vec<Environment>,
     pub cases: Vec<CaseReport>,
+    /// The link's impairment every case runs with (`--set run.link.*`),
+    /// absent on a constant-delay link.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub link: Option<LinkImpairment>,
     /// Wall-clock time of the grid [s] (not deterministic).
     pub run_time_s: f64,
 }
@@ -902,6 +907,11 @@ impl Lab {
     }
     pub fn request(&self) -> &LabRequest {
         &self.request
+    }
+    /// The link's impairment of every case (`run.link.*`); None: a
+    /// constant delay.
+    pub fn link(&self) -> Option<&LinkImpairment> {
+        Some(&self.base.settings.link).filter(|l| l.is_impaired())
     }
 
     /// The round trips each termination runs at: 0 and T minus the
@@ -1240,6 +1250,7 @@ impl Lab {
             damping_n_s_per_m: g.damping_n_s_per_m.clone(),
             environments: g.environments.clone(),
             cases,
+            link: self.link().cloned(),
             run_time_s: watch.elapsed().as_secs_f64(),
         })
     }

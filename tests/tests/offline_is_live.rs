@@ -33,6 +33,7 @@ use teleop_server::slave_loop::{
     Snapshot,
 };
 use teleop_sim::runner::link::DelayChannel;
+use teleop_sim::runner::impaired::LinkImpairment;
 use teleop_sim::runner::open_loop::{conditioning, conditioning_peak_v};
 use teleop_sim::runner::{Teleop, TeleopSetup};
 use teleop_world::{SimMaster, SimStage, WorldParams};
@@ -99,6 +100,7 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
         t2_s,
         start_position_m,
         park_s: 1.0,
+        link: &LinkImpairment::default(),
     })
     .unwrap();
     let (dt_slave, dt_master) = offline.periods_s();

@@ -128,6 +128,22 @@ fn print_header(lab: &Lab, out: &mut dyn Write) -> std::io::Result<()> {
             .collect::<Vec<_>>()
             .join(" and ")
     )?;
+    if let Some(l) = lab.link() {
+        let steps: Vec<String> = l
+            .delay_steps
+            .iter()
+            .map(|s| format!("at {} s to {} + {} s", s.at_s, s.t1_s, s.t2_s))
+            .collect();
+        writeln!(
+            out,
+            "link: {}{}, jitter +-{} s each way, loss {}, delay steps: {}",
+            l.proto,
+            if l.reorder { " (reordering)" } else { "" },
+            l.jitter_s,
+            l.loss,
+            if steps.is_empty() { "none".to_string() } else { steps.join(", ") }
+        )?;
+    }
     let s = lab.stability();
     let tolerates = s
         .max_delay_s

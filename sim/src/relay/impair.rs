@@ -1,6 +1,9 @@
 //! What the relay does to each item: the delay, jitter and loss settings
 //! (changeable while it runs) and the per-direction decision "drop it, or
-//! release it at this instant".
+//! release it at this instant". The decision ([`Impairer`]) and the delay
+//! steps ([`DelayStep`]) are pure: the live relay decides on wall-clock
+//! [`Instant`]s, the offline runner (`runner::impaired`) on virtual
+//! nanoseconds, with the same draws for the same seed.
 
 use super::RelayError;
 use rand::{RngExt, SeedableRng};
@@ -171,12 +174,74 @@ pub struct DirParams {
     pub loss: f64,
 }
 
+/// A point in time an item can be released at: the relay's wall clock
+/// ([`Instant`]) or the offline runner's virtual time (integer ns).
+pub trait Stamp: Copy + Ord {
+    /// `self` plus `s` seconds (s >= 0).
+    fn after_s(self, s: f64) -> Self;
+}
+
+impl Stamp for Instant {
+    fn after_s(self, s: f64) -> Self {
+        self + Duration::from_secs_f64(s)
+    }
+}
+
+/// Virtual time in integer nanoseconds (`runner::teleop`'s clock).
+impl Stamp for u64 {
+    fn after_s(self, s: f64) -> Self {
+        self + (s * 1e9).round() as u64
+    }
+}
+
+/// A change of the link's one-way delays during a session: `AT_S:T1_S:T2_S`
+/// (the demo's `--delay-step`, seconds after the client starts; offline,
+/// run time). Items already on the line keep the release they were given.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct DelayStep {
+    /// When the new delays apply [s].
+    pub at_s: f64,
+    pub t1_s: f64,
+    pub t2_s: f64,
+}
+
+impl std::str::FromStr for DelayStep {
+    type Err = String;
+    fn from_str(text: &str) -> Result<Self, String> {
+        let parts: Vec<&str> = text.split(':').collect();
+        let [at, t1, t2] = parts.as_slice() else {
+            return Err(format!(
+                "{text:?}: expected AT_S:T1_S:T2_S (when, then the new one-way delays, in seconds)"
+            ));
+        };
+        let num = |what: &str, v: &str| -> Result<f64, String> {
+            let x: f64 = v
+                .trim()
+                .parse()
+                .map_err(|_| format!("{text:?}: {what} {v:?} is not a number"))?;
+            if x.is_finite() && (0.0..=60.0).contains(&x) {
+                Ok(x)
+            } else {
+                Err(format!(
+                    "{text:?}: {what} {}: must be within 0..=60 s",
+                    v.trim()
+                ))
+            }
+        };
+        Ok(DelayStep {
+            at_s: num("AT_S", at)?,
+            t1_s: num("T1_S", t1)?,
+            t2_s: num("T2_S", t2)?,
+        })
+    }
+}
+
 /// The outcome for one item.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Decision {
+pub enum Decision<T = Instant> {
     Drop,
     Release {
-        at: Instant,
+        at: T,
         /// The release was pushed later than arrival + delay + jitter so the
         /// item does not overtake the previous one.
         order_held: bool,
@@ -185,15 +250,15 @@ pub enum Decision {
 
 /// The per-direction decision state: seeded draws and the last release.
 #[derive(Debug, Clone)]
-pub struct Impairer {
+pub struct Impairer<T = Instant> {
     loss_rng: ChaCha8Rng,
     jitter_rng: ChaCha8Rng,
     /// Keep arrival order (release times never decrease).
     fifo: bool,
-    last_release: Option<Instant>,
+    last_release: Option<T>,
 }
 
-impl Impairer {
+impl<T: Stamp> Impairer<T> {
     pub fn new(seed: u64, dir: Dir, fifo: bool) -> Self {
         let (ls, js) = dir.streams();
         let rng = |stream| {
@@ -213,7 +278,7 @@ impl Impairer {
     /// TCP (and for the end-of-stream mark), where loss never applies. One
     /// loss draw per item whenever loss > 0, so the k-th item's fate depends
     /// only on the seed and k.
-    pub fn decide(&mut self, arrival: Instant, p: DirParams, may_drop: bool) -> Decision {
+    pub fn decide(&mut self, arrival: T, p: DirParams, may_drop: bool) -> Decision<T> {
         if may_drop && p.loss > 0.0 && self.loss_rng.random_bool(p.loss) {
             return Decision::Drop;
         }
@@ -223,7 +288,7 @@ impl Impairer {
             0.0
         };
         let hold_s = (p.delay_s + jitter_s).max(0.0);
-        let mut at = arrival + Duration::from_secs_f64(hold_s);
+        let mut at = arrival.after_s(hold_s);
         let mut order_held = false;
         if self.fifo {
             if let Some(last) = self.last_release {

@@ -7,6 +7,8 @@
 //!   SlaveSite, the link's delay lines);
 //! - [`open_loop`]: the sweep and feedforward experiments;
 //! - [`link`]: one direction of the link (sample-and-hold + delay);
+//! - [`impaired`]: the link with the relay's jitter, delay steps and loss
+//!   (`run.link.*`);
 //! - [`identification`]: the PI model from the simulated sweeps, sweep CSVs;
 //! - [`metrics`], [`summary`]: the figures and summary.json;
 //! - [`figures`]: the PNG plots of a record.
@@ -20,6 +22,7 @@ pub mod clock;
 mod cores;
 pub mod figures;
 pub mod identification;
+pub mod impaired;
 pub mod link;
 pub mod metrics;
 pub mod open_loop;
@@ -38,7 +41,9 @@ use figures::Scales;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
 use session_record::SessionSample;
 use std::path::{Path, PathBuf};
-use summary::{pct_of_samples, Figures, HoldSummary, PassivitySummary, StabilitySummary};
+use summary::{
+    pct_of_samples, Figures, HoldSummary, LinkSummary, PassivitySummary, StabilitySummary,
+};
 use teleop_common::config::{Config, ConfigError};
 use teleop_common::control::ControlError;
 use teleop_common::hysteresis::{HysteresisError, HysteresisModel, IdentifyOptions};
@@ -161,6 +166,7 @@ impl RunRequest {
                 config_sets.push(set.clone());
             }
         }
+        settings.check(self.scenario)?;
         let config = self.config.with_overrides(&config_sets)?;
         let mut world = WorldParams::default();
         for (k, v) in self.scenario.world_defaults(&config) {
@@ -299,7 +305,13 @@ impl PreparedRun {
     ///
     /// [`execute_certified`]: PreparedRun::execute_certified
     pub fn certificate(&self) -> Result<Certification, RunError> {
-        Ok(self.config.certify(Some(self.t1_s + self.t2_s))?)
+        Ok(self.config.certify(Some(self.round_trip_s()))?)
+    }
+
+    /// The round trip the session is certified for: T1 + T2, or with an
+    /// impaired link the largest it can take (`run.link.*`) [s].
+    pub fn round_trip_s(&self) -> f64 {
+        self.settings.link.worst_round_trip_s(self.t1_s, self.t2_s)
     }
 
     /// [`execute_with`](PreparedRun::execute_with) with the certificate
@@ -310,7 +322,7 @@ impl PreparedRun {
         fit: &ModelFit,
         certificate: &Certification,
     ) -> Result<RunOutput, RunError> {
-        let round_trip = self.t1_s + self.t2_s;
+        let round_trip = self.round_trip_s();
         if certificate.measured_rtt_p99_s != Some(round_trip) {
             return Err(RunError::Setting {
                 key: "--t1/--t2".into(),
@@ -361,6 +373,7 @@ impl PreparedRun {
             stability: None,
             needle_travel_after_puncture_um: None,
             passivity: None,
+            link: None,
             realtime_factor: f64::NAN,
             realtime_factor_cpu: f64::NAN,
             loop_threads: None,
@@ -431,6 +444,7 @@ impl PreparedRun {
             t2_s: self.t2_s,
             start_position_m: self.settings.start_position_m,
             park_s: self.settings.park_s,
+            link: &self.settings.link,
         })
     }
 
@@ -442,7 +456,7 @@ impl PreparedRun {
     fn execute_teleop(&self, fit: &ModelFit, cert: &Certification) -> Result<RunOutput, RunError> {
         let cfg = &self.config;
         let hold_s = cfg.pair().exchange_hold_delay_s();
-        let round_trip = self.t1_s + self.t2_s;
+        let round_trip = self.round_trip_s();
         let cert = cert.clone();
         let certified = cert.passes();
         let tolerated_delay_s = cert.max_delay_s;
@@ -519,6 +533,11 @@ impl PreparedRun {
         s.needle_travel_after_puncture_um =
             summary::needle_travel_after_puncture_um(&rows, s.puncture_time_s.is_some());
         s.passivity = PassivitySummary::of(lp.master_site(), lp.slave_site());
+        s.link = lp.link_counts().map(|(m2s, s2m)| LinkSummary {
+            settings: self.settings.link.clone(),
+            m2s,
+            s2m,
+        });
         s.stability = Some(StabilitySummary {
             round_trip_s: round_trip,
             certified_delay_s,

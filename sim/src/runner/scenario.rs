@@ -3,6 +3,7 @@
 //! here is a default: `--preset/--config`, `--t1/--t2`, `--seed` and
 //! `--set key=value` (config keys, `world.*`, `run.*`) override it.
 
+use super::impaired::{LinkImpairment, LINK_KEYS};
 use super::RunError;
 use teleop_common::config::Config;
 
@@ -174,6 +175,9 @@ pub struct RunSettings {
     /// between the vCPUs), and then a split run is slower than one thread
     /// (docs/SIMULATION.md, Speed).
     pub threads: usize,
+    /// The link beyond its constant delays T1, T2 (`run.link.*`): jitter,
+    /// delay steps, loss, TCP or UDP (`runner::impaired`).
+    pub link: LinkImpairment,
 }
 
 /// The `run.*` keys, for messages.
@@ -195,6 +199,7 @@ impl RunSettings {
             operators: 5,
             modified: false,
             threads: 1,
+            link: LinkImpairment::default(),
         }
     }
 
@@ -247,12 +252,38 @@ impl RunSettings {
                     _ => return Err(bad(format!("`{value}` is not 1 or 2"))),
                 };
             }
+            _ if key.starts_with("run.link.") => self.link.set(key, value)?,
             _ => {
                 return Err(bad(format!(
-                    "unknown run setting (known: {})",
-                    RUN_KEYS.join(", ")
+                    "unknown run setting (known: {}, {})",
+                    RUN_KEYS.join(", "),
+                    LINK_KEYS.join(", ")
                 )))
             }
+        }
+        Ok(())
+    }
+
+    /// What no single key can check, once every `run.*` key is set.
+    pub fn check(&self, scenario: Scenario) -> Result<(), RunError> {
+        self.link.check()?;
+        if !self.link.is_impaired() {
+            return Ok(());
+        }
+        if !scenario.is_teleoperated() {
+            return Err(RunError::Setting {
+                key: "run.link".into(),
+                why: format!("the {} scenario has no link", scenario.name()),
+            });
+        }
+        if self.threads == 2 {
+            // The split loop's halves meet on the constant line's schedule.
+            return Err(RunError::Setting {
+                key: "run.threads".into(),
+                why: "2 runs only on a constant-delay link; with run.link.* (jitter, delay \
+                      steps, loss, udp) use run.threads=1"
+                    .into(),
+            });
         }
         Ok(())
     }

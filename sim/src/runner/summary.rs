@@ -36,6 +36,10 @@
 //!   each passivity controller dissipated, the deficit (what the bounded
 //!   controllers could not dissipate) and its share of the input, and the
 //!   slave reference's drift, at the end and its largest.
+//! - link (absent on a constant-delay link): the `run.link.*` impairment
+//!   (jitter, loss, proto, reorder, delay steps) and, per direction, the
+//!   messages sent, lost, dropped as late (older than the newest received)
+//!   and held back to keep their order.
 //! - realtime_factor: simulated time / wall-clock time of the loop;
 //!   realtime_factor_cpu: the same over the CPU time of the loop's threads
 //!   (both, when the master's half runs on its own: waiting included, as
@@ -148,6 +152,9 @@ pub struct Summary {
     pub needle_travel_after_puncture_um: Option<f64>,
     /// The passivity layer (DESIGN §13); None when off.
     pub passivity: Option<PassivitySummary>,
+    /// The impaired link and what it did; absent on a constant line.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub link: Option<LinkSummary>,
     pub realtime_factor: f64,
     pub realtime_factor_cpu: f64,
     pub loop_threads: Option<usize>,
@@ -178,6 +185,17 @@ pub fn pct_of_samples(count: u64, samples: u64) -> f64 {
     } else {
         0.0
     }
+}
+
+/// The impaired link of a run (`run.link.*`) and what it did with each
+/// direction's messages: nothing dropped goes uncounted.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LinkSummary {
+    pub settings: super::impaired::LinkImpairment,
+    /// Master -> slave.
+    pub m2s: super::impaired::LinkCounts,
+    /// Slave -> master.
+    pub s2m: super::impaired::LinkCounts,
 }
 
 /// The passivity layer's figures at the end of a session (DESIGN §13).

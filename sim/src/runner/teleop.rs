@@ -21,10 +21,11 @@
 
 use super::clock;
 use super::cores;
-use super::link::DelayChannel;
+use super::impaired::{Channel, LinkCounts, LinkImpairment};
 use super::open_loop as conditioning;
 use super::RunError;
 use crate::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
+use crate::relay::impair::Dir;
 use teleop_common::config::Config;
 use teleop_common::control::passivity::PortEnergy;
 use teleop_common::device::{StageDriver, StageSensors};
@@ -51,6 +52,9 @@ pub struct TeleopSetup<'a> {
     pub start_position_m: f64,
     /// Longest the parking may take after conditioning [s].
     pub park_s: f64,
+    /// Jitter, delay steps and loss beyond T1 and T2 (`run.link.*`),
+    /// seeded by the world's seed.
+    pub link: &'a LinkImpairment,
 }
 
 /// One slave sample and what the figures need beside the record row.
@@ -195,8 +199,8 @@ struct Schedule {
 pub struct Teleop {
     master: MasterHalf,
     slave: SlaveHalf,
-    m2s: DelayChannel<MasterSent>,
-    s2m: DelayChannel<SlaveSent>,
+    m2s: Channel<MasterSent>,
+    s2m: Channel<SlaveSent>,
     sched: Schedule,
 }
 
@@ -248,7 +252,9 @@ impl Teleop {
             error: e,
         })?;
         let rtt_s = s.t1_s + s.t2_s;
-        let certified = cfg.certified_delay_s(Some(rtt_s));
+        // An impaired link is certified for the largest round trip it can
+        // take, as a handshake for the bound the link declares.
+        let certified = cfg.certified_delay_s(Some(s.link.worst_round_trip_s(s.t1_s, s.t2_s)));
         let slave_site =
             SlaveSite::new(cfg.slave_site_params(certified), s.model.compensator(0.0)?)?;
         let master_site = MasterSite::new(cfg.master_site_params())?;
@@ -292,8 +298,22 @@ impl Teleop {
                 out: MasterCycleOutputs::default(),
             },
             slave,
-            m2s: DelayChannel::new(ns(s.t1_s), link_period_ns),
-            s2m: DelayChannel::new(ns(s.t2_s), link_period_ns),
+            m2s: Channel::new(
+                s.link,
+                s.world.seed,
+                Dir::C2s,
+                s.t1_s,
+                start_ns,
+                link_period_ns,
+            ),
+            s2m: Channel::new(
+                s.link,
+                s.world.seed,
+                Dir::S2c,
+                s.t2_s,
+                start_ns,
+                link_period_ns,
+            ),
             sched: Schedule {
                 slave_period_ns,
                 master_period_ns,
@@ -362,6 +382,11 @@ impl Teleop {
     pub fn master_out(&self) -> &MasterCycleOutputs {
         &self.master.out
     }
+    /// What the impaired link did with its messages, master -> slave and
+    /// back (None on the constant delay line).
+    pub fn link_counts(&self) -> Option<(LinkCounts, LinkCounts)> {
+        self.m2s.counts().zip(self.s2m.counts())
+    }
 
     /// Run every event up to and including the next slave sample.
     #[inline]
@@ -375,16 +400,19 @@ impl Teleop {
                 s.next_master_ns += s.master_period_ns;
             } else if s.next_link_ns == t {
                 if let Some(m) = self.master.outgoing() {
-                    self.m2s.send(t, m);
+                    // Echoing the newest slave state it holds (impaired
+                    // link: the slave measures the round trip from it).
+                    self.m2s.send(t, m, self.s2m.echo());
                 }
                 if let Some(fe) = self.slave.outgoing() {
-                    self.s2m.send(t, fe);
+                    self.s2m.send(t, fe, None);
                 }
                 s.next_link_ns += s.link_period_ns;
             } else {
                 let master = self.m2s.receive(t);
                 let arrival = self.m2s.latest_arrival_ns();
-                let part = self.slave.step(t, master, arrival);
+                let rtt = self.m2s.round_trip(self.slave.rtt_s);
+                let part = self.slave.step(t, master, arrival, rtt);
                 s.next_slave_ns += s.slave_period_ns;
                 return part.with_master(&self.master.latest, self.slave.kp_m_per_rad);
             }
@@ -409,10 +437,21 @@ impl Teleop {
     ///
     /// Returns the CPU time the master's thread took [s], for
     /// `realtime_factor_cpu`.
+    ///
+    /// The halves meet on the constant delay line's schedule: with an
+    /// impaired link (`run.link.*`, which `run.threads = 2` refuses) the
+    /// samples are stepped on this thread instead, and 0 is returned.
     pub fn run_split<F: FnMut(&TeleopSample) + Send>(&mut self, n: usize, mut sink: F) -> f64 {
         if n == 0 {
             return 0.0;
         }
+        let (Some(t1_ns), Some(t2_ns)) = (self.m2s.constant_delay_ns(), self.s2m.constant_delay_ns())
+        else {
+            for _ in 0..n {
+                sink(&self.step());
+            }
+            return 0.0;
+        };
         let Teleop {
             master,
             slave,
@@ -428,7 +467,7 @@ impl Teleop {
         // sample ring), and a stalled send at the end would never be taken.
         let apart_ns =
             (HISTORY + SAMPLE_RING) as u64 * sch.master_period_ns.max(sch.slave_period_ns);
-        let link_ring = ((m2s.delay_ns().max(s2m.delay_ns()) + apart_ns)
+        let link_ring = ((t1_ns.max(t2_ns) + apart_ns)
             / sch.link_period_ns.max(1)) as usize
             + 4;
         let (mut m2s_tx, mut m2s_rx) = RingBuffer::<(u64, Option<MasterSent>)>::new(link_ring);
@@ -436,8 +475,7 @@ impl Teleop {
         let (mut part_tx, part_rx) = RingBuffer::<SlavePart>::new(SAMPLE_RING);
         // The master at t has every force sent at L with L + T2 <= t, and at
         // T2 = 0 not the one sent at t itself (the master goes first).
-        let t2_wait_ns = s2m.delay_ns().max(1);
-        let t1_ns = m2s.delay_ns();
+        let t2_wait_ns = t2_ns.max(1);
         let kp = slave.kp_m_per_rad;
 
         // The slave's half stays where it is, the master's goes elsewhere
@@ -480,7 +518,7 @@ impl Teleop {
                             // wait for room on their ring.
                             let (at, fe) = rec.pop_completing(&mut s2m_rx, &mut sink);
                             if let Some(fe) = fe {
-                                s2m.send(at, fe);
+                                s2m.send(at, fe, None);
                             }
                             pulled_l += sch.link_period_ns;
                         }
@@ -507,7 +545,7 @@ impl Teleop {
                 // `step`.
                 while let Ok((at, fe)) = s2m_rx.pop() {
                     if let Some(fe) = fe {
-                        s2m.send(at, fe);
+                        s2m.send(at, fe, None);
                     }
                 }
                 (next_m, next_l, clock::thread_cpu_s() - cpu_start_s)
@@ -523,13 +561,14 @@ impl Teleop {
                 while pulled_l + t1_ns <= next_s {
                     let (at, m) = pop_waiting(&mut m2s_rx);
                     if let Some(m) = m {
-                        m2s.send(at, m);
+                        m2s.send(at, m, None);
                     }
                     pulled_l += sch.link_period_ns;
                 }
                 let state = m2s.receive(next_s);
                 let arrival = m2s.latest_arrival_ns();
-                let part = slave.step(next_s, state, arrival);
+                let rtt = m2s.round_trip(slave.rtt_s);
+                let part = slave.step(next_s, state, arrival, rtt);
                 push_waiting(&mut part_tx, part);
                 next_s += sch.slave_period_ns;
             }
@@ -542,7 +581,7 @@ impl Teleop {
             };
             while let Ok((at, m)) = m2s_rx.pop() {
                 if let Some(m) = m {
-                    m2s.send(at, m);
+                    m2s.send(at, m, None);
                 }
             }
             debug_assert_eq!(out.1, next_l, "both halves took the same link instants");
@@ -808,9 +847,16 @@ impl SlaveHalf {
     }
 
     /// One slave sample at `t_ns` with the latest master state the link
-    /// delivered and when it arrived: the slave's part of the sample.
+    /// delivered, when it arrived and the round trip it measures: the
+    /// slave's part of the sample.
     #[inline]
-    fn step(&mut self, t_ns: u64, rx: Option<MasterSent>, arrival: Option<u64>) -> SlavePart {
+    fn step(
+        &mut self,
+        t_ns: u64,
+        rx: Option<MasterSent>,
+        arrival: Option<u64>,
+        round_trip: Option<RoundTrip>,
+    ) -> SlavePart {
         if let Some((_, e)) = rx {
             self.site.receive_energy(e);
         }
@@ -842,13 +888,10 @@ impl SlaveHalf {
             master: master.filter(|_| self.in_session),
             last_master_rx_s: arrival.filter(|_| self.in_session).map(|a| a as f64 * 1e-9),
             peer_alive: true,
-            // Every master state the link delivers echoes a newer slave
-            // state: a fresh round trip of T1 + T2 at each arrival.
-            round_trip: arrival.filter(|_| self.in_session).map(|a| RoundTrip {
-                rtt_s: self.rtt_s,
-                measured_at_s: a as f64 * 1e-9,
-                echo_sent_at_s: a as f64 * 1e-9 - self.rtt_s,
-            }),
+            // On the constant line every master state echoes a newer slave
+            // state: a fresh round trip of T1 + T2 at each arrival
+            // (`Channel::round_trip`).
+            round_trip: round_trip.filter(|_| self.in_session),
         };
         let out = self.site.step(&inputs, self.dt_s);
         let applied = self.stage.write_voltage(out.voltage_v, self.dt_s);

@@ -57,45 +57,7 @@ pub fn delay_agrees(configured_s: f64, measured_s: f64) -> bool {
         <= (DELAY_AGREEMENT_REL * configured_s).max(DELAY_AGREEMENT_ABS_S)
 }
 
-/// A change of the relay's delays during the run: `AT_S:T1_S:T2_S`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct DelayStep {
-    /// Seconds after the client starts.
-    pub at_s: f64,
-    pub t1_s: f64,
-    pub t2_s: f64,
-}
-
-impl std::str::FromStr for DelayStep {
-    type Err = String;
-    fn from_str(text: &str) -> Result<Self, String> {
-        let parts: Vec<&str> = text.split(':').collect();
-        let [at, t1, t2] = parts.as_slice() else {
-            return Err(format!(
-                "{text:?}: expected AT_S:T1_S:T2_S (seconds after the client starts, then the new one-way delays)"
-            ));
-        };
-        let num = |what: &str, v: &str| -> Result<f64, String> {
-            let x: f64 = v
-                .trim()
-                .parse()
-                .map_err(|_| format!("{text:?}: {what} {v:?} is not a number"))?;
-            if x.is_finite() && (0.0..=60.0).contains(&x) {
-                Ok(x)
-            } else {
-                Err(format!(
-                    "{text:?}: {what} {}: must be within 0..=60 s",
-                    v.trim()
-                ))
-            }
-        };
-        Ok(DelayStep {
-            at_s: num("AT_S", at)?,
-            t1_s: num("T1_S", t1)?,
-            t2_s: num("T2_S", t2)?,
-        })
-    }
-}
+pub use teleop_sim::relay::impair::DelayStep;
 
 /// The longest session `--duration` takes [s].
 pub const MAX_DURATION_S: f64 = 3600.0;
