@@ -43,7 +43,11 @@ fn same_seed_same_run_and_every_drop_is_counted() {
     let a = run(0.02, 3, &JITTER_LOSS);
     let b = run(0.02, 3, &JITTER_LOSS);
     assert_eq!(a.rows, b.rows, "same seed, same run");
-    let link = a.summary.link.as_ref().expect("an impaired link is reported");
+    let link = a
+        .summary
+        .link
+        .as_ref()
+        .expect("an impaired link is reported");
     assert_eq!(Some(link), b.summary.link.as_ref());
     for (dir, c) in [("m2s", link.m2s), ("s2m", link.s2m)] {
         // 1 kHz for 5 s.
@@ -60,7 +64,11 @@ fn same_seed_same_run_and_every_drop_is_counted() {
     assert_ne!(a.rows, c.rows);
     // The session is certified for the worst round trip: 20 ms + 2 x 10.
     let st = a.summary.stability.as_ref().unwrap();
-    assert!((st.round_trip_s - 0.04).abs() < 1e-12, "{}", st.round_trip_s);
+    assert!(
+        (st.round_trip_s - 0.04).abs() < 1e-12,
+        "{}",
+        st.round_trip_s
+    );
     assert!(a.summary.hold.is_none(), "{:?}", a.summary.hold);
 }
 
@@ -92,7 +100,10 @@ fn what_cannot_run_is_refused_naming_the_key() {
     let e = refused(Scenario::Sweep, &["run.link.jitter_s=0.01"]);
     assert!(e.contains("no link"), "{e}");
     let e = refused(Scenario::Free, &["run.link.delay_steps=1:0.2"]);
-    assert!(e.contains("run.link.delay_steps") && e.contains("AT_S:T1_S:T2_S"), "{e}");
+    assert!(
+        e.contains("run.link.delay_steps") && e.contains("AT_S:T1_S:T2_S"),
+        "{e}"
+    );
     let e = refused(Scenario::Free, &["run.link.nope=1"]);
     assert!(e.contains("run.link.jitter_s"), "lists the known keys: {e}");
     // The constant link still runs on two threads.
@@ -124,7 +135,9 @@ fn a_delay_step_takes_effect_at_its_time_without_a_hold() {
             .filter(|r| r.t_s >= from && r.t_s < to)
             .map(|r| r.slave_reference_m.unwrap())
             .collect();
-        r.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max)
+        r.windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max)
     };
     let moving = largest_step(0.9, 1.0);
     assert!(moving > 1e-10, "{moving}");

@@ -32,8 +32,8 @@ use teleop_server::slave_loop::{
     EngageCommand, FinalReport, LoopFlags, LoopIo, OperatorHold, SlaveLoop, SlaveLoopParams,
     Snapshot,
 };
-use teleop_sim::runner::link::DelayChannel;
 use teleop_sim::runner::impaired::LinkImpairment;
+use teleop_sim::runner::link::DelayChannel;
 use teleop_sim::runner::open_loop::{conditioning, conditioning_peak_v};
 use teleop_sim::runner::{Teleop, TeleopSetup};
 use teleop_world::{SimMaster, SimStage, WorldParams};

@@ -141,7 +141,11 @@ fn print_header(lab: &Lab, out: &mut dyn Write) -> std::io::Result<()> {
             if l.reorder { " (reordering)" } else { "" },
             l.jitter_s,
             l.loss,
-            if steps.is_empty() { "none".to_string() } else { steps.join(", ") }
+            if steps.is_empty() {
+                "none".to_string()
+            } else {
+                steps.join(", ")
+            }
         )?;
     }
     let s = lab.stability();

@@ -105,14 +105,10 @@ impl LinkImpairment {
                 for part in v.split(',').map(str::trim).filter(|p| !p.is_empty()) {
                     let st: DelayStep = part.parse().map_err(bad)?;
                     if st.t1_s > MAX_DELAY_S || st.t2_s > MAX_DELAY_S {
-                        return Err(bad(format!(
-                            "{part:?}: a delay above {MAX_DELAY_S} s"
-                        )));
+                        return Err(bad(format!("{part:?}: a delay above {MAX_DELAY_S} s")));
                     }
                     if steps.last().is_some_and(|p: &DelayStep| p.at_s >= st.at_s) {
-                        return Err(bad(format!(
-                            "{part:?}: the steps' times must increase"
-                        )));
+                        return Err(bad(format!("{part:?}: the steps' times must increase")));
                     }
                     steps.push(st);
                 }
@@ -151,7 +147,8 @@ impl LinkImpairment {
     /// certifies the session for, as a handshake does for the bound a
     /// link declares; t1_s + t2_s without impairment.
     pub fn worst_round_trip_s(&self, t1_s: f64, t2_s: f64) -> f64 {
-        let pairs = std::iter::once(t1_s + t2_s).chain(self.delay_steps.iter().map(|s| s.t1_s + s.t2_s));
+        let pairs =
+            std::iter::once(t1_s + t2_s).chain(self.delay_steps.iter().map(|s| s.t1_s + s.t2_s));
         pairs.fold(0.0, f64::max) + 2.0 * self.jitter_s
     }
 }
@@ -244,7 +241,11 @@ impl<T: Copy> ImpairedChannel<T> {
             impairer: Impairer::new(seed, dir, fifo),
             schedule: DelaySchedule { steps },
             jitter_s: link.jitter_s,
-            loss: if link.proto == Proto::Udp { link.loss } else { 0.0 },
+            loss: if link.proto == Proto::Udp {
+                link.loss
+            } else {
+                0.0
+            },
             heap: BinaryHeap::with_capacity(in_flight),
             slots: Vec::with_capacity(in_flight),
             free: Vec::with_capacity(in_flight),

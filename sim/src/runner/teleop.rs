@@ -445,7 +445,8 @@ impl Teleop {
         if n == 0 {
             return 0.0;
         }
-        let (Some(t1_ns), Some(t2_ns)) = (self.m2s.constant_delay_ns(), self.s2m.constant_delay_ns())
+        let (Some(t1_ns), Some(t2_ns)) =
+            (self.m2s.constant_delay_ns(), self.s2m.constant_delay_ns())
         else {
             for _ in 0..n {
                 sink(&self.step());
@@ -467,9 +468,7 @@ impl Teleop {
         // sample ring), and a stalled send at the end would never be taken.
         let apart_ns =
             (HISTORY + SAMPLE_RING) as u64 * sch.master_period_ns.max(sch.slave_period_ns);
-        let link_ring = ((t1_ns.max(t2_ns) + apart_ns)
-            / sch.link_period_ns.max(1)) as usize
-            + 4;
+        let link_ring = ((t1_ns.max(t2_ns) + apart_ns) / sch.link_period_ns.max(1)) as usize + 4;
         let (mut m2s_tx, mut m2s_rx) = RingBuffer::<(u64, Option<MasterSent>)>::new(link_ring);
         let (mut s2m_tx, s2m_rx) = RingBuffer::<(u64, Option<SlaveSent>)>::new(link_ring);
         let (mut part_tx, part_rx) = RingBuffer::<SlavePart>::new(SAMPLE_RING);
