@@ -145,31 +145,27 @@ fn a_delay_step_takes_effect_at_its_time_without_a_hold() {
     assert!(largest_step(1.25, 1.4) > 0.1 * moving, "moving again");
 }
 
-/// Issue #17 item 5 on a representative subset: `loopback`'s gains with the
-/// layer, the released handle and a firm grip against the free stage and
-/// the pressed cell, over a lossy UDP link (2 %) at 100 ms, none held.
-#[test]
-fn the_lab_with_the_layer_over_a_lossy_link_is_bounded() {
+/// The released handle and a firm grip against `envs`, at no delay and at
+/// `delay_s` minus the exchange hold, with the layer and `sets`: all
+/// bounded, none held.
+fn lab_subset_is_bounded(delay_s: f64, sets: &[&str], envs: &[Environment]) -> Lab {
+    let mut all = vec!["passivity.mode=tdpa".to_string()];
+    all.extend(sets.iter().map(|s| s.to_string()));
     let lab = Lab::new(LabRequest {
         config: Config::preset("loopback").unwrap(),
         config_label: "preset loopback".into(),
         preset: Some("loopback".into()),
-        sets: vec![
-            "passivity.mode=tdpa".into(),
-            "run.link.proto=udp".into(),
-            "run.link.loss=0.02".into(),
-        ],
-        delay_s: Some(0.1),
+        sets: all,
+        delay_s: Some(delay_s),
         duration_s: None,
         grid: Grid {
             stiffness_n_per_m: vec![1000.0],
             damping_n_s_per_m: vec![2.0],
-            environments: vec![Environment::Free, Environment::Cell],
+            environments: envs.to_vec(),
         },
     })
     .unwrap();
-    assert!(lab.link().is_some_and(|l| l.loss == 0.02));
-    for env in [Environment::Free, Environment::Cell] {
+    for &env in envs {
         for hand in [
             Hand::Released,
             Hand::Grip {
@@ -188,4 +184,30 @@ fn the_lab_with_the_layer_over_a_lossy_link_is_bounded() {
             }
         }
     }
+    lab
+}
+
+/// Issue #17 item 5 on a representative subset: `loopback`'s gains with the
+/// layer over a lossy UDP link (2 %) at 100 ms, against the free stage and
+/// the pressed cell.
+#[test]
+fn the_lab_with_the_layer_over_a_lossy_link_is_bounded() {
+    let lab = lab_subset_is_bounded(
+        0.1022,
+        &["run.link.proto=udp", "run.link.loss=0.02"],
+        &[Environment::Free, Environment::Cell],
+    );
+    assert!(lab.link().is_some_and(|l| l.loss == 0.02));
+}
+
+/// ... and across a step of the round trip from 10 to 400 ms at 0.8 s
+/// (during the press of the cell, after the wall's), the wall included.
+#[test]
+fn the_lab_with_the_layer_across_a_delay_step_is_bounded() {
+    let lab = lab_subset_is_bounded(
+        0.0122,
+        &["run.link.delay_steps=0.8:0.2:0.2"],
+        &[Environment::Free, Environment::Cell, Environment::Wall],
+    );
+    assert_eq!(lab.link().unwrap().delay_steps.len(), 1);
 }
