@@ -237,8 +237,9 @@ fn sim_demo_and_delay_effects() {
         "teleop-sim",
         &strings(&[
             "delay-effects",
-            "--preset",
-            "loopback",
+            // wan (the default): a loaded machine's probes cannot make the
+            // handshake refuse it, and a refusal the certificate does not
+            // predict is a failure (exit 1).
             "--case",
             "0:0",
             "--duration",

@@ -58,7 +58,7 @@ pub fn delay_agrees(configured_s: f64, measured_s: f64) -> bool {
 }
 
 /// A change of the relay's delays during the run: `AT_S:T1_S:T2_S`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct DelayStep {
     /// Seconds after the client starts.
     pub at_s: f64,
@@ -306,7 +306,7 @@ pub fn check_duration(duration_s: f64) -> anyhow::Result<()> {
 
 /// Check the arguments before anything starts: the config (loaded once
 /// here, so a bad one is reported first), the relay's settings, the steps.
-fn check(a: &Args) -> anyhow::Result<(Config, Option<LinkParams>)> {
+pub fn check(a: &Args) -> anyhow::Result<(Config, Option<LinkParams>)> {
     check_duration(a.duration)?;
     let cfg = a.source.load(DEFAULT_PRESET)?.with_overrides(&a.set)?;
     let link = a.link_params();
