@@ -35,8 +35,8 @@ fn versus(
     lines.dedup();
     lines
         .into_iter()
-        .map(|line| {
-            let points = outcomes
+        .filter_map(|line| {
+            let points: Vec<(f64, f64)> = outcomes
                 .iter()
                 .filter(|o| line_of(o).as_deref() == Some(line.as_str()))
                 .filter_map(|o| {
@@ -44,7 +44,8 @@ fn versus(
                     Some((rtt_s * 1e3, o.tr(figure)? * scale))
                 })
                 .collect();
-            Series::new(format!("{name} ({line})"), points)
+            // A line whose sessions all failed has no place in the legend.
+            (!points.is_empty()).then(|| Series::new(format!("{name} ({line})"), points))
         })
         .collect()
 }
