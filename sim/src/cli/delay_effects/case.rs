@@ -194,22 +194,36 @@ impl Case {
     }
 
     /// The link in words: "RTT 100 ms +-50 ms jitter", "RTT 10 -> 400 ms at
-    /// 5 s", "RTT 100 ms, 2 % loss".
+    /// 5 s", "RTT 100 ms, 2 % loss", "RTT 100 ms, 2 % loss from 8 s".
     pub fn link_label(&self) -> String {
-        let mut s = format!("RTT {}", rtt_ms(self.t1_s, self.t2_s));
-        for st in &self.steps {
-            s = format!(
-                "{} -> {} at {} s",
-                s.trim_end_matches(" ms"),
-                rtt_ms(st.t1_s, st.t2_s),
-                teleop_common::fmt::num(st.at_s)
-            );
-        }
+        let pct = |l: f64| teleop_common::fmt::num(l * 100.0);
+        let mut delays = rtt_ms(self.t1_s, self.t2_s);
+        let mut extras = Vec::new();
         if self.jitter_s > 0.0 {
-            s += &format!(" +-{:.0} ms jitter", self.jitter_s * 1e3);
+            delays += &format!(" +-{:.0} ms jitter", self.jitter_s * 1e3);
         }
         if self.loss > 0.0 {
-            s += &format!(", {} % loss", teleop_common::fmt::num(self.loss * 100.0));
+            extras.push(format!("{} % loss", pct(self.loss)));
+        }
+        let (mut t1, mut t2) = (self.t1_s, self.t2_s);
+        for st in &self.steps {
+            let at = teleop_common::fmt::num(st.at_s);
+            if (st.t1_s, st.t2_s) != (t1, t2) {
+                delays = format!(
+                    "{} -> {} at {at} s",
+                    delays.trim_end_matches(" ms"),
+                    rtt_ms(st.t1_s, st.t2_s)
+                );
+                (t1, t2) = (st.t1_s, st.t2_s);
+            }
+            if let Some(l) = st.loss {
+                extras.push(format!("{} % loss from {at} s", pct(l)));
+            }
+        }
+        let mut s = format!("RTT {delays}");
+        for e in extras {
+            s += ", ";
+            s += &e;
         }
         s
     }
@@ -287,6 +301,7 @@ fn step(at_s: f64, to_rtt_s: f64) -> DelayStep {
         at_s,
         t1_s: to_rtt_s / 2.0,
         t2_s: to_rtt_s / 2.0,
+        loss: None,
     }
 }
 
@@ -329,8 +344,24 @@ fn tdpa_links() -> Vec<Case> {
     l.loss = 0.02;
     l.proto = Some(Proto::Udp);
     v.push(l);
+    // The same loss from after the handshake: the client's probes time a
+    // reply whose query's end was lost at the whole 2 s timeout, and one
+    // such probe refuses the session (docs/DELAY.md); this measures what
+    // the loss does to the session itself.
+    let mut l = Case::link(0.05, 0.05);
+    l.steps.push(DelayStep {
+        loss: Some(0.02),
+        ..step(TDPA_LOSS_AT_S, 0.1)
+    });
+    l.proto = Some(Proto::Udp);
+    v.push(l);
     v
 }
+
+/// When the `--tdpa` sweep's second loss case starts dropping: seconds
+/// after the client starts, after the handshake (about 5 s at 100 ms of
+/// round trip: the two sides' probes one at a time), before the press.
+pub const TDPA_LOSS_AT_S: f64 = 8.0;
 
 /// The free-motion task of the `--tdpa` sweep's tracking rows: no cell, the
 /// 0.2 -> 1 Hz chirp within the travel over `duration_s` (the `free`
@@ -420,12 +451,14 @@ mod tests {
                 DelayStep {
                     at_s: 5.0,
                     t1_s: 0.2,
-                    t2_s: 0.2
+                    t2_s: 0.2,
+                    loss: None
                 },
                 DelayStep {
                     at_s: 8.0,
                     t1_s: 0.01,
-                    t2_s: 0.01
+                    t2_s: 0.01,
+                    loss: None
                 }
             ]
         );
@@ -442,6 +475,9 @@ mod tests {
             c.label(),
             "RTT 10 -> 400 ms at 5 s -> 20 ms at 8 s, 2 % loss, loopback + tdpa"
         );
+        let c: Case = "0.05:0.05,proto=udp,step=8:0.05:0.05:0.02".parse().unwrap();
+        assert_eq!(c.steps[0].loss, Some(0.02));
+        assert_eq!(c.label(), "RTT 100 ms, 2 % loss from 8 s");
         let c: Case = "0:0,config=my.toml,label=mine".parse().unwrap();
         assert_eq!(c.gains, Some(Gains::Config("my.toml".into())));
         assert_eq!(c.label(), "mine");
@@ -459,7 +495,8 @@ mod tests {
             ("0:0,loss=x", "loss=\"x\" is not a number"),
             ("0:0,loss=0.1,proto=tcp", "use proto=udp"),
             ("0:0,proto=sctp", "expected tcp or udp"),
-            ("0:0,step=5:0.2", "expected AT_S:T1_S:T2_S"),
+            ("0:0,step=5:0.2", "expected AT_S:T1_S:T2_S[:LOSS]"),
+            ("0:0,step=5:0.2:0.2:1.5", "LOSS 1.5: a fraction"),
             ("0:0,step=5:0.2:-1", "T2_S -1"),
             ("0:0,set=passivity.mode", "expected set=KEY=VALUE"),
             ("0:0,preset=wan,config=a.toml", "one source of gains"),
@@ -503,7 +540,7 @@ mod tests {
     #[test]
     fn the_tdpa_sweep_is_the_issues_list() {
         let v = tdpa_cases(20.0);
-        assert_eq!(v.len(), 16);
+        assert_eq!(v.len(), 18);
         let labels: Vec<String> = v.iter().map(Case::label).collect();
         for want in [
             "RTT 0 ms, wan",
@@ -516,12 +553,13 @@ mod tests {
             "RTT 10 -> 400 ms at 5 s, loopback + tdpa",
             "RTT 100 ms, 2 % loss, wan",
             "RTT 100 ms, 2 % loss, loopback + tdpa",
+            "RTT 100 ms, 2 % loss from 8 s, wan",
             "free motion, RTT 400 ms, loopback + tdpa",
         ] {
             assert!(labels.iter().any(|l| l == want), "{want}: {labels:?}");
         }
         // Every pair: the same link, wan without the layer, loopback with it.
-        for pair in v[..14].chunks(2) {
+        for pair in v[..16].chunks(2) {
             assert_eq!(pair[0].link_label(), pair[1].link_label());
             assert_eq!(pair[0].passivity, Some(PassivityMode::Off));
             assert_eq!(pair[1].passivity, Some(PassivityMode::Tdpa));
@@ -529,7 +567,7 @@ mod tests {
         // The loss rides on UDP.
         assert!(v
             .iter()
-            .filter(|c| c.loss > 0.0)
+            .filter(|c| c.loss > 0.0 || c.steps.iter().any(|s| s.loss.is_some()))
             .all(|c| c.proto == Some(Proto::Udp)));
     }
 }

@@ -52,14 +52,16 @@ back, the half-width of a uniform jitter on each), then any of, comma-separated:
   passivity=off|tdpa          this case's passivity.mode (DESIGN §13)
   loss=FRACTION               drop probability per datagram, each way, 0 <= loss < 1 (UDP only)
   proto=tcp|udp               this case's transport (else --link-proto)
-  step=AT_S:T1_S:T2_S         new one-way delays at AT_S after the client starts (repeatable)
+  step=AT_S:T1_S:T2_S[:LOSS]  new one-way delays (and loss, UDP) at AT_S after the client starts
+                              (repeatable)
   set=KEY=VALUE               a config override, after the sweep's --set (repeatable)
   label=TEXT                  the case's name in the table and the plot
 e.g. --case 0.005:0.005,preset=loopback,passivity=tdpa,step=5:0.2:0.2
      --case 0.05:0.05,loss=0.02,proto=udp
 
 --tdpa runs issue 17's sweep (20 s sessions unless --duration): for each link of RTT 0, 10,
-100, 400 ms, 100 ms +-50 ms jitter, a step 10 -> 400 ms at 5 s, 100 ms with 2 % UDP loss:
+100, 400 ms, 100 ms +-50 ms jitter, a step 10 -> 400 ms at 5 s, 100 ms with 2 % UDP loss
+(from the start, and from 8 s, after the handshake):
 wan without the layer, then loopback with passivity.mode=tdpa (declaring wan's 0.5 s delay
 bound: the layer makes the gains' check independent of it, the supervisor's delay and watchdog
 rules still count from it); then free motion (no cell): loopback at RTT 0 without the layer,
@@ -408,6 +410,67 @@ mod tests {
             s.transparency = Some(Transparency::of(Default::default()));
         }
         s
+    }
+
+    #[derive(clap::Parser)]
+    struct Cmd {
+        #[command(flatten)]
+        a: Args,
+    }
+
+    /// `plan` of a sweep given these flags: the first error, as the user
+    /// would read it.
+    fn plan_of(flags: &[&str]) -> anyhow::Result<Vec<Planned>> {
+        use clap::Parser as _;
+        let a = Cmd::try_parse_from(std::iter::once("delay-effects").chain(flags.iter().copied()))
+            .map_err(|e| anyhow::anyhow!("{e}"))?
+            .a;
+        let cases = if a.cases.is_empty() {
+            case::default_cases()
+        } else {
+            a.cases.clone()
+        };
+        plan(&a, cases, a.duration.unwrap_or(DEFAULT_DURATION_S))
+    }
+
+    #[test]
+    fn every_case_is_checked_before_the_first_session() {
+        for (flags, want) in [
+            (
+                &["--case", "0:0", "--case", "0.05:0.05,loss=0.02"][..],
+                "case 2 (RTT 100 ms, 2 % loss): loss=0.02 on TCP",
+            ),
+            (
+                &["--case", "0.05:0.05,step=8:0.05:0.05:0.02"][..],
+                "a loss on TCP",
+            ),
+            (
+                &["--case", "0:0,step=16:0.2:0.2"][..],
+                "after the end of the 15 s session",
+            ),
+            (&["--case", "0:0,set=link.rate_hz=-1"][..], "link.rate_hz"),
+            (&["--case", "0:0,preset=nosuch"][..], "nosuch"),
+            (&["--tdpa", "--case", "0:0"][..], "cannot be used with"),
+        ] {
+            let e = format!("{:#}", plan_of(flags).err().expect("an error"));
+            assert!(e.contains(want), "{flags:?}: `{e}` lacks `{want}`");
+        }
+        // Loss on UDP, from the case or from --link-proto.
+        assert!(plan_of(&["--case", "0.05:0.05,loss=0.02,proto=udp"]).is_ok());
+        let p = plan_of(&["--link-proto", "udp", "--case", "0.05:0.05,step=8:0.05:0.05:0.02"])
+            .unwrap();
+        assert_eq!(p[0].demo.link_proto, Proto::Udp);
+        // The sweep's gains and the case's, and the passivity mode seen in
+        // the config the session loads.
+        let p = plan_of(&["--case", "0.2:0.2", "--case", "0.2:0.2,preset=loopback,passivity=tdpa"])
+            .unwrap();
+        assert_eq!((p[0].gains.as_str(), p[0].passivity), ("wan", PassivityMode::Off));
+        assert_eq!(
+            (p[1].gains.as_str(), p[1].passivity),
+            ("loopback", PassivityMode::Tdpa)
+        );
+        assert_eq!((p[0].expected, p[1].expected), (Expect::Accept, Expect::Accept));
+        assert!(p[1].demo.set.contains(&"passivity.mode=tdpa".to_string()));
     }
 
     #[test]

@@ -180,7 +180,10 @@ pub fn csv(outcomes: &[Outcome]) -> anyhow::Result<String> {
         let steps: Vec<String> = o
             .delay_steps
             .iter()
-            .map(|st| format!("{}:{}:{}", st.at_s, st.t1_s, st.t2_s))
+            .map(|st| {
+                let loss = st.loss.map_or(String::new(), |l| format!(":{l}"));
+                format!("{}:{}:{}{loss}", st.at_s, st.t1_s, st.t2_s)
+            })
             .collect();
         w.write_record([
             o.label.clone(),

@@ -57,23 +57,32 @@ pub fn delay_agrees(configured_s: f64, measured_s: f64) -> bool {
         <= (DELAY_AGREEMENT_REL * configured_s).max(DELAY_AGREEMENT_ABS_S)
 }
 
-/// A change of the relay's delays during the run: `AT_S:T1_S:T2_S`.
+/// A change of the relay's delays during the run: `AT_S:T1_S:T2_S[:LOSS]`
+/// (the loss, UDP only, replaces the relay's in both directions; without
+/// it the loss stays as it was).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct DelayStep {
     /// Seconds after the client starts.
     pub at_s: f64,
     pub t1_s: f64,
     pub t2_s: f64,
+    /// The new drop probability per datagram, each direction.
+    pub loss: Option<f64>,
 }
 
 impl std::str::FromStr for DelayStep {
     type Err = String;
     fn from_str(text: &str) -> Result<Self, String> {
         let parts: Vec<&str> = text.split(':').collect();
-        let [at, t1, t2] = parts.as_slice() else {
-            return Err(format!(
-                "{text:?}: expected AT_S:T1_S:T2_S (seconds after the client starts, then the new one-way delays)"
-            ));
+        let (at, t1, t2, loss) = match parts.as_slice() {
+            [at, t1, t2] => (*at, *t1, *t2, None),
+            [at, t1, t2, l] => (*at, *t1, *t2, Some(*l)),
+            _ => {
+                return Err(format!(
+                    "{text:?}: expected AT_S:T1_S:T2_S[:LOSS] (seconds after the client starts, \
+                     then the new one-way delays, and the new loss)"
+                ))
+            }
         };
         let num = |what: &str, v: &str| -> Result<f64, String> {
             let x: f64 = v
@@ -89,10 +98,27 @@ impl std::str::FromStr for DelayStep {
                 ))
             }
         };
+        let loss = match loss {
+            None => None,
+            Some(v) => {
+                let x: f64 = v
+                    .trim()
+                    .parse()
+                    .map_err(|_| format!("{text:?}: LOSS {v:?} is not a number"))?;
+                if !(x.is_finite() && (0.0..1.0).contains(&x)) {
+                    return Err(format!(
+                        "{text:?}: LOSS {}: a fraction of the datagrams, 0 <= loss < 1",
+                        v.trim()
+                    ));
+                }
+                Some(x)
+            }
+        };
         Ok(DelayStep {
             at_s: num("AT_S", at)?,
             t1_s: num("T1_S", t1)?,
             t2_s: num("T2_S", t2)?,
+            loss,
         })
     }
 }
@@ -166,10 +192,11 @@ pub struct Args {
     /// Zenoh transport between the sites, and the relay's protocol.
     #[arg(long, value_enum, default_value_t = Proto::Tcp)]
     pub link_proto: Proto,
-    /// Change the relay's delays during the run: AT_S:T1_S:T2_S, seconds
-    /// after the client starts (repeatable). Raising them above the
-    /// certified T puts the server in Hold.
-    #[arg(long = "delay-step", value_name = "AT_S:T1_S:T2_S")]
+    /// Change the relay's delays during the run: AT_S:T1_S:T2_S[:LOSS],
+    /// seconds after the client starts, the new one-way delays and (UDP
+    /// only) the new loss each way (repeatable). Raising the delays above
+    /// the certified T puts the server in Hold.
+    #[arg(long = "delay-step", value_name = "AT_S:T1_S:T2_S[:LOSS]")]
     pub delay_steps: Vec<DelayStep>,
     /// Seed of the relay's jitter and loss draws.
     #[arg(long, default_value_t = 1)]
@@ -319,6 +346,13 @@ pub fn check(a: &Args) -> anyhow::Result<(Config, Option<LinkParams>)> {
         c.params = *p;
         c.validate().map_err(|e| anyhow!("{e}"))?;
         for st in &a.delay_steps {
+            if st.loss.is_some_and(|l| l > 0.0) && a.link_proto == Proto::Tcp {
+                bail!(
+                    "--delay-step at {} s: a loss on TCP: the relay drops datagrams, not parts \
+                     of a stream (--link-proto udp)",
+                    num(st.at_s)
+                );
+            }
             if st.at_s >= a.duration {
                 bail!(
                     "--delay-step at {} s: after the end of the {} s session",
@@ -516,10 +550,23 @@ fn follow_client(
     let status = loop {
         if let Some(h) = relay {
             while let Some(st) = steps.next_if(|st| started.elapsed().as_secs_f64() >= st.at_s) {
-                let p = LinkParams {
-                    t1_s: st.t1_s,
-                    t2_s: st.t2_s,
-                    ..h.params()
+                let now = h.params();
+                let p = match st.loss {
+                    // A new loss applies both ways, as the relay's `loss`
+                    // command: it clears the one-way settings.
+                    Some(loss) => LinkParams {
+                        t1_s: st.t1_s,
+                        t2_s: st.t2_s,
+                        loss,
+                        loss_c2s: None,
+                        loss_s2c: None,
+                        ..now
+                    },
+                    None => LinkParams {
+                        t1_s: st.t1_s,
+                        t2_s: st.t2_s,
+                        ..now
+                    },
                 };
                 let at = started.elapsed().as_secs_f64();
                 match h.set_params(p) {
@@ -528,14 +575,16 @@ fn follow_client(
                             eprintln!();
                         }
                         eprintln!(
-                            "demo: at {at:.2} s the relay's delays are now t1 {} s, t2 {} s",
+                            "demo: at {at:.2} s the relay's delays are now t1 {} s, t2 {} s, loss {}",
                             num(st.t1_s),
-                            num(st.t2_s)
+                            num(st.t2_s),
+                            num(p.loss)
                         );
                         applied.push(AppliedStep {
                             at_s: at,
                             t1_s: st.t1_s,
                             t2_s: st.t2_s,
+                            loss: st.loss,
                         });
                     }
                     Err(e) => eprintln!("demo: delay step at {} s refused: {e}", num(st.at_s)),

@@ -27,6 +27,9 @@ pub struct AppliedStep {
     pub at_s: f64,
     pub t1_s: f64,
     pub t2_s: f64,
+    /// The new loss, when the step set one.
+    #[serde(default)]
+    pub loss: Option<f64>,
 }
 
 /// What the demo knows about the link it made.
@@ -392,10 +395,14 @@ pub fn print_text(v: &DemoSummary, out: &mut dyn Write) -> io::Result<()> {
     for st in &d.delay_steps {
         writeln!(
             out,
-            "  delay step at {:.2} s: t1 {} s, t2 {} s",
+            "  delay step at {:.2} s: t1 {} s, t2 {} s{}",
             st.at_s,
             teleop_common::fmt::num(st.t1_s),
-            teleop_common::fmt::num(st.t2_s)
+            teleop_common::fmt::num(st.t2_s),
+            st.loss.map_or(String::new(), |l| format!(
+                ", loss {}",
+                teleop_common::fmt::num(l)
+            ))
         )?;
     }
     for h in v.server_holds.iter().flatten() {
