@@ -84,8 +84,11 @@ const COLUMNS: [Column; 14] = [
             .iter()
             .flat_map(|s| s.server_holds.iter().flatten())
             .filter_map(|e| e.cause)
-            // The PeerLost after the client's exit is every run's end.
-            .filter(|c| *c != HoldCause::PeerLost)
+            // Every run ends in one of these, after the client's exit: the
+            // server sees the peer go (PeerLost), or, when the client's
+            // goodbye was late or lost (UDP loss), the demo's SIGTERM
+            // (Shutdown) comes first.
+            .filter(|c| !matches!(c, HoldCause::PeerLost | HoldCause::Shutdown))
             .map(|c| format!("{c:?}"))
             .collect();
         if holds.is_empty() {
