@@ -28,7 +28,7 @@ fn handshake(o: &Outcome) -> String {
 /// Table columns: header, value.
 type Column = (&'static str, fn(&Outcome) -> String);
 
-const COLUMNS: [Column; 14] = [
+const COLUMNS: [Column; 16] = [
     ("case", |o| o.label.clone()),
     ("handshake", handshake),
     ("RTT measured [ms]", |o| {
@@ -64,6 +64,20 @@ const COLUMNS: [Column; 14] = [
     }),
     ("needle travel after puncture [um]", |o| {
         cell(o.tr(|t| t.metrics.overshoot_after_puncture_m), 1e6, 2)
+    }),
+    ("dissipated handle / needle [mJ]", |o| {
+        format!(
+            "{} / {}",
+            cell(o.summary_field(|s| Some(s.master_passivity?.figures.dissipated_j)), 1e3, 3),
+            cell(o.summary_field(|s| Some(s.slave_passivity?.figures.dissipated_j)), 1e3, 3)
+        )
+    }),
+    ("drift at the end / largest [um]", |o| {
+        format!(
+            "{} / {}",
+            cell(o.summary_field(|s| s.slave_passivity?.drift_m), 1e6, 3),
+            cell(o.summary_field(|s| s.slave_passivity?.drift_peak_m), 1e6, 2)
+        )
     }),
     ("states lost to slave / master", |o| match &o.summary {
         None => "-".into(),
@@ -177,6 +191,12 @@ pub fn csv(outcomes: &[Outcome]) -> anyhow::Result<String> {
         "felt_peak_ratio",
         "overshoot_after_puncture_m",
         "operator_force_peak_n",
+        "master_dissipated_j",
+        "master_deficit_j",
+        "slave_dissipated_j",
+        "slave_deficit_j",
+        "drift_final_m",
+        "drift_peak_m",
     ])?;
     let o2s = |v: Option<f64>| v.map_or(String::new(), |x| x.to_string());
     for o in outcomes {
@@ -224,6 +244,12 @@ pub fn csv(outcomes: &[Outcome]) -> anyhow::Result<String> {
             o2s(o.tr(|t| t.metrics.felt_peak_ratio)),
             o2s(o.tr(|t| t.metrics.overshoot_after_puncture_m)),
             o2s(o.tr(|t| t.metrics.operator_force_peak_n)),
+            o2s(o.summary_field(|s| Some(s.master_passivity?.figures.dissipated_j))),
+            o2s(o.summary_field(|s| Some(s.master_passivity?.figures.deficit_j))),
+            o2s(o.summary_field(|s| Some(s.slave_passivity?.figures.dissipated_j))),
+            o2s(o.summary_field(|s| Some(s.slave_passivity?.figures.deficit_j))),
+            o2s(o.summary_field(|s| s.slave_passivity?.drift_m)),
+            o2s(o.summary_field(|s| s.slave_passivity?.drift_peak_m)),
         ])?;
     }
     Ok(String::from_utf8(w.into_inner()?)?)

@@ -6,6 +6,7 @@ use super::delay_agrees;
 use serde::{Deserialize, Serialize};
 use std::io::{self, Write};
 use std::path::Path;
+use teleop_common::control::passivity::PassivityState;
 use teleop_common::protocol::link::LoopTimingSummary;
 use teleop_common::report::{ClientSummary, HandshakeOutcome, HoldEvent, ServerSummary};
 use teleop_sim::record::read_csv;
@@ -132,6 +133,13 @@ pub struct DemoSummary {
     #[serde(flatten)]
     pub delays: DelayFigures,
     pub transparency: Option<Transparency>,
+    /// The passivity layer at the session's end (DESIGN §13): the handle
+    /// port's (the client's) and the needle port's with the drift (the
+    /// server's); None with `passivity.mode = off` or no summary.
+    #[serde(default)]
+    pub master_passivity: Option<PassivityState>,
+    #[serde(default)]
+    pub slave_passivity: Option<PassivityState>,
 }
 
 impl DemoSummary {
@@ -266,6 +274,8 @@ pub fn summarise(p: Parts) -> DemoSummary {
         plots: p.plots,
         delays: delay_figures(p.link, c, s),
         transparency: p.transparency,
+        master_passivity: c.passivity,
+        slave_passivity: s.and_then(|s| s.passivity),
     }
 }
 
@@ -419,6 +429,21 @@ pub fn print_text(v: &DemoSummary, out: &mut dyn Write) -> io::Result<()> {
     }
     if let Some(t) = &v.transparency {
         print_transparency(t, out)?;
+    }
+    if v.master_passivity.is_some() || v.slave_passivity.is_some() {
+        let m = v.master_passivity.as_ref().map(|p| &p.figures);
+        let sl = v.slave_passivity.as_ref();
+        writeln!(
+            out,
+            "  passivity layer: dissipated at the handle {}, at the needle {}; deficit {} / {}; \
+             drift at the end {} (largest {})",
+            num(m.map(|f| f.dissipated_j), 1e3, "mJ", 4),
+            num(sl.map(|p| p.figures.dissipated_j), 1e3, "mJ", 4),
+            num(m.map(|f| f.deficit_j), 1e3, "mJ", 4),
+            num(sl.map(|p| p.figures.deficit_j), 1e3, "mJ", 4),
+            num(sl.and_then(|p| p.drift_m), 1e6, "um", 3),
+            num(sl.and_then(|p| p.drift_peak_m), 1e6, "um", 3),
+        )?;
     }
     writeln!(
         out,
