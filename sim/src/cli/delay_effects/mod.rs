@@ -473,6 +473,72 @@ mod tests {
         assert!(p[1].demo.set.contains(&"passivity.mode=tdpa".to_string()));
     }
 
+    fn outcome(label: &str, expected: Expect, summary: Option<DemoSummary>) -> Outcome {
+        let failure = judge(
+            expected,
+            &summary
+                .clone()
+                .map(|s| (0, s))
+                .ok_or_else(|| anyhow::anyhow!("teleop-server exited before it was ready")),
+        );
+        Outcome {
+            case: Case::link(0.2, 0.2),
+            label: label.into(),
+            gains: "loopback".into(),
+            passivity: PassivityMode::Tdpa,
+            t1_s: 0.2,
+            t2_s: 0.2,
+            jitter_s: 0.0,
+            loss: 0.0,
+            link_proto: Proto::Tcp,
+            delay_steps: Vec::new(),
+            expected,
+            exit_status: summary.as_ref().map(|_| 0),
+            failure,
+            summary,
+        }
+    }
+
+    #[test]
+    fn the_table_keeps_refused_and_failed_cases_and_shows_the_layer() {
+        use teleop_common::control::passivity::PassivityState;
+        let mut acc = summary("accepted", true);
+        let mut m = PassivityState::default();
+        m.figures.dissipated_j = 1e-6;
+        let mut sl = PassivityState::default();
+        sl.figures.dissipated_j = 2e-3;
+        sl.drift_m = Some(0.5e-6);
+        sl.drift_peak_m = Some(18e-6);
+        acc.master_passivity = Some(m);
+        acc.slave_passivity = Some(sl);
+        let outcomes = [
+            outcome("layer", Expect::Accept, Some(acc)),
+            outcome("off", Expect::Accept, Some(summary("accepted", true))),
+            outcome("refused", Expect::Refuse, Some(summary("refused", false))),
+            outcome("gone", Expect::Accept, None),
+        ];
+        let src = ConfigSource {
+            config: None,
+            preset: None,
+        };
+        let md = table::markdown(&outcomes, DEFAULT_PRESET, &src, 20.0);
+        let row = |name: &str| {
+            md.lines()
+                .find(|l| l.starts_with(&format!("| {name} |")))
+                .unwrap_or_else(|| panic!("no row {name}:\n{md}"))
+                .to_string()
+        };
+        assert!(row("layer").contains("| 0.001 / 2.000 | 0.500 / 18.00 |"), "{md}");
+        // Without the layer: no figure that looks measured.
+        assert!(row("off").contains("| - / - | - / - |"), "{md}");
+        assert!(row("refused").contains("| refused (as the certificate predicts) |"), "{md}");
+        assert!(row("gone").contains("| gone | failed |"), "{md}");
+        assert!(md.contains("Failed cases:\n\n- gone: the session failed: teleop-server"), "{md}");
+        let csv = table::csv(&outcomes).unwrap();
+        assert_eq!(csv.lines().count(), 5, "{csv}");
+        assert!(csv.lines().nth(1).unwrap().contains(",0.000001,"), "{csv}");
+    }
+
     #[test]
     fn a_session_is_judged_against_the_certificate() {
         let ok = |code, s| -> anyhow::Result<(i32, DemoSummary)> { Ok((code, s)) };
