@@ -194,25 +194,33 @@ impl Stamp for u64 {
     }
 }
 
-/// A change of the link's one-way delays during a session: `AT_S:T1_S:T2_S`
-/// (the demo's `--delay-step`, seconds after the client starts; offline,
-/// run time). Items already on the line keep the release they were given.
+/// A change of the relay's delays during the run: `AT_S:T1_S:T2_S[:LOSS]`
+/// (the loss, UDP only, replaces the relay's in both directions; without
+/// it the loss stays as it was).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct DelayStep {
-    /// When the new delays apply [s].
+    /// When the new delays apply [s]: after the client starts (the live
+    /// relay), or run time (the offline link, `run.link.delay_steps`).
     pub at_s: f64,
     pub t1_s: f64,
     pub t2_s: f64,
+    /// The new drop probability per datagram, each direction.
+    pub loss: Option<f64>,
 }
 
 impl std::str::FromStr for DelayStep {
     type Err = String;
     fn from_str(text: &str) -> Result<Self, String> {
         let parts: Vec<&str> = text.split(':').collect();
-        let [at, t1, t2] = parts.as_slice() else {
-            return Err(format!(
-                "{text:?}: expected AT_S:T1_S:T2_S (when, then the new one-way delays, in seconds)"
-            ));
+        let (at, t1, t2, loss) = match parts.as_slice() {
+            [at, t1, t2] => (*at, *t1, *t2, None),
+            [at, t1, t2, l] => (*at, *t1, *t2, Some(*l)),
+            _ => {
+                return Err(format!(
+                    "{text:?}: expected AT_S:T1_S:T2_S[:LOSS] (seconds after the client starts, \
+                     then the new one-way delays, and the new loss)"
+                ))
+            }
         };
         let num = |what: &str, v: &str| -> Result<f64, String> {
             let x: f64 = v
@@ -228,10 +236,27 @@ impl std::str::FromStr for DelayStep {
                 ))
             }
         };
+        let loss = match loss {
+            None => None,
+            Some(v) => {
+                let x: f64 = v
+                    .trim()
+                    .parse()
+                    .map_err(|_| format!("{text:?}: LOSS {v:?} is not a number"))?;
+                if !(x.is_finite() && (0.0..1.0).contains(&x)) {
+                    return Err(format!(
+                        "{text:?}: LOSS {}: a fraction of the datagrams, 0 <= loss < 1",
+                        v.trim()
+                    ));
+                }
+                Some(x)
+            }
+        };
         Ok(DelayStep {
             at_s: num("AT_S", at)?,
             t1_s: num("T1_S", t1)?,
             t2_s: num("T2_S", t2)?,
+            loss,
         })
     }
 }

@@ -104,6 +104,12 @@ impl LinkImpairment {
                 let mut steps = Vec::new();
                 for part in v.split(',').map(str::trim).filter(|p| !p.is_empty()) {
                     let st: DelayStep = part.parse().map_err(bad)?;
+                    if st.loss.is_some() {
+                        return Err(bad(format!(
+                            "{part:?}: a step's LOSS is the live relay's (demo --delay-step); \
+                             offline the loss is run.link.loss, for the whole run"
+                        )));
+                    }
                     if st.t1_s > MAX_DELAY_S || st.t2_s > MAX_DELAY_S {
                         return Err(bad(format!("{part:?}: a delay above {MAX_DELAY_S} s")));
                     }

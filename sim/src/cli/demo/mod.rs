@@ -128,10 +128,11 @@ pub struct Args {
     /// Zenoh transport between the sites, and the relay's protocol.
     #[arg(long, value_enum, default_value_t = Proto::Tcp)]
     pub link_proto: Proto,
-    /// Change the relay's delays during the run: AT_S:T1_S:T2_S, seconds
-    /// after the client starts (repeatable). Raising them above the
-    /// certified T puts the server in Hold.
-    #[arg(long = "delay-step", value_name = "AT_S:T1_S:T2_S")]
+    /// Change the relay's delays during the run: AT_S:T1_S:T2_S[:LOSS],
+    /// seconds after the client starts, the new one-way delays and (UDP
+    /// only) the new loss each way (repeatable). Raising the delays above
+    /// the certified T puts the server in Hold.
+    #[arg(long = "delay-step", value_name = "AT_S:T1_S:T2_S[:LOSS]")]
     pub delay_steps: Vec<DelayStep>,
     /// Seed of the relay's jitter and loss draws.
     #[arg(long, default_value_t = 1)]
@@ -268,7 +269,7 @@ pub fn check_duration(duration_s: f64) -> anyhow::Result<()> {
 
 /// Check the arguments before anything starts: the config (loaded once
 /// here, so a bad one is reported first), the relay's settings, the steps.
-fn check(a: &Args) -> anyhow::Result<(Config, Option<LinkParams>)> {
+pub fn check(a: &Args) -> anyhow::Result<(Config, Option<LinkParams>)> {
     check_duration(a.duration)?;
     let cfg = a.source.load(DEFAULT_PRESET)?.with_overrides(&a.set)?;
     let link = a.link_params();
@@ -281,6 +282,13 @@ fn check(a: &Args) -> anyhow::Result<(Config, Option<LinkParams>)> {
         c.params = *p;
         c.validate().map_err(|e| anyhow!("{e}"))?;
         for st in &a.delay_steps {
+            if st.loss.is_some_and(|l| l > 0.0) && a.link_proto == Proto::Tcp {
+                bail!(
+                    "--delay-step at {} s: a loss on TCP: the relay drops datagrams, not parts \
+                     of a stream (--link-proto udp)",
+                    num(st.at_s)
+                );
+            }
             if st.at_s >= a.duration {
                 bail!(
                     "--delay-step at {} s: after the end of the {} s session",
@@ -478,10 +486,23 @@ fn follow_client(
     let status = loop {
         if let Some(h) = relay {
             while let Some(st) = steps.next_if(|st| started.elapsed().as_secs_f64() >= st.at_s) {
-                let p = LinkParams {
-                    t1_s: st.t1_s,
-                    t2_s: st.t2_s,
-                    ..h.params()
+                let now = h.params();
+                let p = match st.loss {
+                    // A new loss applies both ways, as the relay's `loss`
+                    // command: it clears the one-way settings.
+                    Some(loss) => LinkParams {
+                        t1_s: st.t1_s,
+                        t2_s: st.t2_s,
+                        loss,
+                        loss_c2s: None,
+                        loss_s2c: None,
+                        ..now
+                    },
+                    None => LinkParams {
+                        t1_s: st.t1_s,
+                        t2_s: st.t2_s,
+                        ..now
+                    },
                 };
                 let at = started.elapsed().as_secs_f64();
                 match h.set_params(p) {
@@ -490,14 +511,16 @@ fn follow_client(
                             eprintln!();
                         }
                         eprintln!(
-                            "demo: at {at:.2} s the relay's delays are now t1 {} s, t2 {} s",
+                            "demo: at {at:.2} s the relay's delays are now t1 {} s, t2 {} s, loss {}",
                             num(st.t1_s),
-                            num(st.t2_s)
+                            num(st.t2_s),
+                            num(p.loss)
                         );
                         applied.push(AppliedStep {
                             at_s: at,
                             t1_s: st.t1_s,
                             t2_s: st.t2_s,
+                            loss: st.loss,
                         });
                     }
                     Err(e) => eprintln!("demo: delay step at {} s refused: {e}", num(st.at_s)),
