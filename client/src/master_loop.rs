@@ -312,24 +312,26 @@ impl<D: ClientDevice> MasterLoop<D> {
             s.finished = true;
         }
         if let Some(sink) = &mut self.io.record {
-            sink.push(Row {
-                t_s: t,
-                unix_s: self.unix_offset_s.map(|o| now + o),
-                master_angle_rad: Some(out.theta_rad),
-                slave_reference_m: s.slave_reference_m,
-                slave_position_m: s.slave_position_m,
-                voltage_v: None,
-                fe_n: s.slave_force_n,
-                fh_n: Some(out.operator_force_n),
-                kf_fe_received_n: Some(out.reflected_force_n),
-                rendered_force_n: Some(s.rendered_force_n),
-                s_m_per_s: None,
-                pest_n: None,
-                state: s.server_state.map(state_code),
-                true_position_m: None,
-                ..Row::default()
-            }
-            .with_passivity(s.passivity.as_ref()));
+            sink.push(
+                Row {
+                    t_s: t,
+                    unix_s: self.unix_offset_s.map(|o| now + o),
+                    master_angle_rad: Some(out.theta_rad),
+                    slave_reference_m: s.slave_reference_m,
+                    slave_position_m: s.slave_position_m,
+                    voltage_v: None,
+                    fe_n: s.slave_force_n,
+                    fh_n: Some(out.operator_force_n),
+                    kf_fe_received_n: Some(out.reflected_force_n),
+                    rendered_force_n: Some(s.rendered_force_n),
+                    s_m_per_s: None,
+                    pest_n: None,
+                    state: s.server_state.map(state_code),
+                    true_position_m: None,
+                    ..Row::default()
+                }
+                .with_passivity(s.passivity.as_ref()),
+            );
         }
         if tick.index.is_multiple_of(self.p.link_every) || stop {
             self.io.snapshot_tx.write(*s);

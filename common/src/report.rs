@@ -6,10 +6,10 @@
 //!
 //! Times are loop time: seconds since the site's loop's first tick.
 
+use crate::control::passivity::PassivityState;
 use crate::hysteresis::FitReport;
 use crate::protocol::link::{LinkSummary, LoopTimingSummary};
 use crate::protocol::messages::ConfigDifference;
-use crate::control::passivity::PassivityState;
 use crate::protocol::{HoldCause, PublicAccept};
 use serde::{Deserialize, Serialize};
 

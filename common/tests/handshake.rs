@@ -382,3 +382,90 @@ fn t_is_one_formula_for_the_config_the_pair_and_the_handshake() {
     );
     assert_eq!(certified_delay_s(0.008, 1.5, None, 0.0022), 0.008 + 0.0022);
 }
+
+/// DESIGN §13 at the handshake: both sites run one channel; with the
+/// passivity layer the pair is checked at the loops' own hold T_loc and
+/// the Accept says so; without it at T; what neither covers is refused.
+#[test]
+fn the_accept_states_its_guarantee_and_a_channel_mismatch_is_refused() {
+    use teleop_common::protocol::{Guarantee, PassivityMode};
+    let off = preset("loopback");
+    let tdpa = off.with_overrides(&["passivity.mode=tdpa".into()]).unwrap();
+    let key = || SessionKey::from_bytes([7; 32]);
+
+    // Off: Llewellyn at T, checked at T.
+    let req = off.master_side().request("op", Some(300e-6));
+    let a = accepted(evaluate(&off.slave_side(), &req, Some(300e-6), false)).accept(1, key(), "s");
+    assert_eq!(a.guarantee, Guarantee::Llewellyn);
+    assert_eq!(a.checked_delay_s, a.certified_delay_s);
+    assert!(a.validate().is_ok());
+
+    // Tdpa: the layer, Llewellyn at T_loc = 1/f_m + 1/f_s (0.2 ms); T stays
+    // eq. 9.2 (the supervisor's and the watchdog's).
+    let req = tdpa.master_side().request("op", Some(300e-6));
+    assert_eq!(req.passivity_mode, PassivityMode::Tdpa);
+    let c = accepted(evaluate(&tdpa.slave_side(), &req, Some(300e-6), false));
+    let a = c.accept(2, key(), "s");
+    assert_eq!(a.guarantee, Guarantee::PassivityLayer);
+    assert!(
+        (a.checked_delay_s - 2e-4).abs() < 1e-15,
+        "{}",
+        a.checked_delay_s
+    );
+    assert!((a.certified_delay_s - 0.0102).abs() < 1e-12);
+    assert!(a.validate().is_ok());
+    let text = a.public().guarantee_text();
+    assert!(
+        text.contains("passivity layer") && text.contains("T_loc = 0.200 ms"),
+        "{text}"
+    );
+
+    // A round trip the stiff gains do not tolerate (100 ms, above loopback's
+    // 48.8 ms): refused without the layer, accepted with it.
+    let slow = Some(0.1);
+    let req = off.master_side().request("op", slow);
+    match evaluate(&off.slave_side(), &req, slow, false) {
+        Decision::Refuse(r) => assert!(*unstable(&r).2 > 0.1, "{r}"),
+        Decision::Accept(_) => panic!("loopback's gains accepted at 100 ms without the layer"),
+    }
+    let req = tdpa.master_side().request("op", slow);
+    let c = accepted(evaluate(&tdpa.slave_side(), &req, slow, false));
+    assert_eq!(c.guarantee(), Guarantee::PassivityLayer);
+    assert!(c.certified_delay_s() > 0.15);
+
+    // Gains that fail even at T_loc (paper's): refused with the layer too,
+    // naming the delay checked.
+    let paper = preset("paper")
+        .with_overrides(&["passivity.mode=tdpa".into()])
+        .unwrap();
+    let req = paper.master_side().request("op", None);
+    match evaluate(&paper.slave_side(), &req, None, false) {
+        Decision::Refuse(r) => {
+            let at = *unstable(&r).2;
+            assert!(
+                (at - paper.pair().local_hold_delay_s()).abs() < 1e-15,
+                "{r}"
+            );
+        }
+        Decision::Accept(_) => panic!("paper's gains accepted with the layer"),
+    }
+
+    // The two sites on different channels: refused before any check, naming
+    // the key and both modes, either way round.
+    for (client, server) in [(&off, &tdpa), (&tdpa, &off)] {
+        let req = client.master_side().request("op", None);
+        match evaluate(&server.slave_side(), &req, None, false) {
+            Decision::Refuse(r @ Refusal::PassivityMismatch { .. }) => {
+                let why = r.to_string();
+                let (cm, sm) = (client.passivity.mode, server.passivity.mode);
+                assert!(
+                    why.contains(&format!("passivity.mode = {cm} on the client"))
+                        && why.contains(&format!("passivity.mode = {sm} on the server")),
+                    "{why}"
+                );
+                assert!(HandshakeReply::Refuse(r).validate().is_ok());
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+}

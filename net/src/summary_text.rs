@@ -1,8 +1,8 @@
 //! The lines the server's and the client's text summaries share: a loop's
 //! timing and an incoming state stream, in the same words on both sides.
 
-use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
 use teleop_common::control::passivity::PassivityState;
+use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
 use teleop_common::report::RecordInfo;
 
 /// `x * scale` with one decimal and its unit, or `-`.

@@ -297,24 +297,26 @@ impl<D: ServerStage> SlaveLoop<D> {
             self.publish(now, &sensors, state, cause);
         }
         if let Some(sink) = &mut self.io.record {
-            sink.push(Row {
-                t_s: t,
-                unix_s: self.unix_offset_s.map(|o| now + o),
-                master_angle_rad: self.last_master_rx_s.map(|_| self.last_theta_rad),
-                slave_reference_m: Some(self.reference_m),
-                slave_position_m: Some(sensors.position_m),
-                voltage_v: Some(applied),
-                fe_n: Some(sensors.force_n),
-                fh_n: self.last_master_rx_s.map(|_| self.last_fh_n),
-                kf_fe_received_n: None,
-                rendered_force_n: None,
-                s_m_per_s: Some(self.s_m_per_s),
-                pest_n: Some(self.pest_n),
-                state: Some(state_code(state)),
-                true_position_m: self.stage.true_position_m(),
-                ..Row::default()
-            }
-            .with_passivity(self.site.passivity_state().as_ref()));
+            sink.push(
+                Row {
+                    t_s: t,
+                    unix_s: self.unix_offset_s.map(|o| now + o),
+                    master_angle_rad: self.last_master_rx_s.map(|_| self.last_theta_rad),
+                    slave_reference_m: Some(self.reference_m),
+                    slave_position_m: Some(sensors.position_m),
+                    voltage_v: Some(applied),
+                    fe_n: Some(sensors.force_n),
+                    fh_n: self.last_master_rx_s.map(|_| self.last_fh_n),
+                    kf_fe_received_n: None,
+                    rendered_force_n: None,
+                    s_m_per_s: Some(self.s_m_per_s),
+                    pest_n: Some(self.pest_n),
+                    state: Some(state_code(state)),
+                    true_position_m: self.stage.true_position_m(),
+                    ..Row::default()
+                }
+                .with_passivity(self.site.passivity_state().as_ref()),
+            );
         }
         let snap = self.snapshot(now, t, &sensors, state, cause);
         if tick.index.is_multiple_of(self.p.link_every) || flow == Flow::Stop {
@@ -579,7 +581,7 @@ fn state_code(s: ServerState) -> u8 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use teleop_common::protocol::Header;
+    use teleop_common::protocol::{Header, PortEnergy};
     use teleop_net::handoff::{latest, queue, QueueReader};
     use teleop_net::pubsub::STATE_QUEUE_DEPTH;
     use teleop_world::{SimStage, WorldParams};
@@ -601,7 +603,10 @@ mod tests {
 
     impl Rig {
         fn new() -> Rig {
-            let cfg = Config::preset("loopback").unwrap();
+            Rig::with(Config::preset("loopback").unwrap())
+        }
+
+        fn with(cfg: Config) -> Rig {
             let world = WorldParams::default();
             let (model, _) = crate::model::identify_sim_stage(&world, 1e-4).unwrap();
             let (stage, _) = world.build().unwrap();
@@ -668,6 +673,18 @@ mod tests {
         }
 
         fn send(&mut self, token: u64, seq: u64, theta: f64, theta_dot: f64) {
+            self.send_energy(token, seq, theta, theta_dot, PortEnergy::default());
+        }
+
+        /// [`Rig::send`] with the master port's energies.
+        fn send_energy(
+            &mut self,
+            token: u64,
+            seq: u64,
+            theta: f64,
+            theta_dot: f64,
+            energy: PortEnergy,
+        ) {
             let t = self.now();
             let r = Received {
                 msg: MasterState {
@@ -681,7 +698,7 @@ mod tests {
                         echo_hold_s: 0.0,
                     },
                     session_token: token,
-                    energy: teleop_common::protocol::PortEnergy::default(),
+                    energy,
                     theta_rad: theta,
                     theta_dot_rad_s: theta_dot,
                     theta_ddot_rad_s2: 0.0,
@@ -697,6 +714,54 @@ mod tests {
         fn snap(&self) -> Snapshot {
             *self.lp.last_snapshot().unwrap()
         }
+    }
+
+    /// DESIGN §13 live: the master's energies reach the layer only from
+    /// the session in force, and a new session counts from zero.
+    #[test]
+    fn the_layer_takes_the_energies_of_the_session_in_force_only() {
+        let cfg = Config::preset("loopback")
+            .unwrap()
+            .with_overrides(&["passivity.mode=tdpa".into()])
+            .unwrap();
+        let mut rig = Rig::with(cfg);
+        for _ in 0..5000 {
+            rig.tick();
+        }
+        let t = rig.cfg.certified_delay_s(None);
+        rig.flags.peer_alive.store(true, Ordering::Relaxed);
+        let peer = |rig: &Rig| rig.snap().passivity.unwrap().figures.peer;
+        let e = |in_j: f64| PortEnergy {
+            in_j,
+            out_j: in_j / 2.0,
+        };
+        let mut seq = 0;
+        for (token, sent) in [(31u64, 1e-3), (32, 2e-4)] {
+            rig.cmd_tx.write(EngageCommand {
+                token,
+                limits: rig.cfg.supervisor_params(t),
+                accepted_at_s: rig.now(),
+            });
+            for k in 0..200u64 {
+                if k % 10 == 0 {
+                    rig.send_energy(token, seq, 0.0, 0.0, e(sent));
+                    seq += 1;
+                }
+                rig.tick();
+            }
+            assert_eq!(rig.snap().token, Some(token));
+            // The new session's own, not the larger one of the last.
+            assert_eq!(peer(&rig), e(sent), "session {token}");
+            // A message of another session (it reached the loop: sent
+            // before a switch) changes nothing, however large it claims.
+            rig.send_energy(token - 1, seq, 0.0, 0.0, e(1.0));
+            seq += 1;
+            rig.tick();
+            assert_eq!(peer(&rig), e(sent), "session {token}");
+        }
+        assert_eq!(rig.snap().stale_messages, 2);
+        // The record's figures are the layer's (it is on): drift at 0 here.
+        assert_eq!(rig.snap().passivity.unwrap().drift_m, Some(0.0));
     }
 
     #[test]

@@ -163,23 +163,38 @@ fn a_tdpa_session_states_its_guarantee_records_the_energies_and_a_mismatch_is_re
     assert!(s.status.success(), "{}\n{}", s.status, s.stderr);
     let sj = s.json();
     let sp = &sj["passivity"];
-    assert!(sp["figures"]["peer"]["in_j"].as_f64().unwrap() > 0.0, "{sp}");
+    assert!(
+        sp["figures"]["peer"]["in_j"].as_f64().unwrap() > 0.0,
+        "{sp}"
+    );
     assert!(sp["drift_m"].as_f64().unwrap().is_finite(), "{sp}");
     assert!(sp["drift_peak_m"].as_f64().unwrap() >= 0.0, "{sp}");
 
     let srv_rows = read_csv(&srv_rec).unwrap_or_else(|e| panic!("{e:#}"));
     let cli_rows = read_csv(&cli_rec).unwrap_or_else(|e| panic!("{e:#}"));
-    assert!(srv_rows.iter().all(|r| r.drift_m.is_some_and(f64::is_finite)));
+    assert!(srv_rows
+        .iter()
+        .all(|r| r.drift_m.is_some_and(f64::is_finite)));
     assert!(cli_rows.iter().all(|r| r.drift_m.is_none()));
     let srv_last = check_grow("server.csv", &srv_rows);
     let cli_last = check_grow("client.csv", &cli_rows);
     // The contact put energy in at the handle, and the slave heard of it;
     // the cell took energy out at the needle, and the master heard of it.
-    assert!(cli_last[0] > 0.0 && srv_last[2] > 0.0, "{cli_last:?} {srv_last:?}");
-    assert!(srv_last[1] > 0.0 && cli_last[3] > 0.0, "{cli_last:?} {srv_last:?}");
+    assert!(
+        cli_last[0] > 0.0 && srv_last[2] > 0.0,
+        "{cli_last:?} {srv_last:?}"
+    );
+    assert!(
+        srv_last[1] > 0.0 && cli_last[3] > 0.0,
+        "{cli_last:?} {srv_last:?}"
+    );
     // eq. 13.5: what a side holds of its peer is what the peer had sent.
     let n = check_never_ahead("client.csv", &cli_rows, &srv_rows);
-    assert!(n > cli_rows.len() / 2, "{n} of {} rows compared", cli_rows.len());
+    assert!(
+        n > cli_rows.len() / 2,
+        "{n} of {} rows compared",
+        cli_rows.len()
+    );
     let n = check_never_ahead("server.csv", &srv_rows, &cli_rows);
     assert!(n > 10_000, "{n} of {} rows compared", srv_rows.len());
     let _ = std::fs::remove_dir_all(&dir);

@@ -16,7 +16,7 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::{Axis, Block, Chart, Dataset, GraphType, Paragraph, Wrap};
 use ratatui::Frame;
 use teleop_common::protocol::link::{LinkSummary, LoopTimingSummary};
-use teleop_common::protocol::{PublicAccept, ServerState};
+use teleop_common::protocol::{Guarantee, PublicAccept, ServerState};
 
 /// What does not change during a run.
 #[derive(Debug, Clone, PartialEq)]
@@ -119,7 +119,9 @@ pub fn render(f: &mut Frame, v: &ViewState) {
     let rows = Layout::vertical([
         Constraint::Length(4),
         Constraint::Min(8),
-        Constraint::Length(7),
+        // Eight lines: the master panel's four, its hand, and with the
+        // passivity layer its three energies.
+        Constraint::Length(10),
         Constraint::Length(5),
         Constraint::Length(help_rows),
     ])
@@ -341,7 +343,7 @@ fn stability_panel(f: &mut Frame, area: Rect, v: &ViewState) {
         Some(si) => {
             let a = &si.accept;
             let margin = si.max_delay_s.map(|m| m - a.certified_delay_s);
-            vec![
+            let mut lines = vec![
                 Line::from(format!(
                     "certified T {}",
                     opt(Some(a.certified_delay_s), 1e3, 3, "ms")
@@ -353,7 +355,19 @@ fn stability_panel(f: &mut Frame, area: Rect, v: &ViewState) {
                 )),
                 Line::from(format!("margin {}", opt(margin, 1e3, 3, "ms"))),
                 Line::from(format!("session {:016x}", a.session_token)),
-            ]
+            ];
+            // What the stability rests on (DESIGN §9, §13).
+            match a.guarantee {
+                Guarantee::Llewellyn => lines.push(Line::from("guarantee: Llewellyn up to T")),
+                Guarantee::PassivityLayer => {
+                    lines.push(Line::from("guarantee: passivity layer (tdpa)"));
+                    lines.push(Line::from(format!(
+                        "  + Llewellyn at T_loc {}",
+                        opt(Some(a.checked_delay_s), 1e3, 3, "ms")
+                    )));
+                }
+            }
+            lines
         }
     };
     panel(f, area, "stability", lines);
@@ -389,6 +403,23 @@ fn master_panel(f: &mut Frame, area: Rect, v: &ViewState) {
             Style::default().fg(Color::Cyan),
         ))),
         None => lines.push(Line::from("hand: simulated task")),
+    }
+    // The passivity layer (DESIGN §13): the handle port's energies, the
+    // slave's as received, what the damper dissipated [J, master units].
+    if let Some(p) = &s.passivity {
+        let f = &p.figures;
+        lines.push(Line::from(format!(
+            "tdpa in {:.3e} out {:.3e} J",
+            f.own.in_j, f.own.out_j
+        )));
+        lines.push(Line::from(format!(
+            "slave in {:.3e} out {:.3e} J",
+            f.peer.in_j, f.peer.out_j
+        )));
+        lines.push(Line::from(format!(
+            "damper dissipated {:.3e} J",
+            f.dissipated_j
+        )));
     }
     panel(f, area, "master", lines);
 }
@@ -459,7 +490,7 @@ mod tests {
             eta_min: 1.0123,
             max_delay_s: Some(0.05),
             measured_rtt_p99_s: Some(3e-4),
-            guarantee: teleop_common::protocol::Guarantee::Llewellyn,
+            guarantee: Guarantee::Llewellyn,
             checked_delay_s: 0.0102,
         }
     }
@@ -548,6 +579,7 @@ mod tests {
             "eta_min 1.0123",
             "tolerates T <= 12.300 ms",
             "margin 2.100 ms",
+            "guarantee: Llewellyn up to T",
             "loop 10.00 kHz  overruns 2",
             "Fe 2.50 mN",
             "e engage",
@@ -561,6 +593,38 @@ mod tests {
             s.chars().any(|c| ('\u{2801}'..='\u{28FF}').contains(&c)),
             "no plot in\n{s}"
         );
+    }
+
+    #[test]
+    fn a_tdpa_session_shows_its_guarantee_and_the_energies() {
+        let mut v = ViewState::new(info(false));
+        v.session = Some(SessionInfo {
+            accept: PublicAccept {
+                guarantee: Guarantee::PassivityLayer,
+                checked_delay_s: 2e-4,
+                ..accept()
+            },
+            max_delay_s: Some(0.0123),
+        });
+        let mut f = frame(1.0, 0.5, ServerState::Engaged, None);
+        let mut layer = teleop_common::control::passivity::PassivityState::default();
+        layer.figures.own.in_j = 4.5e-3;
+        layer.figures.own.out_j = 4.2e-9;
+        layer.figures.peer.in_j = 8.4e-7;
+        layer.figures.peer.out_j = 4.2e-3;
+        layer.figures.dissipated_j = 5.8e-6;
+        f.snap.passivity = Some(layer);
+        v.push(f);
+        let s = screen(&draw(&v, 120, 36));
+        for want in [
+            "guarantee: passivity layer (tdpa)",
+            "+ Llewellyn at T_loc 0.200 ms",
+            "tdpa in 4.500e-3 out 4.200e-9 J",
+            "slave in 8.400e-7 out 4.200e-3 J",
+            "damper dissipated 5.800e-6 J",
+        ] {
+            assert!(s.contains(want), "missing {want:?} in\n{s}");
+        }
     }
 
     #[test]

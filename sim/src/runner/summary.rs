@@ -181,7 +181,7 @@ pub fn pct_of_samples(count: u64, samples: u64) -> f64 {
 }
 
 /// The passivity layer's figures at the end of a session (DESIGN §13).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct PassivitySummary {
     /// The handle port: its energies, the damper's dissipation and deficit.
     pub master: PassivityFigures,
@@ -208,12 +208,22 @@ pub struct PassivitySummary {
 impl PassivitySummary {
     /// None when the layer is off.
     pub fn of<C: Compensator>(master: &MasterSite, slave: &SlaveSite<C>) -> Option<Self> {
-        let (m, s) = (*master.passivity()?, *slave.passivity()?);
         let (drift, peak) = slave.drift_m()?;
+        Some(Self::from_figures(
+            *master.passivity()?,
+            *slave.passivity()?,
+            drift,
+            peak,
+        ))
+    }
+
+    /// From each site's figures and the slave's drift now and at its
+    /// largest [m] (what the live sites' summaries carry).
+    pub fn from_figures(m: PassivityFigures, s: PassivityFigures, drift: f64, peak: f64) -> Self {
         let input_j = m.own.in_j + s.own.in_j;
         let output_j = m.own.out_j + s.own.out_j;
         let deficit_j = m.deficit_j + s.deficit_j;
-        Some(PassivitySummary {
+        PassivitySummary {
             master: m,
             slave: s,
             input_j,
@@ -224,7 +234,7 @@ impl PassivitySummary {
             deficit_pct_of_input: pct_of(deficit_j, input_j),
             drift_final_um: drift * 1e6,
             drift_peak_um: peak * 1e6,
-        })
+        }
     }
 }
 

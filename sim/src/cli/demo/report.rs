@@ -6,10 +6,12 @@ use super::delay_agrees;
 use serde::{Deserialize, Serialize};
 use std::io::{self, Write};
 use std::path::Path;
+use teleop_common::control::passivity::PassivityState;
 use teleop_common::protocol::link::LoopTimingSummary;
 use teleop_common::report::{ClientSummary, HandshakeOutcome, HoldEvent, ServerSummary};
 use teleop_sim::record::read_csv;
 use teleop_sim::relay::{LinkParams, Proto, RelayStats};
+use teleop_sim::runner::summary::PassivitySummary;
 use teleop_sim::transparency::{session_metrics, Events, SessionMetrics};
 
 /// Accepted, or not (refused, or no server answered).
@@ -129,6 +131,12 @@ pub struct DemoSummary {
     #[serde(flatten)]
     pub delays: DelayFigures,
     pub transparency: Option<Transparency>,
+    /// The passivity layer at the end of the last session (DESIGN §13),
+    /// from both sites' summaries, as `run` reports it: each port's
+    /// energies, what each controller dissipated, the deficit, the drift
+    /// at the end and its largest. Null with `passivity.mode = off`, or
+    /// without the server's summary.
+    pub passivity: Option<PassivitySummary>,
 }
 
 impl DemoSummary {
@@ -263,7 +271,23 @@ pub fn summarise(p: Parts) -> DemoSummary {
         plots: p.plots,
         delays: delay_figures(p.link, c, s),
         transparency: p.transparency,
+        passivity: passivity_of(c.passivity, s.and_then(|s| s.passivity)),
     }
+}
+
+/// Both sites' layers together (the client's, the server's); None with the
+/// layer off or no server summary.
+fn passivity_of(
+    master: Option<PassivityState>,
+    slave: Option<PassivityState>,
+) -> Option<PassivitySummary> {
+    let (m, sl) = (master?, slave?);
+    Some(PassivitySummary::from_figures(
+        m.figures,
+        sl.figures,
+        sl.drift_m?,
+        sl.drift_peak_m?,
+    ))
 }
 
 /// The client's felt puncture, unless the server (when it left a summary:
@@ -431,6 +455,21 @@ pub fn print_text(v: &DemoSummary, out: &mut dyn Write) -> io::Result<()> {
         }
         None => {}
     }
+    if let Some(p) = &v.passivity {
+        writeln!(
+            out,
+            "  passivity layer: dissipated {:.3e} J (handle {:.3e} J, needle {:.3e} J), deficit \
+             {:.3e} J ({:.2} % of the input {:.3e} J); drift at the end {:.3} um (peak {:.3} um)",
+            p.dissipated_j,
+            p.master.dissipated_j,
+            p.slave.dissipated_j,
+            p.deficit_j,
+            p.deficit_pct_of_input,
+            p.input_j,
+            p.drift_final_um,
+            p.drift_peak_um
+        )?;
+    }
     writeln!(
         out,
         "  server state at the end of the session: {}",
@@ -552,6 +591,29 @@ mod tests {
         assert!(t["position_error_rms_m"].is_number(), "{t}");
         let text = text_of(&v);
         assert!(text.contains("force: no contact with the cell"), "{text}");
+    }
+
+    #[test]
+    fn the_layer_is_reported_from_both_sites_and_null_when_off() {
+        // Off: null, and no line that could read as a measured 0.
+        let v = summary(None, None);
+        assert!(serde_json::to_value(&v).unwrap()["passivity"].is_null());
+        assert!(!text_of(&v).contains("passivity layer"));
+        // On: the handle's and the needle's dissipation add up; the drift
+        // is the server's.
+        let mut m = PassivityState::default();
+        m.figures.own.in_j = 4e-3;
+        m.figures.dissipated_j = 1e-5;
+        let mut s = m;
+        s.figures.own.in_j = 1e-6;
+        s.figures.dissipated_j = 2e-5;
+        s.drift_m = Some(-0.5e-6);
+        s.drift_peak_m = Some(3e-6);
+        assert_eq!(passivity_of(Some(m), None), None, "no server summary");
+        let p = passivity_of(Some(m), Some(s)).unwrap();
+        assert!((p.dissipated_j - 3e-5).abs() < 1e-18, "{p:?}");
+        assert!((p.drift_final_um + 0.5).abs() < 1e-9 && (p.drift_peak_um - 3.0).abs() < 1e-9);
+        assert!((p.input_j - (4e-3 + 1e-6)).abs() < 1e-15);
     }
 
     #[test]
