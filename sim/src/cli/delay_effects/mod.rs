@@ -501,16 +501,19 @@ mod tests {
 
     #[test]
     fn the_table_keeps_refused_and_failed_cases_and_shows_the_layer() {
-        use teleop_common::control::passivity::PassivityState;
+        use teleop_common::control::passivity::PassivityFigures;
         let mut acc = summary("accepted", true);
-        let mut m = PassivityState::default();
-        m.figures.dissipated_j = 1e-6;
-        let mut sl = PassivityState::default();
-        sl.figures.dissipated_j = 2e-3;
-        sl.drift_m = Some(0.5e-6);
-        sl.drift_peak_m = Some(18e-6);
-        acc.master_passivity = Some(m);
-        acc.slave_passivity = Some(sl);
+        let m = PassivityFigures {
+            dissipated_j: 1e-6,
+            ..PassivityFigures::default()
+        };
+        let sl = PassivityFigures {
+            dissipated_j: 2e-3,
+            ..PassivityFigures::default()
+        };
+        acc.passivity = Some(teleop_sim::runner::summary::PassivitySummary::from_figures(
+            m, sl, 0.5e-6, 18e-6,
+        ));
         let outcomes = [
             outcome("layer", Expect::Accept, Some(acc)),
             outcome("off", Expect::Accept, Some(summary("accepted", true))),

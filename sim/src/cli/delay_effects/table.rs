@@ -68,15 +68,15 @@ const COLUMNS: [Column; 16] = [
     ("dissipated handle / needle [mJ]", |o| {
         format!(
             "{} / {}",
-            cell(o.summary_field(|s| Some(s.master_passivity?.figures.dissipated_j)), 1e3, 3),
-            cell(o.summary_field(|s| Some(s.slave_passivity?.figures.dissipated_j)), 1e3, 3)
+            cell(o.summary_field(|s| Some(s.passivity.as_ref()?.master.dissipated_j)), 1e3, 3),
+            cell(o.summary_field(|s| Some(s.passivity.as_ref()?.slave.dissipated_j)), 1e3, 3)
         )
     }),
     ("drift at the end / largest [um]", |o| {
         format!(
             "{} / {}",
-            cell(o.summary_field(|s| s.slave_passivity?.drift_m), 1e6, 3),
-            cell(o.summary_field(|s| s.slave_passivity?.drift_peak_m), 1e6, 2)
+            cell(o.summary_field(|s| Some(s.passivity.as_ref()?.drift_final_um * 1e-6)), 1e6, 3),
+            cell(o.summary_field(|s| Some(s.passivity.as_ref()?.drift_peak_um * 1e-6)), 1e6, 2)
         )
     }),
     ("states lost to slave / master", |o| match &o.summary {
@@ -244,12 +244,12 @@ pub fn csv(outcomes: &[Outcome]) -> anyhow::Result<String> {
             o2s(o.tr(|t| t.metrics.felt_peak_ratio)),
             o2s(o.tr(|t| t.metrics.overshoot_after_puncture_m)),
             o2s(o.tr(|t| t.metrics.operator_force_peak_n)),
-            o2s(o.summary_field(|s| Some(s.master_passivity?.figures.dissipated_j))),
-            o2s(o.summary_field(|s| Some(s.master_passivity?.figures.deficit_j))),
-            o2s(o.summary_field(|s| Some(s.slave_passivity?.figures.dissipated_j))),
-            o2s(o.summary_field(|s| Some(s.slave_passivity?.figures.deficit_j))),
-            o2s(o.summary_field(|s| s.slave_passivity?.drift_m)),
-            o2s(o.summary_field(|s| s.slave_passivity?.drift_peak_m)),
+            o2s(o.summary_field(|s| Some(s.passivity.as_ref()?.master.dissipated_j))),
+            o2s(o.summary_field(|s| Some(s.passivity.as_ref()?.master.deficit_j))),
+            o2s(o.summary_field(|s| Some(s.passivity.as_ref()?.slave.dissipated_j))),
+            o2s(o.summary_field(|s| Some(s.passivity.as_ref()?.slave.deficit_j))),
+            o2s(o.summary_field(|s| Some(s.passivity.as_ref()?.drift_final_um * 1e-6))),
+            o2s(o.summary_field(|s| Some(s.passivity.as_ref()?.drift_peak_um * 1e-6))),
         ])?;
     }
     Ok(String::from_utf8(w.into_inner()?)?)
