@@ -62,28 +62,6 @@ pub fn link_line(direction: &str, rate_hz: Option<f64>, l: &LinkSummary) -> Stri
     )
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_measured_one_way_delay_is_shown_when_there_is_one() {
-        let mut l = LinkSummary {
-            rtt_p50_s: Some(400e-6),
-            one_way_estimate_s: Some(200e-6),
-            lost: 3,
-            ..LinkSummary::default()
-        };
-        let line = link_line("slave->master", Some(1000.0), &l);
-        assert!(line.contains("one-way ~200.0 us (rtt/2)"), "{line}");
-        assert!(line.contains("lost 3"), "{line}");
-        l.one_way_p50_s = Some(150e-6);
-        let line = link_line("slave->master", Some(1000.0), &l);
-        assert!(line.contains("one-way p50 150.0 us"), "{line}");
-        assert_eq!(opt(None, 1.0, "Hz"), "-");
-    }
-}
-
 /// `  passivity layer: port in/out, peer in/out, dissipated, deficit[, drift
 /// now and peak]` (DESIGN §13), energies in master units [J].
 pub fn passivity_line(p: &PassivityState) -> String {
@@ -108,4 +86,26 @@ pub fn passivity_line(p: &PassivityState) -> String {
         ));
     }
     line
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_measured_one_way_delay_is_shown_when_there_is_one() {
+        let mut l = LinkSummary {
+            rtt_p50_s: Some(400e-6),
+            one_way_estimate_s: Some(200e-6),
+            lost: 3,
+            ..LinkSummary::default()
+        };
+        let line = link_line("slave->master", Some(1000.0), &l);
+        assert!(line.contains("one-way ~200.0 us (rtt/2)"), "{line}");
+        assert!(line.contains("lost 3"), "{line}");
+        l.one_way_p50_s = Some(150e-6);
+        let line = link_line("slave->master", Some(1000.0), &l);
+        assert!(line.contains("one-way p50 150.0 us"), "{line}");
+        assert_eq!(opt(None, 1.0, "Hz"), "-");
+    }
 }

@@ -135,7 +135,10 @@ fn failed_sessions_exit_1_name_the_case_and_keep_the_table() {
     assert_eq!(v.as_array().map(Vec::len), Some(2), "{v}");
     for o in v.as_array().unwrap() {
         let why = o["failure"].as_str().unwrap_or_default();
-        assert!(why.contains("teleop-server exited before it was ready"), "{o}");
+        assert!(
+            why.contains("teleop-server exited before it was ready"),
+            "{o}"
+        );
         assert!(o["summary"].is_null(), "{o}");
     }
     assert!(err.contains("2 of 2 cases failed"), "{err}");

@@ -322,7 +322,8 @@ impl<T: Copy> ImpairedChannel<T> {
 #[derive(Debug, Clone)]
 pub enum Channel<T: Copy> {
     Constant(DelayChannel<T>),
-    Impaired(ImpairedChannel<T>),
+    /// Boxed: the constant line, the default, stays small and inline.
+    Impaired(Box<ImpairedChannel<T>>),
 }
 
 impl<T: Copy> Channel<T> {
@@ -337,14 +338,14 @@ impl<T: Copy> Channel<T> {
         send_period_ns: u64,
     ) -> Self {
         if link.is_impaired() {
-            Channel::Impaired(ImpairedChannel::new(
+            Channel::Impaired(Box::new(ImpairedChannel::new(
                 seed,
                 dir,
                 link,
                 delay_s,
                 session_start_ns,
                 send_period_ns,
-            ))
+            )))
         } else {
             Channel::Constant(DelayChannel::new(
                 (delay_s * 1e9).round() as u64,

@@ -515,9 +515,7 @@ mod tests {
     #[test]
     fn the_certificate_predicts_the_handshake() {
         let lb = Config::preset("loopback").unwrap();
-        let tdpa = lb
-            .with_overrides(&["passivity.mode=tdpa".into()])
-            .unwrap();
+        let tdpa = lb.with_overrides(&["passivity.mode=tdpa".into()]).unwrap();
         let wan = Config::preset("wan").unwrap();
         let at = |rtt: f64| Case::link(rtt / 2.0, rtt / 2.0);
         // loopback tolerates 48.8 ms of T: 10 ms of round trip (T = 17.2

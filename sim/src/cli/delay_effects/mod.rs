@@ -457,19 +457,35 @@ mod tests {
         }
         // Loss on UDP, from the case or from --link-proto.
         assert!(plan_of(&["--case", "0.05:0.05,loss=0.02,proto=udp"]).is_ok());
-        let p = plan_of(&["--link-proto", "udp", "--case", "0.05:0.05,step=8:0.05:0.05:0.02"])
-            .unwrap();
+        let p = plan_of(&[
+            "--link-proto",
+            "udp",
+            "--case",
+            "0.05:0.05,step=8:0.05:0.05:0.02",
+        ])
+        .unwrap();
         assert_eq!(p[0].demo.link_proto, Proto::Udp);
         // The sweep's gains and the case's, and the passivity mode seen in
         // the config the session loads.
-        let p = plan_of(&["--case", "0.2:0.2", "--case", "0.2:0.2,preset=loopback,passivity=tdpa"])
-            .unwrap();
-        assert_eq!((p[0].gains.as_str(), p[0].passivity), ("wan", PassivityMode::Off));
+        let p = plan_of(&[
+            "--case",
+            "0.2:0.2",
+            "--case",
+            "0.2:0.2,preset=loopback,passivity=tdpa",
+        ])
+        .unwrap();
+        assert_eq!(
+            (p[0].gains.as_str(), p[0].passivity),
+            ("wan", PassivityMode::Off)
+        );
         assert_eq!(
             (p[1].gains.as_str(), p[1].passivity),
             ("loopback", PassivityMode::Tdpa)
         );
-        assert_eq!((p[0].expected, p[1].expected), (Expect::Accept, Expect::Accept));
+        assert_eq!(
+            (p[0].expected, p[1].expected),
+            (Expect::Accept, Expect::Accept)
+        );
         assert!(p[1].demo.set.contains(&"passivity.mode=tdpa".to_string()));
     }
 
@@ -531,12 +547,21 @@ mod tests {
                 .unwrap_or_else(|| panic!("no row {name}:\n{md}"))
                 .to_string()
         };
-        assert!(row("layer").contains("| 0.001 / 2.000 | 0.500 / 18.00 |"), "{md}");
+        assert!(
+            row("layer").contains("| 0.001 / 2.000 | 0.500 / 18.00 |"),
+            "{md}"
+        );
         // Without the layer: no figure that looks measured.
         assert!(row("off").contains("| - / - | - / - |"), "{md}");
-        assert!(row("refused").contains("| refused (as the certificate predicts) |"), "{md}");
+        assert!(
+            row("refused").contains("| refused (as the certificate predicts) |"),
+            "{md}"
+        );
         assert!(row("gone").contains("| gone | failed |"), "{md}");
-        assert!(md.contains("Failed cases:\n\n- gone: the session failed: teleop-server"), "{md}");
+        assert!(
+            md.contains("Failed cases:\n\n- gone: the session failed: teleop-server"),
+            "{md}"
+        );
         let csv = table::csv(&outcomes).unwrap();
         assert_eq!(csv.lines().count(), 5, "{csv}");
         assert!(csv.lines().nth(1).unwrap().contains(",0.000001,"), "{csv}");

@@ -68,15 +68,31 @@ const COLUMNS: [Column; 16] = [
     ("dissipated handle / needle [mJ]", |o| {
         format!(
             "{} / {}",
-            cell(o.summary_field(|s| Some(s.passivity.as_ref()?.master.dissipated_j)), 1e3, 3),
-            cell(o.summary_field(|s| Some(s.passivity.as_ref()?.slave.dissipated_j)), 1e3, 3)
+            cell(
+                o.summary_field(|s| Some(s.passivity.as_ref()?.master.dissipated_j)),
+                1e3,
+                3
+            ),
+            cell(
+                o.summary_field(|s| Some(s.passivity.as_ref()?.slave.dissipated_j)),
+                1e3,
+                3
+            )
         )
     }),
     ("drift at the end / largest [um]", |o| {
         format!(
             "{} / {}",
-            cell(o.summary_field(|s| Some(s.passivity.as_ref()?.drift_final_um * 1e-6)), 1e6, 3),
-            cell(o.summary_field(|s| Some(s.passivity.as_ref()?.drift_peak_um * 1e-6)), 1e6, 2)
+            cell(
+                o.summary_field(|s| Some(s.passivity.as_ref()?.drift_final_um * 1e-6)),
+                1e6,
+                3
+            ),
+            cell(
+                o.summary_field(|s| Some(s.passivity.as_ref()?.drift_peak_um * 1e-6)),
+                1e6,
+                2
+            )
         )
     }),
     ("states lost to slave / master", |o| match &o.summary {
