@@ -6,7 +6,7 @@
 
 use teleop_common::config::Config;
 use teleop_sim::runner::{RunError, RunOutput, RunRequest, Scenario};
-use teleop_sim::terminations::{Environment, Grid, Hand, Lab, LabRequest, Termination};
+use teleop_sim::terminations::{Environment, Grid, Lab, LabRequest};
 
 fn request(scenario: Scenario, rtt_s: f64, seed: u64, sets: &[&str]) -> RunRequest {
     RunRequest {
@@ -165,25 +165,18 @@ fn lab_subset_is_bounded(delay_s: f64, sets: &[&str], envs: &[Environment]) -> L
         },
     })
     .unwrap();
-    for &env in envs {
-        for hand in [
-            Hand::Released,
-            Hand::Grip {
-                stiffness_n_per_m: 1000.0,
-                damping_n_s_per_m: 2.0,
-            },
-        ] {
-            let t = Termination {
-                hand,
-                environment: env,
-            };
-            for d in lab.delays_s() {
-                let c = lab.run_case(&t, d).unwrap();
-                assert!(c.bounded, "{} @ {d} s: {}", c.termination, c.why);
-                assert!(c.hold.is_none(), "{} @ {d} s: {:?}", c.termination, c.hold);
-            }
-        }
-    }
+    // Every case of the grid: the released hand and the grip, at each delay.
+    lab.run(|c| {
+        assert!(c.bounded, "{} @ {} s: {}", c.termination, c.delay_s, c.why);
+        assert!(
+            c.hold.is_none(),
+            "{} @ {} s: {:?}",
+            c.termination,
+            c.delay_s,
+            c.hold
+        );
+    })
+    .unwrap();
     lab
 }
 

@@ -8,7 +8,7 @@ use teleop_common::config::Config;
 use teleop_sim::runner::identification::ModelFit;
 use teleop_sim::runner::teleop::Teleop;
 use teleop_sim::runner::{PreparedRun, RunOutput, RunRequest, Scenario, Summary};
-use teleop_sim::terminations::{Environment, Grid, Hand, Lab, LabRequest, Termination};
+use teleop_sim::terminations::{Environment, Grid, Lab, LabRequest};
 
 const TDPA: &str = "passivity.mode=tdpa";
 
@@ -221,26 +221,18 @@ fn the_termination_lab_at_400_ms_is_bounded_with_the_layer() {
     .unwrap();
     assert!(lab.certificate_accepts(), "checked at T_loc");
     assert_eq!(lab.delays_s().len(), 2, "no delay and the 400 ms");
-    let mut cases = 0;
-    for env in [Environment::Free, Environment::Cell, Environment::Wall] {
-        for hand in [
-            Hand::Released,
-            Hand::Grip {
-                stiffness_n_per_m: 1000.0,
-                damping_n_s_per_m: 2.0,
-            },
-        ] {
-            let t = Termination {
-                hand,
-                environment: env,
-            };
-            for d in lab.delays_s() {
-                let c = lab.run_case(&t, d).unwrap();
-                assert!(c.bounded, "{} @ {d} s: {}", c.termination, c.why);
-                assert!(c.hold.is_none(), "{} @ {d} s: {:?}", c.termination, c.hold);
-                cases += 1;
-            }
-        }
-    }
-    assert_eq!(cases, 12);
+    // Every case of the grid: the released hand and the grip, at each delay.
+    let report = lab
+        .run(|c| {
+            assert!(c.bounded, "{} @ {} s: {}", c.termination, c.delay_s, c.why);
+            assert!(
+                c.hold.is_none(),
+                "{} @ {} s: {:?}",
+                c.termination,
+                c.delay_s,
+                c.hold
+            );
+        })
+        .unwrap();
+    assert_eq!(report.cases.len(), 12);
 }
