@@ -54,25 +54,19 @@ impl RateEstimator {
     }
 }
 
-/// One-way delay above its recent minimum, for one direction.
-///
-/// `d = received_at - peer_sent_at` is clock offset + one-way delay. The
-/// offset is unknown but nearly constant, so `d - min(d over the recent
-/// window)` is the one-way delay above its recent minimum. Clock drift
-/// between the sites (tens of ppm for crystals) biases it by up to
-/// drift x window, which is why the minimum is taken over a short sliding
-/// window of `BLOCKS` blocks of `block_s`, not since the start.
+/// The minimum of a value over a sliding window of [`SlidingMin::BLOCKS`]
+/// blocks of `block_s` (the current block and the three before it): a
+/// minimum that forgets, so that a slowly drifting value (a clock offset)
+/// is followed, not held at its oldest.
 #[derive(Debug, Clone)]
-pub struct OneWayJitter {
+pub struct SlidingMin {
     block_s: f64,
     block_start_s: Option<f64>,
     block_min: [f64; Self::BLOCKS],
     current: usize,
-    excess: LogHistogram,
-    last_excess_s: Option<f64>,
 }
 
-impl OneWayJitter {
+impl SlidingMin {
     pub const BLOCKS: usize = 4;
 
     pub fn new(block_s: f64) -> Self {
@@ -81,6 +75,54 @@ impl OneWayJitter {
             block_start_s: None,
             block_min: [f64::INFINITY; Self::BLOCKS],
             current: 0,
+        }
+    }
+
+    /// Record `value` at `at_s`; a non-finite value is ignored.
+    pub fn record(&mut self, at_s: f64, value: f64) {
+        if !value.is_finite() {
+            return;
+        }
+        match self.block_start_s {
+            None => self.block_start_s = Some(at_s),
+            Some(start) if at_s - start >= self.block_s => {
+                self.current = (self.current + 1) % Self::BLOCKS;
+                self.block_min[self.current] = f64::INFINITY;
+                self.block_start_s = Some(at_s);
+            }
+            Some(_) => {}
+        }
+        let slot = &mut self.block_min[self.current];
+        *slot = slot.min(value);
+    }
+
+    /// The minimum over the window; +inf before any value.
+    pub fn min(&self) -> f64 {
+        self.block_min.iter().copied().fold(f64::INFINITY, f64::min)
+    }
+}
+
+/// One-way delay above its recent minimum, for one direction.
+///
+/// `d = received_at - peer_sent_at` is clock offset + one-way delay. The
+/// offset is unknown but nearly constant, so `d - min(d over the recent
+/// window)` is the one-way delay above its recent minimum. Clock drift
+/// between the sites (tens of ppm for crystals) biases it by up to
+/// drift x window, which is why the minimum is taken over a short sliding
+/// window ([`SlidingMin`]), not since the start.
+#[derive(Debug, Clone)]
+pub struct OneWayJitter {
+    min: SlidingMin,
+    excess: LogHistogram,
+    last_excess_s: Option<f64>,
+}
+
+impl OneWayJitter {
+    pub const BLOCKS: usize = SlidingMin::BLOCKS;
+
+    pub fn new(block_s: f64) -> Self {
+        Self {
+            min: SlidingMin::new(block_s),
             excess: LogHistogram::for_times(),
             last_excess_s: None,
         }
@@ -91,19 +133,8 @@ impl OneWayJitter {
         if !d.is_finite() {
             return;
         }
-        match self.block_start_s {
-            None => self.block_start_s = Some(received_at_s),
-            Some(start) if received_at_s - start >= self.block_s => {
-                self.current = (self.current + 1) % Self::BLOCKS;
-                self.block_min[self.current] = f64::INFINITY;
-                self.block_start_s = Some(received_at_s);
-            }
-            Some(_) => {}
-        }
-        let slot = &mut self.block_min[self.current];
-        *slot = slot.min(d);
-        let min = self.block_min.iter().copied().fold(f64::INFINITY, f64::min);
-        let excess = d - min;
+        self.min.record(received_at_s, d);
+        let excess = d - self.min.min();
         self.excess.record(excess);
         self.last_excess_s = Some(excess);
     }

@@ -18,16 +18,19 @@
 //! One module per job, none of which imports `messages` (the messages
 //! import the summaries): [`seq`] (sequence filter), [`header`] (the state
 //! header and its builder), [`percentiles`] (histogram and window),
-//! [`link_stats`] (one incoming stream), [`loop_timing`] (a periodic loop).
+//! [`link_stats`] (one incoming stream), [`loop_timing`] (a periodic loop),
+//! [`playout`] (a stream played at a constant delay, DESIGN eq. 13.16).
 
 pub mod header;
 pub mod link_stats;
 pub mod loop_timing;
 pub mod percentiles;
+pub mod playout;
 pub mod seq;
 
 pub use header::{Header, HeaderBuilder};
-pub use link_stats::{LinkStats, LinkSummary, OneWayJitter, RateEstimator};
+pub use link_stats::{LinkStats, LinkSummary, OneWayJitter, RateEstimator, SlidingMin};
 pub use loop_timing::{LoopTiming, LoopTimingSummary};
 pub use percentiles::{LogHistogram, SampleWindow};
+pub use playout::{Interpolate, Playout, PlayoutCounts};
 pub use seq::{SeqFilter, SeqVerdict};
