@@ -283,6 +283,10 @@ pub struct PassivityConfig {
     pub drift_return_m_per_s: f64,
     /// Needle forces within +- this are no contact (eq. 13.3) [N].
     pub force_deadband_n: f64,
+    /// J: each site plays the peer's stream this long after its fastest
+    /// transit, interpolated (eq. 13.16), so that jitter reaches the loops
+    /// as a constant delay; 0: the newest value as it arrives [s].
+    pub playout_s: f64,
 }
 
 impl Default for PassivityConfig {
@@ -294,6 +298,7 @@ impl Default for PassivityConfig {
             drift_max_m: 20e-6,
             drift_return_m_per_s: 10e-6,
             force_deadband_n: 50e-6,
+            playout_s: 0.0,
         }
     }
 }
@@ -325,6 +330,8 @@ const MAX_BATCH_ROWS: usize = 100_000;
 /// Largest `record.fsync_interval_s` [s]: beyond it a power cut would lose
 /// more than a short experiment.
 const MAX_FSYNC_INTERVAL_S: f64 = 10.0;
+/// Longest playout J [s]: what `link.max_client_delay_s` allows by default.
+const MAX_PLAYOUT_S: f64 = 1.0;
 
 /// The built-in presets, in the order they are listed.
 pub const PRESET_NAMES: [&str; 3] = ["paper", "loopback", "wan"];
@@ -563,6 +570,24 @@ impl Config {
                 "must be below slave.safety.force_limit_n",
             ));
         }
+        non_negative("passivity.playout_s", pv.playout_s)?;
+        if pv.playout_s > MAX_PLAYOUT_S {
+            return Err(range(
+                "passivity.playout_s",
+                pv.playout_s,
+                &format!("must be at most {MAX_PLAYOUT_S} s"),
+            ));
+        }
+        if pv.playout_s > 0.0 && pv.mode != PassivityMode::Tdpa {
+            // The playout delays the loops by J beyond the network: the
+            // layer covers any delay, the certificate of mode off only the
+            // round trip it is checked at (DESIGN §13, eq. 13.16).
+            return Err(range(
+                "passivity.playout_s",
+                pv.playout_s,
+                "needs passivity.mode = \"tdpa\": only the passivity layer covers the delay the playout adds",
+            ));
+        }
         let derived = self.damping_bound_n_s_per_m();
         if pv.mode == PassivityMode::Tdpa && pv.damping_max_n_s_per_m == 0.0 && derived <= 0.0 {
             return Err(range(
@@ -734,6 +759,7 @@ impl Config {
             drift_max_m: pv.drift_max_m,
             drift_return_m_per_s: pv.drift_return_m_per_s,
             force_deadband_n: pv.force_deadband_n,
+            playout_s: pv.playout_s,
         })
     }
 

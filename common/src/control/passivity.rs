@@ -48,6 +48,9 @@ pub struct PassivityParams {
     /// |Fe| at or below this is no contact: the slave port's force is
     /// Fe shrunk by it (eq. 13.3) [N].
     pub force_deadband_n: f64,
+    /// J of the playout of the peer's stream at each site (eq. 13.16) [s];
+    /// 0: off.
+    pub playout_s: f64,
 }
 
 impl PassivityParams {
@@ -58,6 +61,7 @@ impl PassivityParams {
         positive("drift_max_m", self.drift_max_m)?;
         non_negative("drift_return_m_per_s", self.drift_return_m_per_s)?;
         non_negative("force_deadband_n", self.force_deadband_n)?;
+        non_negative("playout_s", self.playout_s)?;
         Ok(())
     }
 }
@@ -374,6 +378,7 @@ mod tests {
             drift_max_m: 10e-6,
             drift_return_m_per_s: 10e-6,
             force_deadband_n: 50e-6,
+            playout_s: 0.0,
         }
     }
 

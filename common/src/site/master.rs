@@ -9,6 +9,7 @@ use crate::control::passivity::{
 use crate::control::sampled::zero_order_hold;
 use crate::control::ControlError;
 use crate::device::{MasterDevice, MasterSensors};
+use crate::protocol::link::{Playout, PlayoutCounts};
 use nalgebra::Complex;
 
 /// Master-site parameters.
@@ -60,6 +61,9 @@ pub struct MasterSite {
     velocity: StateVariableFilter,
     safe_damping_n_m_s_per_rad: f64,
     passivity: Option<MasterPassivity>,
+    /// The slave's force played at a constant delay (DESIGN eq. 13.16; off
+    /// unless `passivity.playout_s` > 0).
+    playout: Playout<f64>,
     started: bool,
     refused: u64,
 }
@@ -71,6 +75,10 @@ impl MasterSite {
             velocity: StateVariableFilter::new(p.velocity_cutoff_hz, p.controller.sample_rate_hz)?,
             safe_damping_n_m_s_per_rad: p.safe_damping_n_m_s_per_rad,
             passivity: p.passivity.map(MasterPassivity::new).transpose()?,
+            playout: Playout::new(
+                p.passivity.map_or(0.0, |pv| pv.playout_s),
+                p.controller.sample_rate_hz,
+            ),
             started: false,
             refused: 0,
         })
@@ -116,6 +124,31 @@ impl MasterSite {
         if let Some(pc) = &mut self.passivity {
             pc.begin_session();
         }
+        self.playout.reset();
+    }
+
+    /// A cell force the slave sent at `sent_at_s` (its clock, the header's
+    /// `sent_at_s`) and this site took in at `received_at_s` (its own), for
+    /// the playout (DESIGN eq. 13.16). A force not newer than the last is
+    /// ignored.
+    pub fn receive_force(&mut self, sent_at_s: f64, received_at_s: f64, fe_n: f64) {
+        self.playout.offer(sent_at_s, received_at_s, fe_n);
+    }
+
+    /// The cell force to render at `now_s`: with the playout on, the
+    /// received forces played at a constant delay; off, `held_n` (the
+    /// latest received, as the loop holds it).
+    pub fn played_force(&mut self, now_s: f64, held_n: Option<f64>) -> Option<f64> {
+        if self.playout.is_on() {
+            self.playout.at(now_s)
+        } else {
+            held_n
+        }
+    }
+
+    /// What the playout of the slave's stream did (all zero when off).
+    pub fn playout(&self) -> PlayoutCounts {
+        self.playout.counts()
     }
 
     /// One sample. `fe_received_n` is the latest cell force received from the

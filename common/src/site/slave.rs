@@ -32,6 +32,7 @@ use crate::control::smcpe::{SlaveInputs, SlaveOutputs, SlaveParams, Smcpe};
 use crate::control::ControlError;
 use crate::device::StageSensors;
 use crate::hysteresis::Compensator;
+use crate::protocol::link::{Interpolate, Playout, PlayoutCounts};
 use crate::protocol::messages::{HoldCause, ServerState};
 use crate::safety::{ParkedLimits, RoundTrip, Supervisor, SupervisorInputs, SupervisorParams};
 
@@ -63,6 +64,17 @@ pub struct MasterSample {
     pub theta_ddot_rad_s2: f64,
 }
 
+impl Interpolate for MasterSample {
+    #[inline]
+    fn lerp(a: MasterSample, b: MasterSample, w: f64) -> MasterSample {
+        MasterSample {
+            theta_rad: f64::lerp(a.theta_rad, b.theta_rad, w),
+            theta_dot_rad_s: f64::lerp(a.theta_dot_rad_s, b.theta_dot_rad_s, w),
+            theta_ddot_rad_s2: f64::lerp(a.theta_ddot_rad_s2, b.theta_ddot_rad_s2, w),
+        }
+    }
+}
+
 /// Everything one slave sample looks at.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SlaveCycleInputs {
@@ -70,6 +82,10 @@ pub struct SlaveCycleInputs {
     pub sensors: StageSensors,
     /// Latest master state received, if any.
     pub master: Option<MasterSample>,
+    /// When the master sent it, on the master's clock (its header's
+    /// `sent_at_s`) [s]: what the playout (DESIGN eq. 13.16) plays it by.
+    /// None: the sample is used as it is.
+    pub master_sent_at_s: Option<f64>,
     /// When it arrived [s].
     pub last_master_rx_s: Option<f64>,
     /// The client's liveliness token is present.
@@ -151,6 +167,9 @@ pub struct SlaveSite<C: Compensator> {
     /// The site's own reference (parking, Hold, shutdown).
     ramp: Ramp,
     last_master: MasterSample,
+    /// The master's stream played at a constant delay (DESIGN eq. 13.16;
+    /// off unless `passivity.playout_s` > 0).
+    playout: Playout<MasterSample>,
     /// The voltage of the last sample [V].
     voltage_v: f64,
     refused: u64,
@@ -186,6 +205,10 @@ impl<C: Compensator> SlaveSite<C> {
                 speed_m_per_s: p.hold_ramp_m_per_s,
             },
             last_master: MasterSample::default(),
+            playout: Playout::new(
+                p.passivity.map_or(0.0, |pv| pv.playout_s),
+                p.controller.sample_rate_hz,
+            ),
             refused: 0,
             passivity: p.passivity.map(SlavePassivity::new).transpose()?,
         })
@@ -213,6 +236,21 @@ impl<C: Compensator> SlaveSite<C> {
     /// Samples whose inputs the controller refused (NaN, inf).
     pub fn refused(&self) -> u64 {
         self.refused
+    }
+
+    /// A master state taken in between samples (the loop drained several),
+    /// for the playout (DESIGN eq. 13.16): `sent_at_s` on the master's
+    /// clock, `received_at_s` on this site's. Ignored with the playout off
+    /// (the sample's `master` is all that counts then).
+    pub fn receive_master(&mut self, sent_at_s: f64, received_at_s: f64, m: MasterSample) {
+        if self.playout.is_on() {
+            self.playout.offer(sent_at_s, received_at_s, m);
+        }
+    }
+
+    /// What the playout of the master's stream did (all zero when off).
+    pub fn playout(&self) -> PlayoutCounts {
+        self.playout.counts()
     }
     /// The voltage of the last sample [V].
     pub fn voltage_v(&self) -> f64 {
@@ -370,6 +408,7 @@ impl<C: Compensator> SlaveSite<C> {
         };
         self.offset_rad = xs / kp - master.theta_rad;
         self.last_master = master;
+        self.playout.reset();
         if let Some(pc) = &mut self.passivity {
             pc.engage();
         }
@@ -428,8 +467,20 @@ impl<C: Compensator> SlaveSite<C> {
 
     /// One sample.
     pub fn step(&mut self, i: &SlaveCycleInputs, dt_s: f64) -> SlaveCycleOutputs {
-        if let Some(m) = i.master {
-            self.last_master = m;
+        match (i.master, i.master_sent_at_s) {
+            (Some(m), Some(sent_s)) => {
+                let rx_s = i.last_master_rx_s.unwrap_or(i.now_s);
+                self.playout.offer(sent_s, rx_s, m);
+            }
+            (Some(m), None) => {
+                self.playout.reset();
+                self.last_master = m;
+            }
+            (None, _) => {}
+        }
+        // Every sample, arrival or not: the played time goes on.
+        if let Some(played) = self.playout.at(i.now_s) {
+            self.last_master = played;
         }
         let out = match self.phase {
             SlavePhase::Idle | SlavePhase::Off { .. } => self.resting(i),
@@ -792,6 +843,7 @@ mod tests {
             now_s,
             sensors,
             master: Some(m),
+            master_sent_at_s: None,
             last_master_rx_s: Some(now_s),
             peer_alive: true,
             round_trip: Some(RoundTrip {
@@ -992,6 +1044,7 @@ mod tests {
             now_s,
             sensors,
             master: None,
+            master_sent_at_s: None,
             last_master_rx_s: None,
             peer_alive: false,
             round_trip: None,
