@@ -101,6 +101,26 @@ fn the_layer_is_off_by_default_and_named_by_its_key() {
         .unwrap_err()
         .to_string();
     assert!(bad.contains("passivity.drift_max_m"), "{bad}");
+    // The playout (eq. 13.16) is off by default, and refused without the
+    // layer, whose argument is what covers the delay it adds.
+    assert_eq!(p.playout_s, 0.0);
+    let bad = cfg
+        .with_overrides(&["passivity.playout_s=0.1".into()])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        bad.contains("passivity.playout_s") && bad.contains("tdpa"),
+        "{bad}"
+    );
+    let bad = on
+        .with_overrides(&["passivity.playout_s=-0.1".into()])
+        .unwrap_err()
+        .to_string();
+    assert!(bad.contains("passivity.playout_s"), "{bad}");
+    let played = on
+        .with_overrides(&["passivity.playout_s=0.12".into()])
+        .unwrap();
+    assert_eq!(played.passivity_params().unwrap().playout_s, 0.12);
 }
 
 /// Free motion (the 0.2-1 Hz chirp) at 0, 100 and 400 ms: engaged
@@ -235,4 +255,58 @@ fn the_termination_lab_at_400_ms_is_bounded_with_the_layer() {
         })
         .unwrap();
     assert_eq!(report.cases.len(), 12);
+}
+
+/// DESIGN eq. 13.16: 100 +- 50 ms of jitter each way on UDP, in order and
+/// reordering. The soft grips against the wall: without the playout the
+/// steps of the stream put the wall's force past the supervisor's limit
+/// (Hold); played 0.12 s behind the fastest transit, every case is bounded
+/// and none holds.
+#[test]
+fn under_jitter_the_playout_keeps_the_wall_cases_bounded_and_unheld() {
+    let lab = |sets: &[&str]| {
+        let mut all = vec![
+            TDPA.to_string(),
+            "run.link.jitter_s=0.05".into(),
+            "run.link.proto=udp".into(),
+        ];
+        all.extend(sets.iter().map(|s| s.to_string()));
+        Lab::new(LabRequest {
+            config: Config::preset("loopback").unwrap(),
+            config_label: "preset loopback".into(),
+            preset: Some("loopback".into()),
+            sets: all,
+            delay_s: Some(0.1022),
+            duration_s: None,
+            grid: Grid {
+                stiffness_n_per_m: vec![100.0],
+                damping_n_s_per_m: vec![0.0, 0.5, 2.0, 20.0],
+                environments: vec![Environment::Wall],
+            },
+        })
+        .unwrap()
+    };
+    let held = |sets: &[&str]| {
+        let lab = lab(sets);
+        let mut held = Vec::new();
+        lab.run(|c| {
+            if c.hold.is_some() || !c.bounded {
+                held.push(format!("{} @ {} s: {}", c.termination, c.delay_s, c.why));
+            }
+        })
+        .unwrap();
+        held
+    };
+    for order in [&[][..], &["run.link.reorder=true"][..]] {
+        let without = held(order);
+        assert!(
+            !without.is_empty(),
+            "{order:?}: the stream's steps no longer reach the force limit; \
+             this test no longer shows what the playout is for"
+        );
+        let mut with = order.to_vec();
+        with.push("passivity.playout_s=0.12");
+        let played = held(&with);
+        assert!(played.is_empty(), "{order:?} with the playout: {played:?}");
+    }
 }

@@ -297,7 +297,7 @@ impl<T: Copy> ImpairedChannel<T> {
         self.heap.push(Reverse((at_ns, m.seq, slot)));
     }
 
-    fn receive(&mut self, now_ns: u64) -> Option<T> {
+    fn receive(&mut self, now_ns: u64, mut each: impl FnMut(T, u64)) -> Option<T> {
         while let Some(&Reverse((at, _, slot))) = self.heap.peek() {
             if at > now_ns {
                 break;
@@ -311,6 +311,7 @@ impl<T: Copy> ImpairedChannel<T> {
                 self.counts.late += 1;
             } else {
                 self.latest = Some(m);
+                each(m.value, m.at_ns);
             }
         }
         self.latest.map(|m| m.value)
@@ -367,9 +368,17 @@ impl<T: Copy> Channel<T> {
     /// Take what has arrived by `now_ns`; the newest value (held).
     #[inline]
     pub fn receive(&mut self, now_ns: u64) -> Option<T> {
+        self.receive_each(now_ns, |_, _| {})
+    }
+
+    /// [`Channel::receive`], handing `each` every value taken in (with its
+    /// arrival [ns]) in the order the receiver takes them: what a live
+    /// loop draining its queue sees, a burst included.
+    #[inline]
+    pub fn receive_each(&mut self, now_ns: u64, each: impl FnMut(T, u64)) -> Option<T> {
         match self {
-            Channel::Constant(c) => c.receive(now_ns),
-            Channel::Impaired(c) => c.receive(now_ns),
+            Channel::Constant(c) => c.receive_each(now_ns, each),
+            Channel::Impaired(c) => c.receive(now_ns, each),
         }
     }
 

@@ -40,6 +40,13 @@ impl<T: Copy> DelayChannel<T> {
     /// value received so far (held between arrivals), None before the first.
     #[inline]
     pub fn receive(&mut self, now_ns: u64) -> Option<T> {
+        self.receive_each(now_ns, |_, _| {})
+    }
+
+    /// [`DelayChannel::receive`], handing `each` every value that arrived
+    /// (with its arrival [ns]), in order.
+    #[inline]
+    pub fn receive_each(&mut self, now_ns: u64, mut each: impl FnMut(T, u64)) -> Option<T> {
         while let Some(&(at, v)) = self.queue.front() {
             if at > now_ns {
                 break;
@@ -47,6 +54,7 @@ impl<T: Copy> DelayChannel<T> {
             self.queue.pop_front();
             self.latest = Some(v);
             self.latest_arrival_ns = Some(at);
+            each(v, at);
         }
         self.latest
     }

@@ -77,11 +77,13 @@ pub struct TeleopSample {
     pub cell_force_n: f64,
 }
 
-/// What the link carries master -> slave: the state and the handle port's
-/// energies (DESIGN §13).
-type MasterSent = (MasterSample, PortEnergy);
-/// Slave -> master: the cell force and the needle port's energies.
-type SlaveSent = (f64, PortEnergy);
+/// What the link carries master -> slave: the state, the handle port's
+/// energies (DESIGN §13) and the send time [s] (the header's `sent_at_s`,
+/// which the playout plays it by, eq. 13.16).
+type MasterSent = (MasterSample, PortEnergy, f64);
+/// Slave -> master: the cell force, the needle port's energies and the
+/// send time [s].
+type SlaveSent = (f64, PortEnergy, f64);
 
 fn ns(seconds: f64) -> u64 {
     (seconds * 1e9).round() as u64
@@ -114,20 +116,33 @@ struct MasterRecord {
 }
 
 impl MasterHalf {
-    /// What the link sends now, if anything.
+    /// What the link sends at `t_ns`, if anything.
     #[inline]
-    fn outgoing(&self) -> Option<MasterSent> {
-        self.sample.map(|m| (m, self.site.port_energy()))
+    fn outgoing(&self, t_ns: u64) -> Option<MasterSent> {
+        self.sample
+            .map(|m| (m, self.site.port_energy(), t_ns as f64 * 1e-9))
+    }
+
+    /// What the link delivered by `t_ns`, the newest held; every force taken
+    /// in on the way goes to the site's playout (a burst included, as a
+    /// live loop drains its queue).
+    #[inline]
+    fn take(&mut self, link: &mut Channel<SlaveSent>, t_ns: u64) -> Option<SlaveSent> {
+        let t = t_ns as f64 * 1e-9;
+        let site = &mut self.site;
+        link.receive_each(t_ns, |(fe, _, sent_s), _| site.receive_force(sent_s, t, fe))
     }
 
     /// One master sample at `t_ns` with what the link delivered.
     #[inline]
     fn step(&mut self, t_ns: u64, rx: Option<SlaveSent>) {
-        if let Some((_, e)) = rx {
-            self.site.receive_energy(e);
-        }
-        let fe_rx = rx.map(|(fe, _)| fe);
         let t = t_ns as f64 * 1e-9;
+        if let Some((fe, e, sent_s)) = rx {
+            self.site.receive_energy(e);
+            // Taken in at this sample, as a live loop takes it at its tick.
+            self.site.receive_force(sent_s, t, fe);
+        }
+        let fe_rx = self.site.played_force(t, rx.map(|(fe, _, _)| fe));
         // The true angle at the sample (before the torque advances it). Not
         // truth(): it copies the whole state, on the 10 kHz path.
         let true_angle_rad = self.device.motor().state().angle_rad;
@@ -526,21 +541,21 @@ impl Teleop {
         loop {
             let t = s.next_slave_ns.min(s.next_master_ns).min(s.next_link_ns);
             if s.next_master_ns == t {
-                let fe_rx = self.s2m.receive(t);
+                let fe_rx = self.master.take(&mut self.s2m, t);
                 self.master.step(t, fe_rx);
                 s.next_master_ns += s.master_period_ns;
             } else if s.next_link_ns == t {
-                if let Some(m) = self.master.outgoing() {
+                if let Some(m) = self.master.outgoing(t) {
                     // Echoing the newest slave state it holds (impaired
                     // link: the slave measures the round trip from it).
                     self.m2s.send(t, m, self.s2m.echo());
                 }
-                if let Some(fe) = self.slave.outgoing() {
+                if let Some(fe) = self.slave.outgoing(t) {
                     self.s2m.send(t, fe, None);
                 }
                 s.next_link_ns += s.link_period_ns;
             } else {
-                let master = self.m2s.receive(t);
+                let master = self.slave.take(&mut self.m2s, t);
                 let arrival = self.m2s.latest_arrival_ns();
                 let rtt = self.m2s.round_trip(self.slave.rtt_s);
                 let part = self.slave.step(t, master, arrival, rtt);
@@ -655,7 +670,7 @@ impl Teleop {
                         // Sample j overwrites j - HISTORY: the samples that
                         // need it first.
                         rec.make_room(j, &mut sink);
-                        let fe_rx = s2m.receive(next_m);
+                        let fe_rx = master.take(&mut *s2m, next_m);
                         master.step(next_m, fe_rx);
                         rec.history[j % HISTORY] = master.latest;
                         rec.done_ns = Some(next_m);
@@ -665,7 +680,7 @@ impl Teleop {
                         if next_l > end_ns {
                             break;
                         }
-                        push_waiting(&mut m2s_tx, (next_l, master.outgoing()));
+                        push_waiting(&mut m2s_tx, (next_l, master.outgoing(next_l)));
                         next_l += sch.link_period_ns;
                         rec.complete_ready(&mut sink);
                     }
@@ -685,7 +700,7 @@ impl Teleop {
                 (sch.next_slave_ns, sch.next_link_ns, sch.next_link_ns);
             for _ in 0..n {
                 while next_l <= next_s {
-                    push_waiting(&mut s2m_tx, (next_l, slave.outgoing()));
+                    push_waiting(&mut s2m_tx, (next_l, slave.outgoing(next_l)));
                     next_l += sch.link_period_ns;
                 }
                 while pulled_l + t1_ns <= next_s {
@@ -695,7 +710,7 @@ impl Teleop {
                     }
                     pulled_l += sch.link_period_ns;
                 }
-                let state = m2s.receive(next_s);
+                let state = slave.take(&mut *m2s, next_s);
                 let arrival = m2s.latest_arrival_ns();
                 let rtt = m2s.round_trip(slave.rtt_s);
                 let part = slave.step(next_s, state, arrival, rtt);
@@ -892,12 +907,27 @@ fn push_waiting<T>(tx: &mut Producer<T>, mut v: T) {
 }
 
 impl SlaveHalf {
-    /// What the slave puts on the link now: its latest measured force,
-    /// once the session is engaged.
+    /// What the link delivered by `t_ns`, the newest held; every master
+    /// state taken in on the way goes to the site's playout.
     #[inline]
-    fn outgoing(&self) -> Option<SlaveSent> {
-        self.in_session
-            .then(|| (self.fe_latest_n, self.site.port_energy()))
+    fn take(&mut self, link: &mut Channel<MasterSent>, t_ns: u64) -> Option<MasterSent> {
+        let site = &mut self.site;
+        link.receive_each(t_ns, |(m, _, sent_s), at_ns| {
+            site.receive_master(sent_s, at_ns as f64 * 1e-9, m)
+        })
+    }
+
+    /// What the slave puts on the link at `t_ns`: its latest measured
+    /// force, once the session is engaged.
+    #[inline]
+    fn outgoing(&self, t_ns: u64) -> Option<SlaveSent> {
+        self.in_session.then(|| {
+            (
+                self.fe_latest_n,
+                self.site.port_energy(),
+                t_ns as f64 * 1e-9,
+            )
+        })
     }
 
     /// The slave alone (no session, no link) from its first sample: the
@@ -952,6 +982,7 @@ impl SlaveHalf {
                 now_s: t,
                 sensors,
                 master: None,
+                master_sent_at_s: None,
                 last_master_rx_s: None,
                 peer_alive: true,
                 round_trip: None,
@@ -987,10 +1018,10 @@ impl SlaveHalf {
         arrival: Option<u64>,
         round_trip: Option<RoundTrip>,
     ) -> SlavePart {
-        if let Some((_, e)) = rx {
+        if let Some((_, e, _)) = rx {
             self.site.receive_energy(e);
         }
-        let master = rx.map(|(m, _)| m);
+        let master = rx.map(|(m, _, _)| m);
         let t = t_ns as f64 * 1e-9;
         let run_t = (t_ns - self.session_start_ns) as f64 * 1e-9;
         let sensors: StageSensors = self.stage.read(t);
@@ -1016,6 +1047,7 @@ impl SlaveHalf {
             now_s: t,
             sensors,
             master: master.filter(|_| self.in_session),
+            master_sent_at_s: rx.map(|(_, _, sent_s)| sent_s).filter(|_| self.in_session),
             last_master_rx_s: arrival.filter(|_| self.in_session).map(|a| a as f64 * 1e-9),
             peer_alive: true,
             // On the constant line every master state echoes a newer slave
