@@ -18,7 +18,7 @@ use teleop_common::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use teleop_common::site::figures::MessageRate;
 use teleop_common::site::master::{master_sample_linked, MasterSite};
 use teleop_common::site::stream_watch::{StreamHealth, StreamWatch, StreamWatchParams};
-use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
+use teleop_net::handoff::{LatestReader, LatestWriter, QueueReader, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
@@ -132,6 +132,9 @@ impl ClientSnapshot {
 /// The loop's ends of the handoffs.
 pub struct MasterIo {
     pub slave_rx: LatestReader<Received<SlaveState>>,
+    /// Every slave state the subscriber took, in order, when the playout
+    /// is on (`StateSubscriber::tap`). None: the newest of each tick.
+    pub slave_all: Option<QueueReader<Received<SlaveState>>>,
     /// Outgoing master states, in order, to the publisher's pump.
     pub master_tx: QueueWriter<MasterState>,
     pub snapshot_tx: LatestWriter<ClientSnapshot>,
@@ -234,6 +237,17 @@ impl<D: ClientDevice> MasterLoop<D> {
             s.rtt_s = None;
             s.link_lost = None;
         }
+        // Every force of the session in force for the playout (eq. 13.16),
+        // before the newest (which the playout then takes once).
+        if let Some(tap) = &mut self.io.slave_all {
+            while let Some(r) = tap.pop() {
+                let m = &r.msg;
+                if m.session_token == self.token && token != 0 {
+                    self.site
+                        .receive_force(m.header.sent_at_s, r.received_at_s, m.force_n);
+                }
+            }
+        }
         if let Some(r) = self.io.slave_rx.take_new() {
             let m = &r.msg;
             if m.session_token == self.token && token != 0 {
@@ -241,6 +255,8 @@ impl<D: ClientDevice> MasterLoop<D> {
                 // subscriber), its token, in sequence, energies validated by
                 // the codec (a failing message is dropped, `rejected`).
                 self.site.receive_energy(m.energy);
+                self.site
+                    .receive_force(m.header.sent_at_s, r.received_at_s, m.force_n);
                 self.headers.on_peer_message(&m.header, r.received_at_s);
                 self.watch.on_fresh(r.received_at_s);
                 self.fe_received_n = Some(m.force_n);
@@ -264,14 +280,10 @@ impl<D: ClientDevice> MasterLoop<D> {
                 watchdog_s: self.watch.params().watchdog_s,
             });
         }
-        let (_, out, mut torque) = master_sample_linked(
-            &mut self.site,
-            &mut self.device,
-            now,
-            self.fe_received_n,
-            link_gain,
-            dt,
-        );
+        // The force as the playout plays it (eq. 13.16), or as held.
+        let fe_n = self.site.played_force(now, self.fe_received_n);
+        let (_, out, mut torque) =
+            master_sample_linked(&mut self.site, &mut self.device, now, fe_n, link_gain, dt);
 
         if tick.index.is_multiple_of(self.p.link_every) && !out.refused && token != 0 {
             let header = self.headers.next(now);

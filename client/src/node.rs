@@ -100,6 +100,9 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         session_keys.clone(),
     )
     .await?;
+    // The playout needs every slave state, a burst included (eq. 13.16).
+    let slave_all = (cfg.passivity.playout_s > 0.0)
+        .then(|| subscriber.tap(teleop_net::pubsub::PLAYOUT_TAP_DEPTH));
     let publisher =
         StatePublisher::declare(&session, &keys.master_state, session_keys.clone()).await?;
     let sent = publisher.counters();
@@ -210,6 +213,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let keyboard = device.keyboard_target();
     let io = MasterIo {
         slave_rx,
+        slave_all,
         master_tx,
         snapshot_tx,
         stop: stop.clone(),

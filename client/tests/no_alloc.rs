@@ -68,6 +68,7 @@ fn master_tick_does_not_allocate_after_warm_up() {
         link_lost_fade_s: cfg.master.link_lost_fade_s,
     };
     let io = MasterIo {
+        slave_all: None,
         slave_rx,
         master_tx,
         snapshot_tx,

@@ -40,6 +40,7 @@ fn the_slaves_energies_count_from_the_session_in_force_only() {
     let session = Arc::new(SessionCell::new(7, 0.05));
     let link_every = (cfg.master.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64;
     let io = MasterIo {
+        slave_all: None,
         slave_rx,
         master_tx,
         snapshot_tx,

@@ -41,6 +41,7 @@ fn a_silent_stream_fades_the_force_out_after_the_watchdog_and_a_new_session_rest
     let session = Arc::new(SessionCell::new(7, watchdog_s));
     let link_every = (cfg.master.rate_hz / cfg.link.rate_hz).round().max(1.0) as u64;
     let io = MasterIo {
+        slave_all: None,
         slave_rx,
         master_tx,
         snapshot_tx,

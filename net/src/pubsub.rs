@@ -10,7 +10,7 @@
 //! - puts made before a remote subscriber is matched are dropped at the
 //!   writer, so [`wait_for_subscribers`] must succeed before engaging.
 
-use crate::handoff::{latest, LatestReader, LatestWriter, QueueReader};
+use crate::handoff::{latest, queue, LatestReader, LatestWriter, QueueReader, QueueWriter};
 use crate::rt_loop::sleep_until_monotonic_ns;
 use crate::session_keys::{Keyed, SessionKeys};
 use anyhow::{anyhow, Context};
@@ -464,6 +464,9 @@ where
 
 struct SubInner<T> {
     writer: LatestWriter<Received<T>>,
+    /// Every message the loop gets, in order, for a playout that needs
+    /// the whole stream, not only its newest ([`StateSubscriber::tap`]).
+    tap: Option<QueueWriter<Received<T>>>,
     stats: LinkStats,
     /// The keys as of `keys_generation` (refreshed when it changes).
     keys_generation: Option<u64>,
@@ -485,7 +488,7 @@ impl<T> SubShared<T> {
     }
 }
 
-impl<T: DeserializeOwned + Validate + StateMessage + Send> SubInner<T> {
+impl<T: DeserializeOwned + Validate + StateMessage + Send + Copy> SubInner<T> {
     /// Follow a new session of `keys`: its key, and a sequence that
     /// restarts (bounded by the peer's rate).
     fn refresh_keys(&mut self, keys: &SessionKeys, now_s: f64) {
@@ -520,11 +523,17 @@ impl<T: DeserializeOwned + Validate + StateMessage + Send> SubInner<T> {
             Ok(msg) => {
                 if self.stats.on_message(msg.header(), now_s).accepted() {
                     let rtt_s = msg.header().rtt_s(now_s);
-                    self.writer.write(Received {
+                    let r = Received {
                         msg,
                         received_at_s: now_s,
                         rtt_s,
-                    });
+                    };
+                    if let Some(tap) = &mut self.tap {
+                        // A full queue drops it and counts it (the loop
+                        // still gets the newest through the handoff).
+                        tap.push(r);
+                    }
+                    self.writer.write(r);
                 }
             }
             Err(FrameError::Auth(e)) => {
@@ -567,7 +576,7 @@ pub async fn declare_state_subscriber<T, C>(
     keys: Arc<SessionKeys>,
 ) -> anyhow::Result<(StateSubscriber<T>, LatestReader<Received<T>>)>
 where
-    T: DeserializeOwned + Validate + StateMessage + Send + 'static,
+    T: DeserializeOwned + Validate + StateMessage + Send + Copy + 'static,
     C: Clock + Send + Sync + 'static,
 {
     let (writer, reader) = latest::<Received<T>>();
@@ -576,6 +585,7 @@ where
     let shared = Arc::new(SubShared {
         inner: Mutex::new(SubInner {
             writer,
+            tap: None,
             stats,
             keys_generation: None,
             current: None,
@@ -617,9 +627,26 @@ where
     ))
 }
 
+/// Depth of a playout's tap [messages]: a stall of 1 s at 1 kHz, or 0.1 s
+/// at 10 kHz, released at once.
+pub const PLAYOUT_TAP_DEPTH: usize = 1024;
+
 impl<T> StateSubscriber<T> {
     pub fn key(&self) -> &str {
         &self.key
+    }
+
+    /// A second handoff with every message the loop's handoff gets, in
+    /// order, up to `capacity` not yet taken (more are dropped and
+    /// counted): what a playout (DESIGN eq. 13.16) needs when a burst
+    /// brings several messages between two ticks. Replaces an earlier tap.
+    pub fn tap(&self, capacity: usize) -> QueueReader<Received<T>>
+    where
+        T: Send,
+    {
+        let (writer, reader) = queue(capacity);
+        self.shared.lock().tap = Some(writer);
+        reader
     }
 
     /// Link statistics at `now_s` (same clock as the subscriber's).

@@ -140,6 +140,9 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         session_keys.clone(),
     )
     .await?;
+    // The playout needs every master state, a burst included (eq. 13.16).
+    let master_all = (cfg.passivity.playout_s > 0.0)
+        .then(|| subscriber.tap(teleop_net::pubsub::PLAYOUT_TAP_DEPTH));
     let publisher =
         StatePublisher::declare(&session, &keys.slave_state, session_keys.clone()).await?;
     let sent = publisher.counters();
@@ -174,6 +177,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     };
     let io = LoopIo {
         master_rx,
+        master_all,
         commands,
         operator,
         slave_tx,

@@ -30,7 +30,7 @@ use teleop_common::safety::{RoundTripTracker, SupervisorParams};
 use teleop_common::site::figures::HoldLog;
 use teleop_common::site::ramp::Conditioning;
 use teleop_common::site::slave::{MasterSample, SlaveCycleInputs, SlavePhase, SlaveSite};
-use teleop_net::handoff::{LatestReader, LatestWriter, QueueWriter};
+use teleop_net::handoff::{LatestReader, LatestWriter, QueueReader, QueueWriter};
 use teleop_net::pubsub::Received;
 use teleop_net::record::RowSink;
 use teleop_net::rt_loop::{Flow, Tick};
@@ -158,6 +158,10 @@ impl SlaveLoopParams {
 /// The loop's ends of the handoffs.
 pub struct LoopIo {
     pub master_rx: LatestReader<Received<MasterState>>,
+    /// Every master state the subscriber took, in order, when the playout
+    /// is on (`StateSubscriber::tap`): a burst between two ticks reaches
+    /// it whole. None: the playout plays the newest of each tick.
+    pub master_all: Option<QueueReader<Received<MasterState>>>,
     pub commands: LatestReader<EngageCommand>,
     /// Operator hold requests (from the command queryable).
     pub operator: LatestReader<OperatorHold>,
@@ -185,6 +189,9 @@ pub struct SlaveLoop<D: ServerStage> {
     unix_offset_s: Option<f64>,
     t0_s: Option<f64>,
     last_master_rx_s: Option<f64>,
+    /// `sent_at_s` of the state the session engaged on: the tap's older
+    /// states are not played.
+    engaged_sent_at_s: f64,
     /// The latest fresh round trip of the master's echoes.
     round_trip: RoundTripTracker,
     last_theta_rad: f64,
@@ -218,6 +225,7 @@ impl<D: ServerStage> SlaveLoop<D> {
             unix_offset_s: None,
             t0_s: None,
             last_master_rx_s: None,
+            engaged_sent_at_s: f64::INFINITY,
             round_trip: RoundTripTracker::default(),
             last_theta_rad: 0.0,
             last_fh_n: 0.0,
@@ -269,11 +277,13 @@ impl<D: ServerStage> SlaveLoop<D> {
             }
         }
         let master = self.take_handoffs(now, &sensors);
+        self.drain_master_tap();
         let out = self.site.step(
             &SlaveCycleInputs {
                 now_s: now,
                 sensors,
-                master,
+                master: master.map(|(m, _)| m),
+                master_sent_at_s: master.map(|(_, sent_s)| sent_s),
                 last_master_rx_s: self.last_master_rx_s,
                 peer_alive: self.io.flags.peer_alive.load(Ordering::Relaxed),
                 round_trip: self.round_trip.latest(),
@@ -365,8 +375,9 @@ impl<D: ServerStage> SlaveLoop<D> {
     /// The handoffs, in this order: an accepted handshake (and the expiry
     /// of one whose first message never came), the shutdown flag, an
     /// operator hold, the newest master state. Returns the master sample to
-    /// hand the site when it belongs to the current session.
-    fn take_handoffs(&mut self, now: f64, sensors: &StageSensors) -> Option<MasterSample> {
+    /// hand the site, with its header's `sent_at_s`, when it belongs to the
+    /// current session.
+    fn take_handoffs(&mut self, now: f64, sensors: &StageSensors) -> Option<(MasterSample, f64)> {
         if let Some(cmd) = self.io.commands.take_new() {
             self.pending = Some(*cmd);
         }
@@ -387,6 +398,32 @@ impl<D: ServerStage> SlaveLoop<D> {
         self.take_master(now, sensors)
     }
 
+    /// Hand the playout every master state of the session in force the tap
+    /// took since the last tick, from the one it engaged on (DESIGN eq.
+    /// 13.16). The newest also comes through `take_master`; the playout
+    /// takes each once.
+    fn drain_master_tap(&mut self) {
+        let Some(tap) = &mut self.io.master_all else {
+            return;
+        };
+        while let Some(r) = tap.pop() {
+            let m = &r.msg;
+            if Some(m.session_token) == self.session_token
+                && m.header.sent_at_s >= self.engaged_sent_at_s
+            {
+                self.site.receive_master(
+                    m.header.sent_at_s,
+                    r.received_at_s,
+                    MasterSample {
+                        theta_rad: m.theta_rad,
+                        theta_dot_rad_s: m.theta_dot_rad_s,
+                        theta_ddot_rad_s2: m.theta_ddot_rad_s2,
+                    },
+                );
+            }
+        }
+    }
+
     /// An operator hold for session `h.token`: hold it now if it is the
     /// current one (Engaged or already held: a hold of a hold keeps the
     /// first cause), and forget an accepted engagement of that token that
@@ -402,8 +439,9 @@ impl<D: ServerStage> SlaveLoop<D> {
 
     /// Take the newest master message: engage a pending session on its first
     /// message, follow the current one, count the rest. Returns the sample
-    /// to hand the site when it belongs to the current session.
-    fn take_master(&mut self, now: f64, sensors: &StageSensors) -> Option<MasterSample> {
+    /// to hand the site (and when the master sent it) when it belongs to
+    /// the current session.
+    fn take_master(&mut self, now: f64, sensors: &StageSensors) -> Option<(MasterSample, f64)> {
         let r = *self.io.master_rx.take_new()?;
         if self.site.is_stopping() {
             return None;
@@ -429,6 +467,7 @@ impl<D: ServerStage> SlaveLoop<D> {
             self.pending = None;
             self.site.engage(now, cmd.limits, sensors, sample);
             self.session_token = Some(cmd.token);
+            self.engaged_sent_at_s = m.header.sent_at_s;
             self.headers.reset();
             self.sessions += 1;
             self.session = SessionFigures::engaged(cmd.token, t);
@@ -448,7 +487,7 @@ impl<D: ServerStage> SlaveLoop<D> {
         self.last_theta_rad = m.theta_rad;
         self.last_fh_n = m.operator_force_n;
         self.session.master.on_message(rx_t);
-        Some(sample)
+        Some((sample, m.header.sent_at_s))
     }
 
     /// Session figures and hold events.
@@ -624,6 +663,7 @@ mod tests {
             let flags = Arc::new(LoopFlags::default());
             let io = LoopIo {
                 master_rx,
+                master_all: None,
                 commands,
                 operator,
                 slave_tx,

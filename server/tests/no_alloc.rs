@@ -64,6 +64,7 @@ fn slave_tick_does_not_allocate_after_warm_up() {
     // Ticks here run far faster than 10 kHz: a ring for all the rows.
     let (recorder, record) = Recorder::<Row>::create(&path, 1 << 17, &cfg.record).unwrap();
     let io = LoopIo {
+        master_all: None,
         master_rx,
         commands,
         operator,

@@ -82,6 +82,7 @@ fn a_panic_in_a_tick_ramps_the_voltage_to_zero_within_the_slew_limit() {
     let path = std::env::temp_dir().join(format!("teleop-panic-{}.csv", std::process::id()));
     let (recorder, record) = Recorder::<Row>::create(&path, 1 << 16, &cfg.record).unwrap();
     let io = LoopIo {
+        master_all: None,
         master_rx,
         commands,
         operator,

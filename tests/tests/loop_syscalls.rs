@@ -264,6 +264,7 @@ fn probe_both_loops() {
     .unwrap();
     let flags = Arc::new(LoopFlags::default());
     let io = LoopIo {
+        master_all: None,
         master_rx,
         commands,
         operator,
@@ -288,6 +289,7 @@ fn probe_both_loops() {
     let token = 0x5157_CA11;
     let stop_master = Arc::new(AtomicBool::new(false));
     let mio = MasterIo {
+        slave_all: None,
         slave_rx,
         master_tx,
         snapshot_tx: client_snapshot_tx,

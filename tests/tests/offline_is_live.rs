@@ -140,6 +140,7 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
         site,
         stage,
         LoopIo {
+            master_all: None,
             master_rx,
             commands,
             operator,
@@ -163,6 +164,7 @@ fn offline_and_live_agree(t1_s: f64, t2_s: f64, samples: u64) {
         MasterSite::new(cfg.master_site_params()).unwrap(),
         master,
         MasterIo {
+            slave_all: None,
             slave_rx,
             master_tx: master_q_tx,
             snapshot_tx: client_snap_tx,
