@@ -130,8 +130,9 @@ pub struct PreparedRun {
     pub model: Option<(HysteresisModel, String)>,
 }
 
-/// Flatten a TOML table into (dotted key, value text) pairs.
-fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<(String, String)>) {
+/// Flatten a TOML table into (dotted key, value text) pairs: a config's
+/// `[world]` as the `WorldParams::set` keys it sets.
+pub fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<(String, String)>) {
     for (k, v) in table {
         let key = if prefix.is_empty() {
             k.clone()

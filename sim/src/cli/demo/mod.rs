@@ -44,6 +44,7 @@ use teleop_common::config::Config;
 use teleop_common::fmt::num;
 use teleop_common::report::{ClientSummary, HandshakeOutcome, ServerSummary, EXIT_LOOP_PANIC};
 use teleop_sim::relay::{self, LinkParams, Proto, RelayConfig, RelayHandle};
+use teleop_sim::runner::{flatten, RunSettings, Scenario};
 use teleop_sim::transparency::Events;
 
 /// How far a measured one-way delay may be from the configured one and
@@ -175,7 +176,7 @@ pub fn session(a: &Args) -> anyhow::Result<(i32, DemoSummary)> {
     let bins = procs::binaries(a.bin_dir.as_deref())?;
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
-    let plan = Plan::new(a)?;
+    let plan = Plan::new(a, &cfg)?;
     let mut server = start_server(a, &bins, &plan)?;
     let relay = match &link {
         None => None,
@@ -306,7 +307,8 @@ struct Plan {
     port: u16,
     /// The server's listen endpoint.
     endpoint: String,
-    /// Flags for both sites: rig, config, overrides, loop scheduling.
+    /// Flags for both sites: rig, config, the world's defaults
+    /// ([`world_sets`]), the user's overrides, loop scheduling.
     common: Vec<String>,
     /// The config's name for the summary: the file or the preset.
     preset_label: String,
@@ -314,8 +316,47 @@ struct Plan {
     client_csv: PathBuf,
 }
 
+/// The `world.*` overrides the demo gives both sites before the user's
+/// `--set`s (which win): the offline `inject` scenario's world defaults, by
+/// the function `teleop-sim run` applies ([`Scenario::world_defaults`]),
+/// computed from `cfg` (the config with the user's overrides: its kf),
+/// except the keys the config's `[world]` already sets, as offline (where
+/// the config's `[world]` comes after the defaults). Without them the
+/// simulated hand watched the whole handle force (its damping included)
+/// against the world's 0.3 N, never felt the puncture and pressed on to its
+/// angle limit. With them it feels what the offline hand feels: the force
+/// the handle renders, which the client hands it exactly as the offline
+/// runner does (`site::master::master_sample_linked`, the hint before the
+/// torque), against kf x 1 mN.
+///
+/// One value is moved, not copied: the cell's surface. The offline session
+/// starts with the needle at `run.start_position_m` (20 um); the live
+/// server parks it at the safe position `slave.safety.hold_position_m` (the
+/// presets' 2 um), and the session starts where it parked (the reference's
+/// offset is fixed at engagement). The surface moves by the difference, so
+/// the membrane is as far ahead of the needle as offline: 25 um, where the
+/// hand slows.
+pub fn world_sets(cfg: &Config) -> Vec<String> {
+    let mut given = Vec::new();
+    flatten("", &cfg.world, &mut given);
+    let shift_m =
+        cfg.slave.safety.hold_position_m - RunSettings::defaults(Scenario::Inject).start_position_m;
+    Scenario::Inject
+        .world_defaults(cfg)
+        .into_iter()
+        .filter(|(k, _)| !given.iter().any(|(g, _)| g == k))
+        .map(|(k, v)| {
+            let v = match (k.as_str(), v.parse::<f64>()) {
+                ("cell.surface_position_m", Ok(x)) => format!("{:e}", x + shift_m),
+                _ => v,
+            };
+            format!("world.{k}={v}")
+        })
+        .collect()
+}
+
 impl Plan {
-    fn new(a: &Args) -> anyhow::Result<Plan> {
+    fn new(a: &Args, cfg: &Config) -> anyhow::Result<Plan> {
         let port = match a.port {
             Some(p) => p,
             None => procs::free_port(a.link_proto)?,
@@ -332,7 +373,7 @@ impl Plan {
             }
         }
         let preset_label = common[3].clone();
-        for s in &a.set {
+        for s in world_sets(cfg).iter().chain(&a.set) {
             common.push("--set".into());
             common.push(s.clone());
         }
