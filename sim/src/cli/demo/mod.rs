@@ -631,6 +631,119 @@ fn figures(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clap::Parser;
+    use teleop_sim::runner::RunRequest;
+    use teleop_world::WorldParams;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        demo: Args,
+    }
+
+    fn demo_args(flags: &[&str]) -> Args {
+        let argv = ["demo", "--port", "7447"].iter().chain(flags);
+        Cli::try_parse_from(argv).unwrap().demo
+    }
+
+    /// The config and the world both sites build from the plan's flags, as
+    /// teleop-server and teleop-client load them (the config, then every
+    /// `--set` in order).
+    fn sites_world(a: &Args) -> (Config, WorldParams) {
+        let (cfg, _) = check(a).unwrap();
+        let plan = Plan::new(a, &cfg).unwrap();
+        let sets: Vec<String> = plan
+            .common
+            .windows(2)
+            .filter(|w| w[0] == "--set")
+            .map(|w| w[1].clone())
+            .collect();
+        let cfg = a
+            .source
+            .load(DEFAULT_PRESET)
+            .unwrap()
+            .with_overrides(&sets)
+            .unwrap();
+        let world = WorldParams::from_table(&cfg.world).unwrap();
+        (cfg, world)
+    }
+
+    /// The live world against the offline `inject` run's with the same
+    /// preset and sets: equal, the cell's surface as far ahead of where the
+    /// session starts (the server's park, the run's start position).
+    fn assert_live_is_offline(a: &Args, preset: &str, sets: &[&str]) {
+        let (cfg, mut live) = sites_world(a);
+        let offline = RunRequest::preset(Scenario::Inject, preset, sets, 0.0, 0.0)
+            .unwrap()
+            .prepare()
+            .unwrap();
+        let ahead_live = live.cell.surface_position_m - cfg.slave.safety.hold_position_m;
+        let ahead_offline =
+            offline.world.cell.surface_position_m - offline.settings.start_position_m;
+        assert!(
+            (ahead_live - ahead_offline).abs() < 1e-12,
+            "the membrane {ahead_live} m ahead live, {ahead_offline} m offline"
+        );
+        live.cell.surface_position_m = offline.world.cell.surface_position_m;
+        assert_eq!(live, offline.world, "{preset} {sets:?}");
+    }
+
+    #[test]
+    fn the_demos_world_is_the_inject_scenarios() {
+        for preset in ["loopback", "wan", "paper"] {
+            assert_live_is_offline(&demo_args(&["--preset", preset]), preset, &[]);
+        }
+        // The default preset, and the hand's calibration as offline: the
+        // rendered force against kf x 1 mN.
+        let (cfg, w) = sites_world(&demo_args(&[]));
+        assert_live_is_offline(&demo_args(&[]), DEFAULT_PRESET, &[]);
+        assert_eq!(w.operator.felt_force, teleop_world::FeltForce::Hint);
+        assert_eq!(
+            w.operator.injection.contact_force_n,
+            cfg.scaling.force * 1e-3
+        );
+    }
+
+    #[test]
+    fn the_users_world_wins_over_the_demos() {
+        // --set: kf moves the contact threshold, a world key replaces the
+        // default, as offline.
+        let sets = [
+            "scaling.force=50",
+            "world.operator.injection.max_angle_rad=2.0",
+        ];
+        let mut flags = vec!["--preset", "loopback"];
+        for s in sets {
+            flags.extend(["--set", s]);
+        }
+        let a = demo_args(&flags);
+        assert_live_is_offline(&a, "loopback", &sets);
+        let (_, w) = sites_world(&a);
+        assert_eq!(w.operator.injection.max_angle_rad, 2.0);
+        assert_eq!(w.operator.injection.contact_force_n, 50e-3);
+
+        // A key of the config's own [world] is not overridden (its value
+        // comes from the file, not from a --set).
+        let dir = std::env::temp_dir().join(format!("demo-world-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("c.toml");
+        let mut text = Config::preset("loopback").unwrap().to_toml_string();
+        text.push_str("\n[world.operator]\nfelt_force = \"handle\"\n");
+        std::fs::write(&file, text).unwrap();
+        let a = demo_args(&["--config", file.to_str().unwrap()]);
+        let (cfg, _) = check(&a).unwrap();
+        assert!(
+            !world_sets(&cfg)
+                .iter()
+                .any(|s| s.starts_with("world.operator.felt_force=")),
+            "{:?}",
+            world_sets(&cfg)
+        );
+        let (_, w) = sites_world(&a);
+        assert_eq!(w.operator.felt_force, teleop_world::FeltForce::Handle);
+        assert_eq!(w.operator.injection.max_angle_rad, 2.3);
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn the_exit_status_is_the_clients_when_it_is_not_0() {
