@@ -44,6 +44,7 @@ use teleop_common::config::Config;
 use teleop_common::fmt::num;
 use teleop_common::report::{ClientSummary, HandshakeOutcome, ServerSummary, EXIT_LOOP_PANIC};
 use teleop_sim::relay::{self, LinkParams, Proto, RelayConfig, RelayHandle};
+use teleop_sim::runner::{flatten, RunSettings, Scenario};
 use teleop_sim::transparency::Events;
 
 /// How far a measured one-way delay may be from the configured one and
@@ -175,7 +176,7 @@ pub fn session(a: &Args) -> anyhow::Result<(i32, DemoSummary)> {
     let bins = procs::binaries(a.bin_dir.as_deref())?;
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
-    let plan = Plan::new(a)?;
+    let plan = Plan::new(a, &cfg)?;
     let mut server = start_server(a, &bins, &plan)?;
     let relay = match &link {
         None => None,
@@ -306,7 +307,8 @@ struct Plan {
     port: u16,
     /// The server's listen endpoint.
     endpoint: String,
-    /// Flags for both sites: rig, config, overrides, loop scheduling.
+    /// Flags for both sites: rig, config, the world's defaults
+    /// ([`world_sets`]), the user's overrides, loop scheduling.
     common: Vec<String>,
     /// The config's name for the summary: the file or the preset.
     preset_label: String,
@@ -314,8 +316,47 @@ struct Plan {
     client_csv: PathBuf,
 }
 
+/// The `world.*` overrides the demo gives both sites before the user's
+/// `--set`s (which win): the offline `inject` scenario's world defaults, by
+/// the function `teleop-sim run` applies ([`Scenario::world_defaults`]),
+/// computed from `cfg` (the config with the user's overrides: its kf),
+/// except the keys the config's `[world]` already sets, as offline (where
+/// the config's `[world]` comes after the defaults). Without them the
+/// simulated hand watched the whole handle force (its damping included)
+/// against the world's 0.3 N, never felt the puncture and pressed on to its
+/// angle limit. With them it feels what the offline hand feels: the force
+/// the handle renders, which the client hands it exactly as the offline
+/// runner does (`site::master::master_sample_linked`, the hint before the
+/// torque), against kf x 1 mN.
+///
+/// One value is moved, not copied: the cell's surface. The offline session
+/// starts with the needle at `run.start_position_m` (20 um); the live
+/// server parks it at the safe position `slave.safety.hold_position_m` (the
+/// presets' 2 um), and the session starts where it parked (the reference's
+/// offset is fixed at engagement). The surface moves by the difference, so
+/// the membrane is as far ahead of the needle as offline: 25 um, where the
+/// hand slows.
+pub fn world_sets(cfg: &Config) -> Vec<String> {
+    let mut given = Vec::new();
+    flatten("", &cfg.world, &mut given);
+    let shift_m =
+        cfg.slave.safety.hold_position_m - RunSettings::defaults(Scenario::Inject).start_position_m;
+    Scenario::Inject
+        .world_defaults(cfg)
+        .into_iter()
+        .filter(|(k, _)| !given.iter().any(|(g, _)| g == k))
+        .map(|(k, v)| {
+            let v = match (k.as_str(), v.parse::<f64>()) {
+                ("cell.surface_position_m", Ok(x)) => format!("{:e}", x + shift_m),
+                _ => v,
+            };
+            format!("world.{k}={v}")
+        })
+        .collect()
+}
+
 impl Plan {
-    fn new(a: &Args) -> anyhow::Result<Plan> {
+    fn new(a: &Args, cfg: &Config) -> anyhow::Result<Plan> {
         let port = match a.port {
             Some(p) => p,
             None => procs::free_port(a.link_proto)?,
@@ -332,7 +373,7 @@ impl Plan {
             }
         }
         let preset_label = common[3].clone();
-        for s in &a.set {
+        for s in world_sets(cfg).iter().chain(&a.set) {
             common.push("--set".into());
             common.push(s.clone());
         }
@@ -590,6 +631,119 @@ fn figures(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clap::Parser;
+    use teleop_sim::runner::RunRequest;
+    use teleop_world::WorldParams;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        demo: Args,
+    }
+
+    fn demo_args(flags: &[&str]) -> Args {
+        let argv = ["demo", "--port", "7447"].iter().chain(flags);
+        Cli::try_parse_from(argv).unwrap().demo
+    }
+
+    /// The config and the world both sites build from the plan's flags, as
+    /// teleop-server and teleop-client load them (the config, then every
+    /// `--set` in order).
+    fn sites_world(a: &Args) -> (Config, WorldParams) {
+        let (cfg, _) = check(a).unwrap();
+        let plan = Plan::new(a, &cfg).unwrap();
+        let sets: Vec<String> = plan
+            .common
+            .windows(2)
+            .filter(|w| w[0] == "--set")
+            .map(|w| w[1].clone())
+            .collect();
+        let cfg = a
+            .source
+            .load(DEFAULT_PRESET)
+            .unwrap()
+            .with_overrides(&sets)
+            .unwrap();
+        let world = WorldParams::from_table(&cfg.world).unwrap();
+        (cfg, world)
+    }
+
+    /// The live world against the offline `inject` run's with the same
+    /// preset and sets: equal, the cell's surface as far ahead of where the
+    /// session starts (the server's park, the run's start position).
+    fn assert_live_is_offline(a: &Args, preset: &str, sets: &[&str]) {
+        let (cfg, mut live) = sites_world(a);
+        let offline = RunRequest::preset(Scenario::Inject, preset, sets, 0.0, 0.0)
+            .unwrap()
+            .prepare()
+            .unwrap();
+        let ahead_live = live.cell.surface_position_m - cfg.slave.safety.hold_position_m;
+        let ahead_offline =
+            offline.world.cell.surface_position_m - offline.settings.start_position_m;
+        assert!(
+            (ahead_live - ahead_offline).abs() < 1e-12,
+            "the membrane {ahead_live} m ahead live, {ahead_offline} m offline"
+        );
+        live.cell.surface_position_m = offline.world.cell.surface_position_m;
+        assert_eq!(live, offline.world, "{preset} {sets:?}");
+    }
+
+    #[test]
+    fn the_demos_world_is_the_inject_scenarios() {
+        for preset in ["loopback", "wan", "paper"] {
+            assert_live_is_offline(&demo_args(&["--preset", preset]), preset, &[]);
+        }
+        // The default preset, and the hand's calibration as offline: the
+        // rendered force against kf x 1 mN.
+        let (cfg, w) = sites_world(&demo_args(&[]));
+        assert_live_is_offline(&demo_args(&[]), DEFAULT_PRESET, &[]);
+        assert_eq!(w.operator.felt_force, teleop_world::FeltForce::Hint);
+        assert_eq!(
+            w.operator.injection.contact_force_n,
+            cfg.scaling.force * 1e-3
+        );
+    }
+
+    #[test]
+    fn the_users_world_wins_over_the_demos() {
+        // --set: kf moves the contact threshold, a world key replaces the
+        // default, as offline.
+        let sets = [
+            "scaling.force=50",
+            "world.operator.injection.max_angle_rad=2.0",
+        ];
+        let mut flags = vec!["--preset", "loopback"];
+        for s in sets {
+            flags.extend(["--set", s]);
+        }
+        let a = demo_args(&flags);
+        assert_live_is_offline(&a, "loopback", &sets);
+        let (_, w) = sites_world(&a);
+        assert_eq!(w.operator.injection.max_angle_rad, 2.0);
+        assert_eq!(w.operator.injection.contact_force_n, 50e-3);
+
+        // A key of the config's own [world] is not overridden (its value
+        // comes from the file, not from a --set).
+        let dir = std::env::temp_dir().join(format!("demo-world-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("c.toml");
+        let mut text = Config::preset("loopback").unwrap().to_toml_string();
+        text.push_str("\n[world.operator]\nfelt_force = \"handle\"\n");
+        std::fs::write(&file, text).unwrap();
+        let a = demo_args(&["--config", file.to_str().unwrap()]);
+        let (cfg, _) = check(&a).unwrap();
+        assert!(
+            !world_sets(&cfg)
+                .iter()
+                .any(|s| s.starts_with("world.operator.felt_force=")),
+            "{:?}",
+            world_sets(&cfg)
+        );
+        let (_, w) = sites_world(&a);
+        assert_eq!(w.operator.felt_force, teleop_world::FeltForce::Handle);
+        assert_eq!(w.operator.injection.max_angle_rad, 2.3);
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn the_exit_status_is_the_clients_when_it_is_not_0() {
