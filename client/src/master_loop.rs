@@ -308,6 +308,13 @@ impl<D: ClientDevice> MasterLoop<D> {
         s.torque_nm = torque;
         s.refused_samples = self.site.refused();
         s.passivity = self.site.passivity_state();
+        // What the tap dropped (full) never reached the playout: count it.
+        if let (Some(po), Some(tap)) = (
+            s.passivity.as_mut().and_then(|p| p.playout.as_mut()),
+            &self.io.slave_all,
+        ) {
+            po.tap_dropped = tap.dropped();
+        }
         if s.puncture_felt_s.is_none() {
             // Device time starts with the loop: one period per tick.
             s.puncture_felt_s = self.device.puncture_felt_s();

@@ -85,6 +85,13 @@ pub fn passivity_line(p: &PassivityState) -> String {
             peak * 1e6
         ));
     }
+    if let Some(po) = &p.playout {
+        let c = &po.counts;
+        line.push_str(&format!(
+            "; playout {} s: {} played, {} late, {} overflowed, {} dropped by the tap",
+            po.delay_s, c.played, c.late, c.overflow, po.tap_dropped
+        ));
+    }
     line
 }
 

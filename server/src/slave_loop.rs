@@ -577,8 +577,21 @@ impl<D: ServerStage> SlaveLoop<D> {
             refused_samples: self.site.refused(),
             expired_engagements: self.expired,
             stale_messages: self.stale,
-            passivity: self.site.passivity_state(),
+            passivity: self.passivity_state(),
         }
+    }
+
+    /// The site's layer, with what the playout's tap dropped (full) before
+    /// the playout saw it.
+    fn passivity_state(&self) -> Option<PassivityState> {
+        let mut p = self.site.passivity_state();
+        if let (Some(po), Some(tap)) = (
+            p.as_mut().and_then(|p| p.playout.as_mut()),
+            &self.io.master_all,
+        ) {
+            po.tap_dropped = tap.dropped();
+        }
+        p
     }
 
     /// The last snapshot taken (for tests).

@@ -310,3 +310,46 @@ fn under_jitter_the_playout_keeps_the_wall_cases_bounded_and_unheld() {
         assert!(played.is_empty(), "{order:?} with the playout: {played:?}");
     }
 }
+
+/// The playout counts what it could not play in time: with J = 0.12 s
+/// over 100 +- 50 ms of jitter nothing is late; with J = 0.01 s most of
+/// the stream arrives after its play time, and is counted.
+#[test]
+fn the_summary_counts_what_the_playout_played_late() {
+    let sets = |j: &'static str| {
+        [
+            TDPA,
+            "run.link.jitter_s=0.05",
+            "run.link.proto=udp",
+            "run.link.reorder=true",
+            j,
+        ]
+    };
+    let base = prepared(
+        Scenario::Free,
+        "loopback",
+        0.2,
+        &sets("passivity.playout_s=0.12"),
+    );
+    let (fit, _, _) = base.model_fit().unwrap();
+    let s = run_with(&base, &fit).summary;
+    let p = passivity(&s);
+    for po in [p.playout_at_slave.unwrap(), p.playout_at_master.unwrap()] {
+        assert_eq!(po.delay_s, 0.12);
+        assert!(po.counts.played > 1000, "{po:?}");
+        assert_eq!((po.counts.late, po.counts.overflow), (0, 0), "{po:?}");
+    }
+    let short = prepared(
+        Scenario::Free,
+        "loopback",
+        0.2,
+        &sets("passivity.playout_s=0.01"),
+    );
+    let s = run_with(&short, &fit).summary;
+    let po = passivity(&s).playout_at_slave.unwrap();
+    assert!(po.counts.late > po.counts.played / 10, "{po:?}");
+    // Off: no playout reported.
+    let off = prepared(Scenario::Free, "loopback", 0.2, &[TDPA]);
+    let s = run_with(&off, &fit).summary;
+    assert!(passivity(&s).playout_at_slave.is_none());
+}

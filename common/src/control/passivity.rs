@@ -140,6 +140,11 @@ pub struct PassivityState {
     pub drift_m: Option<f64>,
     /// Its largest |value| in the session [m]; None at the master.
     pub drift_peak_m: Option<f64>,
+    /// The playout of the peer's stream at this site (DESIGN eq. 13.16);
+    /// None when off. Added like the status's `passivity` (JSON: a reader
+    /// that does not know it ignores it).
+    #[serde(default)]
+    pub playout: Option<crate::protocol::link::PlayoutState>,
 }
 
 impl PassivityState {

@@ -115,6 +115,7 @@ impl MasterSite {
             figures: *f,
             drift_m: None,
             drift_peak_m: None,
+            playout: self.playout.state(),
         })
     }
 

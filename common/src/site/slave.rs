@@ -252,6 +252,7 @@ impl<C: Compensator> SlaveSite<C> {
     pub fn playout(&self) -> PlayoutCounts {
         self.playout.counts()
     }
+
     /// The voltage of the last sample [V].
     pub fn voltage_v(&self) -> f64 {
         self.voltage_v
@@ -280,6 +281,7 @@ impl<C: Compensator> SlaveSite<C> {
             figures: *pc.figures(),
             drift_m: Some(pc.drift_m()),
             drift_peak_m: Some(pc.drift_peak_m()),
+            playout: self.playout.state(),
         })
     }
     /// The reference's drift now and its largest |value| [m]; None when off.

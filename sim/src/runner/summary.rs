@@ -54,6 +54,7 @@ use crate::record::Row;
 use serde::Serialize;
 use teleop_common::control::passivity::PassivityFigures;
 use teleop_common::hysteresis::Compensator;
+use teleop_common::protocol::link::PlayoutState;
 use teleop_common::protocol::messages::HoldCause;
 use teleop_common::site::master::MasterSite;
 use teleop_common::site::slave::SlaveSite;
@@ -221,18 +222,21 @@ pub struct PassivitySummary {
     /// The slave reference's drift at the end [um] and its largest |value|.
     pub drift_final_um: f64,
     pub drift_peak_um: f64,
+    /// The playouts (DESIGN eq. 13.16) of the master's state at the slave
+    /// and of the force at the master; None when off (or not reported).
+    pub playout_at_slave: Option<PlayoutState>,
+    pub playout_at_master: Option<PlayoutState>,
 }
 
 impl PassivitySummary {
     /// None when the layer is off.
     pub fn of<C: Compensator>(master: &MasterSite, slave: &SlaveSite<C>) -> Option<Self> {
         let (drift, peak) = slave.drift_m()?;
-        Some(Self::from_figures(
-            *master.passivity()?,
-            *slave.passivity()?,
-            drift,
-            peak,
-        ))
+        Some(PassivitySummary {
+            playout_at_slave: slave.passivity_state()?.playout,
+            playout_at_master: master.passivity_state()?.playout,
+            ..Self::from_figures(*master.passivity()?, *slave.passivity()?, drift, peak)
+        })
     }
 
     /// From each site's figures and the slave's drift now and at its
@@ -252,6 +256,8 @@ impl PassivitySummary {
             deficit_pct_of_input: pct_of(deficit_j, input_j),
             drift_final_um: drift * 1e6,
             drift_peak_um: peak * 1e6,
+            playout_at_slave: None,
+            playout_at_master: None,
         }
     }
 }

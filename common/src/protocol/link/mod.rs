@@ -32,5 +32,5 @@ pub use header::{Header, HeaderBuilder};
 pub use link_stats::{LinkStats, LinkSummary, OneWayJitter, RateEstimator, SlidingMin};
 pub use loop_timing::{LoopTiming, LoopTimingSummary};
 pub use percentiles::{LogHistogram, SampleWindow};
-pub use playout::{Interpolate, Playout, PlayoutCounts};
+pub use playout::{Interpolate, Playout, PlayoutCounts, PlayoutState};
 pub use seq::{SeqFilter, SeqVerdict};

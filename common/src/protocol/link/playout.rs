@@ -54,6 +54,19 @@ pub struct PlayoutCounts {
     pub overflow: u64,
 }
 
+/// A playout as a status, a snapshot or a summary shows it: J and what it
+/// did with the values it was offered.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PlayoutState {
+    /// J [s].
+    pub delay_s: f64,
+    #[serde(flatten)]
+    pub counts: PlayoutCounts,
+    /// Values the loop's tap dropped, full, before the playout saw them
+    /// (live only: `StateSubscriber::tap`).
+    pub tap_dropped: u64,
+}
+
 /// One incoming stream's playout (see the module).
 #[derive(Debug, Clone)]
 pub struct Playout<T: Interpolate> {
@@ -112,6 +125,15 @@ impl<T: Interpolate> Playout<T> {
 
     pub fn counts(&self) -> PlayoutCounts {
         self.counts
+    }
+
+    /// J and the counts; None when off.
+    pub fn state(&self) -> Option<PlayoutState> {
+        self.is_on().then_some(PlayoutState {
+            delay_s: self.delay_s,
+            counts: self.counts,
+            tap_dropped: 0,
+        })
     }
 
     /// A new session: forget the values and the transit (the counts stay).

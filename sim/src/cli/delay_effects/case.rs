@@ -411,7 +411,32 @@ pub fn tdpa_cases(duration_s: f64) -> Vec<Case> {
         .push(format!("link.delay_bound_s={TDPA_DELAY_BOUND_S}"));
     free400.label = Some("free motion, RTT 400 ms, loopback + tdpa".into());
     v.push(free400);
+    // The jitter link again with the playout (DESIGN eq. 13.16), J the
+    // jitter's spread and a margin for a loaded machine's scheduling.
+    let mut played = v
+        .iter()
+        .find(|c| c.jitter_s > 0.0 && c.passivity == Some(PassivityMode::Tdpa))
+        .cloned()
+        .expect("the sweep has a jitter link");
+    let j_s = playout_for_jitter_s(played.jitter_s);
+    played.sets.push(format!("passivity.playout_s={j_s}"));
+    played.label = Some(format!(
+        "{}, loopback + tdpa, playout {:.0} ms",
+        played.link_label(),
+        j_s * 1e3
+    ));
+    v.push(played);
     v
+}
+
+/// Margin of a playout over a link's jitter spread [s]: scheduling on a
+/// loaded machine and the relay's own timing.
+pub const PLAYOUT_MARGIN_S: f64 = 0.02;
+
+/// The playout J for a link of +- `jitter_s` each way: its spread, 2
+/// `jitter_s`, plus [`PLAYOUT_MARGIN_S`] (0.12 s for +- 50 ms).
+pub fn playout_for_jitter_s(jitter_s: f64) -> f64 {
+    2.0 * jitter_s + PLAYOUT_MARGIN_S
 }
 
 #[cfg(test)]
@@ -538,7 +563,7 @@ mod tests {
     #[test]
     fn the_tdpa_sweep_is_the_issues_list() {
         let v = tdpa_cases(20.0);
-        assert_eq!(v.len(), 18);
+        assert_eq!(v.len(), 19);
         let labels: Vec<String> = v.iter().map(Case::label).collect();
         for want in [
             "RTT 0 ms, wan",
@@ -553,6 +578,7 @@ mod tests {
             "RTT 100 ms, 2 % loss, loopback + tdpa",
             "RTT 100 ms, 2 % loss from 8 s, wan",
             "free motion, RTT 400 ms, loopback + tdpa",
+            "RTT 100 ms +-50 ms jitter, loopback + tdpa, playout 120 ms",
         ] {
             assert!(labels.iter().any(|l| l == want), "{want}: {labels:?}");
         }

@@ -285,12 +285,11 @@ fn passivity_of(
     slave: Option<PassivityState>,
 ) -> Option<PassivitySummary> {
     let (m, sl) = (master?, slave?);
-    Some(PassivitySummary::from_figures(
-        m.figures,
-        sl.figures,
-        sl.drift_m?,
-        sl.drift_peak_m?,
-    ))
+    Some(PassivitySummary {
+        playout_at_slave: sl.playout,
+        playout_at_master: m.playout,
+        ..PassivitySummary::from_figures(m.figures, sl.figures, sl.drift_m?, sl.drift_peak_m?)
+    })
 }
 
 /// The client's felt puncture, unless the server (when it left a summary:
