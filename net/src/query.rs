@@ -95,6 +95,10 @@ where
         .map_err(|e| anyhow!("query on {key} failed: {e}"))?;
     let mut out = Vec::new();
     while let Ok(reply) = replies.recv_async().await {
+        if is_local_timeout(&reply) {
+            // Zenoh's own end of the wait, not an answer.
+            continue;
+        }
         out.push(decode_reply::<Rep>(key, &reply));
         // A flood of answers is itself an answer: no more are read.
         if out.len() >= 16 {
@@ -133,6 +137,15 @@ where
     bail!("{} ({attempts} attempts)", no_reply(key, attempt_timeout))
 }
 
+/// Zenoh's own reply when a query's final message has not come within its
+/// timeout: an error reply with the text `Timeout`. Over UDP the final can
+/// be lost while the answer came, and then this follows the answer; it is
+/// silence, not an answer (a queryable that sends it itself only gets
+/// asked again, within the attempts).
+fn is_local_timeout(reply: &zenoh::query::Reply) -> bool {
+    matches!(reply.result(), Err(e) if e.payload().try_to_string().is_ok_and(|s| s == "Timeout"))
+}
+
 fn decode_reply<Rep: DeserializeOwned + Validate>(
     key: &str,
     reply: &zenoh::query::Reply,
@@ -166,15 +179,18 @@ where
 {
     let bytes = encode_to_vec(req).map_err(|e| anyhow!("cannot encode the request: {e}"))?;
     let payload = auth.seal_to_vec(domain, &bytes);
+    // No consolidation: the answer is used when it comes, not when the
+    // query's final message does (which UDP can lose).
     let replies = session
         .get(key.to_string())
         .payload(payload)
+        .consolidation(ConsolidationMode::None)
         .timeout(timeout)
         .await
         .map_err(|e| anyhow!("query on {key} failed: {e}"))?;
     match replies.recv_async().await {
-        Ok(reply) => decode_reply::<Rep>(key, &reply),
-        Err(_) => bail!("{}", no_reply(key, timeout)),
+        Ok(reply) if !is_local_timeout(&reply) => decode_reply::<Rep>(key, &reply),
+        _ => bail!("{}", no_reply(key, timeout)),
     }
 }
 
@@ -198,15 +214,19 @@ where
     Rep: DeserializeOwned + Validate,
 {
     let payload = encode_to_vec(req).map_err(|e| anyhow!("cannot encode the request: {e}"))?;
+    // No consolidation: the first answer is used when it comes. Zenoh's
+    // default holds answers back until the query's final message, and over
+    // UDP a lost final then cost the whole timeout though the answer came.
     let replies = session
         .get(key.to_string())
         .payload(payload)
+        .consolidation(ConsolidationMode::None)
         .timeout(timeout)
         .await
         .map_err(|e| anyhow!("query on {key} failed: {e}"))?;
     match replies.recv_async().await {
-        Ok(reply) => decode_reply::<Rep>(key, &reply).map(Some),
-        Err(_) => Ok(None),
+        Ok(reply) if !is_local_timeout(&reply) => decode_reply::<Rep>(key, &reply).map(Some),
+        _ => Ok(None),
     }
 }
 

@@ -653,3 +653,78 @@ async fn silence_is_retried_and_errors_are_not() {
         "an error reply is not asked again"
     );
 }
+
+/// A query whose answer came but whose final message did not (over UDP it
+/// can be lost; here the queryable holds the query past the timeout): the
+/// answer is used when it comes, not at the timeout, and zenoh's own
+/// `Timeout` at the end is silence, not a second answer. A query held
+/// with no answer at all is silence too, and asked again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_answer_without_its_final_message_is_used_and_the_timeout_is_silence() {
+    let (server, client) = pair().await;
+    let keys = Keys::new("loopback-final").unwrap();
+    let q = declare_typed_queryable::<Probe>(&server, &keys.probe)
+        .await
+        .unwrap();
+    let seen = Arc::new(Mutex::new(0u32));
+    let seen_srv = seen.clone();
+    tokio::spawn(async move {
+        let mut held = Vec::new();
+        while let Some(incoming) = q.recv().await {
+            *seen_srv.lock().unwrap() += 1;
+            if let Ok(p) = &incoming.request {
+                if p.id == 20 {
+                    let reply = ProbeReply {
+                        id: 20,
+                        echo_sent_at_s: p.sent_at_s,
+                    };
+                    incoming.reply(&reply).await.unwrap();
+                }
+            }
+            // Never dropped: zenoh sends the final message when a query
+            // is dropped, so none is ever sent.
+            held.push(incoming);
+        }
+    });
+    assert!(
+        wait_for_queryable(&client, &keys.probe, Duration::from_secs(5))
+            .await
+            .unwrap()
+    );
+    let t = Duration::from_secs(4);
+    let probe = |id| Probe { id, sent_at_s: 1.5 };
+    let start = std::time::Instant::now();
+    let r: ProbeReply = request(&client, &keys.probe, &probe(20), t).await.unwrap();
+    assert_eq!(r.id, 20);
+    assert!(
+        start.elapsed() < t / 2,
+        "the answer waited for the final message: {:?}",
+        start.elapsed()
+    );
+    let all: Vec<anyhow::Result<ProbeReply>> =
+        request_all(&client, &keys.probe, &probe(20), Duration::from_secs(1))
+            .await
+            .unwrap();
+    assert_eq!(all.len(), 1, "zenoh's Timeout is no second answer");
+    assert_eq!(all[0].as_ref().unwrap().id, 20);
+
+    *seen.lock().unwrap() = 0;
+    let t = Duration::from_millis(500);
+    let err = request_retrying::<_, ProbeReply>(&client, &keys.probe, &probe(21), t, 2)
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("no reply") && err.contains("2 attempts"),
+        "{err}"
+    );
+    let err = request_all_retrying::<_, ProbeReply>(&client, &keys.probe, &probe(21), t, 2)
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("no reply") && err.contains("2 attempts"),
+        "{err}"
+    );
+    assert_eq!(*seen.lock().unwrap(), 4, "each silent attempt asked again");
+}
