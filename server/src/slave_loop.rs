@@ -155,6 +155,15 @@ impl SlaveLoopParams {
     }
 }
 
+/// What the slave site follows of a master state.
+fn sample_of(m: &MasterState) -> MasterSample {
+    MasterSample {
+        theta_rad: m.theta_rad,
+        theta_dot_rad_s: m.theta_dot_rad_s,
+        theta_ddot_rad_s2: m.theta_ddot_rad_s2,
+    }
+}
+
 /// The loop's ends of the handoffs.
 pub struct LoopIo {
     pub master_rx: LatestReader<Received<MasterState>>,
@@ -411,15 +420,8 @@ impl<D: ServerStage> SlaveLoop<D> {
             if Some(m.session_token) == self.session_token
                 && m.header.sent_at_s >= self.engaged_sent_at_s
             {
-                self.site.receive_master(
-                    m.header.sent_at_s,
-                    r.received_at_s,
-                    MasterSample {
-                        theta_rad: m.theta_rad,
-                        theta_dot_rad_s: m.theta_dot_rad_s,
-                        theta_ddot_rad_s2: m.theta_ddot_rad_s2,
-                    },
-                );
+                self.site
+                    .receive_master(m.header.sent_at_s, r.received_at_s, sample_of(m));
             }
         }
     }
@@ -447,11 +449,7 @@ impl<D: ServerStage> SlaveLoop<D> {
             return None;
         }
         let m = &r.msg;
-        let sample = MasterSample {
-            theta_rad: m.theta_rad,
-            theta_dot_rad_s: m.theta_dot_rad_s,
-            theta_ddot_rad_s2: m.theta_ddot_rad_s2,
-        };
+        let sample = sample_of(m);
         let t = now - self.t0_s.unwrap_or(now);
         let rx_t = r.received_at_s - self.t0_s.unwrap_or(now);
         let pending = self.pending.filter(|c| c.token == m.session_token);

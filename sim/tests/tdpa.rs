@@ -78,6 +78,20 @@ fn two_threads_carry_the_energies_as_one_does() {
     assert_eq!(one.slave_site().drift_m(), two.slave_site().drift_m());
 }
 
+/// The termination lab on `loopback` with `sets`, at round trip `delay_s`.
+fn loopback_lab(sets: Vec<String>, delay_s: f64, grid: Grid) -> Lab {
+    Lab::new(LabRequest {
+        config: Config::preset("loopback").unwrap(),
+        config_label: "preset loopback".into(),
+        preset: Some("loopback".into()),
+        sets,
+        delay_s: Some(delay_s),
+        duration_s: None,
+        grid,
+    })
+    .unwrap()
+}
+
 fn passivity(s: &Summary) -> &teleop_sim::runner::summary::PassivitySummary {
     s.passivity.as_ref().expect("tdpa runs report the layer")
 }
@@ -224,21 +238,15 @@ fn pressing_the_cell_is_passive_returns_the_drift_and_beats_wan() {
 /// bounded and none held.
 #[test]
 fn the_termination_lab_at_400_ms_is_bounded_with_the_layer() {
-    let cfg = Config::preset("loopback").unwrap();
-    let lab = Lab::new(LabRequest {
-        config: cfg,
-        config_label: "preset loopback".into(),
-        preset: Some("loopback".into()),
-        sets: vec![TDPA.into()],
-        delay_s: Some(0.4),
-        duration_s: None,
-        grid: Grid {
+    let lab = loopback_lab(
+        vec![TDPA.into()],
+        0.4,
+        Grid {
             stiffness_n_per_m: vec![1000.0],
             damping_n_s_per_m: vec![2.0],
             environments: vec![Environment::Free, Environment::Cell, Environment::Wall],
         },
-    })
-    .unwrap();
+    );
     assert!(lab.certificate_accepts(), "checked at T_loc");
     assert_eq!(lab.delays_s().len(), 2, "no delay and the 400 ms");
     // Every case of the grid: the released hand and the grip, at each delay.
@@ -271,20 +279,15 @@ fn under_jitter_the_playout_keeps_the_wall_cases_bounded_and_unheld() {
             "run.link.proto=udp".into(),
         ];
         all.extend(sets.iter().map(|s| s.to_string()));
-        Lab::new(LabRequest {
-            config: Config::preset("loopback").unwrap(),
-            config_label: "preset loopback".into(),
-            preset: Some("loopback".into()),
-            sets: all,
-            delay_s: Some(0.1022),
-            duration_s: None,
-            grid: Grid {
+        loopback_lab(
+            all,
+            0.1022,
+            Grid {
                 stiffness_n_per_m: vec![100.0],
                 damping_n_s_per_m: vec![0.0, 0.5, 2.0, 20.0],
                 environments: vec![Environment::Wall],
             },
-        })
-        .unwrap()
+        )
     };
     let held = |sets: &[&str]| {
         let lab = lab(sets);

@@ -137,10 +137,9 @@ impl MasterHalf {
     #[inline]
     fn step(&mut self, t_ns: u64, rx: Option<SlaveSent>) {
         let t = t_ns as f64 * 1e-9;
-        if let Some((fe, e, sent_s)) = rx {
+        // The playout has every force already (`take`).
+        if let Some((_, e, _)) = rx {
             self.site.receive_energy(e);
-            // Taken in at this sample, as a live loop takes it at its tick.
-            self.site.receive_force(sent_s, t, fe);
         }
         let fe_rx = self.site.played_force(t, rx.map(|(fe, _, _)| fe));
         // The true angle at the sample (before the torque advances it). Not
