@@ -241,6 +241,10 @@ pub struct SlavePassivity {
     drift_peak_m: f64,
     /// The unmodified reference of the last sample [m]; None: not engaged.
     last_reference_m: Option<f64>,
+    /// The master's motion the way the return would move the reference,
+    /// since the drift was last built, not yet undone by a motion against
+    /// it (eq. 13.10's backlash) [m].
+    along_m: f64,
 }
 
 impl SlavePassivity {
@@ -252,6 +256,7 @@ impl SlavePassivity {
             drift_m: 0.0,
             drift_peak_m: 0.0,
             last_reference_m: None,
+            along_m: 0.0,
         })
     }
 
@@ -281,6 +286,7 @@ impl SlavePassivity {
         self.drift_m = 0.0;
         self.drift_peak_m = 0.0;
         self.last_reference_m = None;
+        self.along_m = 0.0;
     }
 
     /// eq. 13.3: the slave port's force, the measured Fe shrunk by the
@@ -318,9 +324,18 @@ impl SlavePassivity {
         // slows or stands, so the needle never goes further (into a cell, or
         // on after a puncture) than the handle puts it, nor moves on its own.
         let toward = -d.signum();
-        let room_m = if dx_m * toward < 0.0 {
-            (self.p.drift_return_m_per_s * dt_s).min(dx_m.abs())
+        let along_m = dx_m * toward;
+        let room_m = if d == 0.0 {
+            0.0
+        } else if along_m < 0.0 {
+            // A motion against the return first undoes the master's own
+            // motion along it: a handle dithering by a count would
+            // otherwise ratchet the reference on by a count each time.
+            let undone_m = self.along_m.min(-along_m);
+            self.along_m -= undone_m;
+            (self.p.drift_return_m_per_s * dt_s).min(-along_m - undone_m)
         } else {
+            self.along_m += along_m;
             0.0
         };
         let ret_m = toward * d.abs().min(room_m);
@@ -359,6 +374,8 @@ impl SlavePassivity {
                     self.f.deficit_j += (excess_j - done_j).max(0.0);
                 }
                 self.f.dissipated_j += done_j.max(0.0);
+                // The drift is built here: the return counts from here.
+                self.along_m = 0.0;
                 (dx_m + c, c)
             }
         };
@@ -481,9 +498,16 @@ mod tests {
             in_j: 1e5 * 1e-3 * 2e-6,
             out_j: 0.0,
         });
+        // Where the admittance last built drift: the reference has followed
+        // the master from there.
+        let mut built_at_m = x_cmd;
         for _ in 0..1000 {
             x_cmd += step_m;
+            let d = s.drift_m();
             x = x_cmd + s.step(x_cmd, force(x), DT);
+            if s.drift_m() != d {
+                built_at_m = x_cmd;
+            }
             let f = s.figures();
             assert!(f.own.out_j <= f.peer.in_j * (1.0 + 1e-12));
         }
@@ -495,7 +519,17 @@ mod tests {
             s.step(x_cmd, 0.0, DT);
         }
         assert_eq!(s.drift_m(), before);
-        // Retracting at 20 um/s: the drift returns at its 10 um/s.
+        // Retracting at 20 um/s: first back over what it followed (the
+        // reference with it, eq. 13.10's backlash), then the drift returns
+        // at its 10 um/s.
+        while x_cmd - 2e-9 >= built_at_m {
+            x_cmd -= 2e-9;
+            s.step(x_cmd, 0.0, DT);
+            assert_eq!(s.drift_m(), before);
+        }
+        x_cmd = built_at_m;
+        s.step(x_cmd, 0.0, DT);
+        let before = s.drift_m();
         for _ in 0..100 {
             x_cmd -= 2e-9;
             s.step(x_cmd, 0.0, DT);
@@ -534,6 +568,49 @@ mod tests {
             s.step(x_cmd, 1e-3, DT);
             assert!((s.drift_m() - before - 0.5e-9).abs() < 1e-15);
         }
+    }
+
+    /// A handle at rest on an encoder edge toggles by a count: its
+    /// motion against the return only undoes its own motion along it, so
+    /// the drift stays and the reference dithers with the handle instead
+    /// of being ratcheted on by a count each toggle (which pushed a wall
+    /// case 100 nm further in, 1.3 -> 3 mN, with the handle still).
+    #[test]
+    fn a_dithering_master_does_not_ratchet_the_drift_back() {
+        let mut s = SlavePassivity::new(params()).unwrap();
+        s.engage();
+        s.step(0.0, 0.0, DT);
+        let mut x_cmd = 0.0;
+        while s.drift_m() > -1e-6 {
+            x_cmd += 1e-8;
+            s.step(x_cmd, 1e-3, DT);
+        }
+        let d0 = s.drift_m();
+        s.receive(PortEnergy {
+            in_j: 1.0,
+            out_j: 0.0,
+        });
+        // One count is 12 nm: forward, back, forward, ... from the press.
+        let count_m = 12e-9;
+        let mut highest_m = f64::NEG_INFINITY;
+        for k in 0..2000 {
+            let x = x_cmd + if k % 2 == 0 { count_m } else { 0.0 };
+            let applied = x + s.step(x, 1e-3, DT);
+            highest_m = highest_m.max(applied);
+        }
+        assert_eq!(s.drift_m(), d0, "the dither returned the drift");
+        assert!(
+            highest_m <= x_cmd + count_m + d0 + 1e-15,
+            "the reference crept past the handle's reach: {highest_m}"
+        );
+        // A real retraction beyond the dither returns it at once.
+        let before = s.drift_m();
+        for _ in 0..100 {
+            x_cmd -= 0.5e-9;
+            s.step(x_cmd, 1e-3, DT);
+        }
+        assert!(s.drift_m() - before > 0.0);
+        assert!(s.drift_m() - before <= 100.0 * 0.5e-9 + 1e-15);
     }
 
     #[test]
