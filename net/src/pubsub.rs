@@ -22,7 +22,7 @@ use std::time::Duration;
 use teleop_common::clock::Clock;
 use teleop_common::protocol::auth::Authenticator;
 use teleop_common::protocol::codec::{decode_sealed, Encoder, FrameError, MAX_FRAME_BYTES};
-use teleop_common::protocol::link::{LinkStats, LinkSummary};
+use teleop_common::protocol::link::{LinkStats, LinkSummary, SeqVerdict};
 use teleop_common::protocol::{StateMessage, Status, Validate};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::{Publisher, Subscriber};
@@ -464,8 +464,9 @@ where
 
 struct SubInner<T> {
     writer: LatestWriter<Received<T>>,
-    /// Every message the loop gets, in order, for a playout that needs
-    /// the whole stream, not only its newest ([`StateSubscriber::tap`]).
+    /// Every message the loop gets, and those of the session that came out
+    /// of order, for a playout that needs the whole stream, not only its
+    /// newest ([`StateSubscriber::tap`]).
     tap: Option<QueueWriter<Received<T>>>,
     stats: LinkStats,
     /// The keys as of `keys_generation` (refreshed when it changes).
@@ -521,7 +522,9 @@ impl<T: DeserializeOwned + Validate + StateMessage + Send + Copy> SubInner<T> {
                 self.stats.on_rejected();
             }
             Ok(msg) => {
-                if self.stats.on_message(msg.header(), now_s).accepted() {
+                let verdict = self.stats.on_message(msg.header(), now_s);
+                let late = verdict == SeqVerdict::Late;
+                if verdict.accepted() || (late && self.tap.is_some()) {
                     let rtt_s = msg.header().rtt_s(now_s);
                     let r = Received {
                         msg,
@@ -530,10 +533,14 @@ impl<T: DeserializeOwned + Validate + StateMessage + Send + Copy> SubInner<T> {
                     };
                     if let Some(tap) = &mut self.tap {
                         // A full queue drops it and counts it (the loop
-                        // still gets the newest through the handoff).
+                        // still gets the newest through the handoff). One
+                        // that came out of order goes only here: the
+                        // playout takes it by its send time.
                         tap.push(r);
                     }
-                    self.writer.write(r);
+                    if !late {
+                        self.writer.write(r);
+                    }
                 }
             }
             Err(FrameError::Auth(e)) => {
@@ -636,10 +643,13 @@ impl<T> StateSubscriber<T> {
         &self.key
     }
 
-    /// A second handoff with every message the loop's handoff gets, in
-    /// order, up to `capacity` not yet taken (more are dropped and
-    /// counted): what a playout (DESIGN eq. 13.16) needs when a burst
-    /// brings several messages between two ticks. Replaces an earlier tap.
+    /// A second handoff with every message the loop's handoff gets, and
+    /// every authentic one of the session that arrived out of order (the
+    /// loop's handoff drops those: `late`), in arrival order, up to
+    /// `capacity` not yet taken (more are dropped and counted): what a
+    /// playout (DESIGN eq. 13.16) needs when a burst brings several
+    /// messages between two ticks, or a reordering link most of them after
+    /// a newer one. Replaces an earlier tap.
     pub fn tap(&self, capacity: usize) -> QueueReader<Received<T>>
     where
         T: Send,

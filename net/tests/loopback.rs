@@ -188,6 +188,57 @@ async fn state_streams_round_trip_through_the_handoff() {
     assert!(c.rtt_p50_s.is_some());
 }
 
+/// Over a reordering link most messages come after a newer one: the
+/// loop's handoff drops them (a latest-value stream never goes back), the
+/// playout's tap keeps them for their send time; a duplicate goes nowhere.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn out_of_order_messages_reach_the_tap_and_not_the_handoff() {
+    let (server, client) = pair().await;
+    let keys = Keys::new("loopback-reorder").unwrap();
+    let clock = MonotonicClock::new();
+    let k = SessionKey::from_bytes([3; 32]);
+    let a = Authenticator::new(&k);
+    let (sub, mut inbox) = declare_state_subscriber::<MasterState, _>(
+        &server,
+        &keys.master_state,
+        clock,
+        SessionKeys::keyed(3, &k, 1e4),
+    )
+    .await
+    .unwrap();
+    let mut tap = sub.tap(PLAYOUT_TAP_DEPTH);
+    let raw = client
+        .declare_publisher(keys.master_state.clone())
+        .await
+        .unwrap();
+    assert!(wait_for_subscribers(&raw, Duration::from_secs(5))
+        .await
+        .unwrap());
+    let mut hb = HeaderBuilder::new();
+    let frames: Vec<Vec<u8>> = (0..3)
+        .map(|i| {
+            let m = master(hb.next(1.0 + 0.001 * i as f64), 3, i as f64);
+            a.seal_to_vec(Domain::MasterState, &encode_to_vec(&m).unwrap())
+        })
+        .collect();
+    // Sent 0, 1, 2; arriving 0, 2, 1, then 1 again.
+    for i in [0, 2, 1, 1] {
+        raw.put(frames[i].clone()).await.unwrap();
+    }
+    eventually("the four messages", Duration::from_secs(5), || {
+        sub.summary(clock.now_s()).received == 4
+    })
+    .await;
+    let s = sub.summary(clock.now_s());
+    assert_eq!((s.accepted, s.late, s.duplicate), (2, 1, 1), "{s:?}");
+    assert_eq!(inbox.latest().unwrap().msg.theta_rad, 2.0);
+    let mut tapped = Vec::new();
+    while let Some(r) = tap.pop() {
+        tapped.push(r.msg.theta_rad);
+    }
+    assert_eq!(tapped, vec![0.0, 2.0, 1.0], "the tap, in arrival order");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn garbage_forgeries_and_foreign_sessions_are_counted_not_used() {
     let (server, client) = pair().await;

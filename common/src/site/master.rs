@@ -130,10 +130,12 @@ impl MasterSite {
 
     /// A cell force the slave sent at `sent_at_s` (its clock, the header's
     /// `sent_at_s`) and this site took in at `received_at_s` (its own), for
-    /// the playout (DESIGN eq. 13.16). A force not newer than the last is
-    /// ignored.
+    /// the playout (DESIGN eq. 13.16), in any order. Ignored with the
+    /// playout off (the held force is all that counts then).
     pub fn receive_force(&mut self, sent_at_s: f64, received_at_s: f64, fe_n: f64) {
-        self.playout.offer(sent_at_s, received_at_s, fe_n);
+        if self.playout.is_on() {
+            self.playout.offer(sent_at_s, received_at_s, fe_n);
+        }
     }
 
     /// The cell force to render at `now_s`: with the playout on, the

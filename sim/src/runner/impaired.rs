@@ -308,7 +308,10 @@ impl<T: Copy> ImpairedChannel<T> {
             };
             self.free.push(slot);
             if self.latest.is_some_and(|l| l.seq > m.seq) {
+                // Out of order: not the held value, but the playout takes
+                // it by its send time (the live tap hands it on too).
                 self.counts.late += 1;
+                each(m.value, m.at_ns);
             } else {
                 self.latest = Some(m);
                 each(m.value, m.at_ns);
@@ -373,7 +376,8 @@ impl<T: Copy> Channel<T> {
 
     /// [`Channel::receive`], handing `each` every value taken in (with its
     /// arrival [ns]) in the order the receiver takes them: what a live
-    /// loop draining its queue sees, a burst included.
+    /// loop's tap sees, a burst included, and those that came out of order
+    /// (not the held value: the playout places them by their send time).
     #[inline]
     pub fn receive_each(&mut self, now_ns: u64, each: impl FnMut(T, u64)) -> Option<T> {
         match self {

@@ -48,7 +48,8 @@ pub struct PlayoutCounts {
     /// Values taken into the queue.
     pub played: u64,
     /// Values that arrived after their play time (later than the fastest
-    /// transit + J): used at once, a step as without the playout.
+    /// transit + J): the newest is used at once, a step as without the
+    /// playout; one older than a value already queued is dropped.
     pub late: u64,
     /// Values pushed out of a full queue before being played.
     pub overflow: u64,
@@ -145,8 +146,10 @@ impl<T: Interpolate> Playout<T> {
     }
 
     /// A value the sender sent at `sent_at_s` (its clock) and the receiver
-    /// took in at `received_at_s` (its own). A value not newer than the
-    /// newest taken in is ignored (the loops hand the held value again).
+    /// took in at `received_at_s` (its own), in any order: one that arrived
+    /// out of order takes its place by its send time while that is still
+    /// to be played. A value already queued is ignored (the loops hand the
+    /// held value again).
     pub fn offer(&mut self, sent_at_s: f64, received_at_s: f64, value: T) {
         if !self.is_on() {
             self.queue.clear();
@@ -156,19 +159,34 @@ impl<T: Interpolate> Playout<T> {
         if !(sent_at_s.is_finite() && received_at_s.is_finite()) {
             return;
         }
-        if self.queue.back().is_some_and(|&(s, _)| sent_at_s <= s) {
+        // Where it goes: after every value sent before it (the queue is in
+        // send order; an out-of-order one is a few places from the back).
+        let at = self
+            .queue
+            .iter()
+            .rposition(|&(s, _)| s <= sent_at_s)
+            .map_or(0, |i| i + 1);
+        if at > 0 && self.queue[at - 1].0 == sent_at_s {
             return;
         }
         self.transit
             .record(received_at_s, received_at_s - sent_at_s);
         if self.played_s.is_some_and(|p| sent_at_s < p) {
             self.counts.late = self.counts.late.saturating_add(1);
+            if at < self.queue.len() {
+                // Older than a value already here and past its play time:
+                // playing it would take the stream back.
+                return;
+            }
         }
-        if self.queue.len() >= self.capacity {
+        let at = if self.queue.len() >= self.capacity {
             self.queue.pop_front();
             self.counts.overflow = self.counts.overflow.saturating_add(1);
-        }
-        self.queue.push_back((sent_at_s, value));
+            at.saturating_sub(1)
+        } else {
+            at
+        };
+        self.queue.insert(at, (sent_at_s, value));
         self.counts.played = self.counts.played.saturating_add(1);
     }
 
@@ -272,6 +290,56 @@ mod tests {
             "the playout is not the ramp 150 ms late: {worst}"
         );
         assert_eq!(p.counts().overflow, 0);
+    }
+
+    /// Over a reordering link most messages arrive after a newer one. Taken
+    /// by their send time (not dropped as older than the newest), they are
+    /// played; the stream keeps its samples instead of a few in eight.
+    #[test]
+    fn values_arriving_out_of_order_are_played_in_send_order() {
+        let period = 1e-3;
+        let spread = |i: usize| 0.05 + 0.1 * ((i * 7919) % 101) as f64 / 100.0;
+        let wave = |s: f64| (2.0 * std::f64::consts::PI * 5.0 * s).sin();
+        let mut arrivals = ramp_arrivals(period, 3000, spread);
+        arrivals.sort_by(|a, b| a.1.partial_cmp(&b.1).unwrap());
+        // J = 0.12 s covers the 100 ms spread: every value is in time.
+        let run = |every: bool| {
+            let mut p = Playout::<f64>::new(0.12, 10_000.0);
+            let (mut next, mut newest, mut worst) = (0, f64::NEG_INFINITY, 0.0f64);
+            for k in 0..30_000 {
+                let now = k as f64 * 1e-4;
+                while next < arrivals.len() && arrivals[next].1 <= now {
+                    let (s, r) = arrivals[next];
+                    if every || s > newest {
+                        p.offer(s, r, wave(s));
+                    }
+                    newest = newest.max(s);
+                    next += 1;
+                }
+                let v = p.at(now);
+                // Played 50 ms fastest transit + J behind, once known.
+                if let (Some(v), true) = (v, (1.0..2.8).contains(&now)) {
+                    worst = worst.max((v - wave(now - 0.17)).abs());
+                }
+            }
+            (worst, p.counts())
+        };
+        let (all_err, all) = run(true);
+        let (newer_err, newer) = run(false);
+        assert_eq!((all.late, all.overflow), (0, 0));
+        let arrived = arrivals.iter().filter(|a| a.1 <= 2.9999).count() as u64;
+        assert_eq!(all.played, arrived, "{all:?}");
+        assert!(newer.played < all.played / 4, "{newer:?}");
+        assert!(all_err < 1e-3, "{all_err}");
+        assert!(newer_err > 2.0 * all_err, "{newer_err} vs {all_err}");
+        // One already played goes nowhere: the stream never goes back.
+        let mut p = Playout::<f64>::new(0.01, 10_000.0);
+        p.offer(0.0, 0.0, 0.0);
+        p.offer(0.002, 0.002, 2.0);
+        assert!(p.at(0.0111).is_some_and(|v| (v - 1.1).abs() < 1e-9));
+        p.offer(0.001, 0.012, 5.0);
+        assert_eq!(p.counts().late, 1);
+        assert!(p.at(0.0112).is_some_and(|v| (v - 1.2).abs() < 1e-9));
     }
 
     #[test]
