@@ -78,6 +78,9 @@ pub const LEAD_IN_S: f64 = 0.1;
 pub const QUIET_MIN_S: f64 = 2.0;
 /// The quiet part spans at least this many round trips T.
 pub const QUIET_ROUND_TRIPS: f64 = 6.0;
+/// A case growing on the default quiet part is looked at again over this
+/// many times that quiet part ([`Lab::run_case`]).
+pub const CONFIRM_QUIET_FACTOR: f64 = 4.0;
 /// Shortest quiet part `--duration` may leave [s] (three windows of 0.1 s).
 pub const QUIET_SHORTEST_S: f64 = 0.3;
 
@@ -313,6 +316,8 @@ struct Geometry {
     kf: f64,
     lever_arm_m: f64,
     force_limit_n: f64,
+    /// The slave's desired stiffness k̄s [N/m].
+    slave_stiffness_n_per_m: f64,
     /// Membrane indentation at CELL_PRESS_FRACTION of the puncture force [m].
     cell_depth_m: f64,
 }
@@ -690,6 +695,18 @@ pub struct CaseReport {
     /// The quiet part the verdict is drawn from.
     pub windows: Windows,
     pub channels: Vec<ChannelFigures>,
+    /// The default quiet part's judgement, when it was "growing" and the
+    /// case was looked at again over a longer one ([`Lab::run_case`]); the
+    /// rest of the report is that longer run's.
+    pub first_look: Option<FirstLook>,
+}
+
+/// A case's judgement on the default quiet part, before the longer look.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FirstLook {
+    pub duration_s: f64,
+    pub verdict: Verdict,
+    pub why: String,
 }
 
 /// The whole lab's outcome.
@@ -852,6 +869,7 @@ impl Lab {
             kf: cfg.scaling.force,
             lever_arm_m: base.world.master.lever_arm_m,
             force_limit_n: cfg.slave.safety.force_limit_n,
+            slave_stiffness_n_per_m: cfg.slave.desired.stiffness,
             cell_depth_m,
         };
         let mut lab = Lab {
@@ -958,14 +976,23 @@ impl Lab {
                 Some(g.start_m + CELL_GAP_M),
             ),
             Environment::Wall => {
-                // Static balance at the wall: K Lm (theta_i - theta) = kf Fe.
+                // Static balance at the wall: the slave presses Fe with its
+                // reference Fe / k̄s into the wall, and the hand holds the
+                // handle there against the reflected force, K Lm (theta_i -
+                // theta) = kf Fe. Without the first term a stiff grip's
+                // intent ended nanometres into the wall: a graze, not a press.
                 let (k, _) = t.grip();
                 let fe = WALL_PRESS_FRACTION * g.force_limit_n;
-                let beyond = if k > 0.0 {
-                    (fe * g.kf / (k * g.lever_arm_m) * g.kp_m_per_rad).min(WALL_INTENT_MAX_M)
-                } else {
-                    WALL_INTENT_MAX_M
+                let per_n = |stiffness: f64, m_per_n: f64| {
+                    if stiffness > 0.0 {
+                        m_per_n / stiffness
+                    } else {
+                        f64::INFINITY
+                    }
                 };
+                let slave_m = fe * per_n(g.slave_stiffness_n_per_m, 1.0);
+                let grip_m = fe * per_n(k, g.kf * g.kp_m_per_rad / g.lever_arm_m);
+                let beyond = (slave_m + grip_m).min(WALL_INTENT_MAX_M);
                 (
                     WALL_GAP_M + beyond,
                     WALL_SPEED_M_S,
@@ -1026,10 +1053,45 @@ impl Lab {
         v
     }
 
-    /// Run one case and judge it.
+    /// Run one case and judge it. A case judged growing on the default
+    /// quiet part is run again with [`CONFIRM_QUIET_FACTOR`] times the
+    /// quiet part and judged on that: what grows without bound still grows
+    /// there, a change in the noise (a handle at rest toggling between two
+    /// encoder counts in bursts, a contact settling deeper) does not. The first look is kept in the report (`first_look`).
+    /// With `--duration` the user's quiet part is the only one.
     pub fn run_case(&self, t: &Termination, round_trip_s: f64) -> Result<CaseReport, LabError> {
         let e = self.excitation(t);
         let duration_s = self.duration_s(&e, round_trip_s);
+        let first = self.run_case_for(t, round_trip_s, duration_s)?;
+        if first.verdict != Verdict::Growing || self.request.duration_s.is_some() {
+            return Ok(first);
+        }
+        let from_s = self.quiet_from_s(&e, round_trip_s);
+        let longer_s = from_s + CONFIRM_QUIET_FACTOR * (duration_s - from_s);
+        let mut second = self.run_case_for(t, round_trip_s, longer_s)?;
+        second.why = format!(
+            "{}, over a {:.1} s quiet part (over {:.1} s: {})",
+            second.why,
+            longer_s - from_s,
+            duration_s - from_s,
+            first.why
+        );
+        second.first_look = Some(FirstLook {
+            duration_s: first.duration_s,
+            verdict: first.verdict,
+            why: first.why,
+        });
+        Ok(second)
+    }
+
+    /// Run one case for `duration_s` of simulated time and judge it.
+    fn run_case_for(
+        &self,
+        t: &Termination,
+        round_trip_s: f64,
+        duration_s: f64,
+    ) -> Result<CaseReport, LabError> {
+        let e = self.excitation(t);
         let scenario = match t.environment {
             Environment::Free => Scenario::Free,
             Environment::Cell | Environment::Wall => Scenario::Inject,
@@ -1090,6 +1152,7 @@ impl Lab {
                     excitation: e,
                     windows,
                     channels: Vec::new(),
+                    first_look: None,
                 })
             }
             Err(other) => Err(other.into()),
@@ -1205,6 +1268,7 @@ impl Lab {
             excitation: *e,
             windows,
             channels,
+            first_look: None,
         }
     }
 
@@ -1464,13 +1528,17 @@ mod tests {
     }
 
     fn lab(preset: &str, delay_s: Option<f64>, grid: Grid, duration_s: f64) -> Lab {
+        lab_for(preset, delay_s, grid, Some(duration_s))
+    }
+
+    fn lab_for(preset: &str, delay_s: Option<f64>, grid: Grid, duration_s: Option<f64>) -> Lab {
         Lab::new(LabRequest {
             config: Config::preset(preset).unwrap(),
             config_label: format!("preset {preset}"),
             preset: Some(preset.into()),
             sets: vec![],
             delay_s,
-            duration_s: Some(duration_s),
+            duration_s,
             grid,
         })
         .unwrap()
@@ -1521,5 +1589,30 @@ mod tests {
             assert!(c.hold.is_none());
             assert_eq!(exit_code(true, &[c]), 0);
         }
+    }
+
+    /// Seed 1's k=1000 b=0.5 grip at loopback's wall: the handle, at rest,
+    /// toggles between two encoder counts in bursts, and each burst shakes
+    /// the wall's force by about 1 mN RMS (the reference steps 12 nm). The
+    /// default 2 s happen to end with more of them than they begin with
+    /// (0.7 -> 1.4 mN RMS); over 8 s it is at rest. The first look is kept.
+    #[test]
+    fn a_case_growing_on_the_default_quiet_part_is_judged_over_a_longer_one() {
+        let grid = one(1000.0, 0.5, Environment::Wall);
+        let lab = lab_for("loopback", None, grid.clone(), None);
+        let t = grip(1000.0, 0.5, Environment::Wall);
+        let c = lab.run_case(&t, 0.0).unwrap();
+        let first = c.first_look.as_ref().expect("looked at again");
+        assert_eq!(first.verdict, Verdict::Growing, "{}", first.why);
+        assert!(c.bounded, "{}", c.why);
+        let quiet = |d: f64| d - c.windows.from_s;
+        assert!(
+            (quiet(c.duration_s) - CONFIRM_QUIET_FACTOR * quiet(first.duration_s)).abs() < 1e-9
+        );
+        // With --duration the user's quiet part is the only look.
+        let given = lab_for("loopback", None, grid, Some(first.duration_s));
+        let c = given.run_case(&t, 0.0).unwrap();
+        assert!(c.first_look.is_none());
+        assert_eq!(c.verdict, Verdict::Growing);
     }
 }
