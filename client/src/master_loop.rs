@@ -307,14 +307,12 @@ impl<D: ClientDevice> MasterLoop<D> {
         s.rendered_force_n = out.rendered_force_n;
         s.torque_nm = torque;
         s.refused_samples = self.site.refused();
-        s.passivity = self.site.passivity_state();
         // What the tap dropped (full) never reached the playout: count it.
-        if let (Some(po), Some(tap)) = (
-            s.passivity.as_mut().and_then(|p| p.playout.as_mut()),
-            &self.io.slave_all,
-        ) {
-            po.tap_dropped = tap.dropped();
-        }
+        let dropped = self.io.slave_all.as_ref().map(|t| t.dropped());
+        s.passivity = self
+            .site
+            .passivity_state()
+            .map(|p| p.with_tap_dropped(dropped));
         if s.puncture_felt_s.is_none() {
             // Device time starts with the loop: one period per tick.
             s.puncture_felt_s = self.device.puncture_felt_s();

@@ -582,14 +582,10 @@ impl<D: ServerStage> SlaveLoop<D> {
     /// The site's layer, with what the playout's tap dropped (full) before
     /// the playout saw it.
     fn passivity_state(&self) -> Option<PassivityState> {
-        let mut p = self.site.passivity_state();
-        if let (Some(po), Some(tap)) = (
-            p.as_mut().and_then(|p| p.playout.as_mut()),
-            &self.io.master_all,
-        ) {
-            po.tap_dropped = tap.dropped();
-        }
-        p
+        let dropped = self.io.master_all.as_ref().map(|t| t.dropped());
+        self.site
+            .passivity_state()
+            .map(|p| p.with_tap_dropped(dropped))
     }
 
     /// The last snapshot taken (for tests).

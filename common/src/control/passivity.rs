@@ -148,6 +148,15 @@ pub struct PassivityState {
 }
 
 impl PassivityState {
+    /// With what a live loop's tap dropped (full) before its playout saw
+    /// it (`None`: no tap), counted in the playout's state.
+    pub fn with_tap_dropped(mut self, dropped: Option<u64>) -> PassivityState {
+        if let (Some(po), Some(d)) = (self.playout.as_mut(), dropped) {
+            po.tap_dropped = d;
+        }
+        self
+    }
+
     /// Finite figures, non-negative energies (see [`PassivityFigures::is_valid`]).
     pub fn is_valid(&self) -> bool {
         self.figures.is_valid()

@@ -9,7 +9,7 @@ use crate::control::passivity::{
 use crate::control::sampled::zero_order_hold;
 use crate::control::ControlError;
 use crate::device::{MasterDevice, MasterSensors};
-use crate::protocol::link::{Playout, PlayoutCounts};
+use crate::protocol::link::Playout;
 use nalgebra::Complex;
 
 /// Master-site parameters.
@@ -147,11 +147,6 @@ impl MasterSite {
         } else {
             held_n
         }
-    }
-
-    /// What the playout of the slave's stream did (all zero when off).
-    pub fn playout(&self) -> PlayoutCounts {
-        self.playout.counts()
     }
 
     /// One sample. `fe_received_n` is the latest cell force received from the

@@ -32,7 +32,7 @@ use crate::control::smcpe::{SlaveInputs, SlaveOutputs, SlaveParams, Smcpe};
 use crate::control::ControlError;
 use crate::device::StageSensors;
 use crate::hysteresis::Compensator;
-use crate::protocol::link::{Interpolate, Playout, PlayoutCounts};
+use crate::protocol::link::{Interpolate, Playout};
 use crate::protocol::messages::{HoldCause, ServerState};
 use crate::safety::{ParkedLimits, RoundTrip, Supervisor, SupervisorInputs, SupervisorParams};
 
@@ -246,11 +246,6 @@ impl<C: Compensator> SlaveSite<C> {
         if self.playout.is_on() {
             self.playout.offer(sent_at_s, received_at_s, m);
         }
-    }
-
-    /// What the playout of the master's stream did (all zero when off).
-    pub fn playout(&self) -> PlayoutCounts {
-        self.playout.counts()
     }
 
     /// The voltage of the last sample [V].

@@ -115,11 +115,6 @@ impl<T: Interpolate> Playout<T> {
         }
     }
 
-    /// J [s]; 0 when off.
-    pub fn delay_s(&self) -> f64 {
-        self.delay_s
-    }
-
     pub fn is_on(&self) -> bool {
         self.delay_s > 0.0
     }
