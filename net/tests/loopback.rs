@@ -631,6 +631,72 @@ async fn open_errors_name_the_problem() {
     println!("client mode without router failed after {:?}", t0.elapsed());
 }
 
+/// What [`probe_queryable`] does with the n-th query (from 1).
+enum Answer {
+    /// The probe's echo.
+    Reply,
+    /// An error reply.
+    Error(&'static str),
+    /// Nothing.
+    Silent,
+}
+
+/// Whether a query is dropped once handled (zenoh then sends its final
+/// message) or held for ever (no final message is ever sent).
+#[derive(Clone, Copy, PartialEq)]
+enum Keep {
+    Drop,
+    Hold,
+}
+
+/// A probe queryable on `server` answering each query as `answer` says,
+/// visible to `client`; returns the count of queries it has seen.
+async fn probe_queryable(
+    server: &Session,
+    client: &Session,
+    keys: &Keys,
+    keep: Keep,
+    answer: impl Fn(u32, &Probe) -> Answer + Send + 'static,
+) -> Arc<Mutex<u32>> {
+    let q = declare_typed_queryable::<Probe>(server, &keys.probe)
+        .await
+        .unwrap();
+    let seen = Arc::new(Mutex::new(0u32));
+    let seen_srv = seen.clone();
+    tokio::spawn(async move {
+        let mut held = Vec::new();
+        while let Some(incoming) = q.recv().await {
+            let n = {
+                let mut s = seen_srv.lock().unwrap();
+                *s += 1;
+                *s
+            };
+            if let Ok(p) = &incoming.request {
+                match answer(n, p) {
+                    Answer::Reply => {
+                        let reply = ProbeReply {
+                            id: p.id,
+                            echo_sent_at_s: p.sent_at_s,
+                        };
+                        incoming.reply(&reply).await.unwrap();
+                    }
+                    Answer::Error(why) => incoming.reply_error(why).await.unwrap(),
+                    Answer::Silent => {}
+                }
+            }
+            if keep == Keep::Hold {
+                held.push(incoming);
+            }
+        }
+    });
+    assert!(
+        wait_for_queryable(client, &keys.probe, Duration::from_secs(5))
+            .await
+            .unwrap()
+    );
+    seen
+}
+
 /// A lost query or reply (a UDP datagram) is asked again, silence only:
 /// a server that lets its first two queries go unanswered is reached on
 /// the third attempt; one that never answers gives a clear error after the
@@ -639,42 +705,17 @@ async fn open_errors_name_the_problem() {
 async fn silence_is_retried_and_errors_are_not() {
     let (server, client) = pair().await;
     let keys = Keys::new("loopback-retry").unwrap();
-    let q = declare_typed_queryable::<Probe>(&server, &keys.probe)
-        .await
-        .unwrap();
-    let seen = Arc::new(Mutex::new(0u32));
-    let seen_srv = seen.clone();
-    tokio::spawn(async move {
-        while let Some(incoming) = q.recv().await {
-            let n = {
-                let mut s = seen_srv.lock().unwrap();
-                *s += 1;
-                *s
-            };
-            let Ok(p) = &incoming.request else { continue };
-            match p.id {
-                // Silent for its first two queries (dropped unanswered, as
-                // a lost datagram looks to the asker), then answers.
-                7 if n <= 2 => {}
-                7 => {
-                    let reply = ProbeReply {
-                        id: 7,
-                        echo_sent_at_s: p.sent_at_s,
-                    };
-                    incoming.reply(&reply).await.unwrap();
-                }
-                // Never answers.
-                8 => {}
-                // Always an error.
-                _ => incoming.reply_error("no such probe").await.unwrap(),
-            }
-        }
-    });
-    assert!(
-        wait_for_queryable(&client, &keys.probe, Duration::from_secs(5))
-            .await
-            .unwrap()
-    );
+    let seen = probe_queryable(&server, &client, &keys, Keep::Drop, |n, p| match p.id {
+        // Silent for its first two queries (dropped unanswered, as a lost
+        // datagram looks to the asker), then answers.
+        7 if n <= 2 => Answer::Silent,
+        7 => Answer::Reply,
+        // Never answers.
+        8 => Answer::Silent,
+        // Always an error.
+        _ => Answer::Error("no such probe"),
+    })
+    .await;
     let t = Duration::from_secs(2);
     let probe = |id| Probe { id, sent_at_s: 1.5 };
     let r: ProbeReply = request_retrying(&client, &keys.probe, &probe(7), t, 3)
@@ -714,34 +755,14 @@ async fn silence_is_retried_and_errors_are_not() {
 async fn an_answer_without_its_final_message_is_used_and_the_timeout_is_silence() {
     let (server, client) = pair().await;
     let keys = Keys::new("loopback-final").unwrap();
-    let q = declare_typed_queryable::<Probe>(&server, &keys.probe)
-        .await
-        .unwrap();
-    let seen = Arc::new(Mutex::new(0u32));
-    let seen_srv = seen.clone();
-    tokio::spawn(async move {
-        let mut held = Vec::new();
-        while let Some(incoming) = q.recv().await {
-            *seen_srv.lock().unwrap() += 1;
-            if let Ok(p) = &incoming.request {
-                if p.id == 20 {
-                    let reply = ProbeReply {
-                        id: 20,
-                        echo_sent_at_s: p.sent_at_s,
-                    };
-                    incoming.reply(&reply).await.unwrap();
-                }
-            }
-            // Never dropped: zenoh sends the final message when a query
-            // is dropped, so none is ever sent.
-            held.push(incoming);
+    let seen = probe_queryable(&server, &client, &keys, Keep::Hold, |_, p| {
+        if p.id == 20 {
+            Answer::Reply
+        } else {
+            Answer::Silent
         }
-    });
-    assert!(
-        wait_for_queryable(&client, &keys.probe, Duration::from_secs(5))
-            .await
-            .unwrap()
-    );
+    })
+    .await;
     let t = Duration::from_secs(4);
     let probe = |id| Probe { id, sent_at_s: 1.5 };
     let start = std::time::Instant::now();

@@ -196,10 +196,28 @@ fn pressing_the_cell_is_passive_returns_the_drift_and_beats_wan() {
         let mut ours = sets.clone();
         ours.push(TDPA);
         let p = prepared(Scenario::Inject, "loopback", rtt, &ours);
-        let s = run_with(&p, &fit).summary;
+        let out = run_with(&p, &fit);
+        let s = &out.summary;
         assert!(s.hold.is_none(), "{rtt} s: {:?}", s.hold);
         assert!(s.puncture_time_s.is_some(), "{rtt} s: no puncture");
-        let l = passivity(&s);
+        let l = passivity(s);
+        // run.csv has the slave site's layer in every row, as server.csv
+        // does: its drift is the summary's, its dissipation adds up to it.
+        let drift_peak_um = out
+            .rows
+            .iter()
+            .map(|r| r.drift_m.expect("a drift in every row").abs() * 1e6)
+            .fold(0.0, f64::max);
+        assert!(
+            (drift_peak_um - l.drift_peak_um).abs() < 1e-9,
+            "{drift_peak_um} um"
+        );
+        let last = out.rows.last().unwrap();
+        assert_eq!(last.dissipated_j, Some(l.slave.dissipated_j));
+        assert!(out.rows.iter().all(|r| r.energy_in_j.is_some()
+            && r.energy_out_j.is_some()
+            && r.peer_energy_in_j.is_some()
+            && r.peer_energy_out_j.is_some()));
         assert!(
             l.drift_final_um.abs() < 1.0,
             "{rtt} s: {} um of drift left (peak {} um)",

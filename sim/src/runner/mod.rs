@@ -39,7 +39,7 @@ use crate::record::{record_buffer, write_csv, Row};
 use crate::transparency::pct_of_peak;
 use figures::Scales;
 use identification::{identification_sweeps, identify_model, judge_model, ModelFit, SweepRecord};
-use session_record::SessionSample;
+use session_record::{PassivityColumns, SessionSample};
 use std::path::{Path, PathBuf};
 use summary::{
     pct_of_samples, Figures, HoldSummary, LinkSummary, PassivitySummary, StabilitySummary,
@@ -543,6 +543,7 @@ impl PreparedRun {
         let (
             Session {
                 samples,
+                passivity,
                 figures: f,
             },
             master_cpu_s,
@@ -551,10 +552,17 @@ impl PreparedRun {
         let cpu_s = cpu_s + master_cpu_s;
         // The record is whole in `samples`; its rows for run.csv, the
         // figures and the API, spread out after the loop.
-        let rows: Vec<Row> = samples.iter().map(SessionSample::row).collect();
+        let rows: Vec<Row> = match passivity.len() == samples.len() {
+            true => samples
+                .iter()
+                .zip(&passivity)
+                .map(|(s, p)| p.fill(s.row()))
+                .collect(),
+            false => samples.iter().map(SessionSample::row).collect(),
+        };
         let clipped: Vec<Clipped> = samples.iter().map(|s| s.clipped).collect();
         let master: Vec<f64> = samples.iter().map(|s| s.master_scaled_m).collect();
-        drop(samples);
+        drop((samples, passivity));
         let ramped_down = batch.is_none().then(|| lp.shut_down());
         let mut s = self.base_summary(fit);
         s.shutdown_ramped_down = ramped_down;
@@ -630,6 +638,8 @@ impl PreparedRun {
 /// What the session's loop recorded: one entry per slave sample.
 struct Session {
     samples: Vec<SessionSample>,
+    /// The passivity layer's columns of each sample; empty when it is off.
+    passivity: Vec<PassivityColumns>,
     figures: Figures,
 }
 
@@ -642,6 +652,7 @@ struct Session {
 #[inline(never)]
 fn run_session(lp: &mut Teleop, n: usize, kf: f64, threads: usize) -> (Session, f64) {
     let mut samples = record_buffer(n);
+    let mut passivity = Vec::new();
     let mut figures = Figures::default();
     let mut sink = |smp: &TeleopSample| {
         accumulate(&mut figures, smp, kf);
@@ -650,6 +661,9 @@ fn run_session(lp: &mut Teleop, n: usize, kf: f64, threads: usize) -> (Session, 
             torque: smp.master_saturated,
         };
         samples.push(SessionSample::new(&smp.row, clipped, smp.master_scaled_m));
+        if let Some(p) = PassivityColumns::of_row(&smp.row) {
+            passivity.push(p);
+        }
     };
     let other_cpu_s = if threads >= 2 {
         lp.run_split(n, &mut sink)
@@ -659,7 +673,14 @@ fn run_session(lp: &mut Teleop, n: usize, kf: f64, threads: usize) -> (Session, 
         }
         0.0
     };
-    (Session { samples, figures }, other_cpu_s)
+    (
+        Session {
+            samples,
+            passivity,
+            figures,
+        },
+        other_cpu_s,
+    )
 }
 
 /// One teleoperated sample into the figures.

@@ -12,6 +12,48 @@
 use super::Clipped;
 use crate::record::Row;
 
+/// The passivity layer's columns of a record row: the slave site's, as
+/// server.csv has them (DESIGN §13; the master's handle figures are in
+/// the summary). Kept apart from [`SessionSample`], which stays half a
+/// row: only a run with the layer has them, all of its rows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PassivityColumns {
+    pub energy_in_j: f64,
+    pub energy_out_j: f64,
+    pub peer_energy_in_j: f64,
+    pub peer_energy_out_j: f64,
+    pub dissipated_j: f64,
+    pub drift_m: f64,
+}
+
+impl PassivityColumns {
+    /// A row's columns; None when it has none (the layer is off).
+    #[inline]
+    pub fn of_row(r: &Row) -> Option<Self> {
+        Some(PassivityColumns {
+            energy_in_j: r.energy_in_j?,
+            energy_out_j: r.energy_out_j?,
+            peer_energy_in_j: r.peer_energy_in_j?,
+            peer_energy_out_j: r.peer_energy_out_j?,
+            dissipated_j: r.dissipated_j?,
+            drift_m: r.drift_m.unwrap_or(f64::NAN),
+        })
+    }
+
+    /// `r` with these columns filled.
+    pub fn fill(self, r: Row) -> Row {
+        Row {
+            energy_in_j: Some(self.energy_in_j),
+            energy_out_j: Some(self.energy_out_j),
+            peer_energy_in_j: Some(self.peer_energy_in_j),
+            peer_energy_out_j: Some(self.peer_energy_out_j),
+            dissipated_j: Some(self.dissipated_j),
+            drift_m: Some(self.drift_m),
+            ..r
+        }
+    }
+}
+
 /// One teleoperated slave sample as the loop records it: [`Row`]'s values
 /// (all present offline; `unix_s` never is), the clipping flags the summary
 /// counts and kp theta_true + offset.
@@ -118,5 +160,18 @@ mod tests {
         let s = SessionSample::new(&row, c, 2.2e-5);
         assert_eq!(s.row(), row);
         assert_eq!((s.clipped, s.master_scaled_m), (c, 2.2e-5));
+        // The layer's columns go apart and come back.
+        assert_eq!(PassivityColumns::of_row(&row), None);
+        let with = Row {
+            energy_in_j: Some(1e-3),
+            energy_out_j: Some(2e-4),
+            peer_energy_in_j: Some(9e-4),
+            peer_energy_out_j: Some(1e-4),
+            dissipated_j: Some(3e-6),
+            drift_m: Some(-1.5e-7),
+            ..row
+        };
+        let p = PassivityColumns::of_row(&with).unwrap();
+        assert_eq!(p.fill(SessionSample::new(&with, c, 2.2e-5).row()), with);
     }
 }

@@ -23,6 +23,7 @@ use super::clock;
 use super::cores;
 use super::impaired::{Channel, LinkCounts, LinkImpairment};
 use super::open_loop as conditioning;
+use super::session_record::PassivityColumns;
 use super::RunError;
 use crate::record::{Row, STATE_ENGAGED, STATE_HOLD, STATE_IDLE};
 use crate::relay::impair::Dir;
@@ -1082,6 +1083,11 @@ impl SlaveHalf {
             },
             engaged: out.state == ServerState::Engaged,
             saturated: out.saturated,
+            // The live loops' mapping (`Row::with_passivity`), kept compact.
+            passivity: self
+                .site
+                .passivity_state()
+                .and_then(|p| PassivityColumns::of_row(&Row::default().with_passivity(Some(&p)))),
         }
     }
 }
@@ -1104,29 +1110,35 @@ struct SlavePart {
     state: u8,
     engaged: bool,
     saturated: bool,
+    /// The slave site's passivity layer, when on.
+    passivity: Option<PassivityColumns>,
 }
 
 impl SlavePart {
     /// The whole sample, with `m` the master's latest sample at its time.
     #[inline]
     fn with_master(&self, m: &MasterRecord, kp_m_per_rad: f64) -> TeleopSample {
+        let row = Row {
+            t_s: self.run_t_s,
+            unix_s: None,
+            master_angle_rad: Some(m.angle_rad),
+            slave_reference_m: Some(self.reference_m),
+            slave_position_m: Some(self.position_m),
+            voltage_v: Some(self.voltage_v),
+            fe_n: Some(self.fe_n),
+            fh_n: Some(m.operator_force_n),
+            kf_fe_received_n: Some(m.reflected_force_n),
+            rendered_force_n: Some(m.rendered_force_n),
+            s_m_per_s: Some(self.s_m_per_s),
+            pest_n: Some(self.pest_n),
+            state: Some(self.state),
+            true_position_m: Some(self.true_position_m),
+            ..Row::default()
+        };
         TeleopSample {
-            row: Row {
-                t_s: self.run_t_s,
-                unix_s: None,
-                master_angle_rad: Some(m.angle_rad),
-                slave_reference_m: Some(self.reference_m),
-                slave_position_m: Some(self.position_m),
-                voltage_v: Some(self.voltage_v),
-                fe_n: Some(self.fe_n),
-                fh_n: Some(m.operator_force_n),
-                kf_fe_received_n: Some(m.reflected_force_n),
-                rendered_force_n: Some(m.rendered_force_n),
-                s_m_per_s: Some(self.s_m_per_s),
-                pest_n: Some(self.pest_n),
-                state: Some(self.state),
-                true_position_m: Some(self.true_position_m),
-                ..Row::default()
+            row: match self.passivity {
+                Some(p) => p.fill(row),
+                None => row,
             },
             engaged: self.engaged,
             saturated: self.saturated,
