@@ -188,6 +188,19 @@ async fn state_streams_round_trip_through_the_handoff() {
     assert!(c.rtt_p50_s.is_some());
 }
 
+/// A bare publisher on the master-state key, its subscriber matched:
+/// what a third party on the network (or a test) puts frames with.
+async fn raw_master_publisher(client: &Session, keys: &Keys) -> zenoh::pubsub::Publisher<'static> {
+    let raw = client
+        .declare_publisher(keys.master_state.clone())
+        .await
+        .unwrap();
+    assert!(wait_for_subscribers(&raw, Duration::from_secs(5))
+        .await
+        .unwrap());
+    raw
+}
+
 /// Over a reordering link most messages come after a newer one: the
 /// loop's handoff drops them (a latest-value stream never goes back), the
 /// playout's tap keeps them for their send time; a duplicate goes nowhere.
@@ -207,13 +220,7 @@ async fn out_of_order_messages_reach_the_tap_and_not_the_handoff() {
     .await
     .unwrap();
     let mut tap = sub.tap(PLAYOUT_TAP_DEPTH);
-    let raw = client
-        .declare_publisher(keys.master_state.clone())
-        .await
-        .unwrap();
-    assert!(wait_for_subscribers(&raw, Duration::from_secs(5))
-        .await
-        .unwrap());
+    let raw = raw_master_publisher(&client, &keys).await;
     let mut hb = HeaderBuilder::new();
     let frames: Vec<Vec<u8>> = (0..3)
         .map(|i| {
@@ -255,13 +262,7 @@ async fn garbage_forgeries_and_foreign_sessions_are_counted_not_used() {
         declare_state_subscriber::<MasterState, _>(&server, &keys.master_state, clock, site)
             .await
             .unwrap();
-    let raw = client
-        .declare_publisher(keys.master_state.clone())
-        .await
-        .unwrap();
-    assert!(wait_for_subscribers(&raw, Duration::from_secs(5))
-        .await
-        .unwrap());
+    let raw = raw_master_publisher(&client, &keys).await;
     let seal = |a: &Authenticator, bytes: &[u8]| a.seal_to_vec(Domain::MasterState, bytes);
 
     // Noise; a good frame truncated; an unsealed message with the right

@@ -548,23 +548,29 @@ mod tests {
         assert_eq!(s.figures().deficit_j, 0.0);
     }
 
-    #[test]
-    fn in_contact_the_drift_returns_only_against_the_masters_motion() {
+    /// 1 um of drift built pressing with no budget, then plenty of budget:
+    /// the slave's layer, the master's reference and the drift.
+    fn pressed_then_paid() -> (SlavePassivity, f64, f64) {
         let mut s = SlavePassivity::new(params()).unwrap();
         s.engage();
         s.step(0.0, 0.0, DT);
-        // Build 1 um of drift pressing with no budget.
         let mut x_cmd = 0.0;
         while s.drift_m() > -1e-6 {
             x_cmd += 1e-8;
             s.step(x_cmd, 1e-3, DT);
         }
-        let d0 = s.drift_m();
-        // Master still, in contact, plenty of budget: no return.
         s.receive(PortEnergy {
             in_j: 1.0,
             out_j: 0.0,
         });
+        let d0 = s.drift_m();
+        (s, x_cmd, d0)
+    }
+
+    #[test]
+    fn in_contact_the_drift_returns_only_against_the_masters_motion() {
+        let (mut s, mut x_cmd, d0) = pressed_then_paid();
+        // Master still, in contact, plenty of budget: no return.
         for _ in 0..100 {
             s.step(x_cmd, 1e-3, DT);
         }
@@ -586,19 +592,7 @@ mod tests {
     /// case 100 nm further in, 1.3 -> 3 mN, with the handle still).
     #[test]
     fn a_dithering_master_does_not_ratchet_the_drift_back() {
-        let mut s = SlavePassivity::new(params()).unwrap();
-        s.engage();
-        s.step(0.0, 0.0, DT);
-        let mut x_cmd = 0.0;
-        while s.drift_m() > -1e-6 {
-            x_cmd += 1e-8;
-            s.step(x_cmd, 1e-3, DT);
-        }
-        let d0 = s.drift_m();
-        s.receive(PortEnergy {
-            in_j: 1.0,
-            out_j: 0.0,
-        });
+        let (mut s, mut x_cmd, d0) = pressed_then_paid();
         // One count is 12 nm: forward, back, forward, ... from the press.
         let count_m = 12e-9;
         let mut highest_m = f64::NEG_INFINITY;
