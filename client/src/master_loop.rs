@@ -132,8 +132,9 @@ impl ClientSnapshot {
 /// The loop's ends of the handoffs.
 pub struct MasterIo {
     pub slave_rx: LatestReader<Received<SlaveState>>,
-    /// Every slave state the subscriber took, in order, when the playout
-    /// is on (`StateSubscriber::tap`). None: the newest of each tick.
+    /// Every slave state the subscriber took, in arrival order and those
+    /// that came out of order included, when the playout is on
+    /// (`StateSubscriber::tap`). None: the newest of each tick.
     pub slave_all: Option<QueueReader<Received<SlaveState>>>,
     /// Outgoing master states, in order, to the publisher's pump.
     pub master_tx: QueueWriter<MasterState>,

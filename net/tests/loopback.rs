@@ -632,6 +632,14 @@ async fn open_errors_name_the_problem() {
     println!("client mode without router failed after {:?}", t0.elapsed());
 }
 
+/// A retrying request's error after `attempts` silent attempts.
+fn assert_gave_up(err: &str, attempts: u32) {
+    assert!(
+        err.contains("no reply") && err.contains(&format!("{attempts} attempts")),
+        "{err}"
+    );
+}
+
 /// What [`probe_queryable`] does with the n-th query (from 1).
 enum Answer {
     /// The probe's echo.
@@ -729,10 +737,7 @@ async fn silence_is_retried_and_errors_are_not() {
         .await
         .unwrap_err()
         .to_string();
-    assert!(
-        err.contains("no reply") && err.contains("3 attempts"),
-        "{err}"
-    );
+    assert_gave_up(&err, 3);
     assert_eq!(*seen.lock().unwrap(), 13);
 
     let err = request_retrying::<_, ProbeReply>(&client, &keys.probe, &probe(9), t, 3)
@@ -787,17 +792,11 @@ async fn an_answer_without_its_final_message_is_used_and_the_timeout_is_silence(
         .await
         .unwrap_err()
         .to_string();
-    assert!(
-        err.contains("no reply") && err.contains("2 attempts"),
-        "{err}"
-    );
+    assert_gave_up(&err, 2);
     let err = request_all_retrying::<_, ProbeReply>(&client, &keys.probe, &probe(21), t, 2)
         .await
         .unwrap_err()
         .to_string();
-    assert!(
-        err.contains("no reply") && err.contains("2 attempts"),
-        "{err}"
-    );
+    assert_gave_up(&err, 2);
     assert_eq!(*seen.lock().unwrap(), 4, "each silent attempt asked again");
 }

@@ -167,9 +167,10 @@ fn sample_of(m: &MasterState) -> MasterSample {
 /// The loop's ends of the handoffs.
 pub struct LoopIo {
     pub master_rx: LatestReader<Received<MasterState>>,
-    /// Every master state the subscriber took, in order, when the playout
-    /// is on (`StateSubscriber::tap`): a burst between two ticks reaches
-    /// it whole. None: the playout plays the newest of each tick.
+    /// Every master state the subscriber took, in arrival order and those
+    /// that came out of order included, when the playout is on
+    /// (`StateSubscriber::tap`): a burst between two ticks reaches it
+    /// whole. None: the playout plays the newest of each tick.
     pub master_all: Option<QueueReader<Received<MasterState>>>,
     pub commands: LatestReader<EngageCommand>,
     /// Operator hold requests (from the command queryable).

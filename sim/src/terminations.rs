@@ -983,15 +983,17 @@ impl Lab {
                 // intent ended nanometres into the wall: a graze, not a press.
                 let (k, _) = t.grip();
                 let fe = WALL_PRESS_FRACTION * g.force_limit_n;
-                let per_n = |stiffness: f64, m_per_n: f64| {
+                // Needle metres per newton of Fe through a stiffness (none:
+                // no bound), `scale` turning its own unit into the needle's.
+                let give_m_per_n = |stiffness: f64, scale: f64| {
                     if stiffness > 0.0 {
-                        m_per_n / stiffness
+                        scale / stiffness
                     } else {
                         f64::INFINITY
                     }
                 };
-                let slave_m = fe * per_n(g.slave_stiffness_n_per_m, 1.0);
-                let grip_m = fe * per_n(k, g.kf * g.kp_m_per_rad / g.lever_arm_m);
+                let slave_m = fe * give_m_per_n(g.slave_stiffness_n_per_m, 1.0);
+                let grip_m = fe * give_m_per_n(k, g.kf * g.kp_m_per_rad / g.lever_arm_m);
                 let beyond = (slave_m + grip_m).min(WALL_INTENT_MAX_M);
                 (
                     WALL_GAP_M + beyond,
@@ -1062,13 +1064,13 @@ impl Lab {
     pub fn run_case(&self, t: &Termination, round_trip_s: f64) -> Result<CaseReport, LabError> {
         let e = self.excitation(t);
         let duration_s = self.duration_s(&e, round_trip_s);
-        let first = self.run_case_for(t, round_trip_s, duration_s)?;
+        let first = self.run_case_for(t, &e, round_trip_s, duration_s)?;
         if first.verdict != Verdict::Growing || self.request.duration_s.is_some() {
             return Ok(first);
         }
         let from_s = self.quiet_from_s(&e, round_trip_s);
         let longer_s = from_s + CONFIRM_QUIET_FACTOR * (duration_s - from_s);
-        let mut second = self.run_case_for(t, round_trip_s, longer_s)?;
+        let mut second = self.run_case_for(t, &e, round_trip_s, longer_s)?;
         second.why = format!(
             "{}, over a {:.1} s quiet part (over {:.1} s: {})",
             second.why,
@@ -1084,14 +1086,15 @@ impl Lab {
         Ok(second)
     }
 
-    /// Run one case for `duration_s` of simulated time and judge it.
+    /// Run one case, its hand doing `e`, for `duration_s` of simulated
+    /// time and judge it.
     fn run_case_for(
         &self,
         t: &Termination,
+        e: &Excitation,
         round_trip_s: f64,
         duration_s: f64,
     ) -> Result<CaseReport, LabError> {
-        let e = self.excitation(t);
         let scenario = match t.environment {
             Environment::Free => Scenario::Free,
             Environment::Cell | Environment::Wall => Scenario::Inject,
@@ -1101,7 +1104,7 @@ impl Lab {
             config: self.request.config.clone(),
             config_label: self.request.config_label.clone(),
             preset: self.request.preset.clone(),
-            sets: self.case_sets(t, &e, duration_s),
+            sets: self.case_sets(t, e, duration_s),
             t1_s: Some(0.5 * round_trip_s),
             t2_s: Some(0.5 * round_trip_s),
             seed: None,
@@ -1112,7 +1115,7 @@ impl Lab {
         // every case.
         debug_assert_eq!(prepared.world.stage, self.base.world.stage);
         let windows = Windows {
-            from_s: self.quiet_from_s(&e, round_trip_s),
+            from_s: self.quiet_from_s(e, round_trip_s),
             to_s: duration_s,
         };
         let Some(fit) = &self.fit else {
@@ -1122,7 +1125,7 @@ impl Lab {
             .certificate(&prepared, round_trip_s)
             .and_then(|c| prepared.execute_in_batch(fit, &c, &self.parked))
         {
-            Ok(out) => Ok(self.judge(t, round_trip_s, &e, duration_s, windows, &out)),
+            Ok(out) => Ok(self.judge(t, round_trip_s, e, duration_s, windows, &out)),
             Err(RunError::NotParked { why, cause }) => {
                 let (k, b) = t.grip();
                 Ok(CaseReport {
@@ -1149,7 +1152,7 @@ impl Lab {
                     hold_t_s: None,
                     parked_settled: false,
                     duration_s,
-                    excitation: e,
+                    excitation: *e,
                     windows,
                     channels: Vec::new(),
                     first_look: None,

@@ -311,11 +311,10 @@ impl<T: Copy> ImpairedChannel<T> {
                 // Out of order: not the held value, but the playout takes
                 // it by its send time (the live tap hands it on too).
                 self.counts.late += 1;
-                each(m.value, m.at_ns);
             } else {
                 self.latest = Some(m);
-                each(m.value, m.at_ns);
             }
+            each(m.value, m.at_ns);
         }
         self.latest.map(|m| m.value)
     }

@@ -552,13 +552,14 @@ impl PreparedRun {
         let cpu_s = cpu_s + master_cpu_s;
         // The record is whole in `samples`; its rows for run.csv, the
         // figures and the API, spread out after the loop.
-        let rows: Vec<Row> = match passivity.len() == samples.len() {
-            true => samples
+        let rows: Vec<Row> = if passivity.len() == samples.len() {
+            samples
                 .iter()
                 .zip(&passivity)
                 .map(|(s, p)| p.fill(s.row()))
-                .collect(),
-            false => samples.iter().map(SessionSample::row).collect(),
+                .collect()
+        } else {
+            samples.iter().map(SessionSample::row).collect()
         };
         let clipped: Vec<Clipped> = samples.iter().map(|s| s.clipped).collect();
         let master: Vec<f64> = samples.iter().map(|s| s.master_scaled_m).collect();

@@ -52,7 +52,7 @@ use super::identification::IdentificationReport;
 use super::metrics::ErrorStats;
 use crate::record::Row;
 use serde::Serialize;
-use teleop_common::control::passivity::PassivityFigures;
+use teleop_common::control::passivity::{PassivityFigures, PassivityState};
 use teleop_common::hysteresis::Compensator;
 use teleop_common::protocol::link::PlayoutState;
 use teleop_common::protocol::messages::HoldCause;
@@ -231,11 +231,21 @@ pub struct PassivitySummary {
 impl PassivitySummary {
     /// None when the layer is off.
     pub fn of<C: Compensator>(master: &MasterSite, slave: &SlaveSite<C>) -> Option<Self> {
-        let (drift, peak) = slave.drift_m()?;
+        Self::from_states(master.passivity_state()?, slave.passivity_state()?)
+    }
+
+    /// Both sites' layers as their sites report them (offline, or the live
+    /// sites' summaries); None without the slave's drift.
+    pub fn from_states(master: PassivityState, slave: PassivityState) -> Option<Self> {
         Some(PassivitySummary {
-            playout_at_slave: slave.passivity_state()?.playout,
-            playout_at_master: master.passivity_state()?.playout,
-            ..Self::from_figures(*master.passivity()?, *slave.passivity()?, drift, peak)
+            playout_at_slave: slave.playout,
+            playout_at_master: master.playout,
+            ..Self::from_figures(
+                master.figures,
+                slave.figures,
+                slave.drift_m?,
+                slave.drift_peak_m?,
+            )
         })
     }
 

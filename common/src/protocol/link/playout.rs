@@ -229,6 +229,16 @@ mod tests {
             .collect()
     }
 
+    /// 3000 values at 1 kHz, each `offset` + 50..150 ms in transit (a
+    /// deterministic spread), in the order they arrive: most after a newer
+    /// one. (sent, received) [s].
+    fn jittered_arrivals(offset: f64) -> Vec<(f64, f64)> {
+        let spread = |i: usize| 0.05 + 0.1 * ((i * 7919) % 101) as f64 / 100.0;
+        let mut arrivals = ramp_arrivals(1e-3, 3000, |i| offset + spread(i));
+        arrivals.sort_by(|a, b| a.1.partial_cmp(&b.1).unwrap());
+        arrivals
+    }
+
     #[test]
     fn off_is_the_newest_value_held() {
         let mut p = Playout::<f64>::new(0.0, 10_000.0);
@@ -245,20 +255,16 @@ mod tests {
 
     #[test]
     fn jitter_becomes_a_constant_delay_of_the_fastest_transit_plus_j() {
-        // 1 kHz ramp, transit 50..150 ms (a deterministic spread), clock
-        // offset 1000 s; J = 0.1 s covers the spread.
-        let period = 1e-3;
+        // 1 kHz ramp, transit 50..150 ms, clock offset 1000 s; J = 0.1 s
+        // covers the spread.
         let offset = 1000.0;
-        let spread = |i: usize| 0.05 + 0.1 * ((i * 7919) % 101) as f64 / 100.0;
-        let arrivals = ramp_arrivals(period, 3000, |i| offset + spread(i));
+        let sorted = jittered_arrivals(offset);
         let mut p = Playout::<f64>::new(0.1, 10_000.0);
         let mut next = 0;
         let mut worst = 0.0f64;
         let mut last = f64::NEG_INFINITY;
-        // The receiver's loop at 10 kHz; arrivals may come in any order:
-        // keep only newer ones, as the sequence filter does.
-        let mut sorted: Vec<(f64, f64)> = arrivals.clone();
-        sorted.sort_by(|a, b| a.1.partial_cmp(&b.1).unwrap());
+        // The receiver's loop at 10 kHz, in arrival order: keep only newer
+        // ones, as the sequence filter does.
         let mut newest = f64::NEG_INFINITY;
         for k in 0..40_000 {
             let now = offset + k as f64 * 1e-4;
@@ -292,11 +298,8 @@ mod tests {
     /// played; the stream keeps its samples instead of a few in eight.
     #[test]
     fn values_arriving_out_of_order_are_played_in_send_order() {
-        let period = 1e-3;
-        let spread = |i: usize| 0.05 + 0.1 * ((i * 7919) % 101) as f64 / 100.0;
         let wave = |s: f64| (2.0 * std::f64::consts::PI * 5.0 * s).sin();
-        let mut arrivals = ramp_arrivals(period, 3000, spread);
-        arrivals.sort_by(|a, b| a.1.partial_cmp(&b.1).unwrap());
+        let arrivals = jittered_arrivals(0.0);
         // J = 0.12 s covers the 100 ms spread: every value is in time.
         let run = |every: bool| {
             let mut p = Playout::<f64>::new(0.12, 10_000.0);

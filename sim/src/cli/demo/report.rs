@@ -284,12 +284,7 @@ fn passivity_of(
     master: Option<PassivityState>,
     slave: Option<PassivityState>,
 ) -> Option<PassivitySummary> {
-    let (m, sl) = (master?, slave?);
-    Some(PassivitySummary {
-        playout_at_slave: sl.playout,
-        playout_at_master: m.playout,
-        ..PassivitySummary::from_figures(m.figures, sl.figures, sl.drift_m?, sl.drift_peak_m?)
-    })
+    PassivitySummary::from_states(master?, slave?)
 }
 
 /// The client's felt puncture, unless the server (when it left a summary:
