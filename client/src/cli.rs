@@ -38,7 +38,7 @@ pub enum Ui {
 pub struct Args {
     #[command(flatten)]
     pub zenoh: ZenohArgs,
-    /// Rig name: every key is under teleop/@v5/<rig>/.
+    /// Rig name: every key is under teleop/@v6/<rig>/.
     #[arg(long, default_value = "rig")]
     pub rig: String,
     /// Who this operator is (a key-expression chunk: A-Z a-z 0-9 _ . -).

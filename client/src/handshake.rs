@@ -6,11 +6,15 @@
 use anyhow::Context;
 use std::time::Duration;
 use teleop_common::config::Config;
-use teleop_common::protocol::auth::Authenticator;
+use teleop_common::protocol::auth::{Authenticator, SessionKey};
 use teleop_common::protocol::handshake::prove_session;
-use teleop_common::protocol::{HandshakeReply, Keys};
-use teleop_net::query::{measure_rtt, request_all_retrying, wait_for_queryable, RttMeasurement};
+use teleop_common::protocol::{HandshakeAccept, HandshakeReply, Keys, Refusal};
+use teleop_net::pubsub::declare_alive_token;
+use teleop_net::query::{
+    measure_rtt, request_all_retrying, serve_probes, wait_for_queryable, RttMeasurement,
+};
 use teleop_net::reach::{links_up, refused_tcp_endpoints, with_progress};
+use teleop_net::session_keys::fresh_key_secret;
 use teleop_net::MonotonicClock;
 use tracing::info;
 
@@ -43,6 +47,56 @@ pub fn attempt_timeout(measured_rtt_p99_s: Option<f64>) -> Duration {
 /// Handshake queries sent before the client gives up.
 pub const HANDSHAKE_ATTEMPTS: usize = 3;
 
+/// Rounds of declaring again that a first handshake answers
+/// [`Refusal::NotSeen`] with before the refusal stands.
+pub const REDECLARE_ROUNDS: usize = 3;
+
+/// What the server must see of the client before it accepts: the
+/// liveliness token (how a crashed client is noticed) and the probe
+/// queryable (the server measures the round trip to it). Zenoh does not
+/// resend a declaration lost on a lossy transport, so they can be
+/// declared again.
+pub struct Presence {
+    alive_key: String,
+    probe_key: String,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+    probes: tokio::task::JoinHandle<()>,
+}
+
+impl Presence {
+    pub async fn declare(
+        session: &zenoh::Session,
+        alive_key: &str,
+        probe_key: &str,
+    ) -> anyhow::Result<Self> {
+        Ok(Self {
+            alive_key: alive_key.to_string(),
+            probe_key: probe_key.to_string(),
+            token: Some(declare_alive_token(session, alive_key).await?),
+            probes: serve_probes(session, probe_key).await?,
+        })
+    }
+
+    /// Undeclare both, then declare them anew: new declarations on the
+    /// wire, for a server that lost the first ones.
+    pub async fn declare_again(&mut self, session: &zenoh::Session) -> anyhow::Result<()> {
+        self.token = None;
+        self.probes.abort();
+        // The aborted task drops (undeclares) its queryable.
+        let _ = (&mut self.probes).await;
+        self.token = Some(declare_alive_token(session, &self.alive_key).await?);
+        self.probes = serve_probes(session, &self.probe_key).await?;
+        Ok(())
+    }
+
+    /// The session is over: the token goes at once (the server holds on
+    /// its loss within milliseconds), and so does the probe queryable.
+    pub fn end(&mut self) {
+        self.token = None;
+        self.probes.abort();
+    }
+}
+
 /// What a new handshake proves: the session in force (its token and key)
 /// and a counter above every one used before in it (DESIGN §8.4).
 #[derive(Debug, Clone)]
@@ -55,10 +109,16 @@ pub struct Proof {
 /// How a handshake ended.
 #[derive(Debug)]
 pub enum Outcome {
-    /// One server answered.
-    Reply(HandshakeReply),
-    /// More than one party answered on the session key: the client trusts
-    /// none of them. The text names them.
+    /// One server accepted; `key` is the session's, agreed from the two
+    /// key shares (eq. 8.6).
+    Accepted {
+        accept: Box<HandshakeAccept>,
+        key: SessionKey,
+    },
+    /// One server refused.
+    Refused(Refusal),
+    /// More than one party answered on the session key, or the one Accept
+    /// gives no key: the client trusts none of them. The text says why.
     Ambiguous(String),
 }
 
@@ -108,7 +168,14 @@ pub async fn handshake(
         rtt.p50_s.unwrap_or(f64::NAN) * 1e6,
         rtt.p99_s.unwrap_or(f64::NAN) * 1e6
     );
-    let mut req = cfg.master_side().request(client_id, rtt.p99_s);
+    // This request's half of the key agreement (eq. 8.6); its retries
+    // send the same request, so the server can answer a repeat with the
+    // Accept it made (whose first copy was lost).
+    let secret = fresh_key_secret()?;
+    let mut req = cfg
+        .master_side()
+        .request(client_id, rtt.p99_s)
+        .with_key_share(secret.share());
     if let Some(p) = proof {
         req = prove_session(req, p.token, p.counter, &p.auth)
             .context("cannot prove the current session")?;
@@ -139,8 +206,27 @@ pub async fn handshake(
     if answers.len() > 1 {
         return Ok((Outcome::Ambiguous(ambiguous(keys, &answers)), rtt));
     }
-    let reply = answers.remove(0).context("handshake")?;
-    Ok((Outcome::Reply(reply), rtt))
+    let outcome = match answers.remove(0).context("handshake")? {
+        HandshakeReply::Refuse(r) => Outcome::Refused(r),
+        HandshakeReply::Accept(accept) => {
+            match secret.session_key(
+                &accept.key_share,
+                &req.key_share,
+                &accept.key_share,
+                accept.session_token,
+            ) {
+                Ok(key) => Outcome::Accepted {
+                    accept: Box::new(accept),
+                    key,
+                },
+                Err(e) => Outcome::Ambiguous(format!(
+                    "refused: the Accept from server {} gives no session key: {e}",
+                    accept.server_id
+                )),
+            }
+        }
+    };
+    Ok((outcome, rtt))
 }
 
 /// Why more than one answer is refused, naming each answer.

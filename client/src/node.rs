@@ -14,7 +14,9 @@
 
 use crate::cli::Args;
 use crate::drivers::ClientDevice;
-use crate::handshake::{find_server, handshake, Outcome, DEFAULT_WAIT_SERVER_S};
+use crate::handshake::{
+    find_server, handshake, Outcome, Presence, DEFAULT_WAIT_SERVER_S, REDECLARE_ROUNDS,
+};
 use crate::logs::LogRouter;
 use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams, SessionCell};
 use crate::session::{self, SessionEnd, SessionIo};
@@ -25,15 +27,14 @@ use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
 use teleop_common::device::MasterDevice;
-use teleop_common::protocol::{HandshakeReply, Keys, Refusal, SlaveState};
+use teleop_common::protocol::{Keys, Refusal, SlaveState};
 use teleop_common::record::Row;
 use teleop_common::site::master::MasterSite;
 use teleop_net::handoff::{latest, queue};
 use teleop_net::pubsub::{
-    declare_alive_token, declare_state_subscriber, declare_status_publisher, wait_for_subscribers,
-    watch_liveliness, Liveness, StatePublisher, STATE_QUEUE_DEPTH,
+    declare_state_subscriber, declare_status_publisher, wait_for_subscribers, watch_liveliness,
+    Liveness, StatePublisher, STATE_QUEUE_DEPTH,
 };
-use teleop_net::query::serve_probes;
 use teleop_net::record::{Recorder, RowSink};
 use teleop_net::rt_loop::{spawn_guarded_loop, LoopConfig, LoopHandle};
 use teleop_net::session_keys::SessionKeys;
@@ -87,11 +88,10 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let alive_key = keys
         .alive_client(&args.client_id)
         .map_err(|e| anyhow!("--client-id: {e}"))?;
-    let alive_token = declare_alive_token(&session, &alive_key).await?;
     let probe_key = keys
         .probe_client(&args.client_id)
         .map_err(|e| anyhow!("--client-id: {e}"))?;
-    let probes = serve_probes(&session, &probe_key).await?;
+    let mut presence = Presence::declare(&session, &alive_key, &probe_key).await?;
     let session_keys = Arc::new(SessionKeys::new());
     let (subscriber, slave_rx) = declare_state_subscriber::<SlaveState, _>(
         &session,
@@ -118,21 +118,38 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         let _ = session.close().await;
         return Ok(summary);
     }
-    let (outcome, rtt) = handshake(
-        &session,
-        &keys,
-        &cfg,
-        &args.client_id,
-        args.probes,
-        clock,
-        None,
-    )
-    .await?;
+    let mut rounds = 0;
+    let (outcome, rtt) = loop {
+        let (outcome, rtt) = handshake(
+            &session,
+            &keys,
+            &cfg,
+            &args.client_id,
+            args.probes,
+            clock,
+            None,
+        )
+        .await?;
+        match &outcome {
+            Outcome::Refused(Refusal::NotSeen { what }) if rounds < REDECLARE_ROUNDS => {
+                rounds += 1;
+                warn!(
+                    "the server does not see {what}: declaring the liveliness token and the \
+                     probe queryable again, then asking again ({rounds} of {REDECLARE_ROUNDS})"
+                );
+                presence.declare_again(&session).await?;
+                // A round trip for the new declarations to arrive, and margin.
+                let settle_s = 0.2 + 2.0 * rtt.p99_s.unwrap_or(0.0);
+                tokio::time::sleep(Duration::from_secs_f64(settle_s.min(5.0))).await;
+            }
+            _ => break (outcome, rtt),
+        }
+    };
     summary.probe_rtt_p50_s = rtt.p50_s;
     summary.probe_rtt_p99_s = rtt.p99_s;
     let refusal = match outcome {
-        Outcome::Reply(HandshakeReply::Accept(a)) => Ok(a),
-        Outcome::Reply(HandshakeReply::Refuse(r)) => {
+        Outcome::Accepted { accept, key } => Ok((*accept, key)),
+        Outcome::Refused(r) => {
             if let Refusal::ConfigMismatch { differences } = &r {
                 summary.config_differences = differences.clone();
             }
@@ -140,13 +157,13 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         }
         Outcome::Ambiguous(why) => Err(why),
     };
-    let accept = match refusal {
+    let (accept, key) = match refusal {
         Err(why) => {
             summary.handshake = HandshakeOutcome::Refused;
             summary.refusal = Some(why);
             summary.stop_reason = "refused".into();
             summary.record = teleop_net::record::finish_optional(recorder);
-            drop(alive_token);
+            presence.end();
             let _ = session.close().await;
             return Ok(summary);
         }
@@ -166,11 +183,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     );
     // Slave states tagged with the session's key are taken from now on:
     // the server proves itself through them.
-    session_keys.install(
-        accept.session_token,
-        &accept.session_key,
-        accept.link_rate_hz,
-    );
+    session_keys.install(accept.session_token, &key, accept.link_rate_hz);
     let server_alive = Arc::new(AtomicBool::new(false));
     let sa = server_alive.clone();
     let server_key = keys
@@ -195,7 +208,7 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
             ));
             summary.stop_reason = "refused".into();
             summary.record = teleop_net::record::finish_optional(recorder);
-            drop(alive_token);
+            presence.end();
             let _ = session.close().await;
             return Ok(summary);
         }
@@ -265,14 +278,13 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         .map_err(|e| anyhow!("{e}"))?;
     // The session is over: say so at once (the server holds on the lost
     // token within milliseconds instead of waiting for its watchdog).
-    drop(alive_token);
+    presence.end();
     if let Some(s) = snapshots.take_new() {
         snap = *s;
     }
     if pump.finish(Duration::from_secs(2)).await.is_none() {
         warn!("the master-state publisher did not finish within 2 s");
     }
-    probes.abort();
     // Whatever became of the record, the summary is written.
     summary.record = teleop_net::record::finish_optional(recorder);
     let link = subscriber.summary(clock.now_s());

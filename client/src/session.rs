@@ -24,8 +24,8 @@ use teleop_common::protocol::auth::Domain;
 use teleop_common::protocol::handshake::tolerated_delay_s;
 use teleop_common::protocol::link::LoopTimingSummary;
 use teleop_common::protocol::{
-    HandshakeAccept, HandshakeReply, Keys, OperatorAction, OperatorCommand, OperatorCommandReply,
-    PeerState, ServerState, Side, SlaveState, Status, PROTOCOL_VERSION,
+    HandshakeAccept, Keys, OperatorAction, OperatorCommand, OperatorCommandReply, PeerState,
+    ServerState, Side, SlaveState, Status, PROTOCOL_VERSION,
 };
 use teleop_net::handoff::LatestReader;
 use teleop_net::pubsub::{publish_status, StateSubscriber};
@@ -342,7 +342,7 @@ impl Session<'_> {
                 self.handshaking = false;
                 self.send(UiUpdate::Handshaking(false));
                 match r {
-                    Ok((Outcome::Reply(HandshakeReply::Accept(a)), _))
+                    Ok((Outcome::Accepted { accept: a, .. }, _))
                         if a.server_id != self.current.server_id =>
                     {
                         // Only the server of this session can continue it.
@@ -354,7 +354,7 @@ impl Session<'_> {
                         warn!("{why}");
                         self.send(UiUpdate::Refused(why));
                     }
-                    Ok((Outcome::Reply(HandshakeReply::Accept(a)), _)) => {
+                    Ok((Outcome::Accepted { accept: a, key }, _)) => {
                         info!(
                             "new session accepted: T = {:.3} ms certified, eta_min = {:.4}; \
                              guarantee: {}",
@@ -362,18 +362,16 @@ impl Session<'_> {
                             a.eta_min,
                             a.public().guarantee_text()
                         );
-                        self.io.session_keys.install(
-                            a.session_token,
-                            &a.session_key,
-                            a.link_rate_hz,
-                        );
+                        self.io
+                            .session_keys
+                            .install(a.session_token, &key, a.link_rate_hz);
                         self.io.session_cell.set(a.session_token, a.watchdog_s);
                         self.summary.sessions_accepted += 1;
                         self.summary.accept = Some(a.public());
-                        self.current = a;
+                        self.current = *a;
                         self.show_session();
                     }
-                    Ok((Outcome::Reply(HandshakeReply::Refuse(r)), _)) => {
+                    Ok((Outcome::Refused(r), _)) => {
                         warn!("new handshake refused: {r}");
                         self.send(UiUpdate::Refused(r.to_string()));
                     }

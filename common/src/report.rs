@@ -78,6 +78,10 @@ pub struct HandshakeCounts {
     /// Cut off at the server's per-handshake deadline.
     #[serde(default)]
     pub timed_out: u64,
+    /// Repeats of the accepted request (its Accept lost on the way),
+    /// answered with the same Accept (DESIGN §8.4); not counted accepted.
+    #[serde(default)]
+    pub repeated: u64,
     /// The last refusal, in words.
     pub last_refusal: Option<String>,
 }

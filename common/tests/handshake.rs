@@ -5,7 +5,7 @@
 mod cases;
 
 use teleop_common::config::Config;
-use teleop_common::protocol::auth::SessionKey;
+use teleop_common::protocol::auth::KeyShare;
 use teleop_common::protocol::handshake::{
     certified_delay_s, evaluate, exchange_hold_delay_s, tolerated_delay_s, Decision, MasterSide,
     Pair,
@@ -61,6 +61,12 @@ fn the_request_states_the_configs_master_side_and_reads_back() {
     assert_eq!(req.declared_delay_bound_s, cfg.link.delay_bound_s);
     assert_eq!(req.measured_rtt_p99_s, Some(3e-4));
     assert!(!req.allow_unstable);
+    // The model's request has no key share yet: the client draws one for
+    // each request it sends, and a request without one does not validate.
+    assert!(req.key_share.is_zero());
+    let msg = req.validate().unwrap_err().to_string();
+    assert!(msg.contains("key_share"), "{msg}");
+    let req = req.with_key_share(KeyShare([1; 32]));
     assert!(req.validate().is_ok());
     assert_eq!(MasterSide::from_request(&req), cfg.master_side());
 }
@@ -103,7 +109,7 @@ fn loopback_is_accepted_with_the_hold_delays_added() {
     assert!((c.margin_s().unwrap() - (max - 0.0102)).abs() < 1e-15);
     // Watchdog: 10 link periods + T.
     assert!((c.watchdog_s() - (0.010 + 0.0102)).abs() < 1e-12);
-    let a = c.accept(7, SessionKey::from_bytes([7; 32]), "s");
+    let a = c.accept(7, KeyShare([7; 32]), "s");
     assert!(a.validate().is_ok());
     assert_eq!(a.session_token, 7);
     assert_eq!(a.slave.stiffness_n_per_m, cfg.slave.desired.stiffness);
@@ -262,7 +268,10 @@ fn a_force_scale_outside_the_configs_rule_is_refused_naming_the_key() {
     // The wire lets a finite kf through; the model applies the config's rule.
     let cfg = preset("loopback");
     for kf in [0.0, -100.0] {
-        let mut req = cfg.master_side().request("op", None);
+        let mut req = cfg
+            .master_side()
+            .request("op", None)
+            .with_key_share(KeyShare([1; 32]));
         req.force_scale = kf;
         assert!(req.validate().is_ok());
         match evaluate(&cfg.slave_side(), &req, None, false) {
@@ -343,7 +352,7 @@ fn the_clients_tolerated_delay_is_the_servers_largest_tolerated_t() {
         .unwrap();
     let req = client.master_side().request("op", Some(200e-6));
     let c = accepted(evaluate(&server.slave_side(), &req, Some(200e-6), false));
-    let a = c.accept(1, SessionKey::from_bytes([1; 32]), "s");
+    let a = c.accept(1, KeyShare([1; 32]), "s");
     let on_client = tolerated_delay_s(&client.master_side(), &a);
     assert!(on_client.is_some());
     assert_eq!(on_client, c.max_delay_s());
@@ -391,7 +400,7 @@ fn the_accept_states_its_guarantee_and_a_channel_mismatch_is_refused() {
     use teleop_common::protocol::{Guarantee, PassivityMode};
     let off = preset("loopback");
     let tdpa = off.with_overrides(&["passivity.mode=tdpa".into()]).unwrap();
-    let key = || SessionKey::from_bytes([7; 32]);
+    let key = || KeyShare([7; 32]);
 
     // Off: Llewellyn at T, checked at T.
     let req = off.master_side().request("op", Some(300e-6));

@@ -1,21 +1,27 @@
-//! Session keys (DESIGN §8.4): drawn fresh from the operating system's
-//! CSPRNG for every session, and held per site for its state publisher and
-//! subscriber: the current session's key, and the previous one so that a
-//! late message of the session just replaced is told apart from a forgery.
+//! Session keys (DESIGN §8.4): agreed afresh for every session from two
+//! key secrets drawn from the operating system's CSPRNG (eq. 8.6), and
+//! held per site for its state publisher and subscriber: the current
+//! session's key, and the previous one so that a late message of the
+//! session just replaced is told apart from a forgery.
 
 use anyhow::anyhow;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Mutex, MutexGuard};
-use teleop_common::protocol::auth::{Authenticator, SessionKey, SESSION_KEY_BYTES};
+use teleop_common::protocol::auth::{Authenticator, KeySecret, SessionKey, KEY_SHARE_BYTES};
 
-/// A new session's key and token, both from the OS's CSPRNG (getrandom).
-/// The token is non-zero (0 means "no session" on the wire).
-pub fn fresh_session() -> anyhow::Result<(u64, SessionKey)> {
-    let mut key = [0u8; SESSION_KEY_BYTES];
-    getrandom::fill(&mut key).map_err(|e| anyhow!("no random session key: {e}"))?;
+/// One handshake's key secret (eq. 8.6), from the OS's CSPRNG (getrandom).
+pub fn fresh_key_secret() -> anyhow::Result<KeySecret> {
+    let mut b = [0u8; KEY_SHARE_BYTES];
+    getrandom::fill(&mut b).map_err(|e| anyhow!("no random key secret: {e}"))?;
+    Ok(KeySecret::from_bytes(b))
+}
+
+/// A new session's token, from the OS's CSPRNG; non-zero (0 means "no
+/// session" on the wire).
+pub fn fresh_token() -> anyhow::Result<u64> {
     let mut t = [0u8; 8];
     getrandom::fill(&mut t).map_err(|e| anyhow!("no random session token: {e}"))?;
-    Ok((u64::from_le_bytes(t).max(1), SessionKey::from_bytes(key)))
+    Ok(u64::from_le_bytes(t).max(1))
 }
 
 /// One session's keying: its token, its key ready to use, and how fast
@@ -110,10 +116,21 @@ mod tests {
     use super::*;
     use teleop_common::protocol::auth::Domain;
 
+    /// A session as a handshake makes one: a token and the key agreed
+    /// from two fresh secrets.
+    fn fresh_session() -> (u64, SessionKey) {
+        let (c, s) = (fresh_key_secret().unwrap(), fresh_key_secret().unwrap());
+        let token = fresh_token().unwrap();
+        let key = c
+            .session_key(&s.share(), &c.share(), &s.share(), token)
+            .unwrap();
+        (token, key)
+    }
+
     #[test]
     fn fresh_sessions_differ_and_keys_rotate_through_two_slots() {
-        let (t1, k1) = fresh_session().unwrap();
-        let (t2, k2) = fresh_session().unwrap();
+        let (t1, k1) = fresh_session();
+        let (t2, k2) = fresh_session();
         assert!(t1 != 0 && t2 != 0 && t1 != t2);
         assert!(k1 != k2 && !k1.is_zero());
         let keys = SessionKeys::new();
@@ -127,7 +144,7 @@ mod tests {
             .unwrap()
             .verify(Domain::MasterState, b"m", &tag));
         assert_eq!(keys.current().unwrap().token, t2);
-        let (t3, k3) = fresh_session().unwrap();
+        let (t3, k3) = fresh_session();
         keys.install(t3, &k3, 1000.0);
         assert!(keys.for_token(t1).is_none(), "only two sessions are kept");
         assert!(keys.for_token(t2).is_some() && keys.for_token(t3).is_some());

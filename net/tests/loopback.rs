@@ -4,7 +4,7 @@
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use teleop_common::protocol::auth::{Authenticator, Domain, SessionKey};
+use teleop_common::protocol::auth::{Authenticator, Domain, KeyShare, SessionKey};
 use teleop_common::protocol::link::{HeaderBuilder, SampleWindow};
 use teleop_common::protocol::*;
 use teleop_net::pubsub::*;
@@ -446,7 +446,7 @@ async fn probes_and_handshake_queries_are_answered() {
                 }
                 Ok(r) => HandshakeReply::Accept(HandshakeAccept {
                     session_token: 1234,
-                    session_key: SessionKey::from_bytes([0x12; 32]),
+                    key_share: KeyShare([0x12; 32]),
                     server_id: "5e1f".into(),
                     slave: SlaveImpedance {
                         mass_kg: 0.8,
@@ -508,6 +508,7 @@ async fn probes_and_handshake_queries_are_answered() {
         allow_unstable: false,
         session_proof: None,
         passivity_mode: teleop_common::protocol::PassivityMode::Off,
+        key_share: KeyShare([0x21; 32]),
     };
     let reply: HandshakeReply = request(&client, &keys.session, &req, Duration::from_secs(2))
         .await

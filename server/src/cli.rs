@@ -26,7 +26,7 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 pub struct Args {
     #[command(flatten)]
     pub zenoh: ZenohArgs,
-    /// Rig name: every key is under teleop/@v5/<rig>/.
+    /// Rig name: every key is under teleop/@v6/<rig>/.
     #[arg(long, default_value = "rig")]
     pub rig: String,
     /// A TOML config file (`teleop-sim preset loopback` prints one).
@@ -87,7 +87,7 @@ pub struct Args {
         default_value_t = 100
     )]
     pub probes: usize,
-    /// Publish the status on teleop/@v5/<rig>/status/server (and refresh
+    /// Publish the status on teleop/@v6/<rig>/status/server (and refresh
     /// the status view) this often [s].
     #[arg(
         long,

@@ -8,7 +8,13 @@
 //! T = certified_delay_s(max(client p99, server p99))); on Accept a fresh
 //! session key is installed (the subscriber then takes only master states
 //! tagged with it), the loop gets an [`EngageCommand`], and only then is
-//! the Accept, carrying the key, sent.
+//! the Accept sent. The key is agreed (eq. 8.6), not sent: the Accept
+//! carries the server's key share, so a repeat of the accepted request
+//! (its Accept lost on a lossy link) is answered with the same Accept,
+//! and a party that replays the request learns nothing it can use.
+//! A declaration of the client's that the server does not see (its token,
+//! its probe queryable: Zenoh does not resend one lost on UDP) is refused
+//! as [`Refusal::NotSeen`], which the client answers by declaring again.
 //!
 //! Ownership (DESIGN §8.4): while a session is engaged or its holder's
 //! liveliness token is alive, a handshake must prove that session's key,
@@ -16,7 +22,7 @@
 //! most [`MAX_CONCURRENT_HANDSHAKES`] at once, each within
 //! [`handshake_deadline`]: one slow or hostile client cannot starve another.
 
-use crate::shared::{lock, Shared};
+use crate::shared::{lock, Accepted, Shared};
 use crate::slave_loop::{EngageCommand, OperatorHold};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -24,15 +30,15 @@ use std::time::Duration;
 use teleop_common::protocol::auth::Domain;
 use teleop_common::protocol::handshake::{self, Decision};
 use teleop_common::protocol::{
-    HandshakeReply, HandshakeRequest, OperatorAction, OperatorCommand, OperatorCommandReply, Probe,
-    ProbeReply, Refusal, PROTOCOL_VERSION,
+    HandshakeAccept, HandshakeReply, HandshakeRequest, OperatorAction, OperatorCommand,
+    OperatorCommandReply, Probe, ProbeReply, Refusal, PROTOCOL_VERSION,
 };
 use teleop_common::report::SessionRecord;
 use teleop_net::handoff::LatestWriter;
 use teleop_net::pubsub::{watch_liveliness, Liveness};
 use teleop_net::query::NOT_AUTHENTIC;
 use teleop_net::query::{declare_typed_queryable, measure_rtt, Incoming};
-use teleop_net::session_keys::fresh_session;
+use teleop_net::session_keys::{fresh_key_secret, fresh_token};
 use tracing::{error, info, warn};
 
 /// Handshakes served at once; one more is refused at once (counted).
@@ -277,6 +283,45 @@ fn in_force_locked(h: &crate::shared::Holder) -> Option<(String, u64)> {
     (!h.gone).then_some((id, token))
 }
 
+/// How long the server looks for the client's liveliness token. The
+/// client declared it before it found the server and probed it, so the
+/// token has had at least a round trip to arrive.
+const TOKEN_WAIT: Duration = Duration::from_secs(1);
+
+/// The Accept of the session in force if `req` is the very request it was
+/// accepted for (same key share, same proof): its Accept was lost, and the
+/// client asks again. The same Accept goes back: it holds no secret, so a
+/// replay by anyone else gains nothing. The loop is told the engagement
+/// again (its wait for the first master state may have run out); it
+/// ignores it if the session is engaged already.
+fn repeat_of_accepted(sh: &Shared, req: &HandshakeRequest) -> Option<HandshakeAccept> {
+    let (accept, engage) = same_request_accepted(&lock(&sh.holder), req)?;
+    if let Some(tx) = lock(&sh.engage_tx).as_mut() {
+        tx.write(EngageCommand {
+            accepted_at_s: sh.clock.now_s(),
+            ..engage
+        });
+    }
+    lock(&sh.counts).repeated += 1;
+    info!(
+        "handshake from {}: a repeat of the request session {:016x} was accepted for (its \
+         Accept lost on the way?): the same Accept again",
+        req.client_id, accept.session_token
+    );
+    Some(accept)
+}
+
+/// The Accept and engagement of the session in force if it was accepted
+/// for `req`, with the holder already locked.
+fn same_request_accepted(
+    h: &crate::shared::Holder,
+    req: &HandshakeRequest,
+) -> Option<(HandshakeAccept, EngageCommand)> {
+    in_force_locked(h)?;
+    let a = h.accepted.as_deref()?;
+    (a.request == *req).then(|| (a.accept.clone(), a.engage))
+}
+
 /// Whether `req` proves the key of session `token` with a counter not
 /// used before; takes the counter if so (a proof is good once).
 fn take_proof(sh: &Shared, req: &HandshakeRequest, token: u64) -> Result<(), String> {
@@ -332,6 +377,9 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
     if sh.flags.shutdown.load(Ordering::Relaxed) {
         return refuse(Refusal::BadRequest("the server is shutting down".into()));
     }
+    if let Some(accept) = repeat_of_accepted(sh, req) {
+        return HandshakeReply::Accept(accept);
+    }
     // The session this handshake must prove (and may replace), if any.
     let in_force = session_in_force(sh);
     if let Some((holder, token)) = &in_force {
@@ -362,22 +410,23 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         return refuse(r);
     }
     // The client's liveliness token must be visible: losing it is how a
-    // crashed client is noticed within milliseconds.
-    let mut waited = 0;
+    // crashed client is noticed within milliseconds. The client declared
+    // it before it found the server and probed it, so a token not seen
+    // within TOKEN_WAIT was lost on the way, or never declared.
+    let (alive_key, probe_key) = match (sh.keys.alive_client(&id), sh.keys.probe_client(&id)) {
+        (Ok(a), Ok(p)) => (a, p),
+        (Err(e), _) | (_, Err(e)) => return refuse(Refusal::BadRequest(format!("client id: {e}"))),
+    };
+    let seen_by = tokio::time::Instant::now() + TOKEN_WAIT;
     while !lock(&sh.alive).contains(&id) {
-        if waited >= 100 {
-            return refuse(Refusal::BadRequest(format!(
-                "no liveliness token at {}: declare it before the handshake",
-                sh.keys.alive_client(&id).unwrap_or_default()
-            )));
+        if tokio::time::Instant::now() >= seen_by {
+            info!("handshake from {id} refused: no liveliness token at {alive_key}");
+            return refuse(Refusal::NotSeen {
+                what: format!("the client's liveliness token at {alive_key}"),
+            });
         }
         tokio::time::sleep(Duration::from_millis(10)).await;
-        waited += 1;
     }
-    let probe_key = match sh.keys.probe_client(&id) {
-        Ok(k) => k,
-        Err(e) => return refuse(Refusal::BadRequest(format!("client id: {e}"))),
-    };
     // Warm-up, as on the client: a fresh route's first queries are slow.
     let _ = measure_rtt(
         &sh.session,
@@ -408,10 +457,13 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
             );
             m.p99_s
         }
+        // Not one probe answered: the client's probe queryable is not
+        // seen here (a lost declaration), or it does not answer.
         Err(e) => {
-            return refuse(Refusal::BadRequest(format!(
-                "the server cannot measure the round trip to {probe_key}: {e:#}"
-            )))
+            info!("handshake from {id} refused: no round trip to {probe_key}: {e:#}");
+            return refuse(Refusal::NotSeen {
+                what: format!("an answering probe queryable at {probe_key} ({e:#})"),
+            });
         }
     };
     let measured = handshake::larger_p99(server_p99, req.measured_rtt_p99_s);
@@ -453,8 +505,10 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
                 .map_or("no delay at all".into(), |t| format!("{:.4} ms", t * 1e3))
         );
     }
-    let (token, key) = match fresh_session() {
-        Ok(s) => s,
+    // The session's key, agreed with the client's share (eq. 8.6).
+    let drawn = fresh_token().and_then(|t| Ok((t, fresh_key_secret()?)));
+    let (token, secret) = match drawn {
+        Ok(d) => d,
         Err(e) => {
             error!("{e:#}");
             return refuse(Refusal::BadRequest(
@@ -462,6 +516,21 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
             ));
         }
     };
+    let share = secret.share();
+    let engage = EngageCommand {
+        token,
+        limits: sh.cfg.session_supervisor_params(&cert),
+        accepted_at_s: sh.clock.now_s(),
+    };
+    let key = match secret.session_key(&req.key_share, &req.key_share, &share, token) {
+        Ok(k) => k,
+        Err(e) => {
+            warn!("handshake from {id} refused: its key share: {e}");
+            return refuse(Refusal::BadRequest(format!("key_share: {e}")));
+        }
+    };
+    drop(secret);
+    let accept = cert.accept(token, share, &sh.server_id);
     {
         // Claim the rig: only if the session this request saw (none, or
         // the one it proved) is still the one in force; a concurrent
@@ -470,6 +539,17 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         let seen = in_force.as_ref().map(|(_, t)| *t);
         let now_in_force = in_force_locked(&h).map(|(_, t)| t);
         if now_in_force.is_some() && now_in_force != seen {
+            // A repeat of this very request that was answered meanwhile
+            // (the client asked again while this one was probing).
+            if same_request_accepted(&h, req).is_some() {
+                drop(h);
+                if let Some(a) = repeat_of_accepted(sh, req) {
+                    return HandshakeReply::Accept(a);
+                }
+                return refuse(Refusal::Busy {
+                    holder: lock(&sh.holder).client_id.clone().unwrap_or_default(),
+                });
+            }
             let holder = h.client_id.clone().unwrap_or_default();
             info!("handshake from {id} refused: {holder} took the rig meanwhile");
             return refuse(Refusal::Busy { holder });
@@ -479,17 +559,18 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         h.last_proof_counter = req.session_proof.map(|p| p.counter);
         h.last_command_seq = None;
         h.gone = false;
+        h.accepted = Some(Box::new(Accepted {
+            request: req.clone(),
+            accept: accept.clone(),
+            engage,
+        }));
         // Master states tagged with this key are taken from now on.
         sh.session_keys.install(token, &key, req.link_rate_hz);
     }
     sh.flags.peer_alive.store(true, Ordering::Relaxed);
     let t = cert.certified_delay_s();
     if let Some(tx) = lock(&sh.engage_tx).as_mut() {
-        tx.write(EngageCommand {
-            token,
-            limits: sh.cfg.session_supervisor_params(&cert),
-            accepted_at_s: sh.clock.now_s(),
-        });
+        tx.write(engage);
     }
     *lock(&sh.certified_delay_s) = Some(t);
     lock(&sh.counts).accepted += 1;
@@ -502,7 +583,6 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         server_rtt_p99_s: server_p99,
         unstable_override: cert.unstable_override,
     });
-    let accept = cert.accept(token, key, &sh.server_id);
     info!(
         "handshake from {id} accepted: T = {:.3} ms, eta_min = {:.4}, watchdog {:.1} ms; \
          guarantee: {}",

@@ -8,7 +8,7 @@ use std::collections::HashSet;
 use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 use teleop_common::config::Config;
-use teleop_common::protocol::{Keys, MasterState};
+use teleop_common::protocol::{HandshakeAccept, HandshakeRequest, Keys, MasterState};
 use teleop_common::report::{HandshakeCounts, SessionRecord};
 use teleop_net::handoff::LatestWriter;
 use teleop_net::pubsub::StateSubscriber;
@@ -30,6 +30,20 @@ pub struct Holder {
     /// good (a new token under the same client id is a new client, who
     /// must handshake; it revives nothing).
     pub gone: bool,
+    /// What this session was accepted for and with: a repeat of the
+    /// request (its Accept lost on the way) gets the same Accept.
+    pub accepted: Option<Box<Accepted>>,
+}
+
+/// An accepted handshake, kept while its session is in force.
+#[derive(Debug)]
+pub struct Accepted {
+    pub request: HandshakeRequest,
+    /// It carries no secret (eq. 8.6): it may be sent again.
+    pub accept: HandshakeAccept,
+    /// What the loop was told; told again on a repeat, since the first
+    /// may have expired while the client waited for its lost Accept.
+    pub engage: EngageCommand,
 }
 
 /// State shared by the tasks of the server.

@@ -388,8 +388,12 @@ impl<D: ServerStage> SlaveLoop<D> {
     /// hand the site, with its header's `sent_at_s`, when it belongs to the
     /// current session.
     fn take_handoffs(&mut self, now: f64, sensors: &StageSensors) -> Option<(MasterSample, f64)> {
+        // The same session told again (a repeated handshake whose Accept
+        // was lost) engages only if it has not yet.
         if let Some(cmd) = self.io.commands.take_new() {
-            self.pending = Some(*cmd);
+            if Some(cmd.token) != self.session_token {
+                self.pending = Some(*cmd);
+            }
         }
         if self
             .pending
@@ -914,6 +918,22 @@ mod tests {
             late > watchdog && late <= watchdog + 2e-4,
             "{late} vs {watchdog}"
         );
+
+        // The same engagement told again (a repeated handshake) does not
+        // engage the held session anew: only a new handshake does.
+        rig.cmd_tx.write(EngageCommand {
+            token,
+            limits: rig.cfg.supervisor_params(t),
+            accepted_at_s: rig.now(),
+        });
+        for k in 0..100u64 {
+            if k % 10 == 0 {
+                rig.send(token, 10_000 + k / 10, w, 0.0);
+            }
+            rig.tick();
+        }
+        assert_eq!(rig.snap().state, ServerState::Hold);
+        assert_eq!(rig.snap().cause, Some(HoldCause::Watchdog));
 
         // Shutdown: safe position, then 0 V, then the loop ends.
         rig.flags.shutdown.store(true, Ordering::Relaxed);

@@ -107,8 +107,12 @@ pub fn print_text(s: &ServerSummary, out: &mut dyn Write) -> io::Result<()> {
     )?;
     writeln!(
         out,
-        "  handshakes: {} accepted, {} refused ({} unusable requests)",
-        s.handshakes.accepted, s.handshakes.refused, s.handshakes.bad_requests
+        "  handshakes: {} accepted, {} refused ({} unusable requests), {} repeats of an \
+         accepted request answered again",
+        s.handshakes.accepted,
+        s.handshakes.refused,
+        s.handshakes.bad_requests,
+        s.handshakes.repeated
     )?;
     if let Some(r) = &s.handshakes.last_refusal {
         writeln!(out, "  last refusal: {r}")?;

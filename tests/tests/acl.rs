@@ -6,7 +6,7 @@
 //! client certificate of the sites' CA and a user/password of the slave's
 //! dictionary) but no ACL rule can neither write into the rig nor read it:
 //! its puts on the master's state stream and its queries never reach the
-//! server, and its subscriber and liveliness subscriber on `teleop/@v5/**`
+//! server, and its subscriber and liveliness subscriber on `teleop/@v6/**`
 //! get nothing. The same operations made with
 //! the master site's credentials do reach it (the controls), which also
 //! shows what the message-size bound does: an oversize put is dropped and
@@ -183,12 +183,12 @@ async fn a_user_without_acl_rules_can_neither_write_into_nor_read_the_rig() {
     let t0 = std::time::Instant::now();
     let reader = session(&intruder_cfg, port).await;
     let z = session(&intruder_cfg, port).await;
-    let (_all, read_by_intruder) = counting_subscriber(&reader, "teleop/@v5/**").await;
+    let (_all, read_by_intruder) = counting_subscriber(&reader, "teleop/@v6/**").await;
     let alive_seen = Arc::new(AtomicU64::new(0));
     let a = alive_seen.clone();
     let _alive = reader
         .liveliness()
-        .declare_subscriber("teleop/@v5/**")
+        .declare_subscriber("teleop/@v6/**")
         .history(true)
         .callback(move |_| {
             a.fetch_add(1, Ordering::Relaxed);
@@ -218,14 +218,14 @@ async fn a_user_without_acl_rules_can_neither_write_into_nor_read_the_rig() {
         keys.session.as_str(),
         keys.probe.as_str(),
         keys.command.as_str(),
-        "teleop/@v5/**",
+        "teleop/@v6/**",
     ] {
         intruder_replies += replies(&z, key, vec![0xEE; 16], t).await;
     }
     let intruder_liveliness_replies = {
         let r = reader
             .liveliness()
-            .get("teleop/@v5/**")
+            .get("teleop/@v6/**")
             .timeout(t)
             .await
             .unwrap();
@@ -408,7 +408,7 @@ async fn through_a_slave_site_router_the_session_engages_and_the_third_user_is_k
 
     let reader = session(&intruder_cfg, port).await;
     let z = session(&intruder_cfg, port).await;
-    let (_all, read_by_intruder) = counting_subscriber(&reader, "teleop/@v5/**").await;
+    let (_all, read_by_intruder) = counting_subscriber(&reader, "teleop/@v6/**").await;
     for _ in 0..50 {
         z.put(keys.master_state.clone(), vec![0xEE; 40])
             .await

@@ -38,7 +38,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use support::*;
 use teleop_common::config::Config;
-use teleop_common::protocol::auth::{Authenticator, Domain, SessionKey, TAG_BYTES};
+use teleop_common::protocol::auth::{Authenticator, Domain, KeySecret, SessionKey, TAG_BYTES};
 use teleop_common::protocol::codec::MAX_FRAME_BYTES;
 use teleop_common::protocol::handshake::{evaluate, prove_session, Decision};
 use teleop_common::protocol::*;
@@ -271,7 +271,7 @@ struct Captured {
 }
 
 /// A third Zenoh peer on the rig, listening to everything under
-/// `teleop/@v5/t/**` (others' publications only: its own are not
+/// `teleop/@v6/t/**` (others' publications only: its own are not
 /// captured). With `echo` set, every master frame is handed on as it comes.
 struct Attacker {
     z: zenoh::Session,
@@ -646,7 +646,10 @@ async fn handshakes_under_the_holders_id_and_a_flood_are_refused() {
     a.capture(200).await;
     let token = a.newest().1.session_token;
     let cfg = Config::preset("wan").unwrap();
-    let req = cfg.master_side().request("operator", None);
+    let req = cfg
+        .master_side()
+        .request("operator", None)
+        .with_key_share(KeySecret::from_bytes([0x44; 32]).share());
 
     // 5. The holder's client id: bare; with its liveliness token and probe
     //    queryable declared, as the client does (else the server would
@@ -682,7 +685,10 @@ async fn handshakes_under_the_holders_id_and_a_flood_are_refused() {
     let mut flood = tokio::task::JoinSet::new();
     for i in 0..50 {
         let (z, key) = (a.z.clone(), a.keys.session.clone());
-        let req = cfg.master_side().request(&random_id(i), None);
+        let req = cfg
+            .master_side()
+            .request(&random_id(i), None)
+            .with_key_share(KeySecret::from_bytes([0x45; 32]).share());
         flood.spawn(async move { handshake_on(&z, &key, &req).await });
     }
     let (mut busy, mut overloaded) = (0u64, 0u64);
@@ -793,7 +799,7 @@ async fn a_rogue_session_queryable_makes_the_client_refuse() {
             {
                 Decision::Accept(cert) => HandshakeReply::Accept(cert.accept(
                     0x0BAD_5EED,
-                    SessionKey::from_bytes([0x66; 32]),
+                    KeySecret::from_bytes([0x66; 32]).share(),
                     &id,
                 )),
                 Decision::Refuse(r) => HandshakeReply::Refuse(r),

@@ -1,8 +1,12 @@
 //! Message authentication (DESIGN §8.4): every state message and operator
 //! command carries HMAC-SHA-256, truncated to 128 bits (RFC 2104, RFC 4868),
-//! over its encoded bytes under the session's key. The key is drawn fresh
-//! for each session by the server and handed to the client in the
-//! handshake's Accept (a query reply: it reaches only the querier).
+//! over its encoded bytes under the session's key. The key is agreed
+//! afresh for each session and never sent: each side draws an X25519
+//! secret (RFC 7748) for the handshake, sends its public share (the client
+//! in the request, the server in the Accept), and both derive the key
+//! from the shared secret with HKDF-SHA-256 (RFC 5869), eq. 8.6. A party
+//! that has read the request and the Accept cannot derive it; so the
+//! server may answer a repeated request with the same Accept (a lost one).
 //!
 //! What it buys: a party on the Zenoh network that has read every message
 //! (and so knows the session token and the sequence numbers) cannot make a
@@ -14,10 +18,15 @@
 //! The frame is `message bytes || tag`: the tag is checked over the whole
 //! message before the message is decoded.
 
+use hkdf::Hkdf;
 use hmac::{Hmac, Mac};
 use serde::{Deserialize, Serialize};
 use sha2::Sha256;
 use std::fmt;
+use x25519_dalek::{PublicKey, StaticSecret};
+
+/// Length of a key share and of the secret behind it [bytes] (X25519).
+pub const KEY_SHARE_BYTES: usize = 32;
 
 /// Length of a session key [bytes] (HMAC-SHA-256's block-size-safe 256 bits).
 pub const SESSION_KEY_BYTES: usize = 32;
@@ -50,6 +59,85 @@ impl SessionKey {
 impl fmt::Debug for SessionKey {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str("SessionKey(<secret>)")
+    }
+}
+
+/// One side's public half of the key agreement: an X25519 public key.
+/// It is sent in the clear; alone it gives nothing away.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct KeyShare(pub [u8; KEY_SHARE_BYTES]);
+
+impl KeyShare {
+    /// Whether every byte is zero: no secret has this share; a request
+    /// built without one has.
+    pub fn is_zero(&self) -> bool {
+        self.0.iter().all(|b| *b == 0)
+    }
+}
+
+/// One side's secret for one handshake: an X25519 scalar made from bytes
+/// a CSPRNG drew (the caller draws them: this crate does no I/O). Zeroed
+/// when dropped; its `Debug` never shows it.
+pub struct KeySecret(StaticSecret);
+
+impl fmt::Debug for KeySecret {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("KeySecret(<secret>)")
+    }
+}
+
+/// Why no session key came of a key agreement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum AgreementError {
+    #[error(
+        "the peer's key share is a low-order point: the shared secret would be known to anyone"
+    )]
+    NotContributory,
+}
+
+impl KeySecret {
+    pub fn from_bytes(bytes: [u8; KEY_SHARE_BYTES]) -> Self {
+        Self(StaticSecret::from(bytes))
+    }
+
+    /// The public share to send.
+    pub fn share(&self) -> KeyShare {
+        KeyShare(PublicKey::from(&self.0).to_bytes())
+    }
+
+    /// The session key both sides derive (eq. 8.6 in DESIGN §8.4):
+    ///
+    /// ```text
+    /// z   = X25519(own secret, peer's share)
+    /// key = HKDF-SHA-256(salt = label, ikm = z,
+    ///                    info = client share || server share || token (LE))[0..32]
+    /// ```
+    ///
+    /// The info binds the key to both shares and to the session's token:
+    /// an Accept altered on the way gives the client another key, and the
+    /// slave states' tags then show it. `peer` is the other side's share;
+    /// `client`/`server` name the two shares in the order both use.
+    pub fn session_key(
+        &self,
+        peer: &KeyShare,
+        client: &KeyShare,
+        server: &KeyShare,
+        token: u64,
+    ) -> Result<SessionKey, AgreementError> {
+        let z = self.0.diffie_hellman(&PublicKey::from(peer.0));
+        if !z.was_contributory() {
+            return Err(AgreementError::NotContributory);
+        }
+        let hk = Hkdf::<Sha256>::new(Some(b"teleop/v6/session-key\0"), z.as_bytes());
+        let mut info = [0u8; 2 * KEY_SHARE_BYTES + 8];
+        info[..KEY_SHARE_BYTES].copy_from_slice(&client.0);
+        info[KEY_SHARE_BYTES..2 * KEY_SHARE_BYTES].copy_from_slice(&server.0);
+        info[2 * KEY_SHARE_BYTES..].copy_from_slice(&token.to_le_bytes());
+        let mut key = [0u8; SESSION_KEY_BYTES];
+        // 32 bytes is far below HKDF-SHA-256's 8160-byte limit.
+        hk.expand(&info, &mut key)
+            .expect("HKDF-SHA-256 gives 32 bytes");
+        Ok(SessionKey::from_bytes(key))
     }
 }
 
@@ -229,5 +317,58 @@ mod tests {
         assert!(!text.to_lowercase().contains("ab"), "{text}");
         assert!(!text.contains("171"), "{text}");
         assert!(key(0).is_zero() && !k.is_zero());
+    }
+    #[test]
+    fn x25519_matches_rfc_7748_section_6_1() {
+        let hex = |s: &str| -> [u8; 32] {
+            let v: Vec<u8> = (0..64)
+                .step_by(2)
+                .map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap())
+                .collect();
+            v.try_into().unwrap()
+        };
+        let alice = KeySecret::from_bytes(hex(
+            "77076d0a7318a57d3c16c17251b26645df4c2f87ebc0992ab177fba51db92c2a",
+        ));
+        let bob = KeySecret::from_bytes(hex(
+            "5dab087e624a8a4b79e17f8b83800ee66f3bb1292618b6fd1c2f8b27ff88e0eb",
+        ));
+        assert_eq!(
+            alice.share().0,
+            hex("8520f0098930a754748b7ddcb43ef75a0dbf3a0d26381af4eba4a98eaa9b4e6a")
+        );
+        assert_eq!(
+            bob.share().0,
+            hex("de9edb7d7b7dc1b4d35b61c2ece435373f8343c85b78674dadfc7e146f882b4f")
+        );
+        let z = alice.0.diffie_hellman(&PublicKey::from(bob.share().0));
+        assert_eq!(
+            *z.as_bytes(),
+            hex("4a5d9d5ba4ce2de1728e3bf480350f25e07e21c947d19e3376f09b3c1e161742")
+        );
+    }
+
+    #[test]
+    fn both_sides_derive_one_key_and_no_onlooker_does() {
+        let (c, s) = (
+            KeySecret::from_bytes([3; 32]),
+            KeySecret::from_bytes([9; 32]),
+        );
+        let (cs, ss) = (c.share(), s.share());
+        let at_client = c.session_key(&ss, &cs, &ss, 42).unwrap();
+        let at_server = s.session_key(&cs, &cs, &ss, 42).unwrap();
+        assert_eq!(at_client, at_server);
+        // Another token, swapped shares, or a third secret: another key.
+        assert_ne!(c.session_key(&ss, &cs, &ss, 43).unwrap(), at_client);
+        assert_ne!(c.session_key(&ss, &ss, &cs, 42).unwrap(), at_client);
+        let onlooker = KeySecret::from_bytes([5; 32]);
+        assert_ne!(onlooker.session_key(&ss, &cs, &ss, 42).unwrap(), at_client);
+        assert_ne!(onlooker.session_key(&cs, &cs, &ss, 42).unwrap(), at_client);
+        // A low-order share (here the identity) is refused.
+        assert_eq!(
+            c.session_key(&KeyShare([0; 32]), &cs, &KeyShare([0; 32]), 42),
+            Err(AgreementError::NotContributory)
+        );
+        assert!(!format!("{c:?}").contains('3'));
     }
 }

@@ -247,13 +247,14 @@ mod tests {
                 tag: [0xA5; crate::protocol::auth::TAG_BYTES],
             }),
             passivity_mode: PassivityMode::Tdpa,
+            key_share: crate::protocol::auth::KeyShare([0x3C; 32]),
         }
     }
 
     fn accept() -> HandshakeReply {
         HandshakeReply::Accept(HandshakeAccept {
             session_token: 99,
-            session_key: crate::protocol::auth::SessionKey::from_bytes([7; 32]),
+            key_share: crate::protocol::auth::KeyShare([7; 32]),
             server_id: "5e1f".into(),
             slave: SlaveImpedance {
                 mass_kg: 0.8,
@@ -294,6 +295,9 @@ mod tests {
             HandshakeReply::Refuse(Refusal::PassivityMismatch {
                 client: PassivityMode::Tdpa,
                 server: PassivityMode::Off,
+            }),
+            HandshakeReply::Refuse(Refusal::NotSeen {
+                what: "the liveliness token at teleop/@v6/rig/alive/client/op".into(),
             }),
         ]
     }

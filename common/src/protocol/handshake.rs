@@ -18,7 +18,7 @@
 //! - [`tolerated_delay_s`]: the client's side of the certificate, from its
 //!   own master side and the Accept.
 
-use super::auth::{Authenticator, SessionKey};
+use super::auth::{Authenticator, KeyShare};
 use super::codec::{encode_to_vec, CodecError};
 use super::messages::{
     ConfigDifference, Guarantee, HandshakeAccept, HandshakeRequest, MasterImpedance, MasterPlant,
@@ -128,6 +128,9 @@ impl MasterSide {
             allow_unstable: false,
             session_proof: None,
             passivity_mode: self.passivity_mode,
+            // The client draws its share for each request (eq. 8.6); a
+            // request that keeps this one is refused as unusable.
+            key_share: KeyShare::default(),
         }
     }
 }
@@ -536,13 +539,13 @@ impl Certificate {
         Guarantee::of_mode(self.pair.slave.passivity_mode)
     }
 
-    /// The Accept message for session `token`, keyed `key`, from server
-    /// instance `server_id`.
-    pub fn accept(&self, token: u64, key: SessionKey, server_id: &str) -> HandshakeAccept {
+    /// The Accept message for session `token`, with the server's key
+    /// share `share` (eq. 8.6), from server instance `server_id`.
+    pub fn accept(&self, token: u64, share: KeyShare, server_id: &str) -> HandshakeAccept {
         let s = &self.pair.slave;
         HandshakeAccept {
             session_token: token,
-            session_key: key,
+            key_share: share,
             server_id: server_id.to_string(),
             slave: s.impedance,
             position_filter: s.position_filter,

@@ -2,12 +2,12 @@
 //!
 //! A chunk that starts with `@` only matches itself (DESIGN §8), so a
 //! wildcard subscriber of another protocol version can never pick up these
-//! streams by accident, and `teleop/@v5/**` names exactly this version.
+//! streams by accident, and `teleop/@v6/**` names exactly this version.
 
 use std::fmt;
 
 /// Version of this protocol; it is also the `@v<N>` chunk of every key.
-pub const PROTOCOL_VERSION: u16 = 5;
+pub const PROTOCOL_VERSION: u16 = 6;
 
 /// Longest rig name or client id accepted [bytes].
 pub const MAX_NAME_LEN: usize = 64;
@@ -134,7 +134,7 @@ impl Keys {
         &self.rig
     }
 
-    /// `teleop/@v5/<rig>`: everything of this rig is below it.
+    /// `teleop/@v6/<rig>`: everything of this rig is below it.
     pub fn prefix(&self) -> &str {
         &self.prefix
     }
@@ -184,30 +184,30 @@ mod tests {
     #[test]
     fn keys_are_under_versioned_verbatim_chunk() {
         let k = Keys::new("bench-1").unwrap();
-        assert_eq!(k.master_state, "teleop/@v5/bench-1/master/state");
-        assert_eq!(k.slave_state, "teleop/@v5/bench-1/slave/state");
-        assert_eq!(k.session, "teleop/@v5/bench-1/session");
-        assert_eq!(k.status_server, "teleop/@v5/bench-1/status/server");
-        assert_eq!(k.status_client, "teleop/@v5/bench-1/status/client");
+        assert_eq!(k.master_state, "teleop/@v6/bench-1/master/state");
+        assert_eq!(k.slave_state, "teleop/@v6/bench-1/slave/state");
+        assert_eq!(k.session, "teleop/@v6/bench-1/session");
+        assert_eq!(k.status_server, "teleop/@v6/bench-1/status/server");
+        assert_eq!(k.status_client, "teleop/@v6/bench-1/status/client");
         assert_eq!(
             k.alive_server("5e1f").unwrap(),
-            "teleop/@v5/bench-1/alive/server/5e1f"
+            "teleop/@v6/bench-1/alive/server/5e1f"
         );
-        assert_eq!(k.alive_server_any, "teleop/@v5/bench-1/alive/server/*");
+        assert_eq!(k.alive_server_any, "teleop/@v6/bench-1/alive/server/*");
         assert_eq!(
-            k.server_id_of("teleop/@v5/bench-1/alive/server/5e1f"),
+            k.server_id_of("teleop/@v6/bench-1/alive/server/5e1f"),
             Some("5e1f")
         );
         assert_eq!(
             k.alive_client("op_a").unwrap(),
-            "teleop/@v5/bench-1/alive/client/op_a"
+            "teleop/@v6/bench-1/alive/client/op_a"
         );
-        assert_eq!(k.alive_client_any, "teleop/@v5/bench-1/alive/client/*");
-        assert_eq!(k.command, "teleop/@v5/bench-1/command");
-        assert_eq!(k.probe, "teleop/@v5/bench-1/probe");
+        assert_eq!(k.alive_client_any, "teleop/@v6/bench-1/alive/client/*");
+        assert_eq!(k.command, "teleop/@v6/bench-1/command");
+        assert_eq!(k.probe, "teleop/@v6/bench-1/probe");
         assert_eq!(
             k.probe_client("op_a").unwrap(),
-            "teleop/@v5/bench-1/probe/client/op_a"
+            "teleop/@v6/bench-1/probe/client/op_a"
         );
         assert!(k.probe_client("a*").is_err());
     }
@@ -220,7 +220,7 @@ mod tests {
             ("a/b", '/'),
             ("x#", '#'),
             ("q?", '?'),
-            ("@v5", '@'),
+            ("@v6", '@'),
             ("sp ace", ' '),
         ] {
             match Keys::new(name) {
@@ -243,7 +243,7 @@ mod tests {
         let key = k.alive_client("c-7").unwrap();
         assert_eq!(k.client_id_of(&key), Some("c-7"));
         assert_eq!(k.client_id_of(&k.alive_server("5e1f").unwrap()), None);
-        assert_eq!(k.client_id_of("teleop/@v5/other/alive/client/c-7"), None);
+        assert_eq!(k.client_id_of("teleop/@v6/other/alive/client/c-7"), None);
         assert!(k.alive_client("bad/id").is_err());
     }
 }

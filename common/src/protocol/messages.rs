@@ -11,7 +11,7 @@
 //! and before encoding. The limits there are wire sanity limits (a value
 //! outside them is corruption or a bug), not the safety limits of the rig.
 
-use super::auth::{Domain, SessionKey, TAG_BYTES};
+use super::auth::{Domain, KeyShare, TAG_BYTES};
 use super::keys::validate_name;
 use super::validate::{finite, in_range, optional, positive, text, Validate, ValidationError};
 use crate::control::filter::FilterSpec;
@@ -348,6 +348,10 @@ pub struct HandshakeRequest {
     /// The channel the client runs (`passivity.mode`, DESIGN §13): the
     /// server refuses one that is not its own. Since protocol 5.
     pub passivity_mode: PassivityMode,
+    /// The client's half of the session key's agreement (eq. 8.6), drawn
+    /// for this request: a retry of it is the same request. Since
+    /// protocol 6.
+    pub key_share: KeyShare,
 }
 
 /// Proof that a handshake comes from the holder of the session `token`:
@@ -373,6 +377,14 @@ impl SessionProof {
     }
 
     pub const DOMAIN: Domain = Domain::HandshakeProof;
+}
+
+impl HandshakeRequest {
+    /// This request with the client's key share (eq. 8.6).
+    pub fn with_key_share(mut self, share: KeyShare) -> Self {
+        self.key_share = share;
+        self
+    }
 }
 
 impl Validate for HandshakeRequest {
@@ -408,20 +420,28 @@ impl Validate for HandshakeRequest {
         )?;
         optional("measured_rtt_p99_s", self.measured_rtt_p99_s, |f, v| {
             in_range(f, v, 0.0, MAX_DELAY_S)
-        })
+        })?;
+        if self.key_share.is_zero() {
+            return Err(ValidationError::new(
+                "key_share",
+                "is all zeros: the client drew no key share for this request",
+            ));
+        }
+        Ok(())
     }
 }
 
-/// What the server runs, once it has accepted. It carries the session's
-/// secret key: it travels only as the reply to the client's query (and on
-/// the secured deployment inside TLS), and is never logged, recorded or
-/// shown (see [`HandshakeAccept::public`]).
+/// What the server runs, once it has accepted. It carries no secret: the
+/// session's key is agreed from the two key shares (eq. 8.6), so the
+/// server may send the same Accept again to a repeat of the request whose
+/// Accept was lost, and a party that reads it learns no key.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct HandshakeAccept {
     /// Token every state message of this session carries.
     pub session_token: u64,
-    /// Key of every tag of this session (DESIGN §8.4).
-    pub session_key: SessionKey,
+    /// The server's half of the agreement of this session's key (eq. 8.6).
+    /// Since protocol 6 (before, the key itself).
+    pub key_share: KeyShare,
     /// The accepting server's instance (its Zenoh id), for naming it.
     pub server_id: String,
     pub slave: SlaveImpedance,
@@ -507,10 +527,10 @@ impl Validate for HandshakeAccept {
                 "is 0, which no session has",
             ));
         }
-        if self.session_key.is_zero() {
+        if self.key_share.is_zero() {
             return Err(ValidationError::new(
-                "session_key",
-                "is all zeros: not a key drawn for this session",
+                "key_share",
+                "is all zeros: not a share drawn for this session",
             ));
         }
         text("server_id", &self.server_id, MAX_TEXT_LEN)?;
@@ -541,8 +561,8 @@ impl Validate for HandshakeAccept {
     }
 }
 
-/// An Accept without its key: what a summary, a record or a display of the
-/// session may keep.
+/// What a summary, a record or a display of the session keeps of its
+/// Accept (the key share is of use to nobody after the handshake).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PublicAccept {
     pub session_token: u64,
@@ -629,6 +649,13 @@ pub enum Refusal {
         client: PassivityMode,
         server: PassivityMode,
     },
+    /// The server does not see one of the client's declarations (its
+    /// liveliness token, its probe queryable; `what` names it): Zenoh
+    /// does not resend a declaration lost on a lossy transport (UDP). The
+    /// client declares it again and asks again. Since protocol 6.
+    NotSeen {
+        what: String,
+    },
 }
 
 /// Most differences a [`Refusal::ConfigMismatch`] carries (the master side
@@ -682,6 +709,7 @@ impl Validate for Refusal {
             }
             Refusal::BadRequest(why) => text("bad_request", why, MAX_TEXT_LEN),
             Refusal::PassivityMismatch { .. } => Ok(()),
+            Refusal::NotSeen { what } => text("what", what, MAX_TEXT_LEN),
             Refusal::ConfigMismatch { differences } => {
                 if differences.is_empty() || differences.len() > MAX_CONFIG_DIFFERENCES {
                     return Err(ValidationError::new(
@@ -758,6 +786,11 @@ impl fmt::Display for Refusal {
                 "refused: the two sites run different channels: passivity.mode = {client} on \
                  the client, passivity.mode = {server} on the server; load the same config, \
                  with the same --set passivity.mode, on both sides (no stability check was made)"
+            ),
+            Refusal::NotSeen { what } => write!(
+                f,
+                "refused: the server does not see {what} (a declaration lost on the way?); \
+                 the client declares it again and asks again"
             ),
             Refusal::ConfigMismatch { differences } => {
                 let n = differences.len();

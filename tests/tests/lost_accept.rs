@@ -1,0 +1,167 @@
+//! Issue #17's lossy link, at the handshake: an Accept lost on the way (a
+//! UDP datagram) must not cost the session. The session key is agreed
+//! from two key shares (DESIGN eq. 8.6), so the server answers a repeat of
+//! the accepted request with the same Accept, and that Accept is of no use
+//! to anyone else:
+//!
+//! - a client (a raw Zenoh session here, so that it can "lose" the first
+//!   Accept) handshakes, ignores the Accept, and waits past the server's
+//!   wait for a first master state (3 s);
+//! - an onlooker replays the same request: it gets the same Accept, and the
+//!   key it derives from it with its own secret is not the session's;
+//! - the same client id with a new key share and no proof: Busy;
+//! - the client repeats its request: the same Accept, and master states
+//!   tagged with the key it derives engage the server (the engagement,
+//!   expired meanwhile, is told to the loop again).
+
+mod support;
+use std::time::{Duration, Instant};
+use support::*;
+use teleop_common::config::Config;
+use teleop_common::protocol::auth::{Authenticator, Domain, KeySecret};
+use teleop_common::protocol::link::header::HeaderBuilder;
+use teleop_common::protocol::*;
+use teleop_net::pubsub::{declare_alive_token, decode_status};
+use teleop_net::query::serve_probes;
+use teleop_net::{open_session, ZenohArgs};
+use zenoh::query::{ConsolidationMode, QueryTarget};
+
+async fn handshake_on(z: &zenoh::Session, key: &str, req: &HandshakeRequest) -> HandshakeReply {
+    let replies = z
+        .get(key.to_string())
+        .payload(encode_to_vec(req).unwrap())
+        .target(QueryTarget::All)
+        .consolidation(ConsolidationMode::None)
+        .timeout(secs(60.0))
+        .await
+        .unwrap();
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        let s = r.result().expect("an answer, not an error");
+        out.push(decode::<HandshakeReply>(&s.payload().to_bytes()).unwrap());
+    }
+    assert_eq!(out.len(), 1, "{out:?}");
+    out.remove(0)
+}
+
+fn accepted(reply: HandshakeReply) -> HandshakeAccept {
+    match reply {
+        HandshakeReply::Accept(a) => a,
+        other => panic!("expected an Accept: {other:?}"),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
+    let port = free_port();
+    let srv = tokio::task::spawn_blocking(move || server(port, &["--preset", "wan"]))
+        .await
+        .unwrap();
+    let keys = Keys::new("t").unwrap();
+    let connect = endpoint(port);
+    let z = open_session(&ZenohArgs::loopback(&[], &[&connect]))
+        .await
+        .unwrap();
+    // What the real client declares before it handshakes.
+    let _alive = declare_alive_token(&z, &keys.alive_client("operator").unwrap())
+        .await
+        .unwrap();
+    let _probes = serve_probes(&z, &keys.probe_client("operator").unwrap())
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+
+    let secret = KeySecret::from_bytes([0x31; 32]);
+    let req = Config::preset("wan")
+        .unwrap()
+        .master_side()
+        .request("operator", None)
+        .with_key_share(secret.share());
+    let first = accepted(handshake_on(&z, &keys.session, &req).await);
+    // "Lost": past the loop's wait for the session's first master state.
+    tokio::time::sleep(Duration::from_secs(4)).await;
+
+    // An onlooker that read the request replays it: the same Accept, no
+    // new session, and no key it can derive.
+    let o = open_session(&ZenohArgs::loopback(&[], &[&connect]))
+        .await
+        .unwrap();
+    let seen = accepted(handshake_on(&o, &keys.session, &req).await);
+    assert_eq!(seen, first);
+    let key = secret
+        .session_key(
+            &first.key_share,
+            &req.key_share,
+            &first.key_share,
+            first.session_token,
+        )
+        .unwrap();
+    let onlooker = KeySecret::from_bytes([0x77; 32]);
+    for peer in [&first.key_share, &req.key_share] {
+        let guess = onlooker
+            .session_key(peer, &req.key_share, &first.key_share, first.session_token)
+            .unwrap();
+        assert_ne!(guess, key);
+    }
+    // Another request under the holder's id (a new share, no proof): Busy.
+    let other = req
+        .clone()
+        .with_key_share(KeySecret::from_bytes([0x32; 32]).share());
+    match handshake_on(&o, &keys.session, &other).await {
+        HandshakeReply::Refuse(Refusal::Busy { holder }) => assert_eq!(holder, "operator"),
+        r => panic!("expected Busy: {r:?}"),
+    }
+    o.close().await.unwrap();
+
+    // The client asks again: the same Accept; its key engages the server.
+    let again = accepted(handshake_on(&z, &keys.session, &req).await);
+    assert_eq!(again, first);
+    let status_rx = z
+        .declare_subscriber(keys.status_server.clone())
+        .await
+        .unwrap();
+    let auth = Authenticator::new(&key);
+    let mut headers = HeaderBuilder::new();
+    let t0 = Instant::now();
+    let mut engaged = false;
+    while t0.elapsed() < secs(20.0) && !engaged {
+        let m = MasterState {
+            header: headers.next(t0.elapsed().as_secs_f64()),
+            session_token: first.session_token,
+            theta_rad: 0.0,
+            theta_dot_rad_s: 0.0,
+            theta_ddot_rad_s2: 0.0,
+            operator_force_n: 0.0,
+            energy: PortEnergy {
+                in_j: 0.0,
+                out_j: 0.0,
+            },
+        };
+        let frame = auth.seal_to_vec(Domain::MasterState, &encode_to_vec(&m).unwrap());
+        z.put(keys.master_state.clone(), frame).await.unwrap();
+        while let Ok(Some(s)) = status_rx.try_recv() {
+            let st = decode_status(&s.payload().to_bytes()).unwrap();
+            engaged |= st.state == PeerState::Engaged && st.peer.as_deref() == Some("operator");
+        }
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    assert!(
+        engaged,
+        "the repeated Accept's key never engaged the server"
+    );
+    z.close().await.unwrap();
+
+    srv.terminate();
+    let s = tokio::task::spawn_blocking(move || srv.wait(secs(30.0)))
+        .await
+        .unwrap()
+        .json();
+    let h = &s["handshakes"];
+    assert_eq!(h["accepted"], 1, "{s}");
+    assert_eq!(h["repeated"], 2, "{s}");
+    assert_eq!(h["unproven"], 1, "{s}");
+    println!(
+        "one Accept for 3 requests (the client's, its repeat, an onlooker's replay); \
+         a new share refused Busy; the repeat's key engaged the server"
+    );
+}
