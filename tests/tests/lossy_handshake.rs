@@ -1,5 +1,8 @@
-//! Issue #17's lossy link, at the handshake: an Accept lost on the way (a
-//! UDP datagram) must not cost the session. The session key is agreed
+//! Issue #17's lossy link, at the handshake: Zenoh over UDP resends
+//! nothing, so a datagram lost during the handshake must not cost the
+//! session.
+//!
+//! An Accept lost on the way (`a_lost_accept_...`). The session key is agreed
 //! from two key shares (DESIGN eq. 8.6), so the server answers a repeat of
 //! the accepted request with the same Accept, and that Accept is of no use
 //! to anyone else:
@@ -13,16 +16,23 @@
 //! - the client repeats its request: the same Accept, and master states
 //!   tagged with the key it derives engage the server (the engagement,
 //!   expired meanwhile, is told to the loop again).
+//!
+//! A declaration the server does not see (`a_client_whose_token_...`): a
+//! stand-in server answers the real client's first handshake `NotSeen`;
+//! the client declares its liveliness token and probe queryable again (the
+//! stand-in sees the token come a second time) and asks again.
 
 mod support;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use support::*;
 use teleop_common::config::Config;
 use teleop_common::protocol::auth::{Authenticator, Domain, KeySecret};
 use teleop_common::protocol::link::header::HeaderBuilder;
 use teleop_common::protocol::*;
-use teleop_net::pubsub::{declare_alive_token, decode_status};
-use teleop_net::query::serve_probes;
+use teleop_net::pubsub::{declare_alive_token, decode_status, watch_liveliness, Liveness};
+use teleop_net::query::{declare_typed_queryable, serve_probes};
 use teleop_net::{open_session, ZenohArgs};
 use zenoh::query::{ConsolidationMode, QueryTarget};
 
@@ -164,4 +174,90 @@ async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
         "one Accept for 3 requests (the client's, its repeat, an onlooker's replay); \
          a new share refused Busy; the repeat's key engaged the server"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_whose_token_is_not_seen_declares_it_again_and_asks_again() {
+    let port = free_port();
+    let keys = Keys::new("t").unwrap();
+    let listen = endpoint(port);
+    let z = open_session(&ZenohArgs::loopback(&[&listen], &[]))
+        .await
+        .unwrap();
+    // The stand-in server: probes answered, the client's token watched.
+    let _probes = serve_probes(&z, &keys.probe).await.unwrap();
+    let tokens = Arc::new(AtomicUsize::new(0));
+    let t = tokens.clone();
+    let _watch = watch_liveliness(&z, &keys.alive_client("operator").unwrap(), move |c| {
+        if matches!(c, Liveness::Alive(_)) {
+            t.fetch_add(1, Ordering::SeqCst);
+        }
+    })
+    .await
+    .unwrap();
+    let q = declare_typed_queryable::<HandshakeRequest>(&z, &keys.session)
+        .await
+        .unwrap();
+    let (t, server_keys) = (tokens.clone(), keys.clone());
+    let stand_in = tokio::spawn(async move {
+        let mut asked = Vec::new();
+        while let Some(incoming) = q.recv().await {
+            let req = incoming
+                .request
+                .as_ref()
+                .expect("a request that decodes")
+                .clone();
+            let reply = if asked.is_empty() {
+                Refusal::NotSeen {
+                    what: format!(
+                        "the client's liveliness token at {}",
+                        server_keys.alive_client("operator").unwrap()
+                    ),
+                }
+            } else {
+                Refusal::BadRequest("the stand-in server ends the test here".into())
+            };
+            asked.push((req, t.load(Ordering::SeqCst)));
+            incoming
+                .reply(&HandshakeReply::Refuse(reply))
+                .await
+                .unwrap();
+            if asked.len() == 2 {
+                return asked;
+            }
+        }
+        asked
+    });
+
+    let cli = tokio::task::spawn_blocking(move || {
+        client(port, &["--preset", "wan", "--probes", "5"]).wait(secs(90.0))
+    })
+    .await
+    .unwrap();
+    let asked = tokio::time::timeout(secs(10.0), stand_in)
+        .await
+        .expect("the stand-in was asked twice")
+        .unwrap();
+    let c = cli.json();
+    assert_eq!(c["handshake"], "refused", "{c}");
+    assert!(
+        c["refusal"]
+            .as_str()
+            .unwrap()
+            .contains("ends the test here"),
+        "the second answer is the one that stands: {c}"
+    );
+    assert!(
+        cli.stderr
+            .contains("declaring the liveliness token and the probe queryable again"),
+        "{}",
+        cli.stderr
+    );
+    assert_eq!(asked.len(), 2);
+    // Between the two requests the token was declared a second time, and
+    // each request drew its own key share.
+    assert!(asked[0].1 >= 1, "no token before the first request");
+    assert!(asked[1].1 > asked[0].1, "the token was not declared again");
+    assert_ne!(asked[0].0.key_share, asked[1].0.key_share);
+    z.close().await.unwrap();
 }
