@@ -47,18 +47,10 @@ pub fn attempt_timeout(measured_rtt_p99_s: Option<f64>) -> Duration {
 /// Handshake queries sent before the client gives up.
 pub const HANDSHAKE_ATTEMPTS: usize = 3;
 
-/// Rounds of declaring again that a first handshake answers
-/// [`Refusal::NotSeen`] with before the refusal stands.
-pub const REDECLARE_ROUNDS: usize = 3;
-
 /// What the server must see of the client before it accepts: the
 /// liveliness token (how a crashed client is noticed) and the probe
-/// queryable (the server measures the round trip to it). Zenoh does not
-/// resend a declaration lost on a lossy transport, so they can be
-/// declared again.
+/// queryable (the server measures the round trip to it).
 pub struct Presence {
-    alive_key: String,
-    probe_key: String,
     token: Option<zenoh::liveliness::LivelinessToken>,
     probes: tokio::task::JoinHandle<()>,
 }
@@ -70,23 +62,9 @@ impl Presence {
         probe_key: &str,
     ) -> anyhow::Result<Self> {
         Ok(Self {
-            alive_key: alive_key.to_string(),
-            probe_key: probe_key.to_string(),
             token: Some(declare_alive_token(session, alive_key).await?),
             probes: serve_probes(session, probe_key).await?,
         })
-    }
-
-    /// Undeclare both, then declare them anew: new declarations on the
-    /// wire, for a server that lost the first ones.
-    pub async fn declare_again(&mut self, session: &zenoh::Session) -> anyhow::Result<()> {
-        self.token = None;
-        self.probes.abort();
-        // The aborted task drops (undeclares) its queryable.
-        let _ = (&mut self.probes).await;
-        self.token = Some(declare_alive_token(session, &self.alive_key).await?);
-        self.probes = serve_probes(session, &self.probe_key).await?;
-        Ok(())
     }
 
     /// The session is over: the token goes at once (the server holds on

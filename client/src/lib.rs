@@ -22,6 +22,7 @@ pub mod dashboard;
 pub mod drivers;
 pub mod hand;
 pub mod handshake;
+pub mod join;
 pub mod logs;
 pub mod master_loop;
 pub mod node;

@@ -1,7 +1,7 @@
 //! The client process: the Zenoh side (async) around the master loop thread.
 //! This file only wires; the jobs live in their own modules.
 //!
-//! Sequence: open the session; declare the liveliness token, the probe
+//! Sequence: open the session ([`crate::join`]); declare the liveliness token, the probe
 //! queryable (the server measures the round trip to it), the slave-state
 //! subscriber and the master-state publisher; wait for the server's session
 //! queryable; measure the round trip with `--probes` probes and send the
@@ -14,9 +14,8 @@
 
 use crate::cli::Args;
 use crate::drivers::ClientDevice;
-use crate::handshake::{
-    find_server, handshake, Outcome, Presence, DEFAULT_WAIT_SERVER_S, REDECLARE_ROUNDS,
-};
+use crate::handshake::{find_server, handshake, Outcome, DEFAULT_WAIT_SERVER_S};
+use crate::join::{join, Joined, REJOIN_ROUNDS};
 use crate::logs::LogRouter;
 use crate::master_loop::{ClientSnapshot, MasterIo, MasterLoop, MasterLoopParams, SessionCell};
 use crate::session::{self, SessionEnd, SessionIo};
@@ -27,18 +26,15 @@ use std::sync::Arc;
 use std::time::Duration;
 use teleop_common::config::Config;
 use teleop_common::device::MasterDevice;
-use teleop_common::protocol::{Keys, Refusal, SlaveState};
+use teleop_common::protocol::{Keys, Refusal};
 use teleop_common::record::Row;
 use teleop_common::site::master::MasterSite;
 use teleop_net::handoff::{latest, queue};
-use teleop_net::pubsub::{
-    declare_state_subscriber, declare_status_publisher, wait_for_subscribers, watch_liveliness,
-    Liveness, StatePublisher, STATE_QUEUE_DEPTH,
-};
+use teleop_net::pubsub::{wait_for_subscribers, watch_liveliness, Liveness, STATE_QUEUE_DEPTH};
 use teleop_net::record::{Recorder, RowSink};
 use teleop_net::rt_loop::{spawn_guarded_loop, LoopConfig, LoopHandle};
 use teleop_net::session_keys::SessionKeys;
-use teleop_net::{open_session, MonotonicClock};
+use teleop_net::MonotonicClock;
 use tracing::{info, warn};
 
 /// How long the client waits for the accepting server's liveliness token.
@@ -78,50 +74,26 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     let keys = Keys::new(&args.rig).map_err(|e| anyhow!("--rig: {e}"))?;
     let clock = MonotonicClock::new();
     let zargs = args.zenoh_args();
-    let session = open_session(&zargs).await?;
-    info!(
-        "zenoh session open ({}), rig {}, client {}",
-        teleop_net::zenoh_opts::describe(&zargs),
-        keys.rig(),
-        args.client_id
-    );
-    let alive_key = keys
-        .alive_client(&args.client_id)
-        .map_err(|e| anyhow!("--client-id: {e}"))?;
-    let probe_key = keys
-        .probe_client(&args.client_id)
-        .map_err(|e| anyhow!("--client-id: {e}"))?;
-    let mut presence = Presence::declare(&session, &alive_key, &probe_key).await?;
     let session_keys = Arc::new(SessionKeys::new());
-    let (subscriber, slave_rx) = declare_state_subscriber::<SlaveState, _>(
-        &session,
-        &keys.slave_state,
-        clock,
-        session_keys.clone(),
-    )
-    .await?;
-    // The playout needs every slave state, a burst included (eq. 13.16).
-    let slave_all = (cfg.passivity.playout_s > 0.0)
-        .then(|| subscriber.tap(teleop_net::pubsub::PLAYOUT_TAP_DEPTH));
-    let publisher =
-        StatePublisher::declare(&session, &keys.master_state, session_keys.clone()).await?;
-    let sent = publisher.counters();
-    let status_pub = declare_status_publisher(&session, &keys.status_client).await?;
 
-    // Find the server, measure, handshake.
+    // Join, find the server, measure, handshake; join anew while the
+    // server does not see a declaration of ours (crate::join).
     let wait = Duration::from_secs_f64(args.wait_server.unwrap_or(DEFAULT_WAIT_SERVER_S));
     let explicit_wait = args.wait_server.is_some();
-    if let Some(why) = find_server(&session, &keys, &zargs.connect, wait, explicit_wait).await? {
-        summary.refusal = Some(why);
-        summary.stop_reason = "no server".into();
-        summary.record = teleop_net::record::finish_optional(recorder);
-        let _ = session.close().await;
-        return Ok(summary);
-    }
     let mut rounds = 0;
-    let (outcome, rtt) = loop {
+    let (joined, outcome, rtt) = loop {
+        let j = join(&zargs, &keys, &args.client_id, &cfg, clock, &session_keys).await?;
+        if let Some(why) =
+            find_server(&j.session, &keys, &zargs.connect, wait, explicit_wait).await?
+        {
+            summary.refusal = Some(why);
+            summary.stop_reason = "no server".into();
+            summary.record = teleop_net::record::finish_optional(recorder);
+            j.leave().await;
+            return Ok(summary);
+        }
         let (outcome, rtt) = handshake(
-            &session,
+            &j.session,
             &keys,
             &cfg,
             &args.client_id,
@@ -131,20 +103,31 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         )
         .await?;
         match &outcome {
-            Outcome::Refused(Refusal::NotSeen { what }) if rounds < REDECLARE_ROUNDS => {
+            Outcome::Refused(Refusal::NotSeen { what }) if rounds < REJOIN_ROUNDS => {
                 rounds += 1;
                 warn!(
-                    "the server does not see {what}: declaring the liveliness token and the \
-                     probe queryable again, then asking again ({rounds} of {REDECLARE_ROUNDS})"
+                    "the server does not see {what}: joining the Zenoh network anew (a new \
+                     session, all its declarations anew) and asking again ({rounds} of \
+                     {REJOIN_ROUNDS})"
                 );
-                presence.declare_again(&session).await?;
-                // A round trip for the new declarations to arrive, and margin.
+                j.leave().await;
+                // The server sees the old session go before the new one comes.
                 let settle_s = 0.2 + 2.0 * rtt.p99_s.unwrap_or(0.0);
                 tokio::time::sleep(Duration::from_secs_f64(settle_s.min(5.0))).await;
             }
-            _ => break (outcome, rtt),
+            _ => break (j, outcome, rtt),
         }
     };
+    let Joined {
+        session,
+        mut presence,
+        subscriber,
+        slave_rx,
+        slave_all,
+        publisher,
+        sent,
+        status_pub,
+    } = joined;
     summary.probe_rtt_p50_s = rtt.p50_s;
     summary.probe_rtt_p99_s = rtt.p99_s;
     let refusal = match outcome {
@@ -185,25 +168,27 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     // the server proves itself through them.
     session_keys.install(accept.session_token, &key, accept.link_rate_hz);
     let server_alive = Arc::new(AtomicBool::new(false));
-    let sa = server_alive.clone();
     let server_key = keys
         .alive_server(&accept.server_id)
         .map_err(|e| anyhow!("the Accept's server id: {e}"))?;
-    let _watch = watch_liveliness(&session, &server_key, move |c| {
-        sa.store(matches!(c, Liveness::Alive(_)), Ordering::Relaxed);
-    })
-    .await?;
     // The accepting server must be a live server of this rig: its token
-    // arrives with the watch's history, which may take a moment.
-    let deadline = tokio::time::Instant::now() + SERVER_TOKEN_WAIT;
+    // arrives with the watch's history, a liveliness query that a lossy
+    // link can lose (Zenoh resends nothing on UDP), so the watch is
+    // declared again each round until the token is seen.
+    let round = Duration::from_secs_f64(1.0f64.max(3.0 * rtt.p99_s.unwrap_or(0.0)));
+    let waited = SERVER_TOKEN_WAIT.max(3 * round);
+    let deadline = tokio::time::Instant::now() + waited;
+    let mut watch = watch_server(&session, &server_key, &server_alive).await?;
+    let mut next_round = tokio::time::Instant::now() + round;
     while !server_alive.load(Ordering::Relaxed) {
-        if tokio::time::Instant::now() >= deadline {
+        let now = tokio::time::Instant::now();
+        if now >= deadline {
             summary.handshake = HandshakeOutcome::Refused;
             summary.refusal = Some(format!(
                 "refused: the Accept names server {}, but no liveliness token {server_key} is up \
                  within {:.0} s: not a live server of rig {:?}",
                 accept.server_id,
-                SERVER_TOKEN_WAIT.as_secs_f64(),
+                waited.as_secs_f64(),
                 keys.rig()
             ));
             summary.stop_reason = "refused".into();
@@ -212,8 +197,16 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
             let _ = session.close().await;
             return Ok(summary);
         }
+        if now >= next_round {
+            info!("the server's liveliness token {server_key} is not seen yet: watching again");
+            drop(watch);
+            watch = watch_server(&session, &server_key, &server_alive).await?;
+            next_round = now + round;
+        }
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
+    // Kept for the session: the flag follows the server's token.
+    let _watch = watch;
     if !wait_for_subscribers(publisher.publisher(), Duration::from_secs(5)).await? {
         warn!("the server's master-state subscriber did not match within 5 s; sending anyway");
     }
@@ -302,6 +295,19 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
         warn!("closing the zenoh session: {e}");
     }
     Ok(summary)
+}
+
+/// Follow the server's liveliness token into `alive`.
+async fn watch_server(
+    session: &zenoh::Session,
+    key: &str,
+    alive: &Arc<AtomicBool>,
+) -> anyhow::Result<zenoh::pubsub::Subscriber<()>> {
+    let a = alive.clone();
+    watch_liveliness(session, key, move |c| {
+        a.store(matches!(c, Liveness::Alive(_)), Ordering::Relaxed);
+    })
+    .await
 }
 
 /// Ctrl-C while the client stops (the loop's last ticks, the record, the

@@ -14,7 +14,7 @@
 //! and a party that replays the request learns nothing it can use.
 //! A declaration of the client's that the server does not see (its token,
 //! its probe queryable: Zenoh does not resend one lost on UDP) is refused
-//! as [`Refusal::NotSeen`], which the client answers by declaring again.
+//! as [`Refusal::NotSeen`], which the client answers by joining anew.
 //!
 //! Ownership (DESIGN §8.4): while a session is engaged or its holder's
 //! liveliness token is alive, a handshake must prove that session's key,

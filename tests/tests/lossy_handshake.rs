@@ -19,8 +19,9 @@
 //!
 //! A declaration the server does not see (`a_client_whose_token_...`): a
 //! stand-in server answers the real client's first handshake `NotSeen`;
-//! the client declares its liveliness token and probe queryable again (the
-//! stand-in sees the token come a second time) and asks again.
+//! the client joins the Zenoh network anew (a new session: its liveliness
+//! token and probe queryable declared anew; the stand-in sees the token
+//! come a second time) and asks again.
 
 mod support;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -177,7 +178,7 @@ async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_client_whose_token_is_not_seen_declares_it_again_and_asks_again() {
+async fn a_client_whose_token_is_not_seen_joins_anew_and_asks_again() {
     let port = free_port();
     let keys = Keys::new("t").unwrap();
     let listen = endpoint(port);
@@ -248,8 +249,7 @@ async fn a_client_whose_token_is_not_seen_declares_it_again_and_asks_again() {
         "the second answer is the one that stands: {c}"
     );
     assert!(
-        cli.stderr
-            .contains("declaring the liveliness token and the probe queryable again"),
+        cli.stderr.contains("joining the Zenoh network anew"),
         "{}",
         cli.stderr
     );

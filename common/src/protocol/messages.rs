@@ -652,7 +652,8 @@ pub enum Refusal {
     /// The server does not see one of the client's declarations (its
     /// liveliness token, its probe queryable; `what` names it): Zenoh
     /// does not resend a declaration lost on a lossy transport (UDP). The
-    /// client declares it again and asks again. Since protocol 6.
+    /// client joins anew (a new Zenoh session, its declarations all sent
+    /// again) and asks again. Since protocol 6.
     NotSeen {
         what: String,
     },
@@ -790,7 +791,7 @@ impl fmt::Display for Refusal {
             Refusal::NotSeen { what } => write!(
                 f,
                 "refused: the server does not see {what} (a declaration lost on the way?); \
-                 the client declares it again and asks again"
+                 the client joins anew and asks again"
             ),
             Refusal::ConfigMismatch { differences } => {
                 let n = differences.len();
