@@ -37,6 +37,10 @@ use teleop_net::session_keys::SessionKeys;
 use teleop_net::MonotonicClock;
 use tracing::{info, warn};
 
+/// How long the client waits for the server's master-state subscriber to
+/// match its publisher before it joins anew.
+const SUBSCRIBER_WAIT: Duration = Duration::from_secs(3);
+
 /// How long the client waits for the accepting server's liveliness token.
 const SERVER_TOKEN_WAIT: Duration = Duration::from_secs(3);
 
@@ -91,6 +95,21 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
             summary.record = teleop_net::record::finish_optional(recorder);
             j.leave().await;
             return Ok(summary);
+        }
+        // The server's master-state subscriber must match ours, or no
+        // master state reaches it (a declaration lost on the way).
+        if !wait_for_subscribers(j.publisher.publisher(), SUBSCRIBER_WAIT).await?
+            && rounds < REJOIN_ROUNDS
+        {
+            rounds += 1;
+            warn!(
+                "the server's master-state subscriber is not seen within {:.0} s: joining the \
+                 Zenoh network anew ({rounds} of {REJOIN_ROUNDS})",
+                SUBSCRIBER_WAIT.as_secs_f64()
+            );
+            j.leave().await;
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            continue;
         }
         let (outcome, rtt) = handshake(
             &j.session,
@@ -208,7 +227,10 @@ pub async fn run(setup: ClientSetup) -> anyhow::Result<ClientSummary> {
     // Kept for the session: the flag follows the server's token.
     let _watch = watch;
     if !wait_for_subscribers(publisher.publisher(), Duration::from_secs(5)).await? {
-        warn!("the server's master-state subscriber did not match within 5 s; sending anyway");
+        warn!(
+            "the server's master-state subscriber did not match within 5 s (after {rounds} \
+             joins anew); sending anyway"
+        );
     }
 
     // The loop.

@@ -16,7 +16,7 @@ use crate::session_keys::{Keyed, SessionKeys};
 use anyhow::{anyhow, Context};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 use teleop_common::clock::Clock;
@@ -108,6 +108,26 @@ pub async fn wait_for_subscribers(
         return Ok(true);
     }
     Ok(wait_matching(&listener, timeout).await)
+}
+
+/// A flag that follows whether `publisher` has a matching subscriber, for
+/// as long as the publisher lives (a background matching listener). The
+/// server's handshake reads it: a client whose slave-state subscriber it
+/// does not see would get no slave state (a lost declaration on UDP).
+pub async fn follow_matching(publisher: &Publisher<'_>) -> anyhow::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let f = flag.clone();
+    publisher
+        .matching_listener()
+        .callback(move |status| f.store(status.matching(), Ordering::Relaxed))
+        .background()
+        .await
+        .map_err(|e| anyhow!("cannot declare a matching listener: {e}"))?;
+    // After the listener exists, so a match in between is not missed.
+    if has_subscribers(publisher).await? {
+        flag.store(true, Ordering::Relaxed);
+    }
+    Ok(flag)
 }
 
 /// Wait on a matching listener (publisher's or querier's) until it reports

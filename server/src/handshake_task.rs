@@ -427,6 +427,24 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         }
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
+    // And its slave-state subscriber: without it no slave state reaches
+    // the client (seen: its declaration lost, the session held on
+    // EchoStale at once).
+    while !sh.slave_subscribed.load(Ordering::Relaxed) {
+        if tokio::time::Instant::now() >= seen_by {
+            info!(
+                "handshake from {id} refused: no subscriber of {}",
+                sh.keys.slave_state
+            );
+            return refuse(Refusal::NotSeen {
+                what: format!(
+                    "a subscriber of the slave states at {}",
+                    sh.keys.slave_state
+                ),
+            });
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
     // Warm-up, as on the client: a fresh route's first queries are slow.
     let _ = measure_rtt(
         &sh.session,

@@ -39,8 +39,8 @@ use teleop_common::record::Row;
 use teleop_common::site::slave::SlaveSite;
 use teleop_net::handoff::{latest, queue};
 use teleop_net::pubsub::{
-    declare_alive_token, declare_state_subscriber, declare_status_publisher, publish_status,
-    StatePublisher, STATE_QUEUE_DEPTH,
+    declare_alive_token, declare_state_subscriber, declare_status_publisher, follow_matching,
+    publish_status, StatePublisher, STATE_QUEUE_DEPTH,
 };
 use teleop_net::record::{Recorder, RowSink};
 use teleop_net::rt_loop::{spawn_guarded_loop, LoopConfig, LoopHandle};
@@ -146,6 +146,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
     let publisher =
         StatePublisher::declare(&session, &keys.slave_state, session_keys.clone()).await?;
     let sent = publisher.counters();
+    let slave_subscribed = follow_matching(publisher.publisher()).await?;
     let status_pub = declare_status_publisher(&session, &keys.status_server).await?;
 
     let flags = Arc::new(LoopFlags::default());
@@ -159,6 +160,7 @@ pub async fn run(setup: ServerSetup) -> anyhow::Result<ServerSummary> {
         flags.clone(),
         subscriber,
         session_keys,
+        slave_subscribed,
     ));
     let _live = watch_clients(shared.clone()).await?;
 

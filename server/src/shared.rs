@@ -5,7 +5,7 @@
 use crate::cli::Args;
 use crate::slave_loop::{EngageCommand, LoopFlags, Snapshot};
 use std::collections::HashSet;
-use std::sync::atomic::AtomicU64;
+use std::sync::atomic::{AtomicBool, AtomicU64};
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 use teleop_common::config::Config;
 use teleop_common::protocol::{HandshakeAccept, HandshakeRequest, Keys, MasterState};
@@ -80,6 +80,9 @@ pub struct Shared {
     pub engage_tx: Mutex<Option<LatestWriter<EngageCommand>>>,
     /// The record's writer (`--record`), for the status.
     pub record: OnceLock<RecordHealth>,
+    /// Whether a subscriber matches the slave-state publisher: a client
+    /// whose subscriber the server does not see gets no slave state.
+    pub slave_subscribed: Arc<AtomicBool>,
 }
 
 impl Shared {
@@ -95,6 +98,7 @@ impl Shared {
         flags: Arc<LoopFlags>,
         subscriber: StateSubscriber<MasterState>,
         session_keys: Arc<SessionKeys>,
+        slave_subscribed: Arc<AtomicBool>,
     ) -> Self {
         let server_id = session.zid().to_string();
         Shared {
@@ -119,6 +123,7 @@ impl Shared {
             server_id,
             engage_tx: Mutex::new(None),
             record: OnceLock::new(),
+            slave_subscribed,
         }
     }
 }

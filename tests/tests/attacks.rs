@@ -48,7 +48,6 @@ use teleop_net::zenoh_opts::MAX_ZENOH_MESSAGE_BYTES;
 use teleop_net::{open_session, ZenohArgs};
 use teleop_sim::record::{read_csv, STATE_ENGAGED};
 use zenoh::qos::CongestionControl;
-use zenoh::query::{ConsolidationMode, QueryTarget};
 use zenoh::sample::Locality;
 
 static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
@@ -362,29 +361,6 @@ impl Attacker {
     async fn handshake(&self, req: &HandshakeRequest) -> Vec<anyhow::Result<HandshakeReply>> {
         handshake_on(&self.z, &self.keys.session, req).await
     }
-}
-
-async fn handshake_on(
-    z: &zenoh::Session,
-    key: &str,
-    req: &HandshakeRequest,
-) -> Vec<anyhow::Result<HandshakeReply>> {
-    let replies = z
-        .get(key.to_string())
-        .payload(encode_to_vec(req).unwrap())
-        .target(QueryTarget::All)
-        .consolidation(ConsolidationMode::None)
-        .timeout(secs(60.0))
-        .await
-        .unwrap();
-    let mut out = Vec::new();
-    while let Ok(r) = replies.recv_async().await {
-        out.push(match r.result() {
-            Ok(s) => decode::<HandshakeReply>(&s.payload().to_bytes()).map_err(Into::into),
-            Err(e) => Err(anyhow::anyhow!("error reply: {e:?}")),
-        });
-    }
-    out
 }
 
 /// The message of a captured frame: the bytes before the tag, decoded as

@@ -35,24 +35,12 @@ use teleop_common::protocol::*;
 use teleop_net::pubsub::{declare_alive_token, decode_status, watch_liveliness, Liveness};
 use teleop_net::query::{declare_typed_queryable, serve_probes};
 use teleop_net::{open_session, ZenohArgs};
-use zenoh::query::{ConsolidationMode, QueryTarget};
 
-async fn handshake_on(z: &zenoh::Session, key: &str, req: &HandshakeRequest) -> HandshakeReply {
-    let replies = z
-        .get(key.to_string())
-        .payload(encode_to_vec(req).unwrap())
-        .target(QueryTarget::All)
-        .consolidation(ConsolidationMode::None)
-        .timeout(secs(60.0))
-        .await
-        .unwrap();
-    let mut out = Vec::new();
-    while let Ok(r) = replies.recv_async().await {
-        let s = r.result().expect("an answer, not an error");
-        out.push(decode::<HandshakeReply>(&s.payload().to_bytes()).unwrap());
-    }
+/// The one answer to `req`.
+async fn handshake(z: &zenoh::Session, key: &str, req: &HandshakeRequest) -> HandshakeReply {
+    let mut out = handshake_on(z, key, req).await;
     assert_eq!(out.len(), 1, "{out:?}");
-    out.remove(0)
+    out.remove(0).unwrap()
 }
 
 fn accepted(reply: HandshakeReply) -> HandshakeAccept {
@@ -73,11 +61,17 @@ async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
     let z = open_session(&ZenohArgs::loopback(&[], &[&connect]))
         .await
         .unwrap();
-    // What the real client declares before it handshakes.
+    // What the real client declares before it handshakes (the server
+    // refuses a client whose token, probe queryable or slave-state
+    // subscriber it does not see).
     let _alive = declare_alive_token(&z, &keys.alive_client("operator").unwrap())
         .await
         .unwrap();
     let _probes = serve_probes(&z, &keys.probe_client("operator").unwrap())
+        .await
+        .unwrap();
+    let _slave = z
+        .declare_subscriber(keys.slave_state.clone())
         .await
         .unwrap();
     tokio::time::sleep(Duration::from_millis(500)).await;
@@ -88,7 +82,7 @@ async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
         .master_side()
         .request("operator", None)
         .with_key_share(secret.share());
-    let first = accepted(handshake_on(&z, &keys.session, &req).await);
+    let first = accepted(handshake(&z, &keys.session, &req).await);
     // "Lost": past the loop's wait for the session's first master state.
     tokio::time::sleep(Duration::from_secs(4)).await;
 
@@ -97,7 +91,7 @@ async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
     let o = open_session(&ZenohArgs::loopback(&[], &[&connect]))
         .await
         .unwrap();
-    let seen = accepted(handshake_on(&o, &keys.session, &req).await);
+    let seen = accepted(handshake(&o, &keys.session, &req).await);
     assert_eq!(seen, first);
     let key = secret
         .session_key(
@@ -118,14 +112,14 @@ async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
     let other = req
         .clone()
         .with_key_share(KeySecret::from_bytes([0x32; 32]).share());
-    match handshake_on(&o, &keys.session, &other).await {
+    match handshake(&o, &keys.session, &other).await {
         HandshakeReply::Refuse(Refusal::Busy { holder }) => assert_eq!(holder, "operator"),
         r => panic!("expected Busy: {r:?}"),
     }
     o.close().await.unwrap();
 
     // The client asks again: the same Accept; its key engages the server.
-    let again = accepted(handshake_on(&z, &keys.session, &req).await);
+    let again = accepted(handshake(&z, &keys.session, &req).await);
     assert_eq!(again, first);
     let status_rx = z
         .declare_subscriber(keys.status_server.clone())
@@ -185,8 +179,10 @@ async fn a_client_whose_token_is_not_seen_joins_anew_and_asks_again() {
     let z = open_session(&ZenohArgs::loopback(&[&listen], &[]))
         .await
         .unwrap();
-    // The stand-in server: probes answered, the client's token watched.
+    // The stand-in server: probes answered, master states subscribed (the
+    // client asks only a server that does), the client's token watched.
     let _probes = serve_probes(&z, &keys.probe).await.unwrap();
+    let _master = z.declare_subscriber(keys.master_state.clone()).await.unwrap();
     let tokens = Arc::new(AtomicUsize::new(0));
     let t = tokens.clone();
     let _watch = watch_liveliness(&z, &keys.alive_client("operator").unwrap(), move |c| {

@@ -779,3 +779,33 @@ pub fn engaged_client(
         eprintln!("note: {name}: the handshake was refused for the round trip measured on this loaded machine; starting it again");
     }
 }
+
+// ---------------------------------------------------------------------------
+// A raw handshake, as a third party on the rig's network can send one
+
+/// Send one handshake request on `key` as any Zenoh peer can (every
+/// queryable asked, no consolidation); every answer, decoded.
+pub async fn handshake_on(
+    z: &zenoh::Session,
+    key: &str,
+    req: &teleop_common::protocol::HandshakeRequest,
+) -> Vec<anyhow::Result<teleop_common::protocol::HandshakeReply>> {
+    use teleop_common::protocol::{decode, encode_to_vec, HandshakeReply};
+    use zenoh::query::{ConsolidationMode, QueryTarget};
+    let replies = z
+        .get(key.to_string())
+        .payload(encode_to_vec(req).unwrap())
+        .target(QueryTarget::All)
+        .consolidation(ConsolidationMode::None)
+        .timeout(secs(60.0))
+        .await
+        .unwrap();
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        out.push(match r.result() {
+            Ok(s) => decode::<HandshakeReply>(&s.payload().to_bytes()).map_err(Into::into),
+            Err(e) => Err(anyhow::anyhow!("error reply: {e:?}")),
+        });
+    }
+    out
+}
