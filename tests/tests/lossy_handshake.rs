@@ -182,7 +182,10 @@ async fn a_client_whose_token_is_not_seen_joins_anew_and_asks_again() {
     // The stand-in server: probes answered, master states subscribed (the
     // client asks only a server that does), the client's token watched.
     let _probes = serve_probes(&z, &keys.probe).await.unwrap();
-    let _master = z.declare_subscriber(keys.master_state.clone()).await.unwrap();
+    let _master = z
+        .declare_subscriber(keys.master_state.clone())
+        .await
+        .unwrap();
     let tokens = Arc::new(AtomicUsize::new(0));
     let t = tokens.clone();
     let _watch = watch_liveliness(&z, &keys.alive_client("operator").unwrap(), move |c| {

@@ -155,7 +155,8 @@ impl Outcome {
 
 /// Why a session's outcome is a failure, or None: the session ran as the
 /// certificate predicts. A hold is a result (the table's column), not a
-/// failure; a refusal is one only where the certificate accepts.
+/// failure, unless no state ever reached one site; a refusal is one only
+/// where the certificate accepts.
 pub fn judge(expected: Expect, session: &anyhow::Result<(i32, DemoSummary)>) -> Option<String> {
     let (code, s) = match session {
         Err(e) => return Some(format!("the session failed: {e:#}")),
@@ -178,6 +179,21 @@ pub fn judge(expected: Expect, session: &anyhow::Result<(i32, DemoSummary)>) -> 
              two sites' shared clock; demo exit status {code}): see {}",
             s.out_dir
         ));
+    }
+    // A hold is a result, but not a route that never carried a state:
+    // then nothing of the session was teleoperation (seen: a declaration
+    // lost on UDP at the start, the session held on EchoStale at once).
+    for (side, rate) in [
+        ("the client", s.link_rate_to_master_hz),
+        ("the server", s.link_rate_to_slave_hz),
+    ] {
+        if rate.is_none() {
+            return Some(format!(
+                "accepted, but no state ever reached {side}: the route never carried the \
+                 session (demo exit status {code}): see {}",
+                s.out_dir
+            ));
+        }
     }
     match *code {
         0 | 5 => None,
@@ -408,6 +424,8 @@ mod tests {
         }
         if with_figures {
             s.transparency = Some(Transparency::of(Default::default()));
+            s.link_rate_to_master_hz = Some(1000.0);
+            s.link_rate_to_slave_hz = Some(1000.0);
         }
         s
     }
@@ -586,6 +604,10 @@ mod tests {
         assert!(e.contains("accepted, where the certificate refuses"), "{e}");
         let e = judge(Expect::Accept, &ok(0, summary("accepted", false))).unwrap();
         assert!(e.contains("records hold nothing"), "{e}");
+        let mut deaf = acc();
+        deaf.link_rate_to_master_hz = None;
+        let e = judge(Expect::Accept, &ok(5, deaf)).unwrap();
+        assert!(e.contains("no state ever reached the client"), "{e}");
         let e = judge(Expect::Accept, &ok(70, acc())).unwrap();
         assert!(e.contains("exited 70 (a loop panicked)"), "{e}");
         let e = judge(Expect::Accept, &ok(4, acc())).unwrap();
