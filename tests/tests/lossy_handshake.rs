@@ -8,7 +8,8 @@
 //! to anyone else:
 //!
 //! - a client (a raw Zenoh session here, so that it can "lose" the first
-//!   Accept) handshakes, ignores the Accept, and waits past the server's
+//!   Accept) is refused `NotSeen` while it has no slave-state subscriber;
+//!   with one it handshakes, ignores the Accept, and waits past the server's
 //!   wait for a first master state (3 s);
 //! - an onlooker replays the same request: it gets the same Accept, and the
 //!   key it derives from it with its own secret is not the session's;
@@ -70,18 +71,26 @@ async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
     let _probes = serve_probes(&z, &keys.probe_client("operator").unwrap())
         .await
         .unwrap();
-    let _slave = z
-        .declare_subscriber(keys.slave_state.clone())
-        .await
-        .unwrap();
     tokio::time::sleep(Duration::from_millis(500)).await;
-
     let secret = KeySecret::from_bytes([0x31; 32]);
     let req = Config::preset("wan")
         .unwrap()
         .master_side()
         .request("operator", None)
         .with_key_share(secret.share());
+    // Without a subscriber of the slave states none would reach the
+    // client: refused NotSeen, naming it.
+    match handshake(&z, &keys.session, &req).await {
+        HandshakeReply::Refuse(Refusal::NotSeen { what }) => {
+            assert!(what.contains("subscriber of the slave states"), "{what}")
+        }
+        r => panic!("expected NotSeen: {r:?}"),
+    }
+    let slave_rx = z
+        .declare_subscriber(keys.slave_state.clone())
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
     let first = accepted(handshake(&z, &keys.session, &req).await);
     // "Lost": past the loop's wait for the session's first master state.
     tokio::time::sleep(Duration::from_secs(4)).await;
@@ -128,8 +137,8 @@ async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
     let auth = Authenticator::new(&key);
     let mut headers = HeaderBuilder::new();
     let t0 = Instant::now();
-    let mut engaged = false;
-    while t0.elapsed() < secs(20.0) && !engaged {
+    let (mut engaged, mut slave_states) = (false, 0u64);
+    while t0.elapsed() < secs(20.0) && !(engaged && slave_states >= 100) {
         let m = MasterState {
             header: headers.next(t0.elapsed().as_secs_f64()),
             session_token: first.session_token,
@@ -144,6 +153,20 @@ async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
         };
         let frame = auth.seal_to_vec(Domain::MasterState, &encode_to_vec(&m).unwrap());
         z.put(keys.master_state.clone(), frame).await.unwrap();
+        // Echo the slave states, as the real client does (the server holds
+        // a session whose echo goes stale); each must open under the key
+        // the client derived: the server agreed the same one.
+        while let Ok(Some(s)) = slave_rx.try_recv() {
+            let bytes = s.payload().to_bytes();
+            let body = auth
+                .open(Domain::SlaveState, &bytes)
+                .expect("a slave state tagged under the agreed key");
+            let st = decode::<SlaveState>(body).unwrap();
+            if st.session_token == first.session_token {
+                slave_states += 1;
+                headers.on_peer_message(&st.header, t0.elapsed().as_secs_f64());
+            }
+        }
         while let Ok(Some(s)) = status_rx.try_recv() {
             let st = decode_status(&s.payload().to_bytes()).unwrap();
             engaged |= st.state == PeerState::Engaged && st.peer.as_deref() == Some("operator");
@@ -151,8 +174,9 @@ async fn a_lost_accept_is_answered_again_and_only_its_client_can_use_it() {
         tokio::time::sleep(Duration::from_millis(1)).await;
     }
     assert!(
-        engaged,
-        "the repeated Accept's key never engaged the server"
+        engaged && slave_states >= 100,
+        "the repeated Accept's key never engaged the server \
+         (engaged {engaged}, slave states of the session {slave_states})"
     );
     z.close().await.unwrap();
 
