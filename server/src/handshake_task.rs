@@ -290,12 +290,22 @@ const TOKEN_WAIT: Duration = Duration::from_secs(1);
 
 /// The Accept of the session in force if `req` is the very request it was
 /// accepted for (same key share, same proof): its Accept was lost, and the
-/// client asks again. The same Accept goes back: it holds no secret, so a
-/// replay by anyone else gains nothing. The loop is told the engagement
-/// again (its wait for the first master state may have run out); it
-/// ignores it if the session is engaged already.
+/// client asks again. See [`answer_repeat`].
 fn repeat_of_accepted(sh: &Shared, req: &HandshakeRequest) -> Option<HandshakeAccept> {
     let (accept, engage) = same_request_accepted(&lock(&sh.holder), req)?;
+    Some(answer_repeat(sh, req, accept, engage))
+}
+
+/// Answer a repeat of the accepted request with the same Accept: it holds
+/// no secret, so a replay by anyone else gains nothing. The loop is told
+/// the engagement again (its wait for the first master state may have run
+/// out); it ignores it if the session is engaged already.
+fn answer_repeat(
+    sh: &Shared,
+    req: &HandshakeRequest,
+    accept: HandshakeAccept,
+    engage: EngageCommand,
+) -> HandshakeAccept {
     if let Some(tx) = lock(&sh.engage_tx).as_mut() {
         tx.write(EngageCommand {
             accepted_at_s: sh.clock.now_s(),
@@ -308,7 +318,18 @@ fn repeat_of_accepted(sh: &Shared, req: &HandshakeRequest) -> Option<HandshakeAc
          Accept lost on the way?): the same Accept again",
         req.client_id, accept.session_token
     );
-    Some(accept)
+    accept
+}
+
+/// Whether `seen()` holds by `deadline`, looking every 10 ms.
+async fn seen_by(deadline: tokio::time::Instant, seen: impl Fn() -> bool) -> bool {
+    while !seen() {
+        if tokio::time::Instant::now() >= deadline {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    true
 }
 
 /// The Accept and engagement of the session in force if it was accepted
@@ -417,33 +438,22 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         (Ok(a), Ok(p)) => (a, p),
         (Err(e), _) | (_, Err(e)) => return refuse(Refusal::BadRequest(format!("client id: {e}"))),
     };
-    let seen_by = tokio::time::Instant::now() + TOKEN_WAIT;
-    while !lock(&sh.alive).contains(&id) {
-        if tokio::time::Instant::now() >= seen_by {
-            info!("handshake from {id} refused: no liveliness token at {alive_key}");
-            return refuse(Refusal::NotSeen {
-                what: format!("the client's liveliness token at {alive_key}"),
-            });
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
+    let deadline = tokio::time::Instant::now() + TOKEN_WAIT;
+    if !seen_by(deadline, || lock(&sh.alive).contains(&id)).await {
+        info!("handshake from {id} refused: no liveliness token at {alive_key}");
+        return refuse(Refusal::NotSeen {
+            what: format!("the client's liveliness token at {alive_key}"),
+        });
     }
     // And its slave-state subscriber: without it no slave state reaches
     // the client (seen: its declaration lost, the session held on
     // EchoStale at once).
-    while !sh.slave_subscribed.load(Ordering::Relaxed) {
-        if tokio::time::Instant::now() >= seen_by {
-            info!(
-                "handshake from {id} refused: no subscriber of {}",
-                sh.keys.slave_state
-            );
-            return refuse(Refusal::NotSeen {
-                what: format!(
-                    "a subscriber of the slave states at {}",
-                    sh.keys.slave_state
-                ),
-            });
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
+    if !seen_by(deadline, || sh.slave_subscribed.load(Ordering::Relaxed)).await {
+        let key = &sh.keys.slave_state;
+        info!("handshake from {id} refused: no subscriber of {key}");
+        return refuse(Refusal::NotSeen {
+            what: format!("a subscriber of the slave states at {key}"),
+        });
     }
     // Warm-up, as on the client: a fresh route's first queries are slow.
     let _ = measure_rtt(
@@ -559,14 +569,9 @@ async fn handle_handshake(sh: &Shared, incoming: &Incoming<HandshakeRequest>) ->
         if now_in_force.is_some() && now_in_force != seen {
             // A repeat of this very request that was answered meanwhile
             // (the client asked again while this one was probing).
-            if same_request_accepted(&h, req).is_some() {
+            if let Some((accept, engage)) = same_request_accepted(&h, req) {
                 drop(h);
-                if let Some(a) = repeat_of_accepted(sh, req) {
-                    return HandshakeReply::Accept(a);
-                }
-                return refuse(Refusal::Busy {
-                    holder: lock(&sh.holder).client_id.clone().unwrap_or_default(),
-                });
+                return HandshakeReply::Accept(answer_repeat(sh, req, accept, engage));
             }
             let holder = h.client_id.clone().unwrap_or_default();
             info!("handshake from {id} refused: {holder} took the rig meanwhile");

@@ -719,6 +719,18 @@ mod tests {
             flow
         }
 
+        /// A handshake accepted session `token` at certified round trip
+        /// `t_s`, now: the loop engages on its first master message.
+        fn accept(&mut self, token: u64, t_s: f64) {
+            let limits = self.cfg.supervisor_params(t_s);
+            let accepted_at_s = self.now();
+            self.cmd_tx.write(EngageCommand {
+                token,
+                limits,
+                accepted_at_s,
+            });
+        }
+
         /// The message `send` would write now (for tests that alter it).
         fn master_rx_peek(&mut self) -> &Received<MasterState> {
             self.last_sent.as_ref().unwrap()
@@ -789,11 +801,7 @@ mod tests {
         };
         let mut seq = 0;
         for (token, sent) in [(31u64, 1e-3), (32, 2e-4)] {
-            rig.cmd_tx.write(EngageCommand {
-                token,
-                limits: rig.cfg.supervisor_params(t),
-                accepted_at_s: rig.now(),
-            });
+            rig.accept(token, t);
             for k in 0..200u64 {
                 if k % 10 == 0 {
                     rig.send_energy(token, seq, 0.0, 0.0, e(sent));
@@ -829,11 +837,7 @@ mod tests {
         let v_park = rig.lp.voltage_v;
         let t = rig.cfg.certified_delay_s(None);
         rig.flags.peer_alive.store(true, Ordering::Relaxed);
-        rig.cmd_tx.write(EngageCommand {
-            token: 9,
-            limits: rig.cfg.supervisor_params(t),
-            accepted_at_s: rig.now(),
-        });
+        rig.accept(9, t);
         let (mut dx, mut dv) = (0.0f64, 0.0f64);
         for k in 0..500u64 {
             if k % 10 == 0 {
@@ -870,11 +874,7 @@ mod tests {
         let token = 0xABCD;
         let t = rig.cfg.certified_delay_s(None);
         rig.flags.peer_alive.store(true, Ordering::Relaxed);
-        rig.cmd_tx.write(EngageCommand {
-            token,
-            limits: rig.cfg.supervisor_params(t),
-            accepted_at_s: rig.now(),
-        });
+        rig.accept(token, t);
         // A message of another session is ignored.
         rig.send(77, 0, 1.0, 0.0);
         rig.tick();
@@ -921,11 +921,7 @@ mod tests {
 
         // The same engagement told again (a repeated handshake) does not
         // engage the held session anew: only a new handshake does.
-        rig.cmd_tx.write(EngageCommand {
-            token,
-            limits: rig.cfg.supervisor_params(t),
-            accepted_at_s: rig.now(),
-        });
+        rig.accept(token, t);
         for k in 0..100u64 {
             if k % 10 == 0 {
                 rig.send(token, 10_000 + k / 10, w, 0.0);
@@ -1003,11 +999,7 @@ mod tests {
         }
         let t = rig.cfg.certified_delay_s(None);
         rig.flags.peer_alive.store(true, Ordering::Relaxed);
-        rig.cmd_tx.write(EngageCommand {
-            token: 3,
-            limits: rig.cfg.supervisor_params(t),
-            accepted_at_s: rig.now(),
-        });
+        rig.accept(3, t);
         // Messages keep coming, but their echoes say the round trip is 1.5 T:
         // above T (with the exchange's hold), below the watchdog, so the
         // echo stays fresh enough (eq. 10.11) and the window decides.
@@ -1056,11 +1048,7 @@ mod tests {
         let t = rig.cfg.certified_delay_s(None);
         for (n, token) in [(1u64, 11u64), (2, 12)] {
             rig.flags.peer_alive.store(true, Ordering::Relaxed);
-            rig.cmd_tx.write(EngageCommand {
-                token,
-                limits: rig.cfg.supervisor_params(t),
-                accepted_at_s: rig.now(),
-            });
+            rig.accept(token, t);
             for k in 0..2000u64 {
                 if k % 10 == 0 {
                     rig.send(token, k / 10, 0.1, 0.0);
@@ -1079,11 +1067,7 @@ mod tests {
             }
         }
         // An accepted handshake whose client never sends expires.
-        rig.cmd_tx.write(EngageCommand {
-            token: 13,
-            limits: rig.cfg.supervisor_params(t),
-            accepted_at_s: rig.now(),
-        });
+        rig.accept(13, t);
         for _ in 0..31_000 {
             rig.tick();
         }
@@ -1099,11 +1083,7 @@ mod tests {
         }
         let t = rig.cfg.certified_delay_s(None);
         rig.flags.peer_alive.store(true, Ordering::Relaxed);
-        rig.cmd_tx.write(EngageCommand {
-            token: 21,
-            limits: rig.cfg.supervisor_params(t),
-            accepted_at_s: rig.now(),
-        });
+        rig.accept(21, t);
         let mut seq = 0;
         let mut run = |rig: &mut Rig, token: u64, ticks: u64| {
             for k in 0..ticks {
@@ -1130,11 +1110,7 @@ mod tests {
         assert_eq!(rig.snap().state, ServerState::Hold);
         assert_eq!(rig.snap().cause, Some(HoldCause::OperatorRequest));
         // A new handshake (new token) from the same client engages again.
-        rig.cmd_tx.write(EngageCommand {
-            token: 22,
-            limits: rig.cfg.supervisor_params(t),
-            accepted_at_s: rig.now(),
-        });
+        rig.accept(22, t);
         seq = 0;
         let mut run2 = |rig: &mut Rig, token: u64, ticks: u64| {
             for k in 0..ticks {
